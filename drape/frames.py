@@ -1,0 +1,191 @@
+"""Per-vertex local frames ``vtransf`` (V, 3, 3) estimated from posed vs canonical vertices.
+
+numpy only (the service uses this so clients need to send vertices only).
+
+Two estimators:
+
+* :func:`estimate_vtransf` -- the fast one.  With skinning weights it fits one rotation per bone by
+  weighted Kabsch over the vertices that bone influences (weights = the template's fixed skinning
+  weights), then blends the bone rotations per vertex with the same weights and projects the
+  blend back onto SO(3).  Without skinning data it falls back to 1-ring fits.
+* :func:`estimate_vtransf_reference` -- the same per-bone fit written as a plain loop over bones,
+  kept as the readable reference the fast version is tested against.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .template import BodyTemplate
+
+
+def polar_rotation(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation (SO(3)) to each matrix.
+
+    Args:
+        m: (..., 3, 3) float.
+    Returns:
+        (..., 3, 3) rotations R = U diag(1, 1, det(U V^T)) V^T of the SVD m = U S V^T.
+    """
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    u = u.copy()
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Rotation R minimising sum_i w_i |R (src_i - src_bar) - (dst_i - dst_bar)|^2.
+
+    Args:
+        src, dst: (N, 3); w: (N,) non-negative weights.
+    Returns:
+        (3, 3) rotation.
+    """
+    ws = w.sum()
+    cs = (w[:, None] * src).sum(0) / ws
+    cd = (w[:, None] * dst).sum(0) / ws
+    h = ((src - cs) * w[:, None]).T @ (dst - cd)  # (3,3) sum w s d^T
+    return polar_rotation(h.T)
+
+
+def _bone_order(parents: np.ndarray) -> list[int]:
+    """Bones ordered so that every parent comes before its children."""
+    order, seen = [], set()
+
+    def visit(b: int) -> None:
+        if b in seen:
+            return
+        p = int(parents[b])
+        if p >= 0:
+            visit(p)
+        seen.add(b)
+        order.append(b)
+
+    for b in range(len(parents)):
+        visit(b)
+    return order
+
+
+def _fallback_to_parents(rot: np.ndarray, ok: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Replace rotations of badly conditioned bones by their nearest well-conditioned ancestor's."""
+    rot = rot.copy()
+    for b in _bone_order(parents):
+        if not ok[b]:
+            p = int(parents[b])
+            rot[b] = rot[p] if p >= 0 else np.eye(3)
+    return rot
+
+
+def _conditioned(w_sum: np.ndarray, sv: np.ndarray, min_weight: float, min_ratio: float) -> np.ndarray:
+    return (w_sum > min_weight) & (sv[:, 1] > min_ratio * np.maximum(sv[:, 0], 1e-20))
+
+
+def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
+                   parents: np.ndarray, min_weight: float = 1.0, min_ratio: float = 1e-3) -> np.ndarray:
+    """Per-bone weighted Kabsch rotations, vectorised over bones.
+
+    Args:
+        posed, canonical: (V, 3) float.
+        skin_idx: (V, K) int bone ids; skin_w: (V, K) float weights; parents: (J,) int.
+        min_weight: a bone whose weights sum to less than this takes its parent's rotation;
+        min_ratio: so does one whose point spread is nearly degenerate (second/first singular value).
+    Returns:
+        (J, 3, 3) float64 rotations taking canonical to posed directions.
+    """
+    J = len(parents)
+    c = canonical.astype(np.float64)
+    p = posed.astype(np.float64)
+    b = skin_idx.reshape(-1)
+    w = skin_w.reshape(-1).astype(np.float64)
+    v = np.repeat(np.arange(len(c)), skin_idx.shape[1])
+    W = np.bincount(b, w, J)
+    safe = np.maximum(W, 1e-12)
+    cbar = np.stack([np.bincount(b, w * c[v, k], J) for k in range(3)], 1) / safe[:, None]
+    pbar = np.stack([np.bincount(b, w * p[v, k], J) for k in range(3)], 1) / safe[:, None]
+    cw, pv = c[v] * w[:, None], p[v]
+    H = np.empty((J, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            H[:, i, j] = np.bincount(b, cw[:, i] * pv[:, j], J)
+    H -= W[:, None, None] * cbar[:, :, None] * pbar[:, None, :]  # sum w (c-cbar)(p-pbar)^T
+    sv = np.linalg.svd(H, compute_uv=False)
+    rot = polar_rotation(np.swapaxes(H, 1, 2))
+    return _fallback_to_parents(rot, _conditioned(W, sv, min_weight, min_ratio), parents)
+
+
+def bone_rotations_reference(posed, canonical, skin_idx, skin_w, parents, min_weight=1.0, min_ratio=1e-3):
+    """Same as :func:`bone_rotations`, one bone at a time (readable reference)."""
+    J = len(parents)
+    rot = np.tile(np.eye(3), (J, 1, 1))
+    ok = np.zeros(J, bool)
+    for bone in range(J):
+        wv = (skin_w * (skin_idx == bone)).sum(1).astype(np.float64)
+        if wv.sum() <= min_weight:
+            continue
+        sel = wv > 0
+        src, dst, ww = canonical[sel].astype(np.float64), posed[sel].astype(np.float64), wv[sel]
+        cs = (ww[:, None] * src).sum(0) / ww.sum()
+        cd = (ww[:, None] * dst).sum(0) / ww.sum()
+        h = ((src - cs) * ww[:, None]).T @ (dst - cd)
+        s = np.linalg.svd(h, compute_uv=False)
+        if s[1] <= min_ratio * max(s[0], 1e-20):
+            continue
+        rot[bone] = kabsch(src, dst, ww)
+        ok[bone] = True
+    return _fallback_to_parents(rot, ok, parents)
+
+
+def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray) -> np.ndarray:
+    """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk}."""
+    m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
+    return polar_rotation(m).astype(np.float32)
+
+
+def one_ring_vtransf(posed: np.ndarray, canonical: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Geometry-only fallback: one Kabsch fit per vertex over its 1-ring (V, 3, 3) float32."""
+    V = len(canonical)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    i, j = e[:, 0], e[:, 1]
+    dc = (canonical[j] - canonical[i]).astype(np.float64)
+    dp = (posed[j] - posed[i]).astype(np.float64)
+    H = np.zeros((V, 3, 3))
+    np.add.at(H, i, dc[:, :, None] * dp[:, None, :])
+    return polar_rotation(np.swapaxes(H, 1, 2)).astype(np.float32)
+
+
+def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate) -> np.ndarray:
+    """Per-vertex local->world rotations of a posed body.
+
+    Args:
+        posed: (V, 3) float posed vertices (any translation / orientation).
+        canonical: (V, 3) float the same body in its rest pose.
+        template: the body template (its skinning weights, if any, are used).
+    Returns:
+        (V, 3, 3) float32 rotations.
+    """
+    if template.has_skinning:
+        rot = bone_rotations(posed, canonical, template.skin_idx, template.skin_w, template.bone_parents)
+        return blend_rotations(rot, template.skin_idx, template.skin_w)
+    return one_ring_vtransf(posed, canonical, template.faces)
+
+
+def skinning_vtransf(bone_poses: np.ndarray, rest_bone_poses: np.ndarray, skin_idx: np.ndarray,
+                     skin_w: np.ndarray) -> np.ndarray:
+    """Ground-truth frames from skinning: polar part of sum_b w_vb G_b inv(G_b^rest).
+
+    Args:
+        bone_poses: (J, 4, 4) posed world bone transforms; rest_bone_poses: (J, 4, 4).
+    Returns:
+        (V, 3, 3) float32.
+    """
+    rel = bone_poses.astype(np.float64) @ np.linalg.inv(rest_bone_poses.astype(np.float64))
+    return blend_rotations(rel[:, :3, :3], skin_idx, skin_w)
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...,) angle in degrees of a^T b for (..., 3, 3) rotations."""
+    tr = np.einsum("...ij,...ij->...", a.astype(np.float64), b.astype(np.float64))
+    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))

@@ -1,0 +1,80 @@
+"""Root-translation and yaw normalisation shared by training and serving (numpy only).
+
+The model sees every body in one frame: root at the origin, facing the template's front.  The
+root is the mean of the template's root vertices; the yaw (rotation about the up axis) is the
+angle that turns the template's left direction onto the body's right-hip -> left-hip vector
+projected on the ground plane.  Both are functions of the posed vertices alone, so moving or
+turning the input moves or turns the output by exactly the same transform.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .template import BodyTemplate
+
+
+def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) float64 rotation by ``angle`` radians about unit ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A rigid normalising transform: world = rotation @ local + root.
+
+    Attributes:
+        root: (3,) float64 world position of the body root.
+        rotation: (3, 3) float64 yaw rotation about the template's up axis (identity if not undone).
+    """
+
+    root: np.ndarray
+    rotation: np.ndarray
+
+    def to_local(self, x: np.ndarray) -> np.ndarray:
+        """(..., 3) world points -> (..., 3) float32 normalised points."""
+        return ((x.astype(np.float64) - self.root) @ self.rotation).astype(np.float32)
+
+    def to_world(self, x: np.ndarray) -> np.ndarray:
+        """(..., 3) normalised points -> (..., 3) float32 world points."""
+        return (x.astype(np.float64) @ self.rotation.T + self.root).astype(np.float32)
+
+    def dirs_to_local(self, n: np.ndarray) -> np.ndarray:
+        """(..., 3) world directions (normals) -> normalised frame."""
+        return (n.astype(np.float64) @ self.rotation).astype(np.float32)
+
+    def dirs_to_world(self, n: np.ndarray) -> np.ndarray:
+        return (n.astype(np.float64) @ self.rotation.T).astype(np.float32)
+
+    def frames_to_local(self, vtransf: np.ndarray) -> np.ndarray:
+        """(V, 3, 3) world local->global rotations -> rotations in the normalised frame."""
+        return np.einsum("ji,vjk->vik", self.rotation, vtransf.astype(np.float64)).astype(np.float32)
+
+
+def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True) -> Frame:
+    """The normalising frame of a posed body.
+
+    Args:
+        posed: (V, 3) float posed vertices in the template's vertex order.
+        template: provides root / hip vertex sets and the up and front axes.
+        undo_yaw: if False only the translation is removed.
+    Returns:
+        the :class:`Frame` (world = R @ local + root).
+    """
+    p = posed.astype(np.float64)
+    root = p[template.root_vertices].mean(0)
+    if not undo_yaw:
+        return Frame(root, np.eye(3))
+    up = template.up.astype(np.float64)
+    left = np.cross(up, template.front.astype(np.float64))
+    hip = p[template.left_hip_vertices].mean(0) - p[template.right_hip_vertices].mean(0)
+    hip = hip - up * (hip @ up)
+    if np.linalg.norm(hip) < 1e-6:  # degenerate (hips stacked vertically): keep the yaw
+        return Frame(root, np.eye(3))
+    angle = np.arctan2(np.cross(left, hip) @ up, left @ hip)
+    return Frame(root, axis_angle_matrix(up, angle))
