@@ -35,6 +35,24 @@ def polar_rotation(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
+def polar_rotation_newton(m: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """Fast polar rotation for matrices near SO(3) (blends of rotations), by Newton's iteration
+    R <- (R + R^-T) / 2 with the inverse-transpose written as cofactor / determinant.
+
+    Args:
+        m: (..., 3, 3) float with positive determinant.
+    Returns:
+        (..., 3, 3) rotations; equals :func:`polar_rotation` (the SVD reference) to ~1e-7.
+    """
+    r = m.astype(np.float64, copy=True)
+    for _ in range(iterations):
+        a, b, c = r[..., 0, :], r[..., 1, :], r[..., 2, :]
+        cof = np.stack([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=-2)
+        det = np.einsum("...i,...i->...", a, cof[..., 0, :])
+        r = 0.5 * (r + cof / det[..., None, None])
+    return r
+
+
 def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Rotation R minimising sum_i w_i |R (src_i - src_bar) - (dst_i - dst_bar)|^2.
 
@@ -82,6 +100,15 @@ def _conditioned(w_sum: np.ndarray, sv: np.ndarray, min_weight: float, min_ratio
     return (w_sum > min_weight) & (sv[:, 1] > min_ratio * np.maximum(sv[:, 0], 1e-20))
 
 
+def _weight_matrix(skin_idx: np.ndarray, skin_w: np.ndarray, bones: int):
+    """(J, V) scipy CSR matrix of skinning weights."""
+    from scipy.sparse import csr_matrix
+
+    V, K = skin_idx.shape
+    return csr_matrix((skin_w.reshape(-1).astype(np.float64), (skin_idx.reshape(-1), np.repeat(np.arange(V), K))),
+                      shape=(bones, V))
+
+
 def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
                    parents: np.ndarray, min_weight: float = 1.0, min_ratio: float = 1e-3) -> np.ndarray:
     """Per-bone weighted Kabsch rotations, vectorised over bones.
@@ -97,18 +124,13 @@ def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarra
     J = len(parents)
     c = canonical.astype(np.float64)
     p = posed.astype(np.float64)
-    b = skin_idx.reshape(-1)
-    w = skin_w.reshape(-1).astype(np.float64)
-    v = np.repeat(np.arange(len(c)), skin_idx.shape[1])
-    W = np.bincount(b, w, J)
+    Wm = _weight_matrix(skin_idx, skin_w, J)  # (J, V) sparse
+    feats = np.concatenate([np.ones((len(c), 1)), c, p, (c[:, :, None] * p[:, None, :]).reshape(-1, 9)], 1)
+    acc = np.asarray(Wm @ feats)  # (J, 16): weight sum, sum w c, sum w p, sum w c p^T
+    W = acc[:, 0]
     safe = np.maximum(W, 1e-12)
-    cbar = np.stack([np.bincount(b, w * c[v, k], J) for k in range(3)], 1) / safe[:, None]
-    pbar = np.stack([np.bincount(b, w * p[v, k], J) for k in range(3)], 1) / safe[:, None]
-    cw, pv = c[v] * w[:, None], p[v]
-    H = np.empty((J, 3, 3))
-    for i in range(3):
-        for j in range(3):
-            H[:, i, j] = np.bincount(b, cw[:, i] * pv[:, j], J)
+    cbar, pbar = acc[:, 1:4] / safe[:, None], acc[:, 4:7] / safe[:, None]
+    H = acc[:, 7:].reshape(J, 3, 3)
     H -= W[:, None, None] * cbar[:, :, None] * pbar[:, None, :]  # sum w (c-cbar)(p-pbar)^T
     sv = np.linalg.svd(H, compute_uv=False)
     rot = polar_rotation(np.swapaxes(H, 1, 2))
@@ -137,10 +159,11 @@ def bone_rotations_reference(posed, canonical, skin_idx, skin_w, parents, min_we
     return _fallback_to_parents(rot, ok, parents)
 
 
-def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray) -> np.ndarray:
-    """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk}."""
+def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
+                    fast: bool = True) -> np.ndarray:
+    """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk} (Newton iteration, or SVD if not fast)."""
     m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
-    return polar_rotation(m).astype(np.float32)
+    return (polar_rotation_newton(m) if fast else polar_rotation(m)).astype(np.float32)
 
 
 def one_ring_vtransf(posed: np.ndarray, canonical: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -156,6 +179,12 @@ def one_ring_vtransf(posed: np.ndarray, canonical: np.ndarray, faces: np.ndarray
     return polar_rotation(np.swapaxes(H, 1, 2)).astype(np.float32)
 
 
+#: the per-bone fits weight each vertex by w**FIT_POWER: vertices a bone dominates count most, blend
+#: zones least.  Measured on 30 random Anny poses and shapes: power 1 -> 96.7% of vertices within
+#: 5 degrees of the skinning frames, 2 -> 98.5%, 3 -> 99.0%, 4 -> 99.1%.
+FIT_POWER = 3
+
+
 def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate) -> np.ndarray:
     """Per-vertex local->world rotations of a posed body.
 
@@ -167,7 +196,8 @@ def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTem
         (V, 3, 3) float32 rotations.
     """
     if template.has_skinning:
-        rot = bone_rotations(posed, canonical, template.skin_idx, template.skin_w, template.bone_parents)
+        rot = bone_rotations(posed, canonical, template.skin_idx, template.skin_w ** FIT_POWER,
+                             template.bone_parents, min_weight=0.1)
         return blend_rotations(rot, template.skin_idx, template.skin_w)
     return one_ring_vtransf(posed, canonical, template.faces)
 
