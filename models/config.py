@@ -1,0 +1,324 @@
+"""Typed configuration of the hybrid model, its losses, training and evaluation.
+
+Three presets (:data:`PRESETS`):
+
+* ``paper`` -- the numbers of FreeCloth's released code (10.83 M parameters without codes when
+  ``generator.condition_on_garment`` is off; see ``drape info --preset paper``);
+* ``cpu``   -- sized for a 2-core CPU: trains one variant in about 15 minutes, bundle < 30 MB;
+* ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``tests/toy.py``).
+
+A :class:`Config` round-trips through a plain dict (:func:`to_dict` / :func:`from_dict`), which is
+what checkpoints carry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+VARIANTS = ("hybrid", "deform-only", "no-cutmap")
+Variant = Literal["hybrid", "deform-only", "no-cutmap"]
+
+
+@dataclass
+class PoseEncoderConfig:
+    """Ed: PointNet++ over the template vertices, grouped in canonical space."""
+
+    sa_points: tuple[int, ...] = (2048, 512, 128, 32)
+    """centroids per set-abstraction level (farthest point samples of the previous level)"""
+    sa_radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.8)
+    """ball-query radius per level, metres"""
+    sa_nsample: int = 32
+    """neighbours per centroid"""
+    sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 512))
+    """output widths of the shared MLP of each level (input: previous features + 3 relative xyz)"""
+    fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 256), (256, 128), (128, 128, 128))
+    """feature-propagation MLPs, coarse to fine; the last width is the per-vertex pose code size"""
+
+    @property
+    def code_dim(self) -> int:
+        return self.fp_mlps[-1][-1]
+
+
+@dataclass
+class DecoderConfig:
+    """POP's shape decoder (per body point)."""
+
+    width: int = 256
+    """hidden width; 5 shared layers (skip into layer 5), then 3-layer offset and normal heads"""
+
+
+@dataclass
+class CodeConfig:
+    """Learnable garment codes, one set per garment."""
+
+    global_dim: int = 64
+    local_dim: int = 64
+    """per template vertex, interpolated to body points"""
+    init_std: float = 0.01
+
+
+@dataclass
+class PartEncoderConfig:
+    """Eg: global PointNet over the 4 leg parts + a shared PointNet++ per part."""
+
+    points_per_part: int = 2048
+    """fixed samples per leg part on the template (face id + barycentric)"""
+    global_mlp: tuple[int, ...] = (64, 128, 256)
+    """PointNet widths (posed xyz + normal in), SE on all but the last, then max-pool"""
+    global_fc: int = 256
+    sa_points: tuple[int, ...] = (512, 128, 32, 8)
+    sa_radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.8)
+    sa_nsample: int = 32
+    sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 256))
+
+    @property
+    def style_dim(self) -> int:
+        """part code + global feature (512 in the paper)."""
+        return self.sa_mlps[-1][-1] + self.global_fc
+
+
+@dataclass
+class GeneratorConfig:
+    """G: K patch decoders (SpareNet style), AdaIN from the part style."""
+
+    num_patches: int = 8
+    """K; patch i uses leg part i // (K / 4)"""
+    widths: tuple[int, ...] = (1026, 513, 256)
+    """hidden widths of each patch decoder (2 -> widths -> 6)"""
+    adain_hidden: int = 512
+    se_reduction: int = 16
+    condition_on_garment: bool = True
+    """concatenate the garment's global code into the style (the reference leaves it unused)"""
+
+
+@dataclass
+class ModelConfig:
+    pose: PoseEncoderConfig = field(default_factory=PoseEncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    codes: CodeConfig = field(default_factory=CodeConfig)
+    parts: PartEncoderConfig = field(default_factory=PartEncoderConfig)
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    offset_scale: float = 0.01
+    """residual_scaling of the reference (POP uses 0.02 on vtransf instead)"""
+    part_sample_seed: int = 0
+
+
+@dataclass
+class LossConfig:
+    """Loss weights (reference code values unless noted)."""
+
+    w_cd: float = 1e4
+    w_nml: float = 1.0
+    nml_start: float = 0.4
+    """fraction of training after which the normal loss is on (reference: epoch 400 of 1000)"""
+    nml_pre_factor: float = 1e-6
+    """the normal loss is multiplied by this before ``nml_start`` (reference code)"""
+    nml_bidirectional: bool = True
+    w_reg: float = 2e3
+    """offset L2.  The supplement says 2e3, the released code 1e4; the issue asks for 2e3."""
+    w_latent: float = 1.0
+    w_collision: float = 2e-2
+    """the supplement's 2e-2 (the code uses 0.025); the issue asks for 2e-2"""
+    collision_margin: float = 0.005
+    """only penetration deeper than this (metres) is penalised"""
+    nn_chunk: int = 4096
+
+
+@dataclass
+class TrainConfig:
+    batch_size: int = 8
+    steps: int = 0
+    """total optimiser steps; 0 means ``epochs`` x batches per epoch"""
+    epochs: int = 1000
+    lr_deformer: float = 3e-4
+    lr_generator: float = 5e-4
+    lr_codes: float = 5e-4
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_final_fraction: float = 0.1
+    """cosine schedule: final lr as a fraction of the initial one"""
+    grad_clip: float = 0.1
+    flip_prob: float = 0.5
+    body_points: int = 0
+    """body points decoded per sample per step (random subset); 0 = all allowed points"""
+    gt_points: int = 0
+    """GT scan points per sample per step (random subset); 0 = 40000 (padded by repetition)"""
+    generated_points: int = 16384
+    """generator points per sample in training (grid size x K)"""
+    seed: int = 42
+    log_every: int = 10
+    checkpoint_every: int = 500
+    num_workers: int = 0
+
+
+@dataclass
+class EvalConfig:
+    num_points: int = 47911
+    """output points after farthest point sampling (POP protocol)"""
+    generated_points: int = 0
+    """generator points at evaluation; 0 = the garment's ``num_generated``"""
+
+
+@dataclass
+class Config:
+    preset: str = "paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+# ------------------------------------------------------------------------------------- presets
+
+
+def paper() -> Config:
+    """FreeCloth's released configuration."""
+    return Config(preset="paper")
+
+
+def cpu() -> Config:
+    """A 2-core CPU preset: ~1.3 M parameters, ~0.6 s a step, ~15 min a variant.
+
+    Smaller than ``paper`` everywhere the compute goes: fewer SA centroids and neighbours,
+    narrower decoder (128) and patch decoders (256/128/64), 512 samples per leg part, small codes
+    (global 32, local 16 per vertex: 4 garments x 13718 vertices x 16 x 4 B = 3.5 MB), and random
+    subsets of 6000 body points / 8000 GT points / 4096 generated points per sample per step.
+    """
+    return Config(
+        preset="cpu",
+        model=ModelConfig(
+            pose=PoseEncoderConfig(
+                sa_points=(1024, 256, 64, 16),
+                sa_nsample=16,
+                sa_mlps=((32, 32, 64), (64, 64, 128), (128, 128, 128), (128, 128, 256)),
+                fp_mlps=((128, 128), (128, 128), (128, 64), (64, 64)),
+            ),
+            decoder=DecoderConfig(width=128),
+            codes=CodeConfig(global_dim=32, local_dim=16),
+            parts=PartEncoderConfig(
+                points_per_part=512,
+                global_mlp=(64, 128, 128),
+                global_fc=128,
+                sa_points=(128, 32, 8, 4),
+                sa_nsample=16,
+                sa_mlps=((32, 32, 64), (64, 64, 128), (128, 128, 128), (128, 128, 128)),
+            ),
+            generator=GeneratorConfig(widths=(256, 128, 64), adain_hidden=256),
+        ),
+        train=TrainConfig(
+            batch_size=4,
+            steps=1500,
+            lr_deformer=1e-3,
+            lr_generator=1e-3,
+            lr_codes=1e-3,
+            lr_schedule="cosine",
+            body_points=6000,
+            gt_points=8000,
+            generated_points=4096,
+            log_every=10,
+            checkpoint_every=250,
+        ),
+        eval=EvalConfig(num_points=47911),
+    )
+
+
+def smoke() -> Config:
+    """Tiny: a few steps on the toy template (a few hundred vertices)."""
+    return Config(
+        preset="smoke",
+        model=ModelConfig(
+            pose=PoseEncoderConfig(
+                sa_points=(64, 32, 16, 8),
+                sa_radii=(0.1, 0.2, 0.4, 0.8),
+                sa_nsample=8,
+                sa_mlps=((16, 16), (16, 32), (32, 32), (32, 32)),
+                fp_mlps=((32,), (32,), (32,), (16,)),
+            ),
+            decoder=DecoderConfig(width=32),
+            codes=CodeConfig(global_dim=8, local_dim=4),
+            parts=PartEncoderConfig(
+                points_per_part=64,
+                global_mlp=(16, 32),
+                global_fc=16,
+                sa_points=(16, 8, 4, 2),
+                sa_nsample=4,
+                sa_mlps=((16,), (16,), (16,), (16,)),
+            ),
+            generator=GeneratorConfig(num_patches=8, widths=(32, 16), adain_hidden=32, se_reduction=4),
+        ),
+        train=TrainConfig(
+            batch_size=2,
+            steps=4,
+            lr_deformer=1e-3,
+            lr_generator=1e-3,
+            lr_codes=1e-3,
+            body_points=256,
+            gt_points=512,
+            generated_points=128,
+            log_every=1,
+            checkpoint_every=2,
+        ),
+        eval=EvalConfig(num_points=600, generated_points=128),
+    )
+
+
+PRESETS = {"paper": paper, "cpu": cpu, "smoke": smoke}
+
+
+def preset(name: str) -> Config:
+    """A fresh copy of a named preset."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+# --------------------------------------------------------------------------------- (de)serialise
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """A plain (JSON-able) nested dict."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict[str, Any], cls: type = Config) -> Any:
+    """Inverse of :func:`to_dict`; unknown keys raise, missing keys take their defaults."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    kwargs = {}
+    for k, v in d.items():
+        t = hints[k]
+        if dataclasses.is_dataclass(t):
+            kwargs[k] = from_dict(v, t)
+        else:
+            kwargs[k] = _to_tuples(v) if isinstance(v, list) else v
+    return cls(**kwargs)
+
+
+def _to_tuples(v):
+    return tuple(_to_tuples(x) if isinstance(x, list) else x for x in v)
+
+
+def override(cfg: Config, path: str, value: str) -> None:
+    """Set ``cfg.<path>`` (e.g. ``"train.batch_size"``) from a string, parsed by the field's type."""
+    import ast
+
+    obj = cfg
+    parts = path.split(".")
+    for p in parts[:-1]:
+        obj = getattr(obj, p)
+    if not hasattr(obj, parts[-1]):
+        raise ValueError(f"no config field {path!r}")
+    old = getattr(obj, parts[-1])
+    if isinstance(old, str):
+        new: Any = value
+    else:
+        new = ast.literal_eval(value)
+        if isinstance(old, float) and isinstance(new, int):
+            new = float(new)
+    setattr(obj, parts[-1], new)

@@ -1,0 +1,228 @@
+"""The packed dataset (ReSynth format + the synthetic Anny data) as training samples.
+
+Layout::
+
+    <root>/template.npz                     a BodyTemplate
+    <root>/<garment>/garment.json           {"name", "description", "length", "flare", "tightness",
+                                             "num_generated", ...}
+    <root>/<garment>/cut_map.npz            labels (P,) uint8: 0 unclothed, 1 deformed, 2 generated
+    <root>/<garment>/{train,test}/*.npz     one frame each: scan_pc (N,3), scan_n (N,3),
+                                            body_verts (V,3), vtransf (V,3,3), cano_verts (V,3),
+                                            scan_name, garment, pose, shape
+
+Every frame is normalised exactly like the service does (:func:`drape.normalise.body_frame` on the
+posed vertices): posed vertices, scan points and normals and ``vtransf`` go to the local frame.
+``cano_verts`` stay in the template frame.  The x-flip augmentation mirrors the whole sample:
+x-negate points / normals / vertices, permute vertices with ``tpl.mirror_vertex`` (so left and
+right parts swap, which the reference forgets), ``vtransf -> M R M`` with M = diag(-1, 1, 1), and
+mirror the cut map through the nearest mirrored body point.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from drape.normalise import Frame, body_frame
+from drape.template import BodyTemplate, vertex_normals
+
+FLIP = np.array([-1.0, 1.0, 1.0], np.float32)
+DEFAULT_GT_POINTS = 40000
+
+
+@dataclass
+class Garment:
+    """One garment of a dataset."""
+
+    name: str
+    num_generated: int
+    labels: np.ndarray
+    """(P,) uint8 cut map over the template's body points"""
+    meta: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "num_generated": self.num_generated, "meta": self.meta}
+
+
+def load_template(root: str | Path) -> BodyTemplate:
+    path = Path(root) / "template.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: a dataset needs its template.npz")
+    return BodyTemplate.load(path)
+
+
+def list_garments(root: str | Path) -> list[str]:
+    """Garment folder names of a dataset (those with a garment.json), sorted."""
+    root = Path(root)
+    names = sorted(p.parent.name for p in root.glob("*/garment.json"))
+    if not names:
+        raise FileNotFoundError(f"{root}: no <garment>/garment.json found")
+    return names
+
+
+def load_garment(root: str | Path, name: str, tpl: BodyTemplate) -> Garment:
+    folder = Path(root) / name
+    meta = json.loads((folder / "garment.json").read_text())
+    with np.load(folder / "cut_map.npz", allow_pickle=False) as z:
+        labels = np.asarray(z["labels"], np.uint8)
+    if labels.shape != (tpl.num_points,):
+        raise ValueError(f"{folder}/cut_map.npz: labels must be ({tpl.num_points},), got {labels.shape}")
+    if labels.max(initial=0) > 2:
+        raise ValueError(f"{folder}/cut_map.npz: labels must be 0, 1 or 2")
+    return Garment(name=meta.get("name", name), num_generated=int(meta["num_generated"]), labels=labels, meta=meta)
+
+
+def read_frame(path: str | Path) -> dict[str, np.ndarray]:
+    """The raw arrays of one packed frame (world frame)."""
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in ("scan_pc", "scan_n", "body_verts", "vtransf") if k in z}
+        missing = {"scan_pc", "scan_n", "body_verts", "vtransf"} - set(out)
+        if missing:
+            raise KeyError(f"{path}: missing keys {sorted(missing)}")
+        out["cano_verts"] = z["cano_verts"] if "cano_verts" in z else None
+        out["scan_name"] = str(z["scan_name"]) if "scan_name" in z else Path(path).stem
+    vt = out["vtransf"]
+    if vt.shape[-2:] == (4, 4):  # POP notes: vtransf may be 4x4; its rotation is the 3x3 block
+        out["vtransf"] = vt[..., :3, :3]
+    return out
+
+
+def normalise(raw: dict, tpl: BodyTemplate) -> tuple[dict[str, np.ndarray], Frame]:
+    """Local-frame arrays of a raw frame and the :class:`Frame` that undoes it.
+
+    Returns:
+        dict of posed_verts (V,3), cano_verts (V,3), vtransf (V,3,3), scan_pc (N,3), scan_n (N,3),
+        all float32, and the frame.
+    """
+    posed = np.asarray(raw["body_verts"], np.float32)
+    if posed.shape != (tpl.num_verts, 3):
+        raise ValueError(f"body_verts must be ({tpl.num_verts}, 3) for template {tpl.template_id!r}, got {posed.shape}")
+    fr = body_frame(posed, tpl)
+    cano = raw.get("cano_verts")
+    cano = tpl.verts if cano is None else np.asarray(cano, np.float32)
+    out = {
+        "posed_verts": fr.to_local(posed),
+        "cano_verts": cano.astype(np.float32),
+        "vtransf": fr.frames_to_local(np.asarray(raw["vtransf"], np.float32)),
+        "scan_pc": fr.to_local(np.asarray(raw["scan_pc"], np.float32)),
+        "scan_n": fr.dirs_to_local(np.asarray(raw["scan_n"], np.float32)),
+    }
+    return out, fr
+
+
+def point_mirror_map(tpl: BodyTemplate) -> np.ndarray:
+    """(P,) int64: the body point nearest to each body point mirrored across x = 0 (canonical)."""
+    from scipy.spatial import cKDTree
+
+    pts = tpl.points_on(tpl.verts).astype(np.float64)
+    return cKDTree(pts).query(pts * FLIP)[1].astype(np.int64)
+
+
+def flip_sample(s: dict[str, np.ndarray], tpl: BodyTemplate) -> dict[str, np.ndarray]:
+    """Mirror a normalised sample across x = 0, swapping left and right (see module docstring)."""
+    if tpl.mirror_vertex.size == 0:
+        raise ValueError(f"template {tpl.template_id!r} has no mirror_vertex; cannot flip")
+    m = tpl.mirror_vertex
+    M = np.diag(FLIP)
+    out = dict(s)
+    out["posed_verts"] = s["posed_verts"][m] * FLIP
+    out["cano_verts"] = s["cano_verts"][m] * FLIP
+    out["vtransf"] = (M @ s["vtransf"][m] @ M).astype(np.float32)
+    out["scan_pc"] = s["scan_pc"] * FLIP
+    out["scan_n"] = s["scan_n"] * FLIP
+    return out
+
+
+def _choose(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """k indices out of n: without replacement when possible, else all then repeats."""
+    if k <= n:
+        return np.sort(rng.choice(n, k, replace=False))
+    return np.concatenate([np.arange(n), rng.choice(n, k - n, replace=True)])
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """Normalised frames of some garments of a dataset.
+
+    Each item is a dict of float32 arrays: cano_verts, posed_verts, body_normals (V,3), vtransf
+    (V,3,3), scan_pc, scan_n (N,3); int garment (index into ``garments``); point_idx (Q,) int64
+    body points to decode (for the variant's allowed set, see below); flipped bool; scan_name str.
+
+    Args:
+        root: dataset folder.
+        split: "train" or "test".
+        tpl: the template (the dataset's own by default).
+        garments: names, in model order (default: all of the dataset).
+        variant: "hybrid" decodes only body points outside region 2; the others all points.
+        flip_prob: probability of the x-flip augmentation.
+        gt_points: GT points per item (random subset, padded by repetition); 0 = all (eval) --
+            training batches need a fixed number.
+        body_points: body points per item (random subset of the allowed ones); 0 = all allowed,
+            padded to P by repetition so a batch stacks.
+        seed: items are a deterministic function of (seed, epoch, index).
+    """
+
+    def __init__(self, root: str | Path, split: str, tpl: BodyTemplate | None = None,
+                 garments: list[str] | None = None, variant: str = "hybrid", flip_prob: float = 0.0,
+                 gt_points: int = 0, body_points: int = 0, seed: int = 0):
+        self.root = Path(root)
+        self.tpl = tpl if tpl is not None else load_template(root)
+        self.garment_names = list(garments) if garments else list_garments(root)
+        self.garments = [load_garment(root, g, self.tpl) for g in self.garment_names]
+        self.variant = variant
+        self.flip_prob = flip_prob
+        self.gt_points = gt_points
+        self.body_points = body_points
+        self.seed = seed
+        self.epoch = 0
+        self.items: list[tuple[int, Path]] = []
+        for gi, name in enumerate(self.garment_names):
+            files = sorted((self.root / name / split).glob("*.npz"))
+            self.items += [(gi, f) for f in files]
+        if not self.items:
+            raise FileNotFoundError(f"{self.root}: no {split} frames for garments {self.garment_names}")
+        self._point_mirror = point_mirror_map(self.tpl) if flip_prob > 0 else None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        gi, path = self.items[i]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        s, _ = normalise(read_frame(path), self.tpl)
+        labels = self.garments[gi].labels
+        flipped = bool(self.flip_prob > 0 and rng.random() < self.flip_prob)
+        if flipped:
+            s = flip_sample(s, self.tpl)
+            labels = labels[self._point_mirror]
+        s["body_normals"] = vertex_normals(s["posed_verts"], self.tpl.faces)
+        if self.gt_points:
+            sel = _choose(rng, len(s["scan_pc"]), self.gt_points)
+            s["scan_pc"], s["scan_n"] = s["scan_pc"][sel], s["scan_n"][sel]
+        allowed = np.flatnonzero(labels != 2) if self.variant == "hybrid" else np.arange(len(labels))
+        k = self.body_points or self.tpl.num_points
+        s["point_idx"] = allowed[_choose(rng, len(allowed), k)] if k != len(allowed) else allowed
+        s["garment"] = gi
+        s["flipped"] = flipped
+        s["scan_name"] = path.stem
+        return s
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack items into tensors (scan arrays must have equal sizes: set ``gt_points`` or batch 1)."""
+    out: dict = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        if k == "scan_name":
+            out[k] = vals
+        elif isinstance(vals[0], np.ndarray):
+            out[k] = torch.from_numpy(np.stack(vals))
+        else:
+            out[k] = torch.as_tensor(vals)
+    return out

@@ -1,0 +1,225 @@
+"""``drape eval RUN --data DIR --json OUT``: POP-protocol metrics of a trained run on test frames.
+
+Per frame (batch 1, eval mode, no augmentation), in the normalised body frame (a rigid transform,
+so distances are those of the world frame):
+
+* the merged prediction -- body points of the variant's regions + generated points -- is reduced
+  by farthest point sampling (``fpsample``) to ``eval.num_points`` (47911, as the reference);
+* ``cd``  = mean_p ((x_NN(p) - p) . n_NN(p))^2 + mean_x |x - p_NN(x)|^2 against all GT points,
+  reported x1e-4 m^2 (POP / FreeCloth ``compute_cd_nml``);
+* ``nml`` = mean_p mean_xyz |n_p - n_NN(p)|, reported x1e-1;
+* ``loose_cd`` / ``loose_nml``: the same restricted to the loose region: GT points and predicted
+  points whose nearest posed body point lies in region 2 of the garment's cut map (one rule for
+  every variant, so deform-only's region-2 body points and the generator's points are judged
+  alike);
+* ``uniformity``: coefficient of variation (std / mean) of the nearest-neighbour spacing of the
+  predicted loose points (lower is more uniform; CD alone is blind to density, paper Fig. B5);
+  ``gt_uniformity`` is the same for the GT loose points.
+
+Nearest neighbours: scipy cKDTree.  Results: per garment (mean over its frames) and overall
+(mean over all frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from .data import FrameDataset
+from .networks import DrapeModel, unit_grid
+from .ops import farthest_point_sample_fast
+
+LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
+METRICS = ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "gt_uniformity")
+UNITS = {"cd": 1e-4, "loose_cd": 1e-4, "nml": 1e-1, "loose_nml": 1e-1}
+
+
+@torch.no_grad()
+def predict(model: DrapeModel, sample: dict, garment: int, num_generated: int | None = None,
+            device: str | torch.device = "cpu") -> dict[str, np.ndarray]:
+    """Clothed points of one normalised frame, before any point selection.
+
+    Args:
+        model: in eval mode.
+        sample: needs cano_verts, posed_verts (V, 3), vtransf (V, 3, 3) numpy (local frame).
+        garment: garment index of the model.
+        num_generated: generator points (rounded down to a multiple of K); default: the garment's.
+    Returns:
+        points (N, 3), normals (N, 3) float32 and labels (N,) uint8 (0 unclothed, 1 deformed,
+        2 generated), in the normalised frame.
+    """
+    def t(a):
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)[None]
+
+    g = torch.tensor([garment], device=device)
+    K = model.cfg.generator.num_patches
+    n_gen = int(num_generated or int(model.num_generated[garment]))
+    grid = unit_grid(max(1, n_gen // K), device=device) if model.generator is not None else None
+    out = model(t(sample["cano_verts"]), t(sample["posed_verts"]), t(sample["vtransf"]), g, None, grid)
+    keep = model.body_point_mask(g)[0].cpu().numpy()
+    cut = model.cut_labels[garment].cpu().numpy()
+    pts = [out["body_points"][0].cpu().numpy()[keep]]
+    nml = [out["body_normals"][0].cpu().numpy()[keep]]
+    lab = [np.where(cut[keep] == 0, LABEL_UNCLOTHED, LABEL_DEFORMED).astype(np.uint8)]
+    if "gen_points" in out:
+        pts.append(out["gen_points"][0].cpu().numpy())
+        nml.append(out["gen_normals"][0].cpu().numpy())
+        lab.append(np.full(len(pts[-1]), LABEL_GENERATED, np.uint8))
+    return {"points": np.concatenate(pts), "normals": np.concatenate(nml), "labels": np.concatenate(lab)}
+
+
+def select_points(pred: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """Farthest point sampling of a prediction to ``n`` points (all of them if fewer)."""
+    if len(pred["points"]) <= n:
+        return pred
+    idx = farthest_point_sample_fast(pred["points"], n)
+    return {k: v[idx] for k, v in pred.items()}
+
+
+def cd_nml(pred: np.ndarray, pred_n: np.ndarray, gt: np.ndarray, gt_n: np.ndarray) -> tuple[float, float]:
+    """POP-protocol (CD, NML) in m^2 and raw L1 units; NaN if either set is empty."""
+    if len(pred) == 0 or len(gt) == 0:
+        return math.nan, math.nan
+    _, i = cKDTree(gt).query(pred, workers=-1)
+    d2, _ = cKDTree(pred).query(gt, workers=-1)
+    m2s = float(((((gt[i] - pred) * gt_n[i]).sum(1)) ** 2).mean())
+    s2m = float((d2 ** 2).mean())
+    nml = float(np.abs(pred_n - gt_n[i]).mean())
+    return m2s + s2m, nml
+
+
+def spacing_cv(points: np.ndarray) -> float:
+    """Coefficient of variation of nearest-neighbour distances (NaN below 3 points)."""
+    if len(points) < 3:
+        return math.nan
+    d, _ = cKDTree(points).query(points, k=2, workers=-1)
+    s = d[:, 1]
+    return float(s.std() / max(s.mean(), 1e-12))
+
+
+def frame_metrics(pred: dict[str, np.ndarray], gt: np.ndarray, gt_n: np.ndarray, body_points: np.ndarray,
+                  cut: np.ndarray) -> dict[str, float]:
+    """Metrics of one frame (raw units: m^2 and L1).
+
+    Args:
+        pred: selected prediction (points, normals, labels).
+        gt, gt_n: (M, 3) GT scan points / normals.
+        body_points: (P, 3) the template's body points on the posed body (loose-region rule).
+        cut: (P,) the garment's cut map.
+    """
+    cd, nml = cd_nml(pred["points"], pred["normals"], gt, gt_n)
+    tree = cKDTree(body_points)
+    loose_gt = cut[tree.query(gt, workers=-1)[1]] == 2
+    loose_pred = cut[tree.query(pred["points"], workers=-1)[1]] == 2
+    lcd, lnml = cd_nml(pred["points"][loose_pred], pred["normals"][loose_pred], gt[loose_gt], gt_n[loose_gt])
+    return {"cd": cd, "nml": nml, "loose_cd": lcd, "loose_nml": lnml,
+            "uniformity": spacing_cv(pred["points"][loose_pred]), "gt_uniformity": spacing_cv(gt[loose_gt]),
+            "points": int(len(pred["points"])), "loose_points": int(loose_pred.sum())}
+
+
+def _mean(rows: list[dict], key: str) -> float | None:
+    v = [r[key] for r in rows if r[key] is not None and not math.isnan(r[key])]
+    return float(np.mean(v)) if v else None
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Mean of the frames' metrics, in reported units (cd x1e-4 m^2, nml x1e-1)."""
+    out = {}
+    for k in METRICS:
+        m = _mean(rows, k)
+        out[k] = None if m is None else m / UNITS.get(k, 1.0)
+    out["frames"] = len(rows)
+    out["points"] = _mean(rows, "points")
+    out["loose_points"] = _mean(rows, "loose_points")
+    return out
+
+
+def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
+             num_points: int | None = None, max_frames: int = 0, render_dir: str | Path | None = None,
+             device: str = "cpu", progress: bool = True) -> dict:
+    """Evaluate a run folder on a dataset split; returns the JSON-able results dict."""
+    from .train import load_run
+
+    model, ckpt = load_run(run, map_location=device)
+    model.to(device)
+    tpl = ckpt["template"]
+    cfg = ckpt["cfg"]
+    names = [g["name"] for g in ckpt["garments"]]
+    wanted = garments or names
+    missing = set(wanted) - set(names)
+    if missing:
+        raise SystemExit(f"drape eval: the run has no garments {sorted(missing)} (it has {names})")
+    n_out = num_points or cfg.eval.num_points
+    ds = FrameDataset(data, split, tpl, wanted)
+    per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
+    seen: dict[str, int] = {g: 0 for g in wanted}
+    iterator = range(len(ds))
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="eval", dynamic_ncols=True)
+    t0 = time.time()
+    for i in iterator:
+        gi_ds, path = ds.items[i]
+        name = wanted[gi_ds]
+        if max_frames and seen[name] >= max_frames:
+            continue
+        seen[name] += 1
+        s = ds[i]
+        gi = names.index(name)
+        pred = select_points(predict(model, s, gi, cfg.eval.generated_points or None, device), n_out)
+        body_pts = tpl.points_on(s["posed_verts"])
+        row = frame_metrics(pred, s["scan_pc"], s["scan_n"], body_pts, model.cut_labels[gi].cpu().numpy())
+        row["frame"] = s["scan_name"]
+        per_garment[name].append(row)
+        if render_dir is not None and seen[name] == 1:
+            from .render import render_clouds
+
+            render_clouds([("prediction", pred["points"], pred["normals"]), ("GT", s["scan_pc"], s["scan_n"])],
+                          Path(render_dir) / f"{name}.png", title=f"{ckpt['variant']} - {s['scan_name']}")
+    all_rows = [r for rows in per_garment.values() for r in rows]
+    return {
+        "run": str(run), "variant": ckpt["variant"], "preset": cfg.preset, "step": ckpt["step"],
+        "split": split, "num_points": n_out,
+        "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
+                  "uniformity": "coefficient of variation of nearest-neighbour spacing"},
+        "garments": {g: summarise(rows) for g, rows in per_garment.items() if rows},
+        "overall": summarise(all_rows),
+        "frames": {g: rows for g, rows in per_garment.items()},
+        "seconds": time.time() - t0,
+    }
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="run folder (checkpoint.pt)")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--split", default="test")
+    p.add_argument("--garments", nargs="+")
+    p.add_argument("--num-points", type=int, help="points after FPS (default: the run's eval.num_points)")
+    p.add_argument("--max-frames", type=int, default=0, help="at most this many frames per garment (0 = all)")
+    p.add_argument("--render", help="folder for a front/back render of the first frame of each garment")
+    p.add_argument("--threads", type=int)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    res = evaluate(args.run, args.data, args.split, args.garments, args.num_points, args.max_frames,
+                   args.render, args.device, progress=not args.quiet)
+    for g, m in list(res["garments"].items()) + [("overall", res["overall"])]:
+        print(f"{g:>16}: " + "  ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in METRICS)
+              + f"  ({m['frames']} frames)")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0

@@ -1,0 +1,94 @@
+"""Training losses of the hybrid model (FreeCloth's code, ``FreeClothModel.training_step``).
+
+Nearest neighbours are found without gradient (:func:`models.ops.nearest_neighbours`: a KD-tree on
+CPU, chunked cdist elsewhere -- never an N x M matrix) and the matched points are gathered
+afterwards, which gives the usual chamfer gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .config import LossConfig
+from .ops import batch_gather, nearest_neighbours, nearest_one_way
+
+
+def chamfer_terms(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt_n: torch.Tensor,
+                  bidirectional_normals: bool = True, chunk: int = 4096) -> dict[str, torch.Tensor]:
+    """POP / FreeCloth point and normal terms.
+
+    m2s = mean_p ((x_NN(p) - p) . n_NN(p))^2   (squared point-to-plane, prediction -> GT)
+    s2m = mean_x |x - p_NN'(x)|^2              (squared distance, GT -> prediction)
+    nml = mean_p mean_xyz |n_p - n_NN(p)|      (L1; with ``bidirectional_normals`` averaged with
+                                                the GT -> prediction direction, as the code does)
+
+    Args:
+        pred, pred_n: (B, N, 3) predicted points and unit normals.
+        gt, gt_n: (B, M, 3) GT scan points and unit normals.
+    Returns:
+        dict of scalar tensors m2s, s2m, nml (means over points and batch).
+    """
+    p2g, g2p = nearest_neighbours(pred, gt, chunk=chunk)
+    g = batch_gather(gt, p2g)
+    gn = batch_gather(gt_n, p2g)
+    m2s = (((g - pred) * gn).sum(-1) ** 2).mean()
+    s2m = ((gt - batch_gather(pred, g2p)) ** 2).sum(-1).mean()
+    nml = (pred_n - gn).abs().mean()
+    if bidirectional_normals:
+        nml = 0.5 * (nml + (gt_n - batch_gather(pred_n, g2p)).abs().mean())
+    return {"m2s": m2s, "s2m": s2m, "nml": nml}
+
+
+def collision_loss(points: torch.Tensor, body_verts: torch.Tensor, body_normals: torch.Tensor,
+                   margin: float = 0.005, chunk: int = 4096) -> torch.Tensor:
+    """Penetration of generated points into the posed body deeper than ``margin``.
+
+    Signed distance approximated with the nearest posed body VERTEX and its vertex normal:
+    sdf(p) = (p - v) . n_v (negative inside).  The reference uses kaolin's exact point-to-mesh
+    distance and sign test; near the surface (where the margin matters) the two agree to the
+    mesh's curvature error.  As in the code, points with sdf > -margin count zero and the others
+    count |sdf| (not the excess); the loss is a SUM over points, a mean over the batch.
+
+    Args:
+        points: (B, N, 3) generated points; body_verts, body_normals: (B, V, 3).
+    Returns:
+        () tensor.
+    """
+    nn_idx = nearest_one_way(points, body_verts, chunk=chunk)
+    v = batch_gather(body_verts, nn_idx)
+    n = batch_gather(body_normals, nn_idx)
+    sdf = ((points - v) * n).sum(-1)
+    pen = torch.relu(-sdf) * (sdf < -margin).to(sdf.dtype)
+    return pen.sum(1).mean()
+
+
+def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: LossConfig,
+               progress: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """All terms of one batch.
+
+    Args:
+        out: :meth:`models.networks.DrapeModel.forward` output.
+        batch: needs scan_pc, scan_n (B, M, 3), posed_verts, body_normals (B, V, 3).
+        progress: fraction of training done, in [0, 1] (switches the normal loss on).
+    Returns:
+        the weighted total and a dict of the unweighted terms (floats) plus ``loss``.
+    """
+    pred, pred_n = out["body_points"], out["body_normals"]
+    if "gen_points" in out:
+        pred = torch.cat([pred, out["gen_points"]], 1)
+        pred_n = torch.cat([pred_n, out["gen_normals"]], 1)
+    terms = chamfer_terms(pred, pred_n, batch["scan_pc"], batch["scan_n"], cfg.nml_bidirectional, cfg.nn_chunk)
+    terms["cd"] = terms["m2s"] + terms["s2m"]
+    terms["reg"] = (out["body_offsets"] ** 2).mean()  # global frame, already x0.01, region 0 = 0
+    terms["latent"] = out["code_reg"]
+    if "gen_points" in out:
+        terms["collision"] = collision_loss(out["gen_points"], batch["posed_verts"], batch["body_normals"],
+                                            cfg.collision_margin, cfg.nn_chunk)
+    else:
+        terms["collision"] = torch.zeros((), device=pred.device)
+    nml_w = cfg.w_nml * (1.0 if progress >= cfg.nml_start else cfg.nml_pre_factor)
+    loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
+            + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
+    logs = {k: float(v.detach()) for k, v in terms.items()}
+    logs["loss"] = float(loss.detach())
+    return loss, logs
