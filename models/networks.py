@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import GeneratorConfig, ModelConfig, PartEncoderConfig, PoseEncoderConfig, Variant
-from .ops import batch_gather, interpolate
+from .ops import batch_gather, gather, interpolate
 
 NUM_LEG_PARTS = 4
 
@@ -43,6 +43,17 @@ def softplus(x: torch.Tensor) -> torch.Tensor:
     return torch.relu(x) + torch.log1p(torch.exp(-torch.abs(x)))
 
 
+def _exporting() -> bool:
+    return bool(torch.compiler.is_exporting() or torch.onnx.is_in_onnx_export() or torch.jit.is_tracing()
+                or torch.jit.is_scripting())
+
+
+def _softplus_auto(x: torch.Tensor) -> torch.Tensor:
+    """The fused kernel in eager PyTorch (training: ~3x faster forward + backward on CPU), the
+    arithmetic form of :func:`softplus` whenever the graph is being traced or exported."""
+    return softplus(x) if _exporting() else F.softplus(x)
+
+
 class BatchNormLast(nn.BatchNorm1d):
     """BatchNorm1d over the last axis of (..., C) (statistics over all leading axes)."""
 
@@ -51,7 +62,7 @@ class BatchNormLast(nn.BatchNorm1d):
         return super().forward(x.reshape(-1, shape[-1])).reshape(shape)
 
 
-_ACTS = {"relu": torch.relu, "softplus": softplus, "none": None}
+_ACTS = {"relu": torch.relu, "softplus": _softplus_auto, "none": None}
 
 
 class Dense(nn.Module):
@@ -207,9 +218,9 @@ class PoseEncoder(nn.Module):
     def forward(self, cano_verts: torch.Tensor, posed_verts: torch.Tensor) -> torch.Tensor:
         feats = [torch.cat([cano_verts, posed_verts], -1)]  # reference: cat(cano_verts, body_verts)
         for l in range(self.levels):
-            centre = cano_verts[:, getattr(self, f"sa{l}_vidx")]  # (B, S, 3)
-            rel = cano_verts[:, getattr(self, f"sa{l}_nbr_vidx")] - centre[:, :, None, :]  # (B, S, K, 3)
-            grouped = torch.cat([rel, feats[-1][:, getattr(self, f"sa{l}_nbr")]], -1)
+            centre = gather(cano_verts, getattr(self, f"sa{l}_vidx"))  # (B, S, 3)
+            rel = gather(cano_verts, getattr(self, f"sa{l}_nbr_vidx")) - centre[:, :, None, :]  # (B, S, K, 3)
+            grouped = torch.cat([rel, gather(feats[-1], getattr(self, f"sa{l}_nbr"))], -1)
             feats.append(self.sa[l](grouped).amax(2))
         x = feats[-1]
         for i in range(self.levels):
@@ -305,7 +316,7 @@ class ShapeDecoder(nn.Module):
             tri, bary, free = self.point_tri, self.point_bary, self.point_free
 
             def corners(v):
-                return v[:, tri]  # (B, P, 3, ...)
+                return gather(v, tri)  # (B, P, 3, ...)
             bary = bary[None]
             free = free[None]
         else:
@@ -374,13 +385,13 @@ class PartEncoder(nn.Module):
 
     def forward(self, posed_verts: torch.Tensor) -> torch.Tensor:
         B = posed_verts.shape[0]
-        corners = posed_verts[:, self.part_tri]  # (B, 4M, 3, 3)
+        corners = gather(posed_verts, self.part_tri)  # (B, 4M, 3, 3)
         pts = (corners * self.part_bary[None, :, :, None]).sum(2)
         x = torch.cat([pts, _triangle_normals(corners)], -1)  # (B, 4M, 6) posed xyz + normal
         glob = self.global_fc(self.global_mlp(x).amax(1))  # (B, Dglob)
         h = x
         for l in range(self.levels):
-            h = self.sa[l](h[:, getattr(self, f"part_sa{l}_nbr")]).amax(2)  # (B, 4 S_l, C)
+            h = self.sa[l](gather(h, getattr(self, f"part_sa{l}_nbr"))).amax(2)  # (B, 4 S_l, C)
         part = h.reshape(B, NUM_LEG_PARTS, -1, h.shape[-1]).amax(2)  # (B, 4, C)
         return torch.cat([part, glob[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
 

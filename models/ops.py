@@ -154,16 +154,19 @@ def _idw(d: np.ndarray, eps: float = 1e-8) -> np.ndarray:
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Rows of a batch of point sets.
+    """Rows of a batch of point sets, indices shared by the batch.
+
+    Written as ``index_select`` on the flattened indices, which exports to one ONNX ``Gather``
+    (axis 1) rather than ``x[:, idx]``'s Transpose + GatherND.
 
     Args:
         x: (B, N, *C) values.
-        idx: (*I) int64 indices shared by the batch, or (B, *I) per-sample indices
-            (pass ``idx.dim() > 1`` and ``idx.shape[0] == B`` explicitly via :func:`batch_gather`).
+        idx: (*I) int64 indices into N (per-sample indices: :func:`batch_gather`).
     Returns:
         (B, *I, *C).
     """
-    return x[:, idx]
+    out = torch.index_select(x, 1, idx.reshape(-1))
+    return out.reshape(x.shape[:1] + idx.shape + x.shape[2:])
 
 
 def batch_gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -196,7 +199,7 @@ def group(x: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     Returns:
         (B, S, K, C).
     """
-    return x[:, neighbours]
+    return gather(x, neighbours)
 
 
 def interpolate(x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -208,7 +211,7 @@ def interpolate(x: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor) -> tor
     Returns:
         (B, N, *C): out[b, n] = sum_j weight[n, j] * x[b, idx[n, j]].
     """
-    g = x[:, idx]  # (B, N, J, *C)
+    g = gather(x, idx)  # (B, N, J, *C)
     w = weight.reshape(weight.shape + (1,) * (x.dim() - 2)).to(g.dtype)
     return (g * w).sum(2)
 

@@ -68,7 +68,7 @@ def normal_colours(normals: np.ndarray) -> np.ndarray:
 
 
 def render_clouds(clouds: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str | Path, title: str | None = None,
-                  size: int = 512, up: str = "+z", front: str = "-y", radius: int = 1) -> Path:
+                  size: int = 512, up: str = "+z", front: str = "-y", radius: int = 2) -> Path:
     """Front and back renders of several clouds side by side (one column per cloud), one PNG.
 
     Args:

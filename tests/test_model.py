@@ -268,3 +268,23 @@ def test_dataset_items(data):
     assert not np.array_equal(ds[0]["scan_pc"], it["scan_pc"])
     full = FrameDataset(data, "test", variant="deform-only")[0]
     assert full["point_idx"].shape == (ds.tpl.num_points,)
+
+
+def test_shape_decoder_exports_to_onnx(tpl, tables, tmp_path):
+    """One of the three graphs through torch.onnx (dynamo) and ONNX Runtime (the others: export/)."""
+    pytest.importorskip("onnxscript")
+    ort = pytest.importorskip("onnxruntime")
+    model = make_model(tpl, tables).eval()
+    cano, posed, vt = inputs(tpl, B=1)
+    g, l = (c.detach() for c in model.codes(torch.tensor([0])))
+    with torch.no_grad():
+        pc = model.pose_encoder(cano, posed)
+        ref = model.decoder(pc, cano, posed, vt, g, l)
+    args = (pc, cano, posed, vt, g, l)
+    torch.onnx.export(model.decoder, args, tmp_path / "dec.onnx", dynamo=True, external_data=False, verbose=False)
+    sess = ort.InferenceSession(str(tmp_path / "dec.onnx"))
+    outs = sess.run(None, {i.name: a.numpy() for i, a in zip(sess.get_inputs(), args)})
+    for o, r in zip(outs, ref):
+        np.testing.assert_allclose(o, r.numpy(), atol=1e-5)
+    ops_used = {n.op_type for n in __import__("onnx").load(tmp_path / "dec.onnx").graph.node}
+    assert "Softplus" not in ops_used and "GatherND" not in ops_used

@@ -197,7 +197,8 @@ def make_frame(tpl: BodyTemplate, garment: str, rng: np.random.Generator, scan_p
 
 
 def write_toy_dataset(root, garments=("skirt", "dress"), frames: int = 4, test_frames: int = 2,
-                      num_points: int = 2000, scan_points: int = 3000, seed: int = 0) -> Path:
+                      num_points: int = 2000, scan_points: int = 3000, seed: int = 0,
+                      template: BodyTemplate | None = None) -> Path:
     """Write a toy dataset in the packed format and return its root.
 
     Args:
@@ -206,10 +207,12 @@ def write_toy_dataset(root, garments=("skirt", "dress"), frames: int = 4, test_f
         frames, test_frames: frames per garment in train/ and test/.
         num_points: body points of the toy template.
         scan_points: GT points per frame (varies by a few per frame).
+        template: use this template instead of the toy body (e.g. the Anny one, for sizing runs;
+            its legs swing about the toy's hip points, which is only roughly right).
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    tpl = make_toy_template(num_points=num_points, seed=seed)
+    tpl = template if template is not None else make_toy_template(num_points=num_points, seed=seed)
     tpl.save(root / "template.npz")
     rng = np.random.default_rng(seed)
     for g in garments:
