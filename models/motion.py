@@ -23,6 +23,8 @@ import numpy as np
 
 FPS = 60
 EASE_IN = 0.6  # s
+#: bound on any joint's angular speed (deg/s), about a jogging knee: keeps the cloth simulator stable
+MAX_JOINT_SPEED = 720.0
 MOTIONS = ("walk", "run", "turn", "side_step", "lunge", "sit_stand", "arm_swing", "random")
 
 #: hand-tuned joint ranges for random poses: joint -> ((xmin, xmax), (ymin, ymax), (zmin, zmax)) deg,

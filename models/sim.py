@@ -35,7 +35,7 @@ class SimParams:
     tri_kd: float = 1.0e-1
     edge_ke: float = 1.0e-2
     particle_radius: float = 0.005
-    proxy_inflate: float = 0.008  # m, the collider's offset along its normals
+    proxy_inflate: float = 0.011  # m, the collider's offset along its normals
     contact_margin: float = 0.01
     contact_gap: float = 0.004
     max_speed: float = 15.0  # m/s, the stability bound checked per frame

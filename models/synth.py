@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 from drape.frames import skinning_vtransf
 from drape.template import BodyTemplate, face_normals, sample_surface_points, vertex_normals
 
-from .garments import GARMENTS, ClothMesh, build_cloth, get_garment, tight_top_offsets
+from .garments import GARMENTS, ClothMesh, Garment, build_cloth, get_garment, tight_top_offsets
 from .motion import MOTIONS, make_motion, mirror
 
 DURATION = 2.5  # s per sequence
@@ -130,14 +130,28 @@ def _at(v, f, fid, bary):
     return (v[f[fid]] * bary[:, :, None]).sum(1)
 
 
-def simulate_sequence(garment_name: str, index: int, split: str, motion_name: str, out: Path, seed: int,
+def crop_collider(rest: np.ndarray, faces: np.ndarray, max_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the collider triangles entirely below ``max_z`` at rest.
+
+    Returns:
+        (kept vertex ids into ``rest``, re-indexed faces).
+    """
+    f = faces[(rest[faces, 2] < max_z).all(1)]
+    keep = np.unique(f)
+    remap = np.full(len(rest), -1, np.int64)
+    remap[keep] = np.arange(len(keep))
+    return keep, remap[f].astype(np.int32)
+
+
+def simulate_sequence(garment_name: "str | Garment", index: int, split: str, motion_name: str, out: Path, seed: int,
                       template: BodyTemplate, duration: float = DURATION, settle: float = SETTLE,
-                      stride: int = 1, scan_points: int = SCAN_POINTS, log=print) -> dict:
+                      stride: int = 1, scan_points: int = SCAN_POINTS, log=print, sim_params=None) -> dict:
     """Simulate one sequence and write its kept frames.  Returns the sequence record."""
     from .body import PROXY_TOPOLOGY, load_anny, pose_bodies, sample_phenotypes
     from .sim import ClothSim
 
-    garment = get_garment(garment_name)
+    garment = garment_name if isinstance(garment_name, Garment) else get_garment(garment_name)
+    garment_name = garment.name
     s = seq_seed(seed, garment_name, index)
     rng = np.random.default_rng(s)
     name = f"{garment_name}.{index:03d}"
@@ -165,10 +179,13 @@ def simulate_sequence(garment_name: str, index: int, split: str, motion_name: st
     _, j = cKDTree(rest[torso_idx]).query(cloth.verts[cloth.waist_ring])
     pin_vertex = torso_idx[j]
     pin_offset = cloth.verts[cloth.waist_ring] - rest[pin_vertex]
-    sim = ClothSim(cloth, pin_vertex, pin_offset, proxy.rest[0], proxy_faces)
+    # the collider only needs the body below the chest (legs, hips, hanging hands)
+    keep_v, proxy_faces = crop_collider(proxy.rest[0], proxy_faces, cloth.waist_z + 0.12)
+    proxy_verts = proxy.verts[:, keep_v]
+    sim = ClothSim(cloth, pin_vertex, pin_offset, proxy.rest[0][keep_v], proxy_faces, sim_params)
     vtransf = np.stack([skinning_vtransf(body.bone_poses[t], body.rest_bone_poses[t], template.skin_idx,
                                          template.skin_w) for t in range(T)])
-    sim.reset_kinematic(sim.kinematic_targets(body.verts[0], vtransf[0], proxy.verts[0]))
+    sim.reset_kinematic(sim.kinematic_targets(body.verts[0], vtransf[0], proxy_verts[0]))
     tmp = out / garment_name / f".tmp-{name}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -176,7 +193,7 @@ def simulate_sequence(garment_name: str, index: int, split: str, motion_name: st
     stats = {"penetration": [], "max_speed": [], "kept": 0, "rejected": 0}
     faces = template.faces
     for t in range(1, T):
-        pos = sim.step_frame(sim.kinematic_targets(body.verts[t], vtransf[t], proxy.verts[t]))
+        pos = sim.step_frame(sim.kinematic_targets(body.verts[t], vtransf[t], proxy_verts[t]))
         if t < first_kept or (t - first_kept) % stride:
             continue
         verts_t = body.verts[t]
