@@ -46,8 +46,9 @@ GARMENTS: dict[str, Garment] = {
     for g in (
         Garment("short_flared_skirt", "short flared skirt, hem at mid-thigh", 0.30, 0.9, 0.0, 16384, 10),
         Garment("knee_skirt", "knee-length A-line skirt", 0.55, 0.35, 0.2, 16384, 16),
-        Garment("floor_dress", "floor-length dress (loose skirt part; tight bodice as the top)", 0.92, 0.22, 0.2,
-                32768, 25),
+        # hem just above the ankles: a lower hem meets the toes, which the toe-less collider lacks
+        Garment("floor_dress", "long dress to the ankles (loose skirt part; the bodice is the tight top)", 0.80, 0.22,
+                0.2, 32768, 21),
         Garment("pencil_skirt", "tight pencil skirt to just above the knee", 0.48, 0.0, 1.0, 16384, 14),
     )
 }
