@@ -157,6 +157,11 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
     if missing:
         raise SystemExit(f"drape eval: the run has no garments {sorted(missing)} (it has {names})")
     n_out = num_points or cfg.eval.num_points
+    from .data import load_template
+    from .precompute import template_digest
+
+    if template_digest(load_template(data)) != ckpt["template_digest"]:
+        raise SystemExit(f"drape eval: {data}/template.npz is not the template the run was trained on")
     ds = FrameDataset(data, split, tpl, wanted)
     per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
     seen: dict[str, int] = {g: 0 for g in wanted}

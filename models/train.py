@@ -230,6 +230,12 @@ def train(args: argparse.Namespace) -> int:
     ds = FrameDataset(args.data, "train", tpl, garment_names, variant=variant, flip_prob=t.flip_prob,
                       gt_points=t.gt_points or 40000, body_points=t.body_points, seed=t.seed)
     per_proc = max(1, t.batch_size // world)
+    if per_proc < 2 and variant != "deform-only":
+        # the part encoder's global feature is BatchNorm'ed over the batch (reference layout)
+        per_proc = 2
+        if rank == 0:
+            print(f"drape train: batch {t.batch_size} over {world} process(es) leaves 1 sample per process; "
+                  f"using 2 (the part encoder normalises over the batch)", file=sys.stderr)
     sampler = torch.utils.data.DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=t.seed,
                                                   drop_last=len(ds) >= per_proc * world)
     loader = torch.utils.data.DataLoader(ds, batch_size=per_proc, sampler=sampler, collate_fn=collate,

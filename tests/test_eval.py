@@ -113,3 +113,12 @@ def test_render_views(tmp_path):
     n = np.random.default_rng(0).normal(size=(200, 3))
     path = render_clouds([("a", n, n / np.linalg.norm(n, axis=1, keepdims=True))], tmp_path / "x.png")
     assert path.stat().st_size > 1000
+
+
+def test_render_runs_side_by_side(run, tmp_path):
+    from models.render import main
+
+    data, out = run
+    assert main(["--runs", f"a={out}", f"b={out}", "--data", str(data), "--out", str(tmp_path), "--size", "128"]) == 0
+    pngs = sorted(tmp_path.glob("*.png"))
+    assert len(pngs) == 2 and all(p.stat().st_size > 1000 for p in pngs)  # one frame per garment
