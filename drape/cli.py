@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "template": ("models.cli_template", "build the Anny body template (.npz)"),
     "synth": ("models.synth", "simulate loose garments on moving Anny bodies (ReSynth format)"),
     "cutmap": ("models.cutmap", "compute clothing-cut maps of a dataset from its scans"),
+    "resynth-import": ("models.resynth", "write real ReSynth data (FreeCloth layout) as a drape dataset"),
     "train": ("models.train", "train the hybrid model"),
     "eval": ("models.evaluate", "evaluate a trained run on test frames"),
     "info": ("models.info", "print a preset's parameter count and FLOPs per frame"),

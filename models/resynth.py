@@ -186,3 +186,64 @@ def build_smplx_template(model_npz: Path, uv_mask: Path, uv_bary: Path, top_k: i
         right_hip_vertices=verts_of("right_hip"))
     tpl.validate()
     return tpl
+
+
+def import_resynth(root: Path, out: Path, template: BodyTemplate, subjects: list[str] | None = None,
+                   num_generated: dict[str, int] | None = None) -> list[str]:
+    """Write real ReSynth data in drape's dataset layout (see :mod:`models.synth`).
+
+    Every frame is re-packed with the subject's canonical body as ``cano_verts`` and the subject as
+    ``garment`` (a copy: ReSynth frames lack those keys).  The cut map comes from ``cut_map.pkl``
+    when it has the subject, otherwise from drape's geometric rule (:mod:`models.cutmap`).
+
+    Args:
+        num_generated: Ng per subject (default 16384; FreeCloth uses 32768 for long dresses).
+    Returns:
+        the imported subjects.
+    """
+    import json
+
+    from .cutmap import compute_dataset_cut_map, save_cut_map
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    template.save(out / "template.npz")
+    done = []
+    for split in ("train", "test"):
+        ds = ResynthDataset(root, subjects, split=split, num_verts=template.num_verts)
+        for i in range(len(ds)):
+            fr = ds[i]
+            d = out / fr["garment"] / split
+            d.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(d / f"{Path(ds.files[i][1]).stem}.npz", **{k: np.asarray(v) for k, v in fr.items()})
+        done = ds.subjects
+    maps = ResynthDataset(root, subjects, split="train", num_verts=template.num_verts).cut_maps()
+    for s in done:
+        ng = (num_generated or {}).get(s, 16384)
+        (out / s / "garment.json").write_text(json.dumps(
+            {"name": s, "description": f"ReSynth subject {s}", "length": None, "flare": None, "tightness": None,
+             "num_generated": ng, "source": "resynth"}, indent=2))
+        if s in maps:
+            if len(maps[s]) != template.num_points:
+                raise ValueError(f"cut_map.pkl[{s!r}] has {len(maps[s])} points, the template {template.num_points}")
+            save_cut_map(out / s / "cut_map.npz", maps[s], {"rule": "cut_map.pkl (FreeCloth)"})
+        else:
+            compute_dataset_cut_map(out, s, template)
+    return done
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--resynth", required=True, type=Path, help="ReSynth root (FreeCloth layout)")
+    p.add_argument("--smplx-model", required=True, type=Path, help="your SMPLX_NEUTRAL.npz")
+    p.add_argument("--uv-mask", required=True, type=Path, help="POP's uv_mask256_with_faceid_smplx.npy")
+    p.add_argument("--uv-bary", required=True, type=Path, help="POP's bary_coords_smplx_uv256.npy")
+    p.add_argument("--subject", action="append", help="subject(s); default: all in minimal_body_shape/")
+    p.add_argument("--long-dress", action="append", default=[], help="subjects that get Ng = 32768")
+    p.add_argument("--out", required=True, type=Path)
+
+
+def run(args) -> int:
+    tpl = build_smplx_template(args.smplx_model, args.uv_mask, args.uv_bary)
+    subjects = import_resynth(args.resynth, args.out, tpl, args.subject, {s: 32768 for s in args.long_dress})
+    print(f"imported {len(subjects)} subjects into {args.out}: {', '.join(subjects)}")
+    return 0

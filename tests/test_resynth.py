@@ -14,10 +14,10 @@ from models.resynth import SMPLX_JOINTS, ResynthDataset, build_smplx_template, l
 V = 40  # a tiny "SMPL-X": the reader takes the vertex count as a parameter
 
 
-def _write_fixture(root, subject="rp_test_posed_001", frames=3):
+def _write_fixture(root, subject="rp_test_posed_001", frames=3, num_verts=V, num_points=47911, with_cut_map=True):
     rng = np.random.default_rng(0)
     (root / "minimal_body_shape").mkdir(parents=True)
-    cano = rng.normal(size=(V, 3)).astype(np.float32)
+    cano = rng.normal(size=(num_verts, 3)).astype(np.float32)
     with open(root / "minimal_body_shape" / f"{subject}.obj", "w") as f:
         f.writelines(f"v {x} {y} {z}\n" for x, y, z in cano)
         f.write("f 1 2 3\n")
@@ -25,12 +25,12 @@ def _write_fixture(root, subject="rp_test_posed_001", frames=3):
         d = root / subject / split
         d.mkdir(parents=True)
         for i in range(frames):
-            vt = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))  # 4x4, as some ReSynth packs are
+            vt = np.tile(np.eye(4, dtype=np.float32), (num_verts, 1, 1))  # 4x4, as some ReSynth packs are
             np.savez(d / f"{subject}.96_jerseyshort_hips.{i:05d}.npz", scan_pc=rng.normal(size=(500, 3)),
                      scan_n=rng.normal(size=(500, 3)), body_verts=cano + i * 0.01, vtransf=vt,
                      scan_name=f"{subject}.96_jerseyshort_hips.{i:05d}")
     with open(root / "cut_map.pkl", "wb") as f:
-        pickle.dump({subject: rng.integers(0, 3, 47911)}, f)
+        pickle.dump({subject: rng.integers(0, 3, num_points)}, f)
     return subject, cano
 
 
@@ -65,7 +65,7 @@ def test_cut_map_unpickler_refuses_code(tmp_path):
         load_cut_map_pkl(p)
 
 
-def test_smplx_template_from_user_files(tmp_path):
+def _fake_smplx(tmp_path):
     """A small body-like mesh standing in for SMPL-X: Y up, +x left, skinned to the 55 joints."""
     m = trimesh.creation.cylinder(radius=0.18, height=1.6, sections=16).subdivide_to_size(0.08)
     m = trimesh.Trimesh(m.vertices[:, [0, 2, 1]], m.faces[:, [0, 2, 1]])  # along y (SMPL-X is Y up)
@@ -91,12 +91,34 @@ def test_smplx_template_from_user_files(tmp_path):
     bary = np.tile(np.array([[0.2, 0.3, 0.5]], np.float32), (256, 1))
     np.save(tmp_path / "uv_mask.npy", mask)
     np.save(tmp_path / "bary.npy", bary)
-    tpl = build_smplx_template(tmp_path / "SMPLX_NEUTRAL.npz", tmp_path / "uv_mask.npy", tmp_path / "bary.npy")
+    return build_smplx_template(tmp_path / "SMPLX_NEUTRAL.npz", tmp_path / "uv_mask.npy", tmp_path / "bary.npy")
+
+
+def test_smplx_template_from_user_files(tmp_path):
+    tpl = _fake_smplx(tmp_path)
+    n = tpl.num_verts
     assert tpl.template_id == "smplx" and (tpl.up_axis, tpl.front_axis) == ("+y", "+z")
-    assert tpl.num_points == 72 and tpl.num_verts == n
+    assert tpl.num_points == 72
     assert tpl.skin_idx.shape == (n, 8) and np.allclose(tpl.skin_w.sum(1), 1)
     assert len(tpl.root_vertices) and len(tpl.left_hip_vertices) and len(tpl.right_hip_vertices)
     back = tpl.save(tmp_path / "smplx.npz")
     from drape.template import BodyTemplate
 
     assert BodyTemplate.load(back).num_points == 72
+
+
+def test_import_then_train_reader(tmp_path):
+    """ReSynth -> drape layout -> the training dataset reads it like synthetic data."""
+    from models.data import FrameDataset
+    from models.resynth import import_resynth
+
+    tpl = _fake_smplx(tmp_path)
+    src = tmp_path / "resynth"
+    subject, cano = _write_fixture(src, num_verts=tpl.num_verts, num_points=tpl.num_points, with_cut_map=True)
+    out = tmp_path / "drape_data"
+    assert import_resynth(src, out, tpl) == [subject]
+    ds = FrameDataset(out, "train")
+    item = ds[0]
+    assert item["posed_verts"].shape == (tpl.num_verts, 3)
+    np.testing.assert_allclose(item["cano_verts"], cano, atol=1e-6)
+    assert len(FrameDataset(out, "test")) == 3
