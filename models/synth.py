@@ -269,6 +269,27 @@ def write_garment_info(out: Path, garments) -> None:
         (d / "garment.json").write_text(json.dumps(get_garment(g).to_json(), indent=2))
 
 
+def render_examples(root: Path, garments, out_dir: Path, per_garment: int = 3) -> list[Path]:
+    """One PNG per garment: front/back normal-coloured renders of a few frames (normalised frame)."""
+    from drape.normalise import body_frame
+
+    from .render import render_clouds
+
+    template = BodyTemplate.load(root / "template.npz")
+    paths = []
+    for g in garments:
+        files = sorted((root / g / "train").glob("*.npz"))
+        if not files:
+            continue
+        clouds = []
+        for f in files[:: max(1, len(files) // per_garment)][:per_garment]:
+            with np.load(f, allow_pickle=False) as z:
+                fr = body_frame(z["body_verts"], template)
+                clouds.append((f.stem, fr.to_local(z["scan_pc"]), fr.dirs_to_local(z["scan_n"])))
+        paths.append(render_clouds(clouds, out_dir / f"data_{g}.png", title=f"{g}: simulated scans"))
+    return paths
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--garment", action="append", choices=sorted(GARMENTS), help="garment(s) to simulate")
     p.add_argument("--all", action="store_true", help="the default dataset: every garment")
@@ -281,6 +302,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="parallel simulations")
     p.add_argument("--template", type=Path, default=None, help="template .npz (default: the shipped Anny one)")
+    p.add_argument("--png-dir", type=Path, default=None, help="also render a few frames per garment here")
 
 
 def default_template_path() -> Path:
@@ -323,4 +345,8 @@ def run(args: argparse.Namespace) -> int:
         "penetration_max": float(max(r["penetration_max"] for r in records)),
     }
     print(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.png_dir:
+        for p in render_examples(out, garments, args.png_dir):
+            print("wrote", p)
     return 0
