@@ -41,10 +41,6 @@ class SimParams:
     max_speed: float = 15.0  # m/s, the stability bound checked per frame
 
 
-def vertex_normals_batch(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    return vertex_normals(verts.astype(np.float32), faces)
-
-
 class ClothSim:
     """One garment on one moving body.
 
@@ -101,7 +97,7 @@ class ClothSim:
         self.frames = 0
 
     def _inflate(self, proxy: np.ndarray) -> np.ndarray:
-        return proxy + self.p.proxy_inflate * vertex_normals_batch(proxy, self.proxy_faces)
+        return proxy + self.p.proxy_inflate * vertex_normals(proxy.astype(np.float32), self.proxy_faces)
 
     def kinematic_targets(self, body_verts: np.ndarray, body_vtransf: np.ndarray, proxy_verts: np.ndarray):
         """(n_kinematic, 3) positions of the pinned waist particles and the inflated collider."""

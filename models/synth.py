@@ -34,7 +34,7 @@ from drape.frames import skinning_vtransf
 from drape.template import BodyTemplate, face_normals, sample_surface_points, vertex_normals
 
 from .garments import GARMENTS, ClothMesh, Garment, build_cloth, get_garment, tight_top_offsets
-from .motion import MOTIONS, make_motion, mirror
+from .motion import FPS, make_motion, mirror
 
 DURATION = 2.5  # s per sequence
 SETTLE = 0.8  # s simulated before frames are kept (cloth settled from its rest shape)
@@ -189,7 +189,7 @@ def simulate_sequence(garment_name: "str | Garment", index: int, split: str, mot
     tmp = out / garment_name / f".tmp-{name}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    first_kept = int(round(settle * motion_frames_per_second()))
+    first_kept = int(round(settle * FPS))
     stats = {"penetration": [], "max_speed": [], "kept": 0, "rejected": 0}
     faces = template.faces
     for t in range(1, T):
@@ -235,12 +235,6 @@ def simulate_sequence(garment_name: "str | Garment", index: int, split: str, mot
     log(f"{name} [{split}, {motion.name}] kept {stats['kept']} frames, {record['seconds_per_frame']:.2f} s/frame "
         f"simulated, penetration max {100 * record['penetration_max']:.2f}%, max speed {record['max_speed']:.1f} m/s")
     return record
-
-
-def motion_frames_per_second() -> int:
-    from .motion import FPS
-
-    return FPS
 
 
 def plan(garments, train_sequences: int, test_sequences: int) -> list[tuple[str, int, str, str]]:

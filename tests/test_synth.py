@@ -83,7 +83,6 @@ def test_cut_map_rule_matches_simulator_coverage(simulated, anny_template, tmp_p
 
 
 def test_cloth_rest_shape_encloses_the_body(anny_template):
-    from models.sim import vertex_normals_batch  # noqa: F401  (same normals the collider uses)
     from scipy.spatial import cKDTree
 
     from drape.template import vertex_normals
