@@ -178,12 +178,16 @@ def paper() -> Config:
 
 
 def cpu() -> Config:
-    """A 2-core CPU preset: ~1.3 M parameters, ~0.6 s a step, ~15 min a variant.
+    """A 2-core CPU preset: 1.36 M parameters (+0.88 M codes for 4 garments), 3.3 GFLOPs a frame.
 
     Smaller than ``paper`` everywhere the compute goes: fewer SA centroids and neighbours,
     narrower decoder (128) and patch decoders (256/128/64), 512 samples per leg part, small codes
     (global 32, local 16 per vertex: 4 garments x 13718 vertices x 16 x 4 B = 3.5 MB), and random
-    subsets of 6000 body points / 8000 GT points / 4096 generated points per sample per step.
+    subsets of 6000 body points / 8000 GT points / 4096 generated points per sample per step,
+    batch 4, lr 1e-3 with a cosine decay (short training).  Measured on the 2-vCPU machine with
+    one core taken by another job: 1.9-2.4 s a step with 1 thread, so 600 steps take about 20 min
+    (about 12-15 min with both cores free).  Evaluation uses each garment's ``num_generated``
+    (the generator's grid is an input, so it can be denser than in training).
     """
     return Config(
         preset="cpu",
@@ -208,7 +212,7 @@ def cpu() -> Config:
         ),
         train=TrainConfig(
             batch_size=4,
-            steps=1500,
+            steps=600,
             lr_deformer=1e-3,
             lr_generator=1e-3,
             lr_codes=1e-3,
@@ -217,7 +221,7 @@ def cpu() -> Config:
             gt_points=8000,
             generated_points=4096,
             log_every=10,
-            checkpoint_every=250,
+            checkpoint_every=100,
         ),
         eval=EvalConfig(num_points=47911),
     )

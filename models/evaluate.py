@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
+from scipy.spatial import cKDTree as _cKDTree
 
 from .data import FrameDataset
 from .networks import DrapeModel, unit_grid
@@ -39,6 +39,11 @@ from .ops import farthest_point_sample_fast
 LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
 METRICS = ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "gt_uniformity")
 UNITS = {"cd": 1e-4, "loose_cd": 1e-4, "nml": 1e-1, "loose_nml": 1e-1}
+
+
+def cKDTree(points: np.ndarray) -> _cKDTree:
+    """A KD-tree built for one-off queries (unbalanced, uncompacted: builds ~2x faster)."""
+    return _cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 @torch.no_grad()
@@ -143,8 +148,12 @@ def summarise(rows: list[dict]) -> dict:
 
 def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
              num_points: int | None = None, max_frames: int = 0, render_dir: str | Path | None = None,
-             device: str = "cpu", progress: bool = True) -> dict:
-    """Evaluate a run folder on a dataset split; returns the JSON-able results dict."""
+             device: str = "cpu", progress: bool = True, generated_points: int | None = None) -> dict:
+    """Evaluate a run folder on a dataset split; returns the JSON-able results dict.
+
+    ``generated_points`` overrides the generator's point count (default: the run's
+    ``eval.generated_points``, else each garment's ``num_generated``).
+    """
     from .train import load_run
 
     model, ckpt = load_run(run, map_location=device)
@@ -179,7 +188,8 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
         seen[name] += 1
         s = ds[i]
         gi = names.index(name)
-        pred = select_points(predict(model, s, gi, cfg.eval.generated_points or None, device), n_out)
+        n_gen = generated_points or cfg.eval.generated_points or None
+        pred = select_points(predict(model, s, gi, n_gen, device), n_out)
         body_pts = tpl.points_on(s["posed_verts"])
         row = frame_metrics(pred, s["scan_pc"], s["scan_n"], body_pts, model.cut_labels[gi].cpu().numpy())
         row["frame"] = s["scan_name"]
@@ -192,7 +202,8 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
     all_rows = [r for rows in per_garment.values() for r in rows]
     return {
         "run": str(run), "variant": ckpt["variant"], "preset": cfg.preset, "step": ckpt["step"],
-        "split": split, "num_points": n_out,
+        "split": split, "num_points": n_out, "generated_points": generated_points or cfg.eval.generated_points or
+        {g: int(model.num_generated[names.index(g)]) for g in wanted},
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
                   "uniformity": "coefficient of variation of nearest-neighbour spacing"},
         "garments": {g: summarise(rows) for g, rows in per_garment.items() if rows},
@@ -210,6 +221,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--garments", nargs="+")
     p.add_argument("--num-points", type=int, help="points after FPS (default: the run's eval.num_points)")
     p.add_argument("--max-frames", type=int, default=0, help="at most this many frames per garment (0 = all)")
+    p.add_argument("--generated-points", type=int,
+                   help="generator points per frame (default: the run's eval.generated_points, else the garment's)")
     p.add_argument("--render", help="folder for a front/back render of the first frame of each garment")
     p.add_argument("--threads", type=int)
     p.add_argument("--device", default="cpu")
@@ -220,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.run, args.data, args.split, args.garments, args.num_points, args.max_frames,
-                   args.render, args.device, progress=not args.quiet)
+                   args.render, args.device, progress=not args.quiet, generated_points=args.generated_points)
     for g, m in list(res["garments"].items()) + [("overall", res["overall"])]:
         print(f"{g:>16}: " + "  ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in METRICS)
               + f"  ({m['frames']} frames)")

@@ -17,7 +17,9 @@ pose_sa{l}_vidx            (S_l,) int64       vertex id of each level-l centroid
 pose_sa{l}_nbr             (S_l, K) int64     neighbours of each centroid, into level l-1 points
 pose_sa{l}_nbr_vidx        (S_l, K) int64     the same neighbours as vertex ids
 pose_fp{l}_idx, _w         (N_{l-1}, 3)       3-NN of level l-1 points among level l points
-part_tri, part_bary        (4*M, 3)           leg-part samples (parts in LEG_PARTS order)
+part_face                  (4*M,) int64       template face of each leg-part sample
+part_tri, part_bary        (4*M, 3)           its vertex ids and barycentrics (parts in LEG_PARTS
+                                              order, M consecutive rows each)
 part_sa{l}_nbr             (4*S_l, K) int64   per-part neighbours into the 4*S_{l-1} previous
                                               points (part offsets folded in)
 =========================  =================  ==================================================
@@ -40,7 +42,7 @@ from drape.template import LEG_PARTS, PART, UNCLOTHED_PARTS, BodyTemplate, sampl
 from .config import ModelConfig
 from .ops import ball_query, farthest_point_sample, three_nn_weights
 
-TABLES_VERSION = 1
+TABLES_VERSION = 2
 
 
 def template_digest(tpl: BodyTemplate) -> str:
@@ -102,16 +104,18 @@ def compute_tables(tpl: BodyTemplate, cfg: ModelConfig) -> dict[str, np.ndarray]
     # fixed leg-part samples for the part encoder (the reference resamples them every call)
     gc = cfg.parts
     M = gc.points_per_part
-    tris, barys, cano = [], [], []
+    tris, barys, cano, fids = [], [], [], []
     for k, name in enumerate(LEG_PARTS):
         mask = tpl.face_parts == PART[name]
         if not mask.any():
             raise ValueError(f"template {tpl.template_id!r} has no faces of part {name!r}")
         f, b = sample_surface_points(tpl.verts, tpl.faces, M, seed=cfg.part_sample_seed + k, face_mask=mask)
         t = tpl.faces[f].astype(np.int64)
+        fids.append(f.astype(np.int64))
         tris.append(t)
         barys.append(b)
         cano.append((verts[t] * b[..., None]).sum(1))
+    out["part_face"] = np.concatenate(fids)
     out["part_tri"] = np.concatenate(tris)
     out["part_bary"] = np.concatenate(barys).astype(np.float32)
     per_part = [_sa_tables(c, gc.sa_points, gc.sa_radii, gc.sa_nsample) for c in cano]
