@@ -1,0 +1,170 @@
+"""The modules that become the bundle's graphs, and the graphs' input/output specs.
+
+Three graphs (docs/BUNDLE.md):
+
+=============== ======================================================== =========================
+graph           inputs                                                   outputs
+=============== ======================================================== =========================
+pose_encoder    cano_verts (B,V,3), posed_verts (B,V,3)                  pose_code (B,V,C)
+shape_decoder   pose_code (B,V,C), cano_verts, posed_verts (B,V,3),      points, normals (B,P,3)
+                vtransf (B,V,3,3), code_global (B,Cg), code_local
+                (B,V,Cl)
+generator       cano_verts, posed_verts (B,V,3), code_global (B,Cg),     points, normals (B,KM,3)
+                grid (M,2)
+=============== ======================================================== =========================
+
+Before export every BatchNorm is folded: the ones after a Linear into the Linear
+(:func:`models.networks.fold_batchnorm_`), the generator's (after AdaIN, before squeeze-excite)
+into the AdaIN scale and shift (:class:`FusedGenerator`).  The generator's K patch decoders, K
+separate modules in PyTorch, become one decoder with stacked (K, C_in, C_out) weights and batched
+MatMuls, so the graph has no per-patch copies; row ``k*M + m`` is grid point m of patch k, exactly
+as the PyTorch model concatenates them.  The template's index tables are buffers, so they become
+graph constants.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from models.networks import NUM_LEG_PARTS, Dense, DrapeModel, Generator, _unit, fold_batchnorm_
+
+GRAPH_NAMES = ("pose_encoder", "shape_decoder", "generator")
+BATCH, GRID, GEN_POINTS = "B", "M", "KM"
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output: name, shape (ints and dimension names), dtype."""
+
+    name: str
+    shape: tuple
+    dtype: str = "float32"
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
+
+
+class FusedGenerator(nn.Module):
+    """:class:`models.networks.Generator` in eval mode, BatchNorm folded, K patches batched.
+
+    forward(cano_verts, posed_verts, code_global, grid) -> points (B, K*M, 3), normals (B, K*M, 3);
+    the same values as the source generator (up to float rounding).  ``cano_verts`` is unused (the
+    grouping is baked in), kept so the graph has the documented inputs.
+    """
+
+    def __init__(self, gen: Generator):
+        super().__init__()
+        gen = copy.deepcopy(gen).eval()
+        fold_batchnorm_(gen.part_encoder)
+        self.part_encoder = gen.part_encoder
+        self.adain_mlp = gen.adain_mlp
+        self.condition_on_garment = gen.condition_on_garment
+        patches = list(gen.patches)
+        self.K = len(patches)
+        self.widths = patches[0].widths
+        self.layers = len(self.widths)
+        per_part = gen.per_part
+        self.register_buffer("patch_part", torch.arange(self.K) // per_part)
+        with torch.no_grad():
+            for i in range(self.layers):
+                lin = [p.linears[i] for p in patches]
+                bn = [p.bns[i] for p in patches]
+                se = [p.ses[i] for p in patches]
+                self.register_buffer(f"w{i}", torch.stack([l.weight.t() for l in lin]).contiguous())  # (K, Cin, C)
+                self.register_buffer(f"b{i}", torch.stack([l.bias for l in lin])[:, None, :].contiguous())  # (K, 1, C)
+                a = torch.stack([m.weight / torch.sqrt(m.running_var + m.eps) for m in bn])  # (K, C)
+                c = torch.stack([m.bias - m.running_mean * (m.weight / torch.sqrt(m.running_var + m.eps))
+                                 for m in bn])
+                self.register_buffer(f"bn_scale{i}", a.contiguous())
+                self.register_buffer(f"bn_shift{i}", c.contiguous())
+                self.register_buffer(f"se1_{i}", torch.stack([s.fc1.weight.t() for s in se]).contiguous())  # (K, C, h)
+                self.register_buffer(f"se2_{i}", torch.stack([s.fc2.weight.t() for s in se]).contiguous())  # (K, h, C)
+            self.register_buffer("w_out", torch.stack([p.out.weight.t() for p in patches]).contiguous())  # (K, C, 6)
+            self.register_buffer("b_out", torch.stack([p.out.bias for p in patches])[:, None, :].contiguous())
+        self.eps = 1e-5  # models.networks.adain's default
+
+    def forward(self, cano_verts, posed_verts, code_global, grid):
+        B = posed_verts.shape[0]
+        style = self.part_encoder(posed_verts)  # (B, 4, D)
+        if self.condition_on_garment:
+            style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
+        params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
+        x = torch.matmul(grid, self.w0) + self.b0  # (K, M, C0): the grid is shared by the batch
+        off = 0
+        for i, w in enumerate(self.widths):
+            if i > 0:
+                x = torch.matmul(x, getattr(self, f"w{i}")) + getattr(self, f"b{i}")  # (B, K, M, C)
+            mean, std = params[..., off:off + w], params[..., off + w:off + 2 * w]  # (B, K, C)
+            off += 2 * w
+            scale, shift = getattr(self, f"bn_scale{i}"), getattr(self, f"bn_shift{i}")
+            mean = mean * scale + shift  # BatchNorm(eval) after AdaIN, folded into AdaIN's affine
+            std = std * scale
+            mu = x.mean(-2, keepdim=True)
+            xc = x - mu
+            var = (xc * xc).mean(-2, keepdim=True)
+            x = xc * torch.rsqrt(var + self.eps) * std[:, :, None, :] + mean[:, :, None, :]  # (B, K, M, C)
+            s = torch.relu(torch.matmul(x.mean(-2, keepdim=True), getattr(self, f"se1_{i}")))
+            x = torch.relu(x * torch.sigmoid(torch.matmul(s, getattr(self, f"se2_{i}"))))
+        out = torch.tanh(torch.matmul(x, self.w_out) + self.b_out)  # (B, K, M, 6)
+        out = out.reshape(B, -1, 6)
+        return out[..., :3], _unit(out[..., 3:])
+
+
+#: above this, softplus(x) = x in float32 (log1p(exp(-15)) = 3.1e-7 < half an ulp of 15)
+SOFTPLUS_LINEAR_FROM = 15.0
+
+
+def export_softplus(x: torch.Tensor) -> torch.Tensor:
+    """Softplus in 5 element-wise ONNX ops: ``max(x, log(1 + exp(min(x, 15))))``.
+
+    The model's export form ``relu(x) + log1p(exp(-|x|))`` takes 7 (Relu, Abs, Neg, Exp, Add,
+    Log, Add); on this CPU the 5-op form ran a (1, 47911, 128) activation in 34 ms against 44 ms
+    (ONNX Runtime, one thread; the Softplus op itself took 100 ms), and the shape decoder is
+    bound by these element-wise passes, not by its MatMuls.  Max error against float64 softplus:
+    1.1e-6 (7-op form: 5.4e-7); parity against the PyTorch model is checked as for every graph.
+    """
+    return torch.maximum(x, torch.log1p(torch.exp(torch.clamp(x, max=SOFTPLUS_LINEAR_FROM))))
+
+
+def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
+    """Folded, eval-mode copies of the model's graphs (the model itself is left untouched)."""
+    m = copy.deepcopy(model).eval()
+    fold_batchnorm_(m.pose_encoder)
+    fold_batchnorm_(m.decoder)
+    for d in m.decoder.modules():
+        if isinstance(d, Dense) and d.act_name == "softplus":
+            d._act = export_softplus
+    out = {"pose_encoder": m.pose_encoder, "shape_decoder": m.decoder}
+    if m.generator is not None:
+        out["generator"] = FusedGenerator(m.generator)
+    for mod in out.values():
+        mod.eval()
+        for p in mod.parameters():
+            p.requires_grad_(False)
+    return out
+
+
+def graph_specs(model: DrapeModel) -> dict[str, dict[str, list[TensorSpec]]]:
+    """Input/output specs of each graph of a model, in the order of the forward arguments."""
+    V = int(model.codes.local_codes.shape[1])
+    P = model.decoder.num_points
+    C = model.pose_encoder.code_dim
+    Cg, Cl = int(model.codes.global_codes.shape[1]), int(model.codes.local_codes.shape[2])
+    B = BATCH
+    verts = [TensorSpec("cano_verts", (B, V, 3)), TensorSpec("posed_verts", (B, V, 3))]
+    specs = {
+        "pose_encoder": {"inputs": verts, "outputs": [TensorSpec("pose_code", (B, V, C))]},
+        "shape_decoder": {
+            "inputs": [TensorSpec("pose_code", (B, V, C)), *verts, TensorSpec("vtransf", (B, V, 3, 3)),
+                       TensorSpec("code_global", (B, Cg)), TensorSpec("code_local", (B, V, Cl))],
+            "outputs": [TensorSpec("points", (B, P, 3)), TensorSpec("normals", (B, P, 3))]},
+    }
+    if model.generator is not None:
+        specs["generator"] = {
+            "inputs": [*verts, TensorSpec("code_global", (B, Cg)), TensorSpec("grid", (GRID, 2))],
+            "outputs": [TensorSpec("points", (B, GEN_POINTS, 3)), TensorSpec("normals", (B, GEN_POINTS, 3))]}
+    return specs

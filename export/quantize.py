@@ -1,0 +1,206 @@
+"""The bundle's variants: int8 (dynamic quantisation of MatMul/Gemm) and fp16 (GPU only).
+
+int8 -- ``onnxruntime.quantization.quantize_dynamic`` on the MatMul/Gemm nodes whose second input
+is a constant (the Linear layers): weights int8 (QInt8, per tensor), activations quantised at run
+time.  MatMuls between two activations (the vtransf rotations of offsets and normals) stay fp32,
+and so does every gather, reduction and normalisation.  The serving facts measured here: MatMul
+int8 ran 3.6x faster than fp32 on this CPU, while ConvInteger (1x1 Conv) was slower, which is why
+the per-point MLPs are Linear layers.
+
+fp16 -- ``onnxruntime.transformers.float16.convert_float_to_float16`` (shipped with onnxruntime;
+onnxconverter-common is not installed) with ``keep_io_types=True`` (the graphs still take and give
+float32) and the geometry kept in fp32 (reductions, square roots, reciprocals, normalisation,
+trigonometry-free arithmetic of AdaIN statistics: see :data:`FP16_BLOCK`).  It is a GPU variant:
+fp16 ran 2x slower than fp32 on this CPU (serving facts 2.5), so no speed ratio is claimed here;
+the export checks its accuracy against fp32 on the CPU provider where its kernels exist and records
+that, or leaves the variant out and says why.
+
+:func:`evaluate_variant` measures what the manifest records for a variant: max |variant - fp32| on
+the parity frames, the change of the chamfer distance against the GT scans (or, without GT, the
+chamfer distance between the variant's and fp32's clouds), and the speed ratio fp32 / variant of
+the chained graphs on one frame (one measurement in one process; never asserted in tests).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .parity import Frame, batch_inputs, run_onnx
+from service.bundle import unit_grid
+
+INT8_OPS = ("MatMul", "Gemm")
+#: graphs the int8 variant quantises; the generator stays fp32 (the loader falls back to it):
+#: its outputs are absolute positions through AdaIN and tanh, and int8 weights moved its points by
+#: 1-4 cm on the cpu-preset model (the decoder's 0.01-scaled offsets by < 0.1 mm), for about a
+#: tenth of the compute
+INT8_GRAPHS = ("pose_encoder", "shape_decoder")
+#: ops kept in float32 in the fp16 variant (statistics, norms, divisions, exponentials)
+FP16_BLOCK = ["ReduceMean", "ReduceSum", "ReduceMax", "Sqrt", "Reciprocal", "Div", "Pow", "Exp", "Log", "Softplus",
+              "Sigmoid", "Tanh"]
+
+
+def constant_weight_nodes(model, op_types=INT8_OPS) -> list[str]:
+    """Names of the ``op_types`` nodes whose second input is an initializer or a Constant."""
+    consts = {i.name for i in model.graph.initializer}
+    consts |= {o for n in model.graph.node if n.op_type == "Constant" for o in n.output}
+    return [n.name for n in model.graph.node if n.op_type in op_types and len(n.input) > 1 and n.input[1] in consts]
+
+
+def quantize_int8(src: Path, dst: Path) -> dict:
+    """Write the int8 variant of one graph; returns {"quantized_nodes": n, "candidates": m}."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = onnx.load(str(src))
+    for i, n in enumerate(model.graph.node):  # the quantiser selects nodes by name
+        if not n.name:
+            n.name = f"node_{n.op_type}_{i}"
+    nodes = constant_weight_nodes(model)
+    named = dst.with_name(dst.stem + ".named.onnx")
+    onnx.save(model, str(named))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    quiet = logging.getLogger()
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # "consider pre-processing": the graphs are already constant-folded
+    try:
+        quantize_dynamic(str(named), str(dst), op_types_to_quantize=list(INT8_OPS), nodes_to_quantize=nodes,
+                         per_channel=False, reduce_range=False, weight_type=QuantType.QInt8)
+    finally:
+        quiet.setLevel(level)
+        named.unlink(missing_ok=True)
+    q = onnx.load(str(dst))
+    onnx.checker.check_model(q)
+    done = sum(1 for n in q.graph.node if n.op_type in ("MatMulInteger", "DynamicQuantizeMatMul", "ConvInteger",
+                                                      "MatMulIntegerToFloat"))
+    return {"quantized_nodes": int(done), "candidates": len(nodes)}
+
+
+def convert_fp16(src: Path, dst: Path) -> dict:
+    """Write the fp16 variant of one graph (float32 inputs/outputs, geometry kept in float32)."""
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    model = onnx.load(str(src))
+    half = convert_float_to_float16(model, keep_io_types=True, op_block_list=FP16_BLOCK)
+    topological_sort(half.graph)  # the converter appends its input casts after their consumers
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(half, str(dst))
+    onnx.checker.check_model(onnx.load(str(dst)))
+    return {"blocked_ops": FP16_BLOCK}
+
+
+def topological_sort(graph) -> None:
+    """Reorder ``graph.node`` so that every node comes after the producers of its inputs (stable)."""
+    available = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
+    pending = list(graph.node)
+    ordered = []
+    while pending:
+        rest = []
+        for n in pending:
+            if all(i in available for i in n.input):
+                ordered.append(n)
+                available.update(n.output)
+            else:
+                rest.append(n)
+        if len(rest) == len(pending):
+            raise ValueError(f"graph has a cycle or dangling inputs at node {rest[0].name!r}")
+        pending = rest
+    copies = [type(n)() for n in ordered]
+    for c, n in zip(copies, ordered):
+        c.CopyFrom(n)
+    del graph.node[:]
+    graph.node.extend(copies)
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def merged_cloud(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str) -> np.ndarray:
+    """The clothed cloud of sample ``b`` (body points of the allowed regions + generated points)."""
+    keep = cut != 2 if model_variant == "hybrid" else np.ones(len(cut), bool)
+    parts = [out["points"][b][keep]]
+    if "gen_points" in out:
+        parts.append(out["gen_points"][b])
+    return np.concatenate(parts)
+
+
+def merged_normals(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str) -> np.ndarray:
+    keep = cut != 2 if model_variant == "hybrid" else np.ones(len(cut), bool)
+    parts = [out["normals"][b][keep]]
+    if "gen_normals" in out:
+        parts.append(out["gen_normals"][b])
+    return np.concatenate(parts)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric squared chamfer distance mean |a - NN_b(a)|^2 + mean |b - NN_a(b)|^2 (m^2)."""
+    from scipy.spatial import cKDTree
+
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float((da ** 2).mean() + (db ** 2).mean())
+
+
+def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global: np.ndarray,
+                     code_local: np.ndarray, cut_maps: np.ndarray, num_patches: int, num_generated: list[int],
+                     model_variant: str, timing_runs: int = 5, time_it: bool = True) -> dict:
+    """What the manifest records for a variant (see the module docstring).
+
+    Args:
+        fp32, variant: {graph name: InferenceSession}.
+        frames: parity frames (GT scans used when present).
+        timing_runs: timed runs per variant after one warm-up (median).
+    """
+    from models.evaluate import cd_nml
+
+    worst_p = worst_n = 0.0
+    cd_ref, cd_var, cd_between = [], [], []
+    for f in frames:
+        m = max(1, num_generated[f.garment] // num_patches) if num_patches else None
+        grid = unit_grid(m) if m else None
+        x = batch_inputs([f], code_global, code_local)
+        a, b = run_onnx(fp32, x, grid), run_onnx(variant, x, grid)
+        for kp, kn in (("points", "normals"), ("gen_points", "gen_normals")):
+            if kp in a:
+                worst_p = max(worst_p, float(np.abs(a[kp] - b[kp]).max()))
+                worst_n = max(worst_n, float(np.abs(a[kn] - b[kn]).max()))
+        cut = cut_maps[f.garment]
+        pa, pb = merged_cloud(a, 0, cut, model_variant), merged_cloud(b, 0, cut, model_variant)
+        cd_between.append(chamfer(pa, pb))
+        if f.scan_pc is not None:
+            na, nb = merged_normals(a, 0, cut, model_variant), merged_normals(b, 0, cut, model_variant)
+            cd_ref.append(cd_nml(pa, na, f.scan_pc, f.scan_n)[0])
+            cd_var.append(cd_nml(pb, nb, f.scan_pc, f.scan_n)[0])
+    out = {"max_abs_points_m": worst_p, "max_abs_normals": worst_n,
+           "cd_to_fp32_m2": float(np.mean(cd_between)), "frames": len(frames)}
+    if cd_ref:
+        r, v = float(np.mean(cd_ref)), float(np.mean(cd_var))
+        out.update(cd_change=(v - r) / r if r > 0 else 0.0, cd_fp32_1e4m2=r * 1e4, cd_variant_1e4m2=v * 1e4,
+                   cd_reference="GT scans of the frames (POP protocol CD, no FPS)")
+    else:
+        out.update(cd_change=None, cd_reference="no GT frames (no --data): see cd_to_fp32_m2")
+    if time_it:
+        f = frames[0]
+        m = max(1, num_generated[f.garment] // num_patches) if num_patches else None
+        x = batch_inputs([f], code_global, code_local)
+        grid = unit_grid(m) if m else None
+        t_ref = _median_time(fp32, x, grid, timing_runs)
+        t_var = _median_time(variant, x, grid, timing_runs)
+        out.update(speed_ratio=t_ref / t_var, seconds_fp32=t_ref, seconds_variant=t_var,
+                   timing=f"median of {timing_runs} runs of the chained graphs on one frame (B=1), "
+                          f"one process, after a warm-up run; a ratio > 1 means the variant is faster")
+    return out
+
+
+def _median_time(sessions: dict, x: dict, grid, runs: int) -> float:
+    run_onnx(sessions, x, grid)  # warm-up
+    ts = []
+    for _ in range(max(1, runs)):
+        t0 = time.perf_counter()
+        run_onnx(sessions, x, grid)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))

@@ -1,0 +1,189 @@
+"""Export: parity in the export itself, ONNX Runtime vs PyTorch on other inputs, static graphs,
+atomic writes, the int8 variant within its recorded error, and the dynamo path through the CLI."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from drape.normalise import body_frame
+from export import onnx_export, parity
+from export.testing import make_smoke_bundle, make_smoke_run
+from service.bundle import Bundle, unit_grid
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory) -> Path:
+    return make_smoke_bundle(tmp_path_factory.mktemp("export"))
+
+
+@pytest.fixture(scope="module")
+def run_folder(smoke) -> tuple[Path, Path]:
+    """The smoke bundle's own run and data (in this process's cache)."""
+    m = json.loads((smoke / "manifest.json").read_text())
+    return Path(m["training"]["data"]), Path(m["training"]["checkpoint"]).parent
+
+
+def test_smoke_bundle_passes_parity(smoke):
+    m = json.loads((smoke / "manifest.json").read_text())
+    p = m["parity"]
+    assert p["passed"] and p["max_abs_points_m"] <= 1e-4 and p["max_abs_normals"] <= 1e-3
+    assert max(p["batch_sizes"]) >= 2 and 1 in p["batch_sizes"]
+    assert "test split" in p["source"] and len(p["frames"]) == 2
+    assert set(p["graphs_alone"]) == {"pose_encoder", "shape_decoder", "generator"}
+    assert m["opset"] >= 18 and m["training"]["preset"] == "smoke" and m["training"]["step"] == 2
+    assert [g["name"] for g in m["garments"]] == ["dress", "skirt"]
+    for g in m["garments"]:
+        assert g["description"] == f"toy {g['name']}" and g["num_generated"] > 0 and g["length"] > 0
+    for f in ("manifest.json", "template.npz", "garments.npz", "examples.npz", "pose_encoder.onnx",
+              "shape_decoder.onnx", "generator.onnx", "int8/shape_decoder.onnx"):
+        assert (smoke / f).is_file(), f
+    assert not list(smoke.parent.glob(".smoke.tmp-*"))
+
+
+def _random_inputs(tpl, b: Bundle, B: int, seed: int):
+    rng = np.random.default_rng(seed)
+    V = tpl.num_verts
+    cano = np.repeat(tpl.verts[None], B, 0) * rng.uniform(0.95, 1.05, (B, 1, 1))
+    posed = cano + rng.normal(0, 0.02, cano.shape)
+    q, _ = np.linalg.qr(rng.normal(size=(B, V, 3, 3)))
+    q *= np.sign(np.linalg.det(q))[..., None, None]  # proper rotations
+    g = rng.integers(0, len(b.garments), B)
+    w = rng.uniform(0, 1, (B, 1))  # code mixes: not only the stored codes
+    code_g = w * b.code_global[g] + (1 - w) * b.code_global[::-1][g]
+    code_l = w[..., None] * b.code_local[g] + (1 - w[..., None]) * b.code_local[::-1][g]
+    f32 = np.float32
+    return {"cano_verts": cano.astype(f32), "posed_verts": posed.astype(f32), "vtransf": q.astype(f32),
+            "code_global": code_g.astype(f32), "code_local": code_l.astype(f32)}
+
+
+@pytest.mark.parametrize("B, M", [(1, 5), (3, 24)])
+def test_onnx_runtime_matches_pytorch_on_new_inputs(smoke, run_folder, B, M):
+    from models.train import load_run
+
+    model, ckpt = load_run(run_folder[1])
+    b = Bundle.load(smoke)
+    x = _random_inputs(ckpt["template"], b, B, seed=B)
+    grid = unit_grid(M)
+    ref = parity.run_torch(model, x, grid)
+    out = parity.run_onnx(b.sessions(), x, grid)
+    assert out["gen_points"].shape == (B, b.num_patches * M, 3)
+    for k in ("points", "gen_points"):
+        np.testing.assert_allclose(out[k], ref[k], atol=1e-4, rtol=0)
+    for k in ("normals", "gen_normals"):
+        np.testing.assert_allclose(out[k], ref[k], atol=1e-3, rtol=0)
+    np.testing.assert_allclose(out["pose_code"], ref["pose_code"], atol=1e-4, rtol=1e-4)
+    # deterministic: bit-identical on a second run
+    again = parity.run_onnx(b.sessions(), x, grid)
+    for k in out:
+        np.testing.assert_array_equal(out[k], again[k])
+
+
+def test_graphs_are_static_and_folded(smoke):
+    import onnx
+
+    b = Bundle.load(smoke)
+    for g, info in b.graphs.items():
+        m = onnx.load(str(info.file))
+        onnx.checker.check_model(m, full_check=True)
+        ops = {n.op_type for n in m.graph.node}
+        assert not ops & {"Loop", "If", "Scan", "BatchNormalization", "Softplus", "RandomNormal", "RandomUniform",
+                          "NonZero", "TopK", "ScatterND"}, (g, ops)
+        assert {o.domain for o in m.opset_import} <= {"", "ai.onnx"}
+        assert all(n.domain in ("", "ai.onnx") for n in m.graph.node)
+        # template index tables are constants of the graph, not inputs
+        assert [i.name for i in m.graph.input if i.name not in {t.name for t in m.graph.initializer}] == \
+            info.input_names
+        assert any(t.data_type == onnx.TensorProto.INT64 and np.prod(t.dims) > 100 for t in m.graph.initializer)
+    # the K patch decoders are one batched decoder: no per-patch copies of the MatMuls
+    gen = onnx.load(str(b.graphs["generator"].file))
+    weights = {t.name: list(t.dims) for t in gen.graph.initializer}
+    mm = [n for n in gen.graph.node if n.op_type in ("MatMul", "Gemm")]
+    stacked = [weights[n.input[1]] for n in mm if len(weights.get(n.input[1], [])) == 3]
+    assert stacked and all(d[0] == b.num_patches for d in stacked)  # (K, C_in, C_out) per layer
+    assert len(mm) < b.num_patches * len(stacked)  # unrolled patches alone would need K x that
+
+
+def test_int8_variant_loads_and_stays_within_its_recorded_error(smoke):
+    b = Bundle.load(smoke)
+    rec = b.variant_info["int8"]
+    assert rec["cd_change"] is not None and np.isfinite(rec["cd_change"]) and rec["speed_ratio"] > 0
+    assert rec["max_abs_points_m"] > 0  # it did change something: the weights are int8
+    fp32, int8 = b.sessions("fp32"), b.sessions("int8")
+    ex = b.examples
+    tpl = b.template
+    worst_p = worst_n = 0.0
+    for e in range(len(ex["vertices"])):  # the examples are the frames the export measured on
+        fr = body_frame(ex["vertices"][e], tpl)
+        g = b.garment_index(str(ex["garments"][e]))
+        x = {"cano_verts": ex["rest_verts"][e][None], "posed_verts": fr.to_local(ex["vertices"][e])[None],
+             "vtransf": fr.frames_to_local(ex["vtransf"][e])[None], "code_global": b.code_global[g][None],
+             "code_local": b.code_local[g][None]}
+        grid = b.grid_for(g)
+        a, q = parity.run_onnx(fp32, x, grid), parity.run_onnx(int8, x, grid)
+        for kp, kn in (("points", "normals"), ("gen_points", "gen_normals")):
+            worst_p = max(worst_p, float(np.abs(a[kp] - q[kp]).max()))
+            worst_n = max(worst_n, float(np.abs(a[kn] - q[kn]).max()))
+    assert worst_p <= rec["max_abs_points_m"] * (1 + 1e-5) + 1e-7
+    assert worst_n <= rec["max_abs_normals"] * (1 + 1e-5) + 1e-7
+    assert worst_p < 0.01  # and that recorded error is small: millimetres on a smoke model
+
+
+def test_failed_parity_writes_nothing(run_folder, tmp_path, monkeypatch):
+    data, run = run_folder
+    monkeypatch.setattr(parity, "TOL_POINTS_M", 0.0)
+    out = tmp_path / "bundle"
+    with pytest.raises(onnx_export.ExportError, match="parity failed"):
+        onnx_export.export_bundle(run, out, data=data, exporter="torchscript", frames=2, log=lambda m: None)
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_existing_bundle_needs_force(smoke, run_folder, tmp_path):
+    data, run = run_folder
+    out = tmp_path / "b"
+    out.mkdir()
+    (out / "keep").write_text("x")
+    with pytest.raises(FileExistsError, match="--force"):
+        onnx_export.export_bundle(run, out, exporter="torchscript", log=lambda m: None)
+    assert (out / "keep").exists()
+    m = onnx_export.export_bundle(run, out, exporter="torchscript", force=True, frames=2, log=lambda m: None)
+    assert not (out / "keep").exists() and Bundle.load(out).name == "b"
+    # without --data: the examples are the canonical body at rest and turned + moved
+    assert m["parity"]["source"].startswith("example bodies") and m["examples"]["count"] == 2
+
+
+@pytest.mark.slow
+def test_drape_export_cli_dynamo(tmp_path):
+    """The production path: ``drape export`` with the dynamo exporter on a fresh smoke run (~30 s)."""
+    from drape.cli import main
+
+    data, run = make_smoke_run(tmp_path / "work", train_steps=1)
+    (run / "eval.json").write_text(json.dumps({"overall": {"cd": 1.5, "nml": 2.0}, "step": 1, "split": "test"}))
+    out = tmp_path / "bundle"
+    assert main(["export", str(run), "--out", str(out), "--data", str(data), "--threads", "1", "--frames", "1"]) == 0
+    b = Bundle.load(out)
+    m = b.manifest
+    assert m["export"]["exporter"] == "dynamo" and m["parity"]["passed"]
+    assert m["training"]["metrics"]["overall"] == {"cd": 1.5, "nml": 2.0}
+    assert b.variant_names == ["fp32"] and b.garment_names == ["dress", "skirt"]
+    assert main(["export", str(run), "--out", str(out)]) == 1  # exists, no --force
+
+
+def test_cli_arguments():
+    p = argparse.ArgumentParser()
+    onnx_export.add_arguments(p)
+    a = p.parse_args(["RUN", "--out", "B", "--int8", "--fp16", "--data", "D"])
+    assert (a.run, a.out, a.int8, a.fp16, a.data, a.exporter, a.opset) == ("RUN", "B", True, True, "D", "dynamo", 18)
