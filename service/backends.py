@@ -1,0 +1,206 @@
+"""Execution backends: one small interface over the bundle's ONNX graphs.
+
+* ``cpu`` -- ONNX Runtime, CPU execution provider (the default; always available).
+* ``openvino`` -- OpenVINO: the ``openvino`` runtime reading the same ONNX files (``bf16``
+  precision hint on CPUs with AMX), or ONNX Runtime's OpenVINO execution provider when the
+  ``onnxruntime-openvino`` build is the installed ``onnxruntime``.  Neither is in the base install
+  (``pip install openvino``).
+* ``cuda`` / ``tensorrt`` -- ONNX Runtime's CUDA / TensorRT execution providers (the
+  ``onnxruntime-gpu`` build), with the CPU provider as the fallback for unsupported nodes.
+* ``auto`` -- TensorRT is never picked implicitly (engine builds take minutes); CUDA when the
+  installed ONNX Runtime offers it, else CPU.
+
+A backend turns a graph file into a :class:`Session` with ``input_names``, ``output_names`` and
+``run(feeds) -> {output name: array}``; every session is created once per process (the app's
+lifespan) and shared by all requests (ONNX Runtime's ``run`` is thread-safe and releases the GIL).
+``describe()`` is what ``GET /v1/model`` reports as the backend that actually runs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run here (the message says what to install)."""
+
+
+@dataclass
+class Session:
+    """A loaded graph."""
+
+    name: str
+    input_names: list[str]
+    output_names: list[str]
+    _run: object = field(repr=False)
+    providers: list[str] = field(default_factory=list)
+    load_seconds: float = 0.0
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run with the inputs the graph declares (extra feeds are ignored)."""
+        return self._run({k: feeds[k] for k in self.input_names})
+
+
+def ort_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def available() -> dict[str, bool]:
+    """Which backends could run in this process."""
+    prov = ort_providers()
+    return {
+        "cpu": True,
+        "openvino": importlib.util.find_spec("openvino") is not None or "OpenVINOExecutionProvider" in prov,
+        "cuda": "CUDAExecutionProvider" in prov,
+        "tensorrt": "TensorrtExecutionProvider" in prov,
+    }
+
+
+class Backend:
+    """Base class: ``load(path)`` -> :class:`Session`; ``describe()`` -> dict."""
+
+    name = "base"
+
+    def load(self, path: Path, name: str | None = None) -> Session:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def describe(self) -> dict:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class OrtBackend(Backend):
+    """ONNX Runtime with an ordered provider list.
+
+    Args:
+        providers: e.g. ``["CPUExecutionProvider"]`` or ``["CUDAExecutionProvider", "CPUExecutionProvider"]``.
+        threads: intra-op threads (inter-op is 1 and execution sequential: the graphs are chains).
+        spin: let idle intra-op threads spin (lower latency, burns CPU between requests).
+        provider_options: per-provider option dicts, same order as ``providers``.
+    """
+
+    def __init__(self, providers: list[str], threads: int = 1, spin: bool = False,
+                 provider_options: list[dict] | None = None, name: str = "onnxruntime-cpu",
+                 precision: str = "fp32"):
+        import onnxruntime as ort
+
+        missing = [p for p in providers if p not in ort.get_available_providers()]
+        if missing:
+            raise BackendUnavailable(f"ONNX Runtime {ort.__version__} here has no {', '.join(missing)} "
+                                     f"(available: {', '.join(ort.get_available_providers())})")
+        self.name = name
+        self.providers = providers
+        self.provider_options = provider_options
+        self.threads = int(threads)
+        self.spin = spin
+        self.precision = precision
+        self._active: list[str] = []
+
+    def _options(self):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin else "0")
+        so.log_severity_level = 3
+        return so
+
+    def load(self, path: Path, name: str | None = None) -> Session:
+        import onnxruntime as ort
+
+        t0 = time.perf_counter()
+        kw = {"providers": self.providers}
+        if self.provider_options is not None:
+            kw["provider_options"] = self.provider_options
+        sess = ort.InferenceSession(str(path), sess_options=self._options(), **kw)
+        self._active = sess.get_providers()
+        outs = [o.name for o in sess.get_outputs()]
+
+        def run(feeds):
+            return dict(zip(outs, sess.run(outs, feeds)))
+
+        return Session(name or Path(path).stem, [i.name for i in sess.get_inputs()], outs, run,
+                       sess.get_providers(), time.perf_counter() - t0)
+
+    def describe(self) -> dict:
+        import onnxruntime as ort
+
+        return {"name": self.name, "runtime": f"onnxruntime {ort.__version__}", "providers": self._active or self.providers,
+                "precision": self.precision, "intra_op_threads": self.threads, "spinning": self.spin}
+
+
+class OpenVinoBackend(Backend):
+    """The ``openvino`` runtime compiling the ONNX graphs for the CPU (f32 or bf16 inference precision)."""
+
+    name = "openvino"
+
+    def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU"):
+        try:
+            import openvino as ov
+        except ImportError as e:  # pragma: no cover - depends on the install
+            raise BackendUnavailable("the openvino backend needs `pip install openvino`") from e
+        self._ov = ov
+        self.core = ov.Core()
+        self.threads = int(threads)
+        self.precision = precision
+        self.device = device
+
+    def load(self, path: Path, name: str | None = None) -> Session:  # pragma: no cover - needs openvino
+        t0 = time.perf_counter()
+        model = self.core.read_model(str(path))
+        config = {"INFERENCE_NUM_THREADS": self.threads,
+                  "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32"}
+        compiled = self.core.compile_model(model, self.device, config)
+        ins = [i.get_any_name() for i in compiled.inputs]
+        outs = [o.get_any_name() for o in compiled.outputs]
+
+        def run(feeds):
+            req = compiled.create_infer_request()  # one per call: safe from several threads
+            res = req.infer(feeds)
+            return {o.get_any_name(): np.asarray(res[o]) for o in compiled.outputs}
+
+        return Session(name or Path(path).stem, ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
+
+    def describe(self) -> dict:  # pragma: no cover - needs openvino
+        return {"name": self.name, "runtime": f"openvino {self._ov.__version__}", "providers": [f"openvino:{self.device}"],
+                "precision": self.precision, "intra_op_threads": self.threads}
+
+
+def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32",
+                   cache_dir: Path | None = None) -> Backend:
+    """The backend for a setting (``DRAPE_BACKEND``).  Raises :class:`BackendUnavailable`."""
+    prov = ort_providers()
+    if kind == "auto":
+        kind = "cuda" if "CUDAExecutionProvider" in prov else "cpu"
+    if kind == "cpu":
+        return OrtBackend(["CPUExecutionProvider"], threads, name="onnxruntime-cpu", precision=precision)
+    if kind == "openvino":
+        if importlib.util.find_spec("openvino") is not None:
+            return OpenVinoBackend(threads, precision)
+        if "OpenVINOExecutionProvider" in prov:
+            opts = [{"device_type": "CPU", "precision": "BF16" if precision == "bf16" else "FP32",
+                     "num_of_threads": str(threads)}, {}]
+            return OrtBackend(["OpenVINOExecutionProvider", "CPUExecutionProvider"], threads, provider_options=opts,
+                              name="onnxruntime-openvino", precision=precision)
+        raise BackendUnavailable("DRAPE_BACKEND=openvino needs `pip install openvino` (or the onnxruntime-openvino "
+                                 "build of ONNX Runtime)")
+    if kind == "cuda":
+        return OrtBackend(["CUDAExecutionProvider", "CPUExecutionProvider"], threads, name="onnxruntime-cuda",
+                          precision=precision)
+    if kind == "tensorrt":
+        cache = str(cache_dir or Path.home() / ".cache" / "drape" / "trt")
+        Path(cache).mkdir(parents=True, exist_ok=True)
+        opts = [{"trt_engine_cache_enable": "True", "trt_engine_cache_path": cache, "trt_timing_cache_enable": "True",
+                 "trt_fp16_enable": "False"}, {}, {}]
+        return OrtBackend(["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"], threads,
+                          provider_options=opts, name="onnxruntime-tensorrt", precision=precision)
+    raise BackendUnavailable(f"unknown backend {kind!r}; choose auto, cpu, openvino, cuda or tensorrt")

@@ -1,0 +1,474 @@
+"""The per-frame pipeline, batched: validate -> normalise -> vtransf -> pose encoder -> shape
+decoder -> drop region 2 (cut map) -> generator -> merge -> point selection -> restore the frame.
+
+numpy + the backend sessions only (no torch, no models/, no web framework).  Coordinates:
+
+* the client's ``vertices`` are in the world, in the bundle template's vertex order, anywhere and
+  facing any way;
+* :func:`drape.normalise.body_frame` gives the body's frame (root translation + yaw about the up
+  axis); the graphs see the body in that normalised frame (exactly as in training) and every
+  output point and normal is mapped back, so moving / turning the input moves / turns the output
+  by the same rigid transform;
+* ``canonical_vertices`` (the body's rest pose) are in the template frame and are not moved;
+  ``vtransf`` is given in the world (local -> world rotations) and turned into the normalised
+  frame, or estimated from posed vs canonical vertices (:func:`drape.frames.estimate_vtransf`).
+
+Garments: a bundle name, ``{"mix": {name: weight}}`` (weights normalised to sum 1; codes
+interpolated; cut map: a body point is region 2 if it is region 2 for ANY garment with a positive
+weight, region 1 if it is region 1 for any of them, else 0 -- i.e. the element-wise maximum over
+the garments in the mix, so the union of the loose regions is generated; generator points: the
+largest ``num_generated`` among them), or ``{"code": [...]}`` (a raw global code; see
+:meth:`Engine.resolve_garment`).
+
+Point selection (``drape.merge``): ``stable`` -- the subset is chosen once per garment, body and
+``num_points`` by FPS of the rest-pose result and reused, so index i is the same surface point in
+every frame; ``fps`` -- farthest point sampling of each frame's merged cloud.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drape.frames import estimate_vtransf
+from drape.merge import SELECTIONS, Merged, StableSelector, merge, merged_count, select_fps
+from drape.normalise import Frame, body_frame
+from service.bundle import unit_grid
+
+GRAPHS = ("pose_encoder", "shape_decoder", "generator")
+#: largest |coordinate| accepted, metres (beyond it float32 loses millimetres)
+MAX_COORD = 1.0e4
+
+
+class ApiError(Exception):
+    """A request the service refuses: HTTP ``status``, a short ``error`` and a ``detail`` that says
+    what was expected."""
+
+    def __init__(self, status: int, error: str, detail: str = "", headers: dict | None = None):
+        super().__init__(f"{error}: {detail}" if detail else error)
+        self.status, self.error, self.detail, self.headers = status, error, detail, headers or {}
+
+    def body(self) -> dict:
+        return {"error": self.error, "detail": self.detail}
+
+
+def bad(detail: str, error: str = "invalid request", status: int = 422) -> ApiError:
+    return ApiError(status, error, detail)
+
+
+# ------------------------------------------------------------------------------------ the bundle
+def open_bundle(path: str | Path):
+    """Load and verify a bundle (:class:`service.bundle.Bundle`; raises ``BundleError``)."""
+    from service.bundle import Bundle
+
+    return Bundle.load(path)
+
+
+def examples_of(bundle) -> dict[str, np.ndarray]:
+    """{name: (V, 3) posed world vertices} of the bundle's example bodies."""
+    ex = bundle.examples
+    names = [str(n) for n in ex.get("names", [])] or [f"example_{i}" for i in range(len(ex["vertices"]))]
+    return dict(zip(names, ex["vertices"]))
+
+
+def example_record(bundle, name: str) -> dict | None:
+    """An example as a /v1/clothe JSON body: vertices, its rest pose and garment when the bundle has them."""
+    names = list(examples_of(bundle))
+    if name not in names:
+        return None
+    i = names.index(name)
+    ex = bundle.examples
+    rec = {"vertices": ex["vertices"][i]}
+    if "rest_verts" in ex:
+        rec["canonical_vertices"] = ex["rest_verts"][i]
+    if "garments" in ex and str(ex["garments"][i]) in bundle.garment_names:
+        rec["garment"] = str(ex["garments"][i])
+    return rec
+
+
+# ------------------------------------------------------------------------------------ inputs
+def as_array(value, shape: tuple, name: str, dtype=np.float32) -> np.ndarray:
+    """A JSON value (nested lists) or array as a finite float32 array of ``shape``; ApiError otherwise.
+
+    ``shape`` may contain None for a free axis.
+    """
+    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + (",)" if len(shape) == 1 else ")")
+    if value is None:
+        raise bad(f"{name} must be {want} float32, got null")
+    if isinstance(value, np.ndarray):
+        a = value
+        if a.dtype != np.float32:
+            raise bad(f"{name} must be {want} float32, got dtype {a.dtype}")
+    else:
+        try:
+            a = np.asarray(value, dtype=np.float64)
+        except (ValueError, TypeError):
+            raise bad(f"{name} must be {want} float32 (nested lists of numbers), got a ragged or non-numeric "
+                      f"array") from None
+        a = a.astype(np.float32)
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+        raise bad(f"{name} must be {want} float32, got {tuple(a.shape)}")
+    if not np.isfinite(a).all():
+        bad_rows = np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(1)) if a.ndim else []
+        raise bad(f"{name} must be finite, got NaN or Inf (first at row {int(bad_rows[0]) if len(bad_rows) else 0})")
+    if np.abs(a).max(initial=0.0) > MAX_COORD and name != "vtransf":
+        raise bad(f"{name} must be metres within +-{MAX_COORD:g}, got a coordinate of {float(np.abs(a).max()):g}")
+    return np.ascontiguousarray(a)
+
+
+def check_rotations(vt: np.ndarray, name: str = "vtransf", tol: float = 1e-2) -> None:
+    """ApiError unless every (3, 3) block is a rotation within ``tol``."""
+    err = np.abs(np.einsum("vji,vjk->vik", vt, vt) - np.eye(3, dtype=np.float32)).max(axis=(1, 2))
+    det = np.linalg.det(vt)
+    badv = np.flatnonzero((err > tol) | (det < 0))
+    if len(badv):
+        raise bad(f"{name} must be rotation matrices (orthonormal, det +1, local -> world), vertex {int(badv[0])} "
+                  f"is not (|R^T R - I| = {float(err[badv[0]]):.3g}, det = {float(det[badv[0]]):.3g})")
+
+
+@dataclass(frozen=True)
+class Garment:
+    """A resolved garment: codes, cut map and generator size."""
+
+    key: tuple  # identifies it for the stable-selection cache
+    label: str  # as reported back
+    code_global: np.ndarray  # (Cg,)
+    code_local: np.ndarray  # (V, Cl)
+    cut_map: np.ndarray  # (P,) uint8
+    num_generated: int  # K * M (a multiple of the patch count)
+
+
+@dataclass
+class FrameInput:
+    """One frame to clothe (world frame)."""
+
+    vertices: np.ndarray  # (V, 3) float32
+    garment: Garment
+    canonical: np.ndarray | None = None  # (V, 3) rest pose, template frame
+    vtransf: np.ndarray | None = None  # (V, 3, 3) world local -> world rotations
+    num_points: int | None = -1  # -1: the bundle default; None: all merged points
+    selection: str = "stable"
+
+
+@dataclass
+class FrameOutput:
+    points: np.ndarray  # (N, 3) float32 world
+    normals: np.ndarray  # (N, 3) float32 unit
+    labels: np.ndarray  # (N,) uint8
+    merged: int  # points before selection
+    frame: Frame
+    timings_ms: dict[str, float]
+    garment: str
+    selection: str
+
+
+# ------------------------------------------------------------------------------------ the engine
+class Engine:
+    """Sessions + bundle arrays + the stable-selection cache.  Thread-safe; one per process.
+
+    Args:
+        data: the bundle (:func:`open_bundle`).
+        backend: a :class:`service.backends.Backend`.
+        precision: ``fp32``, ``int8`` / ``fp16`` (the bundle's variant graphs where it has them,
+            fp32 for the others) or ``bf16`` (a backend hint; the fp32 files).
+        observe: optional callback ``(stage, seconds)`` for metrics.
+        max_generated: upper bound for a raw code's ``num_generated``.
+        stable_cache: stable subsets kept.
+    """
+
+    def __init__(self, data, backend, precision: str = "fp32",
+                 observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
+                 stable_cache: int = 64):
+        self.data = data
+        self.tpl = data.template
+        self.backend = backend
+        self.observe = observe or (lambda stage, s: None)
+        self.max_generated = int(max_generated)
+        self.precision = precision
+        self.graph_set = precision if precision in ("int8", "fp16") else "fp32"
+        if self.graph_set not in data.variants:
+            raise ValueError(f"DRAPE_PRECISION={precision} needs the bundle's {self.graph_set} variant; "
+                             f"{data.path} has {', '.join(data.variants)}")
+        self.graph_files = {name: data.graph(name, self.graph_set).file for name in GRAPHS if name in data.graphs}
+        self.sessions = {name: backend.load(path, name) for name, path in self.graph_files.items()}
+        self.K = int(data.num_patches) if data.has_generator else 1
+        self.variant = data.model_variant
+        self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)
+        self.V, self.P = self.tpl.num_verts, self.tpl.num_points
+        self.stable = StableSelector(stable_cache)
+        self._canon_default = self.tpl.verts.astype(np.float32)
+        self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
+        self._lock = threading.Lock()
+        self.names = data.garment_names
+        self._index = {n: i for i, n in enumerate(self.names)}
+        self.default_garment = self.names[0] if self.names else None
+        self.ready = threading.Event()
+
+    # -------------------------------------------------------------- garments
+    def garment(self, index: int) -> Garment:
+        n_gen = int(self.num_generated[index])
+        return Garment(("name", self.names[index]), self.names[index], self.data.code_global[index],
+                       self.data.code_local[index], self.data.cut_maps[index], self._round_generated(n_gen))
+
+    def _round_generated(self, n: int) -> int:
+        if "generator" not in self.sessions:
+            return 0
+        return self.K * max(1, int(n) // self.K)
+
+    def _unknown(self, name) -> ApiError:
+        return bad(f"unknown garment {name!r}; valid garments: {', '.join(self.names)} "
+                   f"(or {{\"mix\": {{name: weight}}}} or {{\"code\": [...]}})", error="unknown garment")
+
+    def resolve_garment(self, spec) -> Garment:
+        """A request's ``garment`` value -> :class:`Garment`.  ApiError (422) naming what is wrong.
+
+        Accepted:
+            * ``"name"`` (or None: the bundle's first garment);
+            * ``{"mix": {"name": weight, ...}}``: weights >= 0, finite, sum > 0 (normalised);
+            * ``{"code": [Cg numbers], "local_code": [[Cl] x V] | null, "cut_map": name | [P ints]
+              | null, "num_generated": int | null}``: a raw global code; the local code defaults
+              to zeros; the cut map and generator size default to those of the garment whose
+              global code is nearest (L2).
+        """
+        if spec is None:
+            if self.default_garment is None:
+                raise bad("this bundle has no garments; send {\"code\": [...]}")
+            return self.garment(0)
+        if isinstance(spec, str):
+            if spec not in self._index:
+                raise self._unknown(spec)
+            return self.garment(self._index[spec])
+        if not isinstance(spec, dict):
+            raise bad(f"garment must be a name ({', '.join(self.names)}), {{\"mix\": {{...}}}} or {{\"code\": [...]}}, "
+                      f"got {type(spec).__name__}")
+        keys = set(spec)
+        if "mix" in spec:
+            if keys - {"mix"}:
+                raise bad(f"garment mix takes only 'mix', got extra keys {sorted(keys - {'mix'})}")
+            return self._mix(spec["mix"])
+        if "code" in spec:
+            extra = keys - {"code", "local_code", "cut_map", "num_generated"}
+            if extra:
+                raise bad(f"garment code takes code, local_code, cut_map, num_generated; got extra keys {sorted(extra)}")
+            return self._code(spec)
+        raise bad(f"garment object must have 'mix' or 'code', got keys {sorted(keys)}")
+
+    def _mix(self, mix) -> Garment:
+        if not isinstance(mix, dict) or not mix:
+            raise bad("garment mix must be a non-empty object {name: weight}", error="bad mix weights")
+        w = {}
+        for name, v in mix.items():
+            if name not in self._index:
+                raise self._unknown(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise bad(f"mix weight of {name!r} must be a finite number >= 0, got {v!r}", error="bad mix weights")
+            w[name] = float(v)
+        total = sum(w.values())
+        if total <= 0:
+            raise bad(f"mix weights must sum to more than 0, got {total:g}", error="bad mix weights")
+        w = {k: v / total for k, v in sorted(w.items()) if v > 0}
+        idx = np.array([self._index[k] for k in w])
+        wt = np.array(list(w.values()), np.float32)
+        cg = np.tensordot(wt, self.data.code_global[idx], 1).astype(np.float32)
+        cl = np.tensordot(wt, self.data.code_local[idx], 1).astype(np.float32)
+        cut = self.data.cut_maps[idx].max(0).astype(np.uint8)  # union of loose regions
+        n_gen = self._round_generated(int(self.num_generated[idx].max()))
+        if len(w) == 1:
+            return self.garment(int(idx[0]))
+        key = ("mix", tuple((k, round(v, 6)) for k, v in w.items()))
+        label = "mix(" + ", ".join(f"{k}={v:.3g}" for k, v in w.items()) + ")"
+        return Garment(key, label, cg, cl, cut, n_gen)
+
+    def _code(self, spec: dict) -> Garment:
+        Cg, Cl = self.data.code_global.shape[1], self.data.code_local.shape[2]
+        cg = as_array(spec["code"], (Cg,), "garment code")
+        if spec.get("local_code") is None:
+            cl = np.zeros((self.V, Cl), np.float32)
+        else:
+            cl = as_array(spec["local_code"], (self.V, Cl), "garment local_code")
+        near = int(np.argmin(((self.data.code_global - cg) ** 2).sum(1))) if len(self.names) else None
+        cm = spec.get("cut_map")
+        if cm is None:
+            if near is None:
+                raise bad("garment code needs a cut_map (a garment name or a list of region ids) in this bundle")
+            cut = self.data.cut_maps[near]
+        elif isinstance(cm, str):
+            if cm not in self._index:
+                raise self._unknown(cm)
+            cut = self.data.cut_maps[self._index[cm]]
+        else:
+            try:
+                cut = np.asarray(cm)
+            except (ValueError, TypeError):
+                cut = np.zeros(0)
+            if cut.shape != (self.P,) or cut.dtype.kind not in "iu" or cut.min(initial=0) < 0 or cut.max(initial=0) > 2:
+                raise bad(f"garment cut_map must be a garment name or ({self.P},) integers in 0..2, got "
+                          f"{cut.shape} {cut.dtype}")
+            cut = cut.astype(np.uint8)
+        ng = spec.get("num_generated")
+        if ng is None:
+            ng = int(self.num_generated[near]) if near is not None else self.K * 256
+        if isinstance(ng, bool) or not isinstance(ng, int) or not self.K <= ng <= self.max_generated:
+            raise bad(f"garment num_generated must be an integer in {self.K}..{self.max_generated}, got {ng!r}")
+        h = hashlib.sha1(cg.tobytes() + cl.tobytes() + cut.tobytes()).hexdigest()[:16]
+        return Garment(("code", h), f"code:{h}", cg, cl, np.asarray(cut, np.uint8), self._round_generated(ng))
+
+    # -------------------------------------------------------------- counts
+    def merged_count(self, g: Garment) -> int:
+        return merged_count(g.cut_map, g.num_generated, self.variant)
+
+    def check_num_points(self, n, g: Garment) -> int | None:
+        """Validate a request's num_points (-1: default) -> int | None.  ApiError if out of range."""
+        total = self.merged_count(g)
+        if n is None:
+            return None
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise bad(f"num_points must be an integer in 1..{total} or null (all merged points), got {n!r}",
+                      error="num_points out of range")
+        if n == -1:
+            return min(self.data.num_output_points, total)
+        if not 1 <= n <= total:
+            raise bad(f"num_points must be in 1..{total} (merged points of garment {g.label}) or null, got {n}",
+                      error="num_points out of range")
+        return int(n)
+
+    def validate_frame(self, f: FrameInput) -> FrameInput:
+        V = self.V
+        f.vertices = as_array(f.vertices, (V, 3), "vertices")
+        if f.canonical is not None:
+            f.canonical = as_array(f.canonical, (V, 3), "canonical_vertices")
+        if f.vtransf is not None:
+            f.vtransf = as_array(f.vtransf, (V, 3, 3), "vtransf")
+            check_rotations(f.vtransf)
+        if f.selection not in SELECTIONS:
+            raise bad(f"selection must be one of {', '.join(SELECTIONS)}, got {f.selection!r}")
+        f.num_points = self.check_num_points(f.num_points, f.garment)
+        return f
+
+    # -------------------------------------------------------------- running
+    def _timed(self, timings: dict, stage: str, fn, *a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        dt = time.perf_counter() - t0
+        timings[stage] = timings.get(stage, 0.0) + dt * 1e3
+        self.observe(stage, dt)
+        return out
+
+    def _forward(self, posed: np.ndarray, cano: np.ndarray, vt: np.ndarray, garments: list[Garment],
+                 timings: dict) -> list[Merged]:
+        """Normalised batch (B, V, 3) / (B, V, 3, 3) -> merged clouds in the normalised frame."""
+        B = len(garments)
+        cg = np.stack([g.code_global for g in garments]).astype(np.float32)
+        cl = np.stack([g.code_local for g in garments]).astype(np.float32)
+        feeds = {"cano_verts": cano, "posed_verts": posed, "vtransf": vt, "code_global": cg, "code_local": cl}
+        feeds["pose_code"] = self._timed(timings, "pose_encoder", self.sessions["pose_encoder"].run, feeds)["pose_code"]
+        dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, feeds)
+        gen_pts: list = [None] * B
+        gen_nml: list = [None] * B
+        if "generator" in self.sessions and self.variant != "deform-only":
+            by_m: dict[int, list[int]] = {}
+            for i, g in enumerate(garments):
+                by_m.setdefault(g.num_generated // self.K, []).append(i)
+            for m, rows in by_m.items():  # one generator call per grid size
+                sub = {"cano_verts": cano[rows], "posed_verts": posed[rows], "code_global": cg[rows],
+                       "grid": unit_grid(m)}
+                out = self._timed(timings, "generator", self.sessions["generator"].run, sub)
+                for j, i in enumerate(rows):
+                    gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
+        t0 = time.perf_counter()
+        res = [merge(dec["points"][i], dec["normals"][i], g.cut_map, gen_pts[i], gen_nml[i], self.variant)
+               for i, g in enumerate(garments)]
+        timings["merge"] = timings.get("merge", 0.0) + (time.perf_counter() - t0) * 1e3
+        return res
+
+    def _rest_points(self, g: Garment, cano: np.ndarray | None) -> np.ndarray:
+        """Merged rest-pose points (normalised frame) of a garment on a body (stable selection)."""
+        c = self._canon_default if cano is None else cano
+        fr = body_frame(c, self.tpl)
+        posed = fr.to_local(c)[None]
+        vt = fr.frames_to_local(np.asarray(self._eye))[None]
+        return self._forward(posed, c[None], vt, [g], {})[0].points
+
+    def body_key(self, cano: np.ndarray | None) -> str:
+        if cano is None:
+            return "default"
+        return hashlib.sha1(np.ascontiguousarray(cano, np.float32).tobytes()).hexdigest()[:16]
+
+    def run(self, frames: list[FrameInput]) -> list[FrameOutput]:
+        """Clothe validated frames (:meth:`validate_frame`) in one batched inference."""
+        if not frames:
+            return []
+        t_all = time.perf_counter()
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        fr = [body_frame(f.vertices, self.tpl) for f in frames]
+        posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
+        cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
+        timings["normalise"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        vts = []
+        for i, (r, f) in enumerate(zip(fr, frames)):
+            if f.vtransf is not None:
+                vts.append(r.frames_to_local(f.vtransf))
+            else:
+                vts.append(estimate_vtransf(posed[i], cano[i], self.tpl))
+        vt = np.ascontiguousarray(np.stack(vts), np.float32)
+        dt = time.perf_counter() - t0
+        timings["vtransf"] = dt * 1e3
+        self.observe("vtransf", dt)
+        merged = self._forward(posed, cano, vt, [f.garment for f in frames], timings)
+        outs = []
+        t_sel = t_rest = 0.0
+        for r, f, m in zip(fr, frames, merged):
+            t0 = time.perf_counter()
+            n_merged = len(m)
+            if f.num_points is None:
+                idx = None
+            elif f.selection == "stable":
+                key = (f.garment.key, self.body_key(f.canonical), f.garment.num_generated)
+                idx = self.stable.get(key, lambda f=f: self._rest_points(f.garment, f.canonical), f.num_points)
+            else:
+                idx = select_fps(m.points, f.num_points)
+            if idx is not None:
+                m = m.take(idx)
+            t1 = time.perf_counter()
+            pts, nml = r.to_world(m.points), r.dirs_to_world(m.normals)
+            t2 = time.perf_counter()
+            t_sel += t1 - t0
+            t_rest += t2 - t1
+            outs.append(FrameOutput(pts, nml, m.labels, n_merged, r, {}, f.garment.label, f.selection))
+        timings["select"] = t_sel * 1e3
+        timings["restore"] = t_rest * 1e3
+        self.observe("select", t_sel)
+        timings["total"] = (time.perf_counter() - t_all) * 1e3
+        for o in outs:
+            o.timings_ms = {k: round(v, 3) for k, v in timings.items()}
+        return outs
+
+    def warm_up(self) -> float:
+        """One inference per garment on the default body (fills the stable cache); seconds."""
+        t0 = time.perf_counter()
+        body = self._canon_default
+        for i in range(max(1, len(self.names))):
+            g = self.garment(i) if self.names else None
+            if g is None:
+                break
+            f = self.validate_frame(FrameInput(body.copy(), g, num_points=-1, selection="stable"))
+            self.run([f])
+        self.ready.set()
+        return time.perf_counter() - t0
+
+    def describe(self) -> dict:
+        return {"graphs": {n: {"file": str(p.relative_to(self.data.path)) if p.is_relative_to(self.data.path) else str(p),
+                               "inputs": s.input_names, "outputs": s.output_names, "providers": s.providers,
+                               "load_ms": round(s.load_seconds * 1e3, 1)}
+                           for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
+                "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
+                "patches": self.K}

@@ -1,0 +1,155 @@
+"""Service settings: environment variables with the prefix ``DRAPE_`` (pydantic-settings).
+
+Every setting has a default, so ``drape serve`` needs none; ``drape serve`` flags override the
+environment.  :meth:`Settings.check` runs at start (the app factory calls it) and refuses a
+setting that cannot work, naming the variable and what it expects -- e.g. a bundle folder without
+``manifest.json``, or thread counts that oversubscribe the CPUs this process may use.
+
+=========================== ======================== ==================================================
+variable                    default                  meaning
+=========================== ======================== ==================================================
+DRAPE_BUNDLE                models/bundles/default   the model bundle folder (docs/BUNDLE.md)
+DRAPE_BACKEND               auto                     auto | cpu | openvino | cuda | tensorrt
+DRAPE_PRECISION             fp32                     fp32 | int8 (the bundle's int8 variant) | fp16 (its
+                                                     GPU variant; cuda/tensorrt) | bf16 (OpenVINO only:
+                                                     bf16 inference hint on AMX CPUs)
+DRAPE_THREADS               0                        intra-op threads per inference lane; 0: the CPUs
+                                                     this process may use // (workers x lanes)
+DRAPE_WORKERS               1                        uvicorn worker processes (each loads the bundle)
+DRAPE_LANES                 1                        inferences that run at the same time per process
+DRAPE_MAX_IN_FLIGHT         4                        requests admitted at once per process (running +
+                                                     waiting for a lane); more get 503 + Retry-After
+DRAPE_RETRY_AFTER_S         1                        the Retry-After value of those 503s (seconds)
+DRAPE_MAX_BODY_BYTES        33554432                 larger request bodies (and WebSocket messages)
+                                                     get 413
+DRAPE_MAX_BATCH             8                        frames per /v1/clothe/batch or OIP request
+DRAPE_MAX_GENERATED         65536                    largest num_generated a raw garment code may ask for
+DRAPE_DEFAULT_SELECTION     stable                   stable | fps, when a request names none
+DRAPE_API_KEY               (none)                   if set, every route except the probes, /metrics and
+                                                     the OpenAPI document needs
+                                                     ``Authorization: Bearer <key>``
+DRAPE_CORS_ORIGINS          (none)                   comma-separated origins allowed by CORS ("*": any)
+DRAPE_LOG_LEVEL             info                     debug | info | warning | error
+DRAPE_LOG_FORMAT            json                     json (one object a line) | text
+DRAPE_WARMUP                background               background | blocking | off: the warm-up inference
+                                                     that /readyz waits for
+DRAPE_DRAIN_S               0                        on SIGTERM, report not-ready this long before
+                                                     closing (lets a load balancer drain the replica)
+DRAPE_STABLE_CACHE          64                       stable point subsets kept (garment x body x N)
+=========================== ======================== ==================================================
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_BUNDLE = ROOT / "models" / "bundles" / "default"
+
+Backend = Literal["auto", "cpu", "openvino", "cuda", "tensorrt"]
+
+
+def available_cpus() -> int:
+    """CPUs this process may use: the affinity mask, capped by a cgroup v2 ``cpu.max`` quota."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        n = os.cpu_count() or 1
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, int(int(quota) // int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, n)
+
+
+class SettingsError(ValueError):
+    """A setting that cannot work (the message names the variable)."""
+
+
+class Settings(BaseSettings):
+    """See the module docstring for the table of variables."""
+
+    model_config = SettingsConfigDict(env_prefix="DRAPE_", extra="ignore", validate_default=True)
+
+    bundle: Path = DEFAULT_BUNDLE
+    backend: Backend = "auto"
+    precision: Literal["fp32", "int8", "fp16", "bf16"] = "fp32"
+    threads: int = Field(0, ge=0, le=1024)
+    workers: int = Field(1, ge=1, le=256)
+    lanes: int = Field(1, ge=1, le=64)
+    max_in_flight: int = Field(4, ge=1, le=10_000)
+    retry_after_s: int = Field(1, ge=0, le=3600)
+    max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024)
+    max_batch: int = Field(8, ge=1, le=1024)
+    max_generated: int = Field(65536, ge=1)
+    default_selection: Literal["stable", "fps"] = "stable"
+    api_key: SecretStr | None = None
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["json", "text"] = "json"
+    warmup: Literal["background", "blocking", "off"] = "background"
+    drain_s: float = Field(0.0, ge=0.0, le=600.0)
+    stable_cache: int = Field(64, ge=1, le=100_000)
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v):
+        if isinstance(v, str):
+            return [o.strip() for o in v.split(",") if o.strip()]
+        return v
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower(cls, v):
+        return v.lower() if isinstance(v, str) else v
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key(cls, v):
+        return None if v in ("", None) else v
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def intra_op_threads(self) -> int:
+        """Threads per inference lane (DRAPE_THREADS, or the available CPUs shared out)."""
+        if self.threads:
+            return self.threads
+        return max(1, available_cpus() // (self.workers * self.lanes))
+
+    def check(self) -> "Settings":
+        """Refuse settings that cannot work; returns self.  Raises :class:`SettingsError`."""
+        b = Path(self.bundle)
+        if not (b / "manifest.json").is_file():
+            raise SettingsError(f"DRAPE_BUNDLE must be a bundle folder with a manifest.json (docs/BUNDLE.md); "
+                                f"{b} has none")
+        cpus = available_cpus()
+        used = self.workers * self.lanes * self.intra_op_threads
+        if used > cpus:
+            raise SettingsError(
+                f"DRAPE_WORKERS x DRAPE_LANES x DRAPE_THREADS = {self.workers} x {self.lanes} x "
+                f"{self.intra_op_threads} = {used} threads exceed the {cpus} CPUs this process may use; "
+                f"lower one of them (DRAPE_THREADS=0 shares the CPUs out)")
+        if self.max_in_flight < self.lanes:
+            raise SettingsError(f"DRAPE_MAX_IN_FLIGHT ({self.max_in_flight}) must be at least DRAPE_LANES "
+                                f"({self.lanes})")
+        if self.precision == "bf16" and self.backend != "openvino":
+            raise SettingsError("DRAPE_PRECISION=bf16 needs DRAPE_BACKEND=openvino")
+        if self.precision == "fp16" and self.backend not in ("cuda", "tensorrt"):
+            raise SettingsError("DRAPE_PRECISION=fp16 needs DRAPE_BACKEND=cuda or tensorrt (fp16 is slower on CPUs)")
+        return self
+
+    def public(self) -> dict:
+        """The settings as shown by /v1/model (no secrets)."""
+        d = self.model_dump(exclude={"api_key"})
+        d["bundle"] = str(d["bundle"])
+        d["auth"] = self.api_key is not None
+        d["intra_op_threads"] = self.intra_op_threads
+        d["cpus"] = available_cpus()
+        return d
