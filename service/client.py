@@ -1,0 +1,257 @@
+"""A small typed client for the drape service (httpx; the stream needs ``websockets``).
+
+    import numpy as np
+    from service.client import DrapeClient
+
+    with DrapeClient("http://127.0.0.1:8000") as c:            # api_key="..." if the server has one
+        body = c.example("walk_000")                              # (V, 3) float32, a shipped example
+        cloud = c.clothe(body, garment="knee_skirt", num_points=20000)
+        cloud.points, cloud.normals, cloud.labels                 # (N, 3), (N, 3), (N,)
+        mixed = c.clothe(body, garment={"mix": {"knee_skirt": 0.5, "floor_dress": 0.5}})
+        frames = c.clothe_batch([body, body])                     # one batched inference
+        with c.stream(garment="knee_skirt") as s:                 # WebSocket, stable points per frame
+            for i, v in enumerate(motion):
+                cloud = s.send(v)                                 # returns frame i's cloud
+
+Binary transport (raw float32 in, planar float32/uint8 out) is the default; ``binary=False`` sends
+and receives JSON (needed for ``canonical_vertices``, ``vtransf`` and ``pose``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+
+from . import formats as fm
+
+
+class DrapeError(RuntimeError):
+    """An error response: ``status``, ``error``, ``detail``."""
+
+    def __init__(self, status: int, error: str, detail: str = ""):
+        super().__init__(f"{status} {error}: {detail}")
+        self.status, self.error, self.detail = status, error, detail
+
+
+@dataclass
+class PointCloud:
+    """A clothed body: points (N, 3) float32, normals (N, 3) float32, labels (N,) uint8
+    (0 unclothed, 1 deformed, 2 generated)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    labels: np.ndarray
+    frame_id: int | None = None
+    info: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def _raise_for(r: httpx.Response) -> None:
+    if r.status_code >= 400:
+        try:
+            d = r.json()
+            raise DrapeError(r.status_code, str(d.get("error")), str(d.get("detail", "")))
+        except (ValueError, AttributeError):
+            raise DrapeError(r.status_code, r.reason_phrase, r.text[:200]) from None
+
+
+def _garment_param(garment) -> str | None:
+    if garment is None or isinstance(garment, str):
+        return garment
+    return json.dumps(garment)
+
+
+class DrapeClient:
+    """Synchronous client.  Args: base_url; api_key (bearer token); timeout (s)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 60.0,
+                 transport: httpx.BaseTransport | None = None):
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> "DrapeClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ info
+    def _get(self, path: str, **kw) -> httpx.Response:
+        r = self.http.get(path, **kw)
+        _raise_for(r)
+        return r
+
+    def ready(self) -> bool:
+        return self.http.get("/readyz").status_code == 200
+
+    def garments(self) -> list[str]:
+        return [g["name"] for g in self._get("/v1/garments").json()["garments"]]
+
+    def template(self) -> dict:
+        return self._get("/v1/template").json()
+
+    def model(self) -> dict:
+        return self._get("/v1/model").json()
+
+    def examples(self) -> list[str]:
+        return self._get("/v1/examples").json()["examples"]
+
+    def example(self, name: str) -> np.ndarray:
+        """An example body's posed vertices (V, 3) float32."""
+        r = self._get(f"/v1/examples/{name}", headers={"Accept": fm.OCTET})
+        return np.frombuffer(r.content, "<f4").reshape(-1, 3).copy()
+
+    # ------------------------------------------------------------------ clothe
+    def clothe(self, vertices: np.ndarray | None = None, garment=None, num_points: int | None | str = "default",
+               selection: str | None = None, binary: bool = True, canonical_vertices: np.ndarray | None = None,
+               vtransf: np.ndarray | None = None, pose: dict | None = None) -> PointCloud:
+        """Clothe one body.  ``num_points``: an int, None (all merged points) or "default"."""
+        if binary and canonical_vertices is None and vtransf is None and pose is None:
+            params = {"garment": _garment_param(garment), "selection": selection,
+                      "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
+            r = self.http.post("/v1/clothe", params={k: v for k, v in params.items() if v is not None},
+                               content=np.ascontiguousarray(vertices, "<f4").tobytes(),
+                               headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
+            _raise_for(r)
+            n = int(r.headers["X-Drape-Points"])
+            p, q, lab = fm.decode_octet(r.content, n)
+            return PointCloud(p.copy(), q.copy(), lab.copy(), info={"garment": r.headers.get("X-Drape-Garment"),
+                                                                    "server_timing": r.headers.get("Server-Timing")})
+        body = self._frame_json(vertices, garment, num_points, selection, canonical_vertices, vtransf, pose)
+        r = self.http.post("/v1/clothe", json=body, headers={"Accept": fm.JSON})
+        _raise_for(r)
+        return self._cloud(r.json())
+
+    @staticmethod
+    def _frame_json(vertices, garment, num_points, selection, canonical_vertices=None, vtransf=None, pose=None) -> dict:
+        body: dict = {}
+        if vertices is not None:
+            body["vertices"] = np.asarray(vertices, np.float32).tolist()
+        if pose is not None:
+            body["pose"] = pose
+        if garment is not None:
+            body["garment"] = garment
+        if num_points != "default":
+            body["num_points"] = num_points
+        if selection:
+            body["selection"] = selection
+        if canonical_vertices is not None:
+            body["canonical_vertices"] = np.asarray(canonical_vertices, np.float32).tolist()
+        if vtransf is not None:
+            body["vtransf"] = np.asarray(vtransf, np.float32).tolist()
+        return body
+
+    @staticmethod
+    def _cloud(d: dict) -> PointCloud:
+        info = {k: v for k, v in d.items() if k not in ("points", "normals", "labels")}
+        return PointCloud(np.asarray(d["points"], np.float32).reshape(-1, 3), np.asarray(d["normals"], np.float32).reshape(-1, 3),
+                          np.asarray(d["labels"], np.uint8), info=info)
+
+    def clothe_batch(self, frames: list[np.ndarray], garment=None, num_points: int | None | str = "default",
+                     selection: str | None = None, binary: bool = True) -> list[PointCloud]:
+        """Clothe several bodies (same garment) in one batched inference."""
+        if binary:
+            params = {"garment": _garment_param(garment), "selection": selection,
+                      "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
+            body = b"".join(np.ascontiguousarray(f, "<f4").tobytes() for f in frames)
+            r = self.http.post("/v1/clothe/batch", params={k: v for k, v in params.items() if v is not None},
+                               content=body, headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
+            _raise_for(r)
+            out, off = [], 0
+            for n in (int(x) for x in r.headers["X-Drape-Points"].split(",")):
+                p, q, lab = fm.decode_octet(r.content[off:off + 25 * n], n)
+                out.append(PointCloud(p.copy(), q.copy(), lab.copy()))
+                off += 25 * n
+            return out
+        body = {"frames": [self._frame_json(f, None, "default", None) for f in frames]}
+        if garment is not None:
+            body["garment"] = garment
+        if num_points != "default":
+            body["num_points"] = num_points
+        if selection:
+            body["selection"] = selection
+        r = self.http.post("/v1/clothe/batch", json=body)
+        _raise_for(r)
+        return [self._cloud(f) for f in r.json()["frames"]]
+
+    # ------------------------------------------------------------------ stream
+    def stream(self, garment=None, num_points: int | None | str = "default", selection: str = "stable",
+               smoothing: float = 0.0) -> "Stream":
+        """A WebSocket stream (context manager); ``send(vertices)`` returns that frame's cloud."""
+        return Stream(self, garment, num_points, selection, smoothing)
+
+
+class Stream:
+    """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
+
+    def __init__(self, client: DrapeClient, garment, num_points, selection: str, smoothing: float):
+        from urllib.parse import urlencode
+
+        q = {"selection": selection, "smoothing": smoothing}
+        if garment is not None:
+            q["garment"] = _garment_param(garment)
+        if num_points != "default":
+            q["num_points"] = "all" if num_points is None else num_points
+        if client.api_key:
+            q["token"] = client.api_key
+        url = client.base_url.replace("http://", "ws://").replace("https://", "wss://")
+        self.url = f"{url}/v1/stream?{urlencode(q)}"
+        self.ws = None
+        self.config: dict = {}
+        self.next_id = 0
+
+    def __enter__(self) -> "Stream":
+        from websockets.sync.client import connect
+
+        self._cm = connect(self.url, max_size=None, compression=None)
+        self.ws = self._cm.__enter__()
+        try:
+            self.config = self._text()
+        except BaseException:
+            self._cm.__exit__(*sys.exc_info())
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.ws is not None:
+            self._cm.__exit__(*exc)
+            self.ws = None
+
+    def _text(self) -> dict:
+        msg = self.ws.recv()
+        d = json.loads(msg)
+        if d.get("type") == "error":
+            raise DrapeError(422, d.get("error", ""), d.get("detail", ""))
+        return d
+
+    def configure(self, **cfg) -> dict:
+        """Change garment / num_points / selection / smoothing / canonical_vertices for later frames."""
+        self.ws.send(json.dumps({"type": "config", **cfg}))
+        self.config = self._text()
+        return self.config
+
+    def send(self, vertices: np.ndarray, frame_id: int | None = None) -> PointCloud:
+        fid = self.next_id if frame_id is None else frame_id
+        self.next_id = fid + 1
+        self.ws.send(fm.ws_encode_request(fid, np.asarray(vertices, np.float32)))
+        while True:
+            msg = self.ws.recv()
+            if isinstance(msg, (bytes, bytearray)):
+                rid, p, q, lab, _ = fm.ws_decode_response(bytes(msg))
+                if rid == fid:
+                    return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid)
+                continue
+            d = json.loads(msg)
+            if d.get("type") == "error" and d.get("frame_id") in (fid, None):
+                raise DrapeError(422, d.get("error", ""), d.get("detail", ""))

@@ -1,0 +1,493 @@
+"""OpenAPI description of the service: pydantic models of the JSON bodies (for the document only --
+the handlers parse bodies themselves so that JSON, raw float32 and .npy share one route and every
+error names what was expected), binary bodies, examples, tags.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MIX_RULE = ("weights are normalised to sum 1 and the codes interpolated; a body point is generated (region 2) if "
+            "it is region 2 for any garment with weight > 0, deformed if region 1 for any of them, else "
+            "unclothed (the element-wise maximum of the cut maps); generator points: the largest num_generated "
+            "among them")
+
+API_DESCRIPTION = """\
+drape dresses a posed human body in a garment and returns the clothed body as a point cloud:
+points (N, 3) float32 metres, unit normals (N, 3) and a label per point (0 unclothed body,
+1 deformed body, 2 generated garment).
+
+**Input.** `vertices`: the posed body in the bundle template's vertex order (`GET /v1/template`),
+(V, 3) float32 metres, anywhere in the world and facing any way; the output follows the input's
+translation and yaw exactly. Optional: `canonical_vertices` (the same body in its rest pose),
+`vtransf` (per-vertex local-to-world rotations, else estimated), or `pose` instead of vertices
+(Anny rig rotations + root translation, for bundles on the Anny template).
+
+**Bodies.** `application/json`; `application/octet-stream` = raw little-endian float32 V x 3
+(B x V x 3 for a batch) with the options as query parameters; `application/x-npy` = one `.npy`
+array. **Responses** by `Accept` (or `?format=`): `application/json`,
+`application/octet-stream` (points f32 N x 3 | normals f32 N x 3 | labels u8 N; counts in
+`X-Drape-Points`), `application/x-npy` (f32 N x 7: x y z nx ny nz label), `model/ply`
+(binary little-endian, normals, colours and labels; trimesh, Open3D, Unity Pcx),
+`model/gltf-binary` (a POINTS primitive).
+
+**Errors.** Every refused request gets `{"error": ..., "detail": ...}` with a 4xx status
+(413 for too large bodies, 503 + `Retry-After` when the service is busy or not ready).
+**Auth.** With `DRAPE_API_KEY` set, every route except the probes, `/metrics` and this document
+needs `Authorization: Bearer <key>`.
+"""
+
+TAGS = [
+    {"name": "clothe", "description": "Clothe posed bodies (one frame, a batch; the WebSocket `/v1/stream` "
+                                      "is described in docs/SERVICE.md)"},
+    {"name": "info", "description": "Garments, body template, model bundle, example bodies"},
+    {"name": "oip", "description": "Open Inference Protocol (KServe v2) facade, JSON and binary tensors"},
+    {"name": "ops", "description": "Probes and metrics"},
+]
+
+Vec3 = list[float]
+
+
+class Error(BaseModel):
+    """Every 4xx/5xx body."""
+
+    error: str = Field(description="what is wrong, short")
+    detail: str = Field(description="what was received and what was expected")
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "error": "invalid request", "detail": "vertices must be (13718, 3) float32, got (100, 3)"}})
+
+
+class MixGarment(BaseModel):
+    mix: dict[str, float] = Field(description="garment name -> weight >= 0 (normalised). " + MIX_RULE)
+
+
+class CodeGarment(BaseModel):
+    code: list[float] = Field(description="raw global garment code (Cg numbers, GET /v1/garments gives Cg)")
+    local_code: list[list[float]] | None = Field(None, description="(V, Cl) local code; default zeros")
+    cut_map: str | list[int] | None = Field(None, description="a garment name or (P,) region ids 0..2; default: "
+                                                              "that of the garment with the nearest global code")
+    num_generated: int | None = Field(None, description="generator points (rounded down to a multiple of the "
+                                                        "patch count); default: that garment's")
+
+
+class Pose(BaseModel):
+    rotations: dict[str, list[float] | list[list[float]]] | list[list[float]] | list[list[list[float]]] = Field(
+        default_factory=dict, description="per bone of Anny's rig: a rotation vector [rx, ry, rz] (radians) or a "
+                                          "3x3 matrix, relative to the parent in world-aligned axes at the joint "
+                                          "(Anny's local-ref); {bone: rotation} or a list over all bones; the root's "
+                                          "is the global rotation")
+    translation: Vec3 = Field(default=[0.0, 0.0, 0.0], description="root translation, metres")
+
+
+Garment = str | MixGarment | CodeGarment
+
+
+class Frame(BaseModel):
+    """One body to clothe."""
+
+    vertices: list[Vec3] | None = Field(None, description="(V, 3) posed vertices, metres, template order")
+    pose: Pose | None = Field(None, description="instead of vertices: Anny rig parameters")
+    canonical_vertices: list[Vec3] | None = Field(None, description="(V, 3) the same body in its rest pose "
+                                                                    "(default: the bundle's default body)")
+    vtransf: list[list[Vec3]] | None = Field(None, description="(V, 3, 3) local-to-world rotation per vertex; "
+                                                               "estimated from posed vs canonical when absent")
+    garment: Garment | None = Field(None, description="a garment name, {\"mix\": {...}} or {\"code\": [...]}; "
+                                                      "default: the bundle's first garment")
+    num_points: int | None = Field(-1, description="points returned after selection; absent: the bundle's "
+                                                   "default N; null: all merged points")
+    selection: Literal["stable", "fps"] | None = Field(None, description="stable (default): the same subset every "
+                                                       "frame, index i = the same surface point; fps: farthest "
+                                                       "point sampling per frame")
+
+
+class ClotheRequest(Frame):
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "vertices": [[0.01, -0.02, 0.95], [0.02, -0.03, 0.96], "... V rows in all"], "garment": "knee_skirt",
+        "num_points": 20000, "selection": "stable"}})
+
+
+class BatchRequest(BaseModel):
+    frames: list[Frame] = Field(description="1..DRAPE_MAX_BATCH frames")
+    garment: Garment | None = Field(None, description="default for frames without one")
+    num_points: int | None = Field(-1, description="default for frames without one")
+    selection: Literal["stable", "fps"] | None = None
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "frames": [{"vertices": [[0.01, -0.02, 0.95], "..."]}, {"vertices": [[0.05, 0.0, 0.95], "..."]}],
+        "garment": {"mix": {"knee_skirt": 0.5, "floor_dress": 0.5}}}})
+
+
+class FrameInfo(BaseModel):
+    root: Vec3 = Field(description="world position of the body root (removed before inference, restored after)")
+    yaw_deg: float = Field(description="yaw of the body about the up axis (undone before inference)")
+
+
+class Clothed(BaseModel):
+    num_points: int
+    merged_points: int = Field(description="points before selection")
+    garment: str
+    selection: str
+    points: list[Vec3]
+    normals: list[Vec3]
+    labels: list[int] = Field(description="0 unclothed body, 1 deformed body, 2 generated garment")
+    frame: FrameInfo
+    timings_ms: dict[str, float] = Field(description="per stage (normalise, vtransf, pose_encoder, shape_decoder, "
+                                                     "generator, merge, select, restore, total)")
+
+
+CLOTHED_EXAMPLE = {"num_points": 3, "merged_points": 49311, "garment": "knee_skirt", "selection": "stable",
+                   "points": [[0.012, -0.101, 1.02], [0.2, 0.05, 0.61], [-0.11, 0.2, 0.55]],
+                   "normals": [[0.0, -1.0, 0.0], [0.9, 0.1, -0.4], [-0.3, 0.95, 0.0]], "labels": [0, 1, 2],
+                   "frame": {"root": [0.0, 0.0, 0.95], "yaw_deg": 12.5},
+                   "timings_ms": {"normalise": 0.4, "vtransf": 21.0, "pose_encoder": 60.2, "shape_decoder": 310.5,
+                                  "generator": 40.1, "merge": 0.9, "select": 0.3, "restore": 1.1, "total": 436.0}}
+
+
+class BatchResponse(BaseModel):
+    frames: list[Clothed]
+    timings_ms: dict[str, float]
+
+
+class Health(BaseModel):
+    status: Literal["alive"]
+    uptime_s: float
+    model_config = ConfigDict(json_schema_extra={"example": {"status": "alive", "uptime_s": 12.3}})
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
+    bundle: str
+    warmup_s: float
+    model_config = ConfigDict(json_schema_extra={"example": {"status": "ready", "bundle": "default", "warmup_s": 2.1}})
+
+
+class GarmentItem(BaseModel):
+    name: str
+    index: int
+    description: str
+    length: float | None
+    flare: float | None
+    tightness: float | None
+    num_generated: int
+    merged_points: int
+    cut_map: dict[str, int]
+
+
+class Garments(BaseModel):
+    default: str | None
+    garments: list[GarmentItem]
+    code: dict[str, int]
+    mix_rule: str
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "default": "knee_skirt",
+        "garments": [{"name": "knee_skirt", "index": 0, "description": "knee-length A-line skirt", "length": 0.55,
+                      "flare": 0.35, "tightness": 0.2, "num_generated": 4096, "merged_points": 41000,
+                      "cut_map": {"unclothed": 13240, "deformed": 27900, "generated": 6771}}],
+        "code": {"global_dim": 64, "local_dim": 32}, "mix_rule": MIX_RULE}})
+
+
+class Template(BaseModel):
+    id: str
+    num_verts: int
+    num_faces: int
+    num_points: int
+    units: str
+    up_axis: str
+    front_axis: str
+    left_axis: str | None
+    vertex_order: str
+    has_skinning: bool
+    pose_input: bool
+    pose_input_note: str | None
+    bones: list[str]
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "id": "anny-default", "num_verts": 13718, "num_faces": 27420, "num_points": 47911, "units": "m",
+        "up_axis": "+z", "front_axis": "-y", "left_axis": "+x",
+        "vertex_order": "the rows of the bundle's template.npz 'verts' (the canonical mesh served as PLY)",
+        "has_skinning": True, "pose_input": True, "pose_input_note": None, "bones": ["root", "pelvis.L", "..."]}})
+
+
+class ModelInfo(BaseModel):
+    name: str
+    format_version: int
+    bundle: str
+    template: dict[str, Any]
+    garments: list[str]
+    num_output_points: int
+    opset: int
+    onnxruntime_version_exported: str | None
+    training: dict[str, Any]
+    parity: dict[str, Any]
+    variants: dict[str, Any]
+    backend: dict[str, Any] = Field(description="the backend that runs: name, runtime, providers, precision, threads")
+    engine: dict[str, Any]
+    backends_available: dict[str, bool]
+    ready: bool
+    warmup_s: float | None
+    settings: dict[str, Any]
+    service_version: str
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "name": "default", "format_version": 1, "bundle": "models/bundles/default",
+        "template": {"id": "anny-default", "num_verts": 13718}, "garments": ["knee_skirt", "floor_dress"],
+        "num_output_points": 47911, "opset": 18, "onnxruntime_version_exported": "1.32.0",
+        "training": {"preset": "cpu", "variant": "hybrid"}, "parity": {"max_abs_points_m": 1e-6},
+        "variants": {"fp32": {}, "int8": {"cd_change": 0.004, "speed_ratio": 2.1}},
+        "backend": {"name": "onnxruntime-cpu", "runtime": "onnxruntime 1.32.0", "providers": ["CPUExecutionProvider"],
+                    "precision": "fp32", "intra_op_threads": 2},
+        "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "patches": 8},
+        "backends_available": {"cpu": True, "openvino": False, "cuda": False, "tensorrt": False},
+        "ready": True, "warmup_s": 2.1, "settings": {"max_in_flight": 4}, "service_version": "1.0.0"}})
+
+
+class Examples(BaseModel):
+    examples: list[str]
+    model_config = ConfigDict(json_schema_extra={"example": {"examples": ["walk_000", "sit_000"]}})
+
+
+class ExampleBody(BaseModel):
+    vertices: list[Vec3]
+    canonical_vertices: list[Vec3] | None = Field(None, description="the example body's rest pose (when the "
+                                                                    "bundle has it)")
+    garment: str | None
+    model_config = ConfigDict(json_schema_extra={"example": {"vertices": [[0.01, -0.02, 0.95], "..."],
+                                                             "garment": "knee_skirt"}})
+
+
+# ------------------------------------------------------------------------------------ OIP
+class OipTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str = Field(description="FP32, UINT8, BYTES, ...")
+    parameters: dict[str, Any] | None = None
+    data: list[Any] | None = Field(None, description="row-major, flat or nested; absent with binary_data_size")
+
+
+class OipRequestOutput(BaseModel):
+    name: str
+    parameters: dict[str, Any] | None = None
+
+
+class OipRequest(BaseModel):
+    id: str | None = None
+    parameters: dict[str, Any] | None = Field(None, description="garment, num_points, selection, "
+                                                                "binary_data_output")
+    inputs: list[OipTensor]
+    outputs: list[OipRequestOutput] | None = None
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "id": "42", "parameters": {"garment": "knee_skirt", "num_points": 20000},
+        "inputs": [{"name": "vertices", "shape": [1, 13718, 3], "datatype": "FP32", "data": [0.01, -0.02, 0.95]}],
+        "outputs": [{"name": "points"}, {"name": "labels"}]}})
+
+
+class OipResponse(BaseModel):
+    model_name: str
+    model_version: str | None = None
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    outputs: list[OipTensor]
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "model_name": "drape", "model_version": "1", "id": "42",
+        "outputs": [{"name": "points", "shape": [1, 2, 3], "datatype": "FP32", "data": [0.0, 0.1, 1.0, 0.2, 0.0, 0.9]},
+                    {"name": "labels", "shape": [1, 2], "datatype": "UINT8", "data": [0, 2]}]}})
+
+
+class OipServerMeta(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+    model_config = ConfigDict(json_schema_extra={"example": {"name": "drape", "version": "1.0.0",
+                                                             "extensions": ["binary_tensor_data"]}})
+
+
+class OipTensorMeta(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class OipModelMeta(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[OipTensorMeta]
+    outputs: list[OipTensorMeta]
+    parameters: dict[str, Any] | None = None
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "name": "drape", "versions": ["1"], "platform": "drape_onnxruntime",
+        "inputs": [{"name": "vertices", "datatype": "FP32", "shape": [-1, 13718, 3]}],
+        "outputs": [{"name": "points", "datatype": "FP32", "shape": [-1, -1, 3]}]}})
+
+
+class OipLive(BaseModel):
+    live: bool
+    model_config = ConfigDict(json_schema_extra={"example": {"live": True}})
+
+
+class OipReady(BaseModel):
+    ready: bool
+    model_config = ConfigDict(json_schema_extra={"example": {"ready": True}})
+
+
+class OipModelReady(BaseModel):
+    name: str
+    ready: bool
+    model_config = ConfigDict(json_schema_extra={"example": {"name": "drape", "ready": True}})
+
+
+DOC_MODELS = [Error, ClotheRequest, BatchRequest, Clothed, BatchResponse, OipRequest, OipResponse, Pose,
+              MixGarment, CodeGarment, Frame]
+
+
+# ------------------------------------------------------------------------------------ helpers
+def _ref(model) -> dict:
+    return {"$ref": f"#/components/schemas/{model.__name__}"}
+
+
+def _error_content(example_detail: str = "vertices must be (13718, 3) float32, got (100, 3)",
+                   error: str = "invalid request") -> dict:
+    return {"application/json": {"schema": _ref(Error), "example": {"error": error, "detail": example_detail}}}
+
+
+ERRORS = {
+    401: {"description": "DRAPE_API_KEY is set and the bearer token is missing or wrong",
+          "content": _error_content("this service needs 'Authorization: Bearer <API key>'", "unauthorized")},
+    406: {"description": "no acceptable response type", "content": _error_content(
+        "Accept must allow one of application/json, ...", "not acceptable")},
+    413: {"description": "body larger than DRAPE_MAX_BODY_BYTES", "content": _error_content(
+        "bodies are limited to 33554432 bytes (DRAPE_MAX_BODY_BYTES), Content-Length is 40000000", "request too large")},
+    415: {"description": "unsupported Content-Type", "content": _error_content(
+        "Content-Type must be one of application/json, application/octet-stream, application/x-npy, got 'text/csv'",
+        "unsupported media type")},
+    422: {"description": "malformed request: the detail says what was expected", "content": _error_content()},
+    503: {"description": "busy (DRAPE_MAX_IN_FLIGHT reached) or not ready; see Retry-After",
+          "headers": {"Retry-After": {"schema": {"type": "integer"}, "description": "seconds"}},
+          "content": _error_content("4 requests in flight (DRAPE_MAX_IN_FLIGHT=4); retry after 1 s", "busy")},
+}
+
+
+def responses(status: int, model, *errors: int) -> dict:
+    ex = (model.model_config.get("json_schema_extra") or {}).get("example")
+    out = {status: {"model": model, "content": {"application/json": {"example": ex}}}}
+    if ex is None:
+        out[status].pop("content")
+    for e in errors:
+        out[e] = ERRORS[e] if e != 503 else {**ERRORS[503], "content": _error_content(
+            "warming up (first inference per garment)", "not ready")}
+    return out
+
+
+BINARY = {"schema": {"type": "string", "format": "binary"}}
+
+POINT_HEADERS = {
+    "X-Drape-Points": {"schema": {"type": "string"}, "description": "points per frame (comma-separated for a batch)"},
+    "X-Drape-Layout": {"schema": {"type": "string"}, "description": "for application/octet-stream: "
+                       "points:float32[N,3];normals:float32[N,3];labels:uint8[N]"},
+    "X-Drape-Garment": {"schema": {"type": "string"}, "description": "the garment as resolved"},
+    "Server-Timing": {"schema": {"type": "string"}, "description": "stage durations, ms"},
+    "X-Request-ID": {"schema": {"type": "string"}, "description": "request id (also in the logs)"},
+}
+
+
+def _clothe_ok(batch: bool) -> dict:
+    content = {
+        "application/json": {"schema": _ref(BatchResponse if batch else Clothed),
+                             "example": {"frames": [CLOTHED_EXAMPLE], "timings_ms": CLOTHED_EXAMPLE["timings_ms"]}
+                             if batch else CLOTHED_EXAMPLE},
+        "application/octet-stream": {**BINARY, "description": "little-endian, per frame: points float32 (N, 3) | "
+                                     "normals float32 (N, 3) | labels uint8 (N,) = 25 N bytes; a batch's frames "
+                                     "follow each other, N per frame in X-Drape-Points"},
+        "application/x-npy": {**BINARY, "description": "float32 (N, 7) = x y z nx ny nz label" +
+                              ("; a batch (B, N, 7) (needs equal N)" if batch else "")},
+    }
+    if not batch:
+        content["model/ply"] = {**BINARY, "description": "binary little-endian PLY: float x y z nx ny nz, uchar "
+                                "red green blue (label colour), uchar label"}
+        content["model/gltf-binary"] = {**BINARY, "description": "glTF 2.0 .glb, one primitive of mode 0 (POINTS): "
+                                        "POSITION, NORMAL, COLOR_0, _LABEL"}
+    return {200: {"description": "the clothed point cloud" + (" of every frame" if batch else ""),
+                  "headers": POINT_HEADERS, "content": content},
+            **{k: ERRORS[k] for k in (401, 406, 413, 415, 422, 503)}}
+
+
+CLOTHE_RESPONSES = _clothe_ok(False)
+BATCH_RESPONSES = _clothe_ok(True)
+
+QUERY_PARAMS = [
+    {"name": "garment", "in": "query", "required": False, "schema": {"type": "string"},
+     "description": "binary bodies only: a garment name, or a JSON garment object ({\"mix\": ...})",
+     "example": "knee_skirt"},
+    {"name": "num_points", "in": "query", "required": False, "schema": {"type": "string"},
+     "description": "binary bodies only: an integer, or 'all'; default: the bundle's N", "example": "20000"},
+    {"name": "selection", "in": "query", "required": False, "schema": {"type": "string", "enum": ["stable", "fps"]},
+     "description": "binary bodies only"},
+    {"name": "format", "in": "query", "required": False,
+     "schema": {"type": "string", "enum": ["json", "bin", "npy", "ply", "glb"]},
+     "description": "response format, overrides Accept"},
+]
+
+
+def clothe_request_body(batch: bool) -> dict:
+    model = BatchRequest if batch else ClotheRequest
+    ex = model.model_config["json_schema_extra"]["example"]
+    shape = "B x V x 3" if batch else "V x 3"
+    return {"parameters": QUERY_PARAMS, "requestBody": {"required": True, "content": {
+        "application/json": {"schema": _ref(model), "example": ex},
+        "application/octet-stream": {**BINARY, "description": f"raw little-endian float32 vertices, {shape} "
+                                     "(12 bytes a vertex), no header; options as query parameters"},
+        "application/x-npy": {**BINARY, "description": f"one .npy array (np.save), float32 ({shape.replace(' x ', ', ')})"},
+    }}}
+
+
+TEMPLATE_RESPONSES = {
+    200: {"model": Template, "description": "the template (JSON) or its canonical mesh (PLY, Accept: model/ply or "
+          "?format=ply)", "content": {"application/json": {"example": Template.model_config["json_schema_extra"]["example"]},
+                                      "model/ply": {**BINARY, "description": "binary little-endian PLY triangle mesh"}}},
+    406: ERRORS[406],
+}
+
+EXAMPLE_RESPONSES = {
+    200: {"model": ExampleBody, "description": "posed vertices: JSON (a valid /v1/clothe body), raw float32 "
+          "(Accept: application/octet-stream) or .npy",
+          "content": {"application/json": {"example": ExampleBody.model_config["json_schema_extra"]["example"]},
+                      "application/octet-stream": {**BINARY, "description": "little-endian float32 V x 3"},
+                      "application/x-npy": {**BINARY, "description": "float32 (V, 3)"}}},
+    404: {"description": "no such example", "content": _error_content("no example 'x'; examples: walk_000",
+                                                                       "unknown example")},
+    406: ERRORS[406],
+}
+
+METRICS_RESPONSE = {200: {"description": "Prometheus text exposition format", "content": {
+    "text/plain": {"schema": {"type": "string"}, "example": "drape_http_requests_total{method=\"POST\","
+                   "route=\"/v1/clothe\",status=\"200\"} 12.0\n"}}}}
+
+OIP_INFER_BODY = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": _ref(OipRequest), "example": OipRequest.model_config["json_schema_extra"]["example"]},
+    "application/octet-stream": {**BINARY, "description": "binary tensor extension: the JSON request (its length "
+                                 "in the Inference-Header-Content-Length header) followed by the raw little-endian "
+                                 "tensors named with parameters.binary_data_size, in input order"}}}}
+
+OIP_INFER_RESPONSES = {
+    200: {"description": "outputs points (B, N, 3) FP32, normals (B, N, 3) FP32, labels (B, N) UINT8",
+          "headers": {"Inference-Header-Content-Length": {"schema": {"type": "integer"},
+                                                          "description": "with binary outputs: JSON header length"}},
+          "content": {"application/json": {"schema": _ref(OipResponse),
+                                            "example": OipResponse.model_config["json_schema_extra"]["example"]},
+                      "application/octet-stream": {**BINARY, "description": "binary outputs: JSON header then raw "
+                                                   "tensors (binary_data_size per output)"}}},
+    **{k: ERRORS[k] for k in (401, 413, 415, 422, 503)},
+    404: {"description": "unknown model", "content": _error_content("unknown model 'x'; this server has 'drape'",
+                                                                     "unknown model")},
+}
+
+
+def complete(doc: dict) -> dict:
+    """Add the documentation-only models to components.schemas (hoisting their $defs)."""
+    comps = doc.setdefault("components", {}).setdefault("schemas", {})
+    for m in DOC_MODELS:
+        s = m.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, d in s.pop("$defs", {}).items():
+            comps.setdefault(name, d)
+        comps.setdefault(m.__name__, s)
+    doc["components"]["schemas"] = dict(sorted(comps.items()))
+    return doc
