@@ -5,7 +5,7 @@ SERVE_VENV ?= .venv-serve
 export ANNY_CACHE_DIR ?= $(CURDIR)/.cache/anny
 export WARP_CACHE_PATH ?= $(CURDIR)/.cache/warp
 
-.PHONY: test env serve-env clean
+.PHONY: test env serve-env serve clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
@@ -18,6 +18,22 @@ env: $(VENV)/.installed
 ## Create the full environment if missing and run the whole test suite.
 test: $(VENV)/.installed
 	$(VENV)/bin/python -m pytest -q tests
+
+$(SERVE_VENV)/.installed: pyproject.toml constraints.txt
+	test -x $(SERVE_VENV)/bin/python || $(PY) -m venv $(SERVE_VENV)
+	$(SERVE_VENV)/bin/pip install -q --upgrade pip
+	$(SERVE_VENV)/bin/pip install -q -c constraints.txt -e .
+	touch $@
+
+serve-env: $(SERVE_VENV)/.installed
+
+## Serving-only environment (no torch) and the HTTP service on 127.0.0.1:8000 with the default bundle.
+## Settings: DRAPE_* variables (docs/SERVICE.md), e.g. make serve DRAPE_BACKEND=cpu DRAPE_API_KEY=...
+SERVE_BUNDLE ?= models/bundles/default
+SERVE_HOST ?= 127.0.0.1
+SERVE_PORT ?= 8000
+serve: $(SERVE_VENV)/.installed
+	$(SERVE_VENV)/bin/drape serve --bundle $(SERVE_BUNDLE) --host $(SERVE_HOST) --port $(SERVE_PORT)
 
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) .cache
