@@ -559,3 +559,18 @@ def test_int8_variant_serves(bundle_dir, example, bundle):  # noqa: F811
         assert all(files[g].startswith("int8/") for g in bundle.variants["int8"])
         r = c.post("/v1/clothe", json={**example, "num_points": None})
         assert r.status_code == 200
+
+
+def test_parallel_lanes_give_the_same_answers(bundle_dir, example):  # noqa: F811
+    """Two lanes run inferences at once on the shared sessions; results equal the serial ones."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with make_client(bundle_dir, lanes=2, threads=1, max_in_flight=8) as c:
+        bodies = [{**example, "vertices": (_verts(example) + np.float32([0.1 * i, 0, 0])).tolist(), "num_points": 100}
+                  for i in range(6)]
+        serial = [c.post("/v1/clothe", json=b).json()["points"] for b in bodies]
+        with ThreadPoolExecutor(6) as ex:
+            parallel = list(ex.map(lambda b: c.post("/v1/clothe", json=b), bodies))
+        assert all(r.status_code == 200 for r in parallel)
+        for s, p in zip(serial, parallel):
+            np.testing.assert_allclose(p.json()["points"], s, atol=1e-6)
