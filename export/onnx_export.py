@@ -357,8 +357,8 @@ def _variant(vname, stage, files, fp32_sessions, frames, code_global, code_local
             res["fp32_graphs_reason"] = ("the generator's outputs are absolute positions through AdaIN and tanh: int8 "
                                          "weights moved its points by centimetres; it is about a tenth of the compute")
     else:
-        res["method"] = ("onnxruntime.transformers.float16.convert_float_to_float16(keep_io_types=True), "
-                         "reductions/norms/exp/log/sigmoid/tanh kept in float32")
+        res["method"] = ("MatMul/Gemm with constant weights in float16 (Cast in and out), everything else "
+                         "float32 (export.quantize.convert_fp16)")
         res["device"] = "gpu"
         res["speed_ratio"] = None
         res["note"] = ("for CUDA/TensorRT providers; accuracy checked here on the CPU provider, speed not measured "

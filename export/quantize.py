@@ -7,13 +7,12 @@ and so does every gather, reduction and normalisation.  The serving facts measur
 int8 ran 3.6x faster than fp32 on this CPU, while ConvInteger (1x1 Conv) was slower, which is why
 the per-point MLPs are Linear layers.
 
-fp16 -- ``onnxruntime.transformers.float16.convert_float_to_float16`` (shipped with onnxruntime;
-onnxconverter-common is not installed) with ``keep_io_types=True`` (the graphs still take and give
-float32) and the geometry kept in fp32 (reductions, square roots, reciprocals, normalisation,
-trigonometry-free arithmetic of AdaIN statistics: see :data:`FP16_BLOCK`).  It is a GPU variant:
-fp16 ran 2x slower than fp32 on this CPU (serving facts 2.5), so no speed ratio is claimed here;
-the export checks its accuracy against fp32 on the CPU provider where its kernels exist and records
-that, or leaves the variant out and says why.
+fp16 -- the Linear layers (MatMul/Gemm with constant weights) in float16, everything else in
+float32, by a small cast pass of our own (:func:`convert_fp16`; onnxconverter-common is not
+installed, and onnxruntime's whole-graph converter put the body geometry in float16).  It is a GPU
+variant (tensor-core GEMMs): fp16 ran 2x slower than fp32 on this CPU (serving facts 2.5), so no
+speed ratio is claimed; the export checks its accuracy against fp32 on the CPU provider and
+records it, or leaves the variant out and says why.
 
 :func:`evaluate_variant` measures what the manifest records for a variant: max |variant - fp32| on
 the parity frames, the change of the chamfer distance against the GT scans (or, without GT, the
@@ -38,9 +37,6 @@ INT8_OPS = ("MatMul", "Gemm")
 #: 1-4 cm on the cpu-preset model (the decoder's 0.01-scaled offsets by < 0.1 mm), for about a
 #: tenth of the compute
 INT8_GRAPHS = ("pose_encoder", "shape_decoder")
-#: ops kept in float32 in the fp16 variant (statistics, norms, divisions, exponentials)
-FP16_BLOCK = ["ReduceMean", "ReduceSum", "ReduceMax", "Sqrt", "Reciprocal", "Div", "Pow", "Exp", "Log", "Softplus",
-              "Sigmoid", "Tanh"]
 
 
 def constant_weight_nodes(model, op_types=INT8_OPS) -> list[str]:
@@ -80,17 +76,71 @@ def quantize_int8(src: Path, dst: Path) -> dict:
 
 
 def convert_fp16(src: Path, dst: Path) -> dict:
-    """Write the fp16 variant of one graph (float32 inputs/outputs, geometry kept in float32)."""
+    """Write the fp16 variant of one graph: MatMul/Gemm with float16 weights computing in float16,
+    everything else (gathers, geometry, norms, activations, AdaIN statistics) in float32.
+
+    A small pass of our own: each MatMul/Gemm whose weight is a constant gets float16 weights
+    (and bias), a Cast of its activation input to float16 before it and a Cast of its result back
+    to float32 after it.  The graph's inputs and outputs stay float32.  (onnxruntime's
+    ``float16.convert_float_to_float16`` converts the whole graph: posed coordinates in float16
+    moved body points by 1 mm and generated points by 2 cm here; with an op block list it produced
+    NaNs.)
+    """
     import onnx
-    from onnxruntime.transformers.float16 import convert_float_to_float16
+    from onnx import TensorProto, helper, numpy_helper
 
     model = onnx.load(str(src))
-    half = convert_float_to_float16(model, keep_io_types=True, op_block_list=FP16_BLOCK)
-    topological_sort(half.graph)  # the converter appends its input casts after their consumers
+    g = model.graph
+    inits = {i.name: i for i in g.initializer}
+    users: dict[str, int] = {}
+    for n in g.node:
+        for i in n.input:
+            users[i] = users.get(i, 0) + 1
+    converted: dict[str, str] = {}
+
+    def half(name: str) -> str:
+        if name not in converted:
+            a = numpy_helper.to_array(inits[name]).astype(np.float16)
+            t = numpy_helper.from_array(a, f"{name}__fp16")
+            g.initializer.append(t)
+            converted[name] = t.name
+        return converted[name]
+
+    new_nodes, count = [], 0
+    for n in g.node:
+        weight = n.input[1] if len(n.input) > 1 else ""
+        if n.op_type in INT8_OPS and weight in inits and inits[weight].data_type == TensorProto.FLOAT:
+            x16 = f"{n.name or n.output[0]}__in16"
+            new_nodes.append(helper.make_node("Cast", [n.input[0]], [x16], to=TensorProto.FLOAT16,
+                                              name=f"{x16}_cast"))
+            ins = [x16, half(weight)]
+            if len(n.input) > 2 and n.input[2]:
+                bias = n.input[2]
+                if bias not in inits:
+                    raise ValueError(f"{n.name}: Gemm bias is not a constant")
+                ins.append(half(bias))
+            y16 = f"{n.output[0]}__out16"
+            m = onnx.NodeProto()
+            m.CopyFrom(n)
+            del m.input[:]
+            m.input.extend(ins)
+            m.output[0] = y16
+            new_nodes.append(m)
+            new_nodes.append(helper.make_node("Cast", [y16], [n.output[0]], to=TensorProto.FLOAT,
+                                              name=f"{y16}_cast"))
+            count += 1
+        else:
+            new_nodes.append(n)
+    del g.node[:]
+    g.node.extend(new_nodes)
+    still_used = {i for n in g.node for i in n.input}
+    keep = [i for i in g.initializer if i.name in still_used]
+    del g.initializer[:]
+    g.initializer.extend(keep)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(half, str(dst))
-    onnx.checker.check_model(onnx.load(str(dst)))
-    return {"blocked_ops": FP16_BLOCK}
+    onnx.save(model, str(dst))
+    onnx.checker.check_model(onnx.load(str(dst)), full_check=True)
+    return {"fp16_matmuls": count}
 
 
 def topological_sort(graph) -> None:

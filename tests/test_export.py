@@ -142,6 +142,25 @@ def test_int8_variant_loads_and_stays_within_its_recorded_error(smoke):
     assert worst_p < 0.01  # and that recorded error is small: millimetres on a smoke model
 
 
+def test_fp16_variant_is_a_checked_gpu_variant(tmp_path):
+    import onnx
+
+    b = Bundle.load(make_smoke_bundle(tmp_path, fp16=True))
+    rec = b.variant_info["fp16"]
+    assert rec["device"] == "gpu" and rec["speed_ratio"] is None and "CPU provider" in rec["note"]
+    assert 0 < rec["max_abs_points_m"] < 5e-3 and set(b.variants["fp16"]) == set(b.graphs)
+    for g, info in b.variants["fp16"].items():
+        m = onnx.load(str(info.file))
+        assert [i.type.tensor_type.elem_type for i in m.graph.input] == [onnx.TensorProto.FLOAT] * len(m.graph.input)
+        halves = {t.name for t in m.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16}
+        assert halves and all(n.op_type in ("MatMul", "Gemm") for n in m.graph.node if set(n.input) & halves)
+    x = parity.batch_inputs(parity.frames_from_examples(b.examples, b.template, len(b.garments)), b.code_global,
+                            b.code_local)
+    a = parity.run_onnx(b.sessions("fp32"), x, b.grid())
+    h = parity.run_onnx(b.sessions("fp16"), x, b.grid())
+    assert np.abs(a["points"] - h["points"]).max() <= rec["max_abs_points_m"] + 1e-3
+
+
 def test_failed_parity_writes_nothing(run_folder, tmp_path, monkeypatch):
     data, run = run_folder
     monkeypatch.setattr(parity, "TOL_POINTS_M", 0.0)
