@@ -635,7 +635,10 @@ class _StreamConfig:
         self.garment_spec = _garment_query(query.get("garment"))
         self.num_points = _num_points_query(query.get("num_points"))
         self.selection = query.get("selection") or "stable"
-        self.smoothing = float(query.get("smoothing") or 0.0)
+        try:
+            self.smoothing = float(query.get("smoothing") or 0.0)
+        except ValueError:
+            raise bad(f"smoothing must be a number in [0, 1), got {query.get('smoothing')!r}") from None
         self.canonical = None
         self.apply({})
 

@@ -32,7 +32,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -112,7 +112,8 @@ def as_array(value, shape: tuple, name: str, dtype=np.float32) -> np.ndarray:
         except (ValueError, TypeError):
             raise bad(f"{name} must be {want} float32 (nested lists of numbers), got a ragged or non-numeric "
                       f"array") from None
-        a = a.astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # too large -> inf, refused below
+            a = a.astype(np.float32)
     if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
         raise bad(f"{name} must be {want} float32, got {tuple(a.shape)}")
     if not np.isfinite(a).all():
@@ -201,6 +202,8 @@ class Engine:
         self.K = int(data.num_patches) if data.has_generator else 1
         self.variant = data.model_variant
         self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)
+        # normalise exactly as the model was trained (the manifest records it; default: undo the yaw)
+        self.undo_yaw = bool((data.manifest.get("normalisation") or {}).get("undo_yaw", True))
         self.V, self.P = self.tpl.num_verts, self.tpl.num_points
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
@@ -391,7 +394,7 @@ class Engine:
     def _rest_points(self, g: Garment, cano: np.ndarray | None) -> np.ndarray:
         """Merged rest-pose points (normalised frame) of a garment on a body (stable selection)."""
         c = self._canon_default if cano is None else cano
-        fr = body_frame(c, self.tpl)
+        fr = body_frame(c, self.tpl, self.undo_yaw)
         posed = fr.to_local(c)[None]
         vt = fr.frames_to_local(np.asarray(self._eye))[None]
         return self._forward(posed, c[None], vt, [g], {})[0].points
@@ -408,7 +411,7 @@ class Engine:
         t_all = time.perf_counter()
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        fr = [body_frame(f.vertices, self.tpl) for f in frames]
+        fr = [body_frame(f.vertices, self.tpl, self.undo_yaw) for f in frames]
         posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
         cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
         timings["normalise"] = (time.perf_counter() - t0) * 1e3
@@ -471,4 +474,5 @@ class Engine:
                                "load_ms": round(s.load_seconds * 1e3, 1)}
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
+                "undo_yaw": self.undo_yaw,
                 "patches": self.K}

@@ -291,11 +291,13 @@ def register_oip(app: FastAPI, state) -> None:
         dtypes = {"points": "FP32", "normals": "FP32", "labels": "UINT8"}
         wanted = req.get("outputs")
         params = req.get("parameters") or {}
-        default_binary = bool(params.get("binary_data_output", False))
+        default_binary = bool(params.get("binary_data_output", False)) if isinstance(params, dict) else False
         if wanted is None:
             wanted = [{"name": n} for n in OUTPUTS]
-        if not isinstance(wanted, list) or not all(isinstance(w, dict) and w.get("name") in OUTPUTS for w in wanted):
-            raise bad(f"outputs must be a list of {{name}} with names in {', '.join(OUTPUTS)}")
+        if not isinstance(wanted, list) or not all(
+                isinstance(w, dict) and w.get("name") in OUTPUTS and isinstance(w.get("parameters") or {}, dict)
+                for w in wanted):
+            raise bad(f"outputs must be a list of {{name, parameters?}} with names in {', '.join(OUTPUTS)}")
         out_json, blobs = [], []
         for w in wanted:
             name = w["name"]

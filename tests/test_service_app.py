@@ -127,8 +127,6 @@ def test_clothe_json(client, bundle, example):
 def test_clothe_formats_agree(client, example):
     import trimesh
 
-    ref = client.post("/v1/clothe", json=example).json()
-    P, N, L = (np.asarray(ref[k]) for k in ("points", "normals", "labels"))
     q = f"?garment={example['garment']}"
     v = _verts(example)
     body = {k: example[k] for k in ("vertices", "garment")}  # the binary bodies carry no canonical pose
@@ -574,3 +572,52 @@ def test_parallel_lanes_give_the_same_answers(bundle_dir, example):  # noqa: F81
         assert all(r.status_code == 200 for r in parallel)
         for s, p in zip(serial, parallel):
             np.testing.assert_allclose(p.json()["points"], s, atol=1e-6)
+
+
+JUNK_KEYS = ["vertices", "garment", "num_points", "selection", "pose", "mix", "code", "frames", "inputs", "name",
+             "shape", "datatype", "data", "parameters", "outputs", "rotations"]
+
+
+def _junk(rng, depth=0):
+    kinds = [lambda: None, lambda: True, lambda: int(rng.integers(-5, 10 ** 6)),
+             lambda: float(rng.normal() * 10.0 ** int(rng.integers(0, 40))), lambda: "skirt",
+             lambda: "x" * int(rng.integers(0, 5)), lambda: [[0.1, 0.2, 0.3]] * int(rng.integers(0, 3))]
+    if depth < 3:
+        kinds += [lambda: [_junk(rng, depth + 1) for _ in range(int(rng.integers(0, 4)))],
+                  lambda: {str(k): _junk(rng, depth + 1) for k in rng.choice(JUNK_KEYS, int(rng.integers(0, 4)),
+                                                                             replace=False)}]
+    return kinds[int(rng.integers(0, len(kinds)))]()
+
+
+def test_random_junk_is_never_a_5xx(client, example):
+    """Mutated and random bodies on every POST route and WebSocket config: always a 4xx JSON error."""
+    rng = np.random.default_rng(0)
+    keys = ["vertices", "garment", "num_points", "selection", "pose", "canonical_vertices", "vtransf"]
+    valid_oip = {"inputs": [{"name": "vertices", "shape": [1, 2, 3], "datatype": "FP32", "data": [0.0] * 6}],
+                 "parameters": {"num_points": 5}, "outputs": [{"name": "points"}]}
+    for i in range(120):
+        body = _junk(rng)
+        if i % 3 == 0:
+            body = {**{k: example[k] for k in ("garment",)}, rng.choice(keys): _junk(rng)}
+        if i % 5 == 0:
+            body = {**valid_oip, rng.choice(["inputs", "parameters", "outputs", "id"]): _junk(rng)}
+        for url in ("/v1/clothe", "/v1/clothe/batch", "/v2/models/drape/infer"):
+            r = client.post(url, content=json.dumps(body), headers={"content-type": fm.JSON})
+            assert 400 <= r.status_code < 500, (url, body, r.status_code, r.text[:200])
+            assert set(r.json()) >= {"error", "detail"}
+        r = client.post("/v1/clothe", content=rng.bytes(int(rng.integers(0, 300))), headers=OCT,
+                        params={"garment": str(_junk(rng))[:50]})
+        assert 400 <= r.status_code < 500
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.receive_text()
+        for _ in range(30):
+            ws.send_text(json.dumps({"type": "config", **({} if not isinstance(j := _junk(rng), dict) else j)}))
+            msg = json.loads(ws.receive_text())
+            assert msg["type"] in ("config", "error")
+        ws.send_text(json.dumps({"type": "config", "garment": None, "num_points": 20, "selection": "stable",
+                                 "smoothing": 0}))
+        assert json.loads(ws.receive_text())["type"] == "config"
+        ws.send_bytes(fm.ws_encode_request(1, _verts(example)))
+        assert fm.ws_decode_response(ws.receive_bytes())[0] == 1
+    with client.websocket_connect("/v1/stream?smoothing=abc") as ws:
+        assert "smoothing" in json.loads(ws.receive_text())["detail"]
