@@ -2,9 +2,9 @@
 
 * ``cpu`` -- ONNX Runtime, CPU execution provider (the default; always available).
 * ``openvino`` -- OpenVINO: the ``openvino`` runtime reading the same ONNX files (``bf16``
-  precision hint on CPUs with AMX), or ONNX Runtime's OpenVINO execution provider when the
-  ``onnxruntime-openvino`` build is the installed ``onnxruntime``.  Neither is in the base install
-  (``pip install openvino``).
+  precision hint on CPUs with AMX; compiled once per input shape), or ONNX Runtime's OpenVINO
+  execution provider when the ``onnxruntime-openvino`` build is the installed ``onnxruntime``.
+  Neither is in the base install (``pip install -e '.[openvino]'``).
 * ``cuda`` / ``tensorrt`` -- ONNX Runtime's CUDA / TensorRT execution providers (the
   ``onnxruntime-gpu`` build), with the CPU provider as the fallback for unsupported nodes.
 * ``auto`` -- TensorRT is never picked implicitly (engine builds take minutes); CUDA when the
@@ -155,18 +155,33 @@ class OpenVinoBackend(Backend):
         self.device = device
 
     def load(self, path: Path, name: str | None = None) -> Session:  # pragma: no cover - needs openvino
+        """Read the graph once; compile it per set of input shapes (OpenVINO's CPU plugin cannot
+        compile some of these graphs with a dynamic batch: "Can't create dummy inputs if argument
+        shapes ranks are not equal"), so each new (batch, grid) shape costs one compile."""
+        import threading
+
         t0 = time.perf_counter()
         model = self.core.read_model(str(path))
+        ins = [i.get_any_name() for i in model.inputs]
+        outs = [o.get_any_name() for o in model.outputs]
         config = {"INFERENCE_NUM_THREADS": self.threads,
                   "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32"}
-        compiled = self.core.compile_model(model, self.device, config)
-        ins = [i.get_any_name() for i in compiled.inputs]
-        outs = [o.get_any_name() for o in compiled.outputs]
+        compiled: dict = {}
+        lock = threading.Lock()
+
+        def get(shapes):
+            with lock:
+                c = compiled.get(shapes)
+                if c is None:
+                    m = model.clone()
+                    m.reshape({n: list(s) for n, s in zip(ins, shapes)})
+                    c = compiled[shapes] = self.core.compile_model(m, self.device, config)
+                return c
 
         def run(feeds):
-            req = compiled.create_infer_request()  # one per call: safe from several threads
-            res = req.infer(feeds)
-            return {o.get_any_name(): np.asarray(res[o]) for o in compiled.outputs}
+            c = get(tuple(tuple(feeds[n].shape) for n in ins))
+            res = c.create_infer_request().infer({n: feeds[n] for n in ins})  # one request per call: thread-safe
+            return {o.get_any_name(): np.asarray(res[o]) for o in c.outputs}
 
         return Session(name or Path(path).stem, ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
 

@@ -621,3 +621,19 @@ def test_random_junk_is_never_a_5xx(client, example):
         assert fm.ws_decode_response(ws.receive_bytes())[0] == 1
     with client.websocket_connect("/v1/stream?smoothing=abc") as ws:
         assert "smoothing" in json.loads(ws.receive_text())["detail"]
+
+
+def test_openvino_backend(bundle_dir, example):  # noqa: F811
+    """DRAPE_BACKEND=openvino runs the same graphs (fp32: same points as ONNX Runtime; bf16 close)."""
+    pytest.importorskip("openvino")
+    body = {**example, "num_points": None}
+    with make_client(bundle_dir) as c:
+        ref = np.asarray(c.post("/v1/clothe", json=body).json()["points"])
+    for precision, tol in (("fp32", 1e-5), ("bf16", 2e-2)):
+        with make_client(bundle_dir, backend="openvino", precision=precision) as c:
+            m = c.get("/v1/model").json()
+            assert m["backend"]["name"] == "openvino" and m["backend"]["precision"] == precision
+            pts = np.asarray(c.post("/v1/clothe", json=body).json()["points"])
+            assert np.abs(pts - ref).max() < tol
+            two = c.post("/v1/clothe/batch", json={"frames": [body, body]}).json()["frames"]  # another batch shape
+            np.testing.assert_allclose(two[1]["points"], pts, atol=tol)
