@@ -42,7 +42,7 @@ VARIANTS = ("hybrid", "deform-only", "no-cutmap")
 SELECTIONS = ("stable", "fps")
 
 #: above this many source points, "fps" uses the bucket QuickFPS instead of exact FPS
-EXACT_FPS_MAX_POINTS = 8192
+EXACT_FPS_MAX_POINTS = 2048
 
 
 @dataclass
