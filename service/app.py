@@ -191,7 +191,7 @@ class ServiceMiddleware:
 
     def _authorised(self, scope) -> bool:
         key = self.state.settings.api_key
-        if key is None or scope["path"] in PUBLIC_PATHS:
+        if key is None or scope["path"] in PUBLIC_PATHS or scope.get("method") == "OPTIONS":  # CORS preflight
             return True
         headers = dict(scope.get("headers") or [])
         auth = headers.get(b"authorization", b"").decode("latin-1")

@@ -637,3 +637,14 @@ def test_openvino_backend(bundle_dir, example):  # noqa: F811
             assert np.abs(pts - ref).max() < tol
             two = c.post("/v1/clothe/batch", json={"frames": [body, body]}).json()["frames"]  # another batch shape
             np.testing.assert_allclose(two[1]["points"], pts, atol=tol)
+
+
+def test_cors(bundle_dir):  # noqa: F811
+    with make_client(bundle_dir, cors_origins=["http://viewer.example"], api_key="k1") as c:
+        pre = c.options("/v1/clothe", headers={"origin": "http://viewer.example", "access-control-request-method": "POST",
+                                               "access-control-request-headers": "authorization,content-type"})
+        assert pre.status_code == 200 and pre.headers["access-control-allow-origin"] == "http://viewer.example"
+        r = c.get("/v1/garments", headers={"origin": "http://viewer.example", "authorization": "Bearer k1"})
+        assert "x-drape-points" in r.headers["access-control-expose-headers"].lower()
+        r = c.get("/v1/garments", headers={"origin": "http://elsewhere.example", "authorization": "Bearer k1"})
+        assert "access-control-allow-origin" not in r.headers
