@@ -101,6 +101,15 @@ class ServiceState:
         self.warmup_s: float | None = None
         self.warmup_error: str | None = None
         self.started = time.time()
+        self._stable_seen = 0
+
+    def sync_stable_metric(self) -> None:
+        """Count stable subsets computed since the last call (event-loop side, so exact)."""
+        if self.engine is not None:
+            n = self.engine.stable.computed
+            if n > self._stable_seen:
+                self.metrics.stable.inc(n - self._stable_seen)
+                self._stable_seen = n
 
     @property
     def ready(self) -> bool:
@@ -173,7 +182,6 @@ def _load(state: ServiceState) -> None:
 def _warm_up(state: ServiceState) -> None:
     try:
         state.warmup_s = state.engine.warm_up()
-        state.metrics.stable.inc(state.engine.stable.computed)
         state.metrics.ready.set(1)
         log.info("warm-up done", extra={"fields": {"seconds": round(state.warmup_s, 3)}})
     except Exception as e:  # noqa: BLE001 - reported by /readyz
@@ -510,6 +518,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/metrics", tags=["ops"], summary="Prometheus metrics", responses=schemas.METRICS_RESPONSE)
     async def metrics():
+        state.sync_stable_metric()
         body, ctype = state.metrics.render()
         return Response(body, media_type=ctype)
 
@@ -602,9 +611,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 state.metrics.batch.observe(len(outs))
                 return _encode(state, outs, media, batch)
 
-            computed = state.engine.stable.computed
             content, headers = await state.run(work)
-            state.metrics.stable.inc(state.engine.stable.computed - computed)
+            state.sync_stable_metric()
         return Response(content, media_type=media, headers=headers)
 
     @app.post("/v1/clothe", tags=["clothe"], summary="Clothe one posed body", responses=schemas.CLOTHE_RESPONSES,
@@ -669,6 +677,7 @@ class _StreamConfig:
         self.garment_spec, self.garment, self.num_points, self.selection = spec, garment, n, sel
         self.smoothing, self.canonical = float(sm), cano
         self.prev = None
+        self.version = getattr(self, "version", 0) + 1
 
     def describe(self) -> dict:
         return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
@@ -701,23 +710,22 @@ async def _stream(ws: WebSocket, state: ServiceState) -> None:
         return
     await send_json(cfg.describe())
 
-    def infer(fid: int, msg: bytes):
+    def infer(fid: int, msg: bytes, snap: dict):
         _, verts = fm.ws_decode_request(msg, eng.V)
-        f = eng.validate_frame(FrameInput(verts, cfg.garment, cfg.canonical, None, cfg.num_points, cfg.selection))
+        f = eng.validate_frame(FrameInput(verts, snap["garment"], snap["canonical"], None, snap["num_points"],
+                                          snap["selection"]))
         o = eng.run([f])[0]
         pts, nml = o.points, o.normals
-        if cfg.smoothing > 0 and cfg.prev is not None and cfg.prev[0].shape == pts.shape:
+        a, prev = snap["smoothing"], snap["prev"]
+        if a > 0 and prev is not None and prev[0].shape == pts.shape:
             g = o.labels == 2
-            a = cfg.smoothing
             pts = pts.copy()
             nml = nml.copy()
-            pts[g] = a * cfg.prev[0][g] + (1 - a) * pts[g]
-            nn = a * cfg.prev[1][g] + (1 - a) * nml[g]
+            pts[g] = a * prev[0][g] + (1 - a) * pts[g]
+            nn = a * prev[1][g] + (1 - a) * nml[g]
             nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
-        if cfg.smoothing > 0:
-            cfg.prev = (pts, nml)
         state.metrics.frames.inc()
-        return fm.ws_encode_response(fid, pts, nml, o.labels, cfg.selection == "stable")
+        return fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable"), (pts, nml)
 
     async def worker():
         while True:
@@ -729,9 +737,13 @@ async def _stream(ws: WebSocket, state: ServiceState) -> None:
                     return
                 continue
             fid = int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else 0
+            snap = {"garment": cfg.garment, "canonical": cfg.canonical, "num_points": cfg.num_points,
+                    "selection": cfg.selection, "smoothing": cfg.smoothing, "prev": cfg.prev, "version": cfg.version}
             try:
                 async with state.admit():
-                    out = await state.run(infer, fid, msg)
+                    out, last = await state.run(infer, fid, msg, snap)
+                if snap["smoothing"] > 0 and cfg.version == snap["version"]:
+                    cfg.prev = last
                 await ws.send_bytes(out)
             except ApiError as e:
                 await send_json({"type": "error", "frame_id": fid, **e.body()})
@@ -766,7 +778,7 @@ async def _stream(ws: WebSocket, state: ServiceState) -> None:
                     obj = json.loads(msg["text"])
                     if not isinstance(obj, dict) or obj.get("type") != "config":
                         raise bad("text messages must be {\"type\": \"config\", ...}")
-                    await state.run(cfg.apply, obj)
+                    cfg.apply(obj)
                     await send_json(cfg.describe())
                 except json.JSONDecodeError as e:
                     await send_json({"type": "error", "frame_id": None, "error": "invalid request",

@@ -103,6 +103,8 @@ def test_metrics_and_request_id(client, example):
                  'drape_rejected_requests_total{reason="busy"}', "drape_ready 1.0"):
         assert name in text, name
     assert 'route="/v1/clothe",status="200"' in text
+    computed = client.app.state.drape.engine.stable.computed
+    assert f"drape_stable_subsets_computed_total {float(computed)}" in text
 
 
 # ------------------------------------------------------------------------------------ clothe
