@@ -206,6 +206,14 @@ def register_oip(app: FastAPI, state) -> None:
         return JSONResponse({"name": MODEL_NAME, "ready": state.ready}, status_code=200 if state.ready else 503)
 
     async def infer(request: Request, model_name: str, version: str | None) -> Response:
+        try:
+            return await _infer(request, model_name, version)
+        except ApiError as e:  # OIP clients (tritonclient) show only "error": put the detail in it too
+            if e.detail and e.detail not in e.error:
+                e.error = f"{e.error}: {e.detail}"
+            raise
+
+    async def _infer(request: Request, model_name: str, version: str | None) -> Response:
         check_model(model_name, version)
         eng = state.require_engine()
         ctype = fm.media_type(request.headers.get("content-type")) or fm.JSON
