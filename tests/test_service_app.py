@@ -650,3 +650,36 @@ def test_cors(bundle_dir):  # noqa: F811
         assert "x-drape-points" in r.headers["access-control-expose-headers"].lower()
         r = c.get("/v1/garments", headers={"origin": "http://elsewhere.example", "authorization": "Bearer k1"})
         assert "access-control-allow-origin" not in r.headers
+
+
+def test_stream_latest_frame_wins(client, example):
+    """While a frame computes, a newer frame replaces a waiting one (reported as dropped)."""
+    import time
+
+    eng = client.app.state.drape.engine
+    real = eng.run
+
+    def slow(frames):
+        time.sleep(0.4)
+        return real(frames)
+
+    v = _verts(example)
+    eng.run = slow
+    try:
+        with client.websocket_connect("/v1/stream?num_points=30") as ws:
+            ws.receive_text()
+            for fid in (1, 2, 3):
+                ws.send_bytes(fm.ws_encode_request(fid, v))
+                time.sleep(0.05)
+            got, dropped = [], []
+            while len(got) < 2:
+                msg = ws.receive()
+                if msg.get("bytes") is not None:
+                    got.append(fm.ws_decode_response(msg["bytes"])[0])
+                else:
+                    d = json.loads(msg["text"])
+                    assert d["type"] == "dropped", d
+                    dropped.append(d["frame_id"])
+            assert got == [1, 3] and dropped == [2]
+    finally:
+        eng.run = real
