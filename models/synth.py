@@ -263,6 +263,25 @@ def write_garment_info(out: Path, garments) -> None:
         (d / "garment.json").write_text(json.dumps(get_garment(g).to_json(), indent=2))
 
 
+def dataset_report(root: Path) -> dict:
+    """Per garment: frames, rejected frames, seconds per simulated frame, penetration, cut-map IoU, size."""
+    report = {}
+    for gdir in sorted(p for p in root.iterdir() if (p / "garment.json").exists()):
+        recs = [json.loads(f.read_text()) for f in sorted((gdir / "sequences").glob("*.json"))]
+        frames = {s: sum(r["frames_kept"] for r in recs if r["split"] == s) for s in ("train", "test")}
+        g = {"frames": frames, "sequences": [
+            {k: r[k] for k in ("name", "split", "motion", "frames_kept", "frames_rejected", "seconds_per_frame",
+                               "penetration_max", "penetration_mean", "max_speed", "cloth_particles")} for r in recs],
+             "seconds_per_frame": float(np.mean([r["seconds_per_frame"] for r in recs])) if recs else None,
+             "bytes": int(sum(f.stat().st_size for f in gdir.rglob("*.npz")))}
+        cm = gdir / "cut_map.npz"
+        if cm.exists():
+            with np.load(cm, allow_pickle=False) as z:
+                g["cut_map"] = json.loads(str(z["meta"]))
+        report[gdir.name] = g
+    return report
+
+
 def render_examples(root: Path, garments, out_dir: Path, per_garment: int = 3) -> list[Path]:
     """One PNG per garment: front/back normal-coloured renders of a few frames (normalised frame)."""
     from drape.normalise import body_frame
