@@ -20,3 +20,14 @@ def anny_template():
     from drape.template import BodyTemplate
 
     return BodyTemplate.load(ROOT / "models" / "assets" / "anny_default.npz")
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Toy-sized torch work: one thread (more only add overhead on 2 shared cores)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -17,12 +17,7 @@ from export.testing import make_smoke_bundle, make_smoke_run
 from service.bundle import Bundle, unit_grid
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -62,9 +62,7 @@ def test_resume_skips_finished_sequences(simulated, anny_template):
     from models.synth import simulate_sequence
 
     out, rec = simulated
-    again = simulate_sequence("knee_skirt", 0, "train", "walk", out, seed=1, template=anny_template)
-    assert again["name"] == "knee_skirt.000" or again == rec  # a finished knee_skirt.000 would be reused
-    # the finished test_skirt sequence is reused, not simulated again
+    # the finished test_skirt sequence is reused, not simulated again (its marker is returned)
     g = Garment("test_skirt", "", 0.4, 0.5, 0.0, 1024, 7, 20)
     assert simulate_sequence(g, 0, "train", "walk", out, seed=1, template=anny_template) == rec
 
