@@ -148,11 +148,13 @@ def summarise(rows: list[dict]) -> dict:
 
 def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
              num_points: int | None = None, max_frames: int = 0, render_dir: str | Path | None = None,
-             device: str = "cpu", progress: bool = True, generated_points: int | None = None) -> dict:
+             device: str = "cpu", progress: bool = True, generated_points: int | None = None,
+             every: int = 1) -> dict:
     """Evaluate a run folder on a dataset split; returns the JSON-able results dict.
 
     ``generated_points`` overrides the generator's point count (default: the run's
-    ``eval.generated_points``, else each garment's ``num_generated``).
+    ``eval.generated_points``, else each garment's ``num_generated``).  ``every`` keeps every n-th
+    test frame of each garment (consecutive 60 fps frames are nearly identical), then ``max_frames``.
     """
     from .train import load_run
 
@@ -174,6 +176,7 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
     ds = FrameDataset(data, split, tpl, wanted)
     per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
     seen: dict[str, int] = {g: 0 for g in wanted}
+    order: dict[str, int] = {}
     iterator = range(len(ds))
     if progress:
         from tqdm import tqdm
@@ -183,7 +186,8 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
     for i in iterator:
         gi_ds, path = ds.items[i]
         name = wanted[gi_ds]
-        if max_frames and seen[name] >= max_frames:
+        order[name] = order.get(name, -1) + 1
+        if order[name] % every or (max_frames and seen[name] >= max_frames):
             continue
         seen[name] += 1
         s = ds[i]
@@ -221,6 +225,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--garments", nargs="+")
     p.add_argument("--num-points", type=int, help="points after FPS (default: the run's eval.num_points)")
     p.add_argument("--max-frames", type=int, default=0, help="at most this many frames per garment (0 = all)")
+    p.add_argument("--every", type=int, default=1, help="keep every n-th test frame of each garment")
     p.add_argument("--generated-points", type=int,
                    help="generator points per frame (default: the run's eval.generated_points, else the garment's)")
     p.add_argument("--render", help="folder for a front/back render of the first frame of each garment")
@@ -233,7 +238,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.run, args.data, args.split, args.garments, args.num_points, args.max_frames,
-                   args.render, args.device, progress=not args.quiet, generated_points=args.generated_points)
+                   args.render, args.device, progress=not args.quiet, generated_points=args.generated_points,
+                   every=args.every)
     for g, m in list(res["garments"].items()) + [("overall", res["overall"])]:
         print(f"{g:>16}: " + "  ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in METRICS)
               + f"  ({m['frames']} frames)")
