@@ -81,6 +81,8 @@ def test_golden_default_bundle():
     with make_client(DEFAULT_BUNDLE) as c:
         name = c.get("/v1/examples").json()["examples"][0]
         ex = c.get(f"/v1/examples/{name}").json()
-        out = c.post("/v1/clothe", json={**ex, "num_points": 20000, "selection": "stable"})
+        # all merged points (no point selection): a farthest-point choice could flip on another CPU's
+        # last-ulp differences, the merged cloud itself is compared within the tolerances
+        out = c.post("/v1/clothe", json={**ex, "num_points": None})
         assert out.status_code == 200, out.text[:300]
     golden_check(f"default_{name}", out.json(), DEFAULT_BUNDLE)
