@@ -174,13 +174,8 @@ class DrapeClient:
                 out.append(PointCloud(p.copy(), q.copy(), lab.copy()))
                 off += 25 * n
             return out
-        body = {"frames": [self._frame_json(f, None, "default", None) for f in frames]}
-        if garment is not None:
-            body["garment"] = garment
-        if num_points != "default":
-            body["num_points"] = num_points
-        if selection:
-            body["selection"] = selection
+        body = {"frames": [self._frame_json(f, None, "default", None) for f in frames],
+                **self._frame_json(None, garment, num_points, selection)}
         r = self.http.post("/v1/clothe/batch", json=body)
         _raise_for(r)
         return [self._cloud(f) for f in r.json()["frames"]]
