@@ -121,13 +121,10 @@ def build_anny_template(num_points: int = DEFAULT_NUM_POINTS, seed: int = 0) -> 
     seg = {"head": ["head", "eye_back.L", "eye_back.R", "eye_front.L", "eye_front.R", "eye_cavity.L",
                     "eye_cavity.R", "mouth_cavity", "tongue"],
            "left_hand": ["hand.L"], "right_hand": ["hand.R"], "left_foot": ["foot.L"], "right_foot": ["foot.R"]}
-    body_mask = get_face_segmentation_mask(m, ["body"]).numpy()
     for part, labels in seg.items():
         mask = get_face_segmentation_mask(m, labels).numpy()
         face_parts[mask] = PART[part]
         vert_parts[np.unique(faces[mask])] = PART[part]
-    # a body face whose skinning says "hand/head/foot" but whose segmentation says body: keep skinning
-    del body_mask
 
     point_face, point_bary = sample_surface_points(verts, faces, num_points, seed=seed)
     mirror, _ = mirror_map(verts, axis=0)

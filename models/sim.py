@@ -109,7 +109,6 @@ class ClothSim:
 
     def step_frame(self, kin_next: np.ndarray) -> np.ndarray:
         """Advance one frame towards the kinematic targets ``kin_next``; return cloth positions (Nc, 3)."""
-        wp = self.wp
         t0 = time.perf_counter()
         prev = self._prev_kin if self._prev_kin is not None else kin_next
         vel = (kin_next - prev) * self.p.fps

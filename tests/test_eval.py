@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from models import evaluate as ev
 from models import train as train_mod

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from drape.normalise import body_frame
 from export import onnx_export, parity
