@@ -169,21 +169,13 @@ def topological_sort(graph) -> None:
 # ----------------------------------------------------------------------------- measurements
 
 
-def merged_cloud(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str) -> np.ndarray:
-    """The clothed cloud of sample ``b`` (body points of the allowed regions + generated points)."""
-    keep = cut != 2 if model_variant == "hybrid" else np.ones(len(cut), bool)
-    parts = [out["points"][b][keep]]
-    if "gen_points" in out:
-        parts.append(out["gen_points"][b])
-    return np.concatenate(parts)
+def merged_cloud(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str):
+    """The clothed cloud of sample ``b`` (drape.merge.merge: the service's own merge rule)."""
+    from drape.merge import merge
 
-
-def merged_normals(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str) -> np.ndarray:
-    keep = cut != 2 if model_variant == "hybrid" else np.ones(len(cut), bool)
-    parts = [out["normals"][b][keep]]
-    if "gen_normals" in out:
-        parts.append(out["gen_normals"][b])
-    return np.concatenate(parts)
+    g, gn = out.get("gen_points"), out.get("gen_normals")
+    return merge(out["points"][b], out["normals"][b], cut, None if g is None else g[b],
+                 None if gn is None else gn[b], variant=model_variant)
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -219,12 +211,11 @@ def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global
                 worst_p = max(worst_p, float(np.abs(a[kp] - b[kp]).max()))
                 worst_n = max(worst_n, float(np.abs(a[kn] - b[kn]).max()))
         cut = cut_maps[f.garment]
-        pa, pb = merged_cloud(a, 0, cut, model_variant), merged_cloud(b, 0, cut, model_variant)
-        cd_between.append(chamfer(pa, pb))
+        ma, mb = merged_cloud(a, 0, cut, model_variant), merged_cloud(b, 0, cut, model_variant)
+        cd_between.append(chamfer(ma.points, mb.points))
         if f.scan_pc is not None:
-            na, nb = merged_normals(a, 0, cut, model_variant), merged_normals(b, 0, cut, model_variant)
-            cd_ref.append(cd_nml(pa, na, f.scan_pc, f.scan_n)[0])
-            cd_var.append(cd_nml(pb, nb, f.scan_pc, f.scan_n)[0])
+            cd_ref.append(cd_nml(ma.points, ma.normals, f.scan_pc, f.scan_n)[0])
+            cd_var.append(cd_nml(mb.points, mb.normals, f.scan_pc, f.scan_n)[0])
     out = {"max_abs_points_m": worst_p, "max_abs_normals": worst_n,
            "cd_to_fp32_m2": float(np.mean(cd_between)), "frames": len(frames)}
     if cd_ref:
