@@ -13,13 +13,15 @@ EVERY=${EVERY:-10}  # every 10th test frame (consecutive 60 fps frames are nearl
 [ -f "$DATA/summary.json" ] || $DRAPE synth --all --out "$DATA" --png-dir docs/img
 $DRAPE cutmap --data "$DATA" --png-dir docs/img
 mkdir -p "$RUNS"
-steps=()
-[ -n "$STEPS" ] && steps=(--steps "$STEPS")
-for v in hybrid deform-only no-cutmap; do
-  $DRAPE train --preset cpu --data "$DATA" --out "$RUNS/$v" --variant "$v" --threads 1 --quiet --resume "${steps[@]}" \
-    > "$RUNS/$v.log" 2>&1 &
+# two passes, as the committed results were made: 450 steps, then resumed to 750 (the cosine schedule
+# restarts over the new total)
+for total in "$STEPS" 750; do
+  for v in hybrid deform-only no-cutmap; do
+    $DRAPE train --preset cpu --data "$DATA" --out "$RUNS/$v" --variant "$v" --threads 1 --quiet --resume --steps "$total" \
+      >> "$RUNS/$v.log" 2>&1 &
+  done
+  wait
 done
-wait
 for v in hybrid deform-only no-cutmap; do
   $DRAPE eval "$RUNS/$v" --data "$DATA" --json "$RUNS/$v/eval.json" --every "$EVERY" --threads 1 --quiet &
 done
