@@ -110,7 +110,8 @@ def _weight_matrix(skin_idx: np.ndarray, skin_w: np.ndarray, bones: int):
 
 
 def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
-                   parents: np.ndarray, min_weight: float = 1.0, min_ratio: float = 1e-3) -> np.ndarray:
+                   parents: np.ndarray, min_weight: float = 1.0, min_ratio: float = 1e-3,
+                   weight_matrix=None) -> np.ndarray:
     """Per-bone weighted Kabsch rotations, vectorised over bones.
 
     Args:
@@ -118,13 +119,14 @@ def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarra
         skin_idx: (V, K) int bone ids; skin_w: (V, K) float weights; parents: (J,) int.
         min_weight: a bone whose weights sum to less than this takes its parent's rotation;
         min_ratio: so does one whose point spread is nearly degenerate (second/first singular value).
+        weight_matrix: optional precomputed ``_weight_matrix(skin_idx, skin_w, J)`` (the same weights).
     Returns:
         (J, 3, 3) float64 rotations taking canonical to posed directions.
     """
     J = len(parents)
     c = canonical.astype(np.float64)
     p = posed.astype(np.float64)
-    Wm = _weight_matrix(skin_idx, skin_w, J)  # (J, V) sparse
+    Wm = weight_matrix if weight_matrix is not None else _weight_matrix(skin_idx, skin_w, J)  # (J, V) sparse
     feats = np.concatenate([np.ones((len(c), 1)), c, p, (c[:, :, None] * p[:, None, :]).reshape(-1, 9)], 1)
     acc = np.asarray(Wm @ feats)  # (J, 16): weight sum, sum w c, sum w p, sum w c p^T
     W = acc[:, 0]
@@ -185,6 +187,17 @@ def one_ring_vtransf(posed: np.ndarray, canonical: np.ndarray, faces: np.ndarray
 FIT_POWER = 3
 
 
+def _fit_weights(template: BodyTemplate):
+    """w**FIT_POWER (V, K) and its (J, V) sparse matrix, built once per template (they depend on
+    nothing else) and kept on the template object, so per-frame estimates do not rebuild them."""
+    cached = template.__dict__.get("_fit_weights")
+    if cached is None:
+        w = template.skin_w ** FIT_POWER
+        cached = (w, _weight_matrix(template.skin_idx, w, len(template.bone_names)))
+        template.__dict__["_fit_weights"] = cached
+    return cached
+
+
 def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate) -> np.ndarray:
     """Per-vertex local->world rotations of a posed body.
 
@@ -196,8 +209,9 @@ def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTem
         (V, 3, 3) float32 rotations.
     """
     if template.has_skinning:
-        rot = bone_rotations(posed, canonical, template.skin_idx, template.skin_w ** FIT_POWER,
-                             template.bone_parents, min_weight=0.1)
+        w, wm = _fit_weights(template)
+        rot = bone_rotations(posed, canonical, template.skin_idx, w, template.bone_parents, min_weight=0.1,
+                             weight_matrix=wm)
         return blend_rotations(rot, template.skin_idx, template.skin_w)
     return one_ring_vtransf(posed, canonical, template.faces)
 

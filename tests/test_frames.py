@@ -86,3 +86,17 @@ def test_normalisation_is_translation_and_yaw_invariant(anny_template):
     # the rest body is already normalised: root near the origin, no yaw
     fr0 = body_frame(tpl.verts, tpl)
     assert np.abs(rotation_angle_deg(fr0.rotation, np.eye(3))) < 1.0
+
+
+def test_cached_fit_weights_give_the_uncached_result(anny_template):
+    """estimate_vtransf keeps its per-template weight matrix; the result equals a fresh build."""
+    from drape.frames import FIT_POWER, blend_rotations
+
+    tpl = anny_template
+    rng = np.random.default_rng(4)
+    posed = tpl.verts @ axis_angle_matrix([0, 0, 1], 0.5).T.astype(np.float32) + rng.normal(
+        scale=0.003, size=tpl.verts.shape).astype(np.float32)
+    first, second = estimate_vtransf(posed, tpl.verts, tpl), estimate_vtransf(posed, tpl.verts, tpl)
+    rot = bone_rotations(posed, tpl.verts, tpl.skin_idx, tpl.skin_w ** FIT_POWER, tpl.bone_parents, min_weight=0.1)
+    np.testing.assert_array_equal(first, second)
+    np.testing.assert_allclose(first, blend_rotations(rot, tpl.skin_idx, tpl.skin_w), atol=1e-6)
