@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from drape.template import PART, UNCLOTHED_PARTS, BodyTemplate
+from drape.template import UNCLOTHED_PARTS, BodyTemplate
 
 UNCLOTHED, DEFORMED, GENERATED = 0, 1, 2
 _LOWER = ("torso", "left_upper_leg", "right_upper_leg", "left_lower_leg", "right_lower_leg")
@@ -177,7 +177,3 @@ def run(args: argparse.Namespace) -> int:
             shutil.copyfile(args.data / g / "cut_map.png", args.png_dir / f"cut_map_{g}.png")
         print(g, json.dumps(report[g]))
     return 0
-
-
-# keep PART referenced for readers of the band rule: the lower body is these parts
-assert all(p in PART for p in _LOWER)

@@ -55,7 +55,6 @@ class ClothSim:
         import newton
         import warp as wp
 
-        self.wp, self.newton = wp, newton
         self.p = params or SimParams()
         self.cloth = cloth
         self.pin_vertex, self.pin_offset = pin_vertex, pin_offset.astype(np.float64)
