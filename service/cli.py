@@ -78,7 +78,7 @@ def run(args) -> int:
     if settings.log_format == "json":  # uvicorn's own lines in the same JSON shape as the service's
         common["log_config"] = {
             "version": 1, "disable_existing_loggers": False,
-            "formatters": {"json": {"()": "service.app.JsonFormatter"}},
+            "formatters": {"json": {"()": "service.logs.JsonFormatter"}},
             "handlers": {"stderr": {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}},
             "loggers": {"uvicorn": {"handlers": ["stderr"], "level": settings.log_level.upper(), "propagate": False},
                         "uvicorn.error": {"level": settings.log_level.upper()}}}

@@ -46,7 +46,7 @@ import numpy as np
 
 from drape.merge import LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED
 
-from .inference import ApiError
+from .errors import ApiError
 
 JSON = "application/json"
 OCTET = "application/octet-stream"

@@ -42,25 +42,11 @@ from drape.merge import SELECTIONS, Merged, StableSelector, merge, merged_count,
 from drape.normalise import Frame, body_frame
 from service.bundle import unit_grid
 
+from .errors import ApiError, bad
+
 GRAPHS = ("pose_encoder", "shape_decoder", "generator")
 #: largest |coordinate| accepted, metres (beyond it float32 loses millimetres)
 MAX_COORD = 1.0e4
-
-
-class ApiError(Exception):
-    """A request the service refuses: HTTP ``status``, a short ``error`` and a ``detail`` that says
-    what was expected."""
-
-    def __init__(self, status: int, error: str, detail: str = "", headers: dict | None = None):
-        super().__init__(f"{error}: {detail}" if detail else error)
-        self.status, self.error, self.detail, self.headers = status, error, detail, headers or {}
-
-    def body(self) -> dict:
-        return {"error": self.error, "detail": self.detail}
-
-
-def bad(detail: str, error: str = "invalid request", status: int = 422) -> ApiError:
-    return ApiError(status, error, detail)
 
 
 # ------------------------------------------------------------------------------------ the bundle
@@ -147,8 +133,9 @@ class Garment:
 
 
 @dataclass
-class FrameInput:
-    """One frame to clothe (world frame)."""
+class PreparedFrame:
+    """One frame to clothe, resolved against the bundle (world frame); requests arrive as
+    :class:`service.requests.FrameInput` and become this in ``FrameInput.prepare``."""
 
     vertices: np.ndarray  # (V, 3) float32
     garment: Garment
@@ -342,7 +329,7 @@ class Engine:
                       error="num_points out of range")
         return int(n)
 
-    def validate_frame(self, f: FrameInput) -> FrameInput:
+    def validate_frame(self, f: PreparedFrame) -> PreparedFrame:
         V = self.V
         f.vertices = as_array(f.vertices, (V, 3), "vertices")
         if f.canonical is not None:
@@ -404,7 +391,7 @@ class Engine:
             return "default"
         return hashlib.sha1(np.ascontiguousarray(cano, np.float32).tobytes()).hexdigest()[:16]
 
-    def run(self, frames: list[FrameInput]) -> list[FrameOutput]:
+    def run(self, frames: list[PreparedFrame]) -> list[FrameOutput]:
         """Clothe validated frames (:meth:`validate_frame`) in one batched inference."""
         if not frames:
             return []
@@ -463,7 +450,7 @@ class Engine:
             g = self.garment(i) if self.names else None
             if g is None:
                 break
-            f = self.validate_frame(FrameInput(body.copy(), g, num_points=-1, selection="stable"))
+            f = self.validate_frame(PreparedFrame(body.copy(), g, num_points=-1, selection="stable"))
             self.run([f])
         self.ready.set()
         return time.perf_counter() - t0

@@ -1,6 +1,10 @@
-"""OpenAPI description of the service: pydantic models of the JSON bodies (for the document only --
-the handlers parse bodies themselves so that JSON, raw float32 and .npy share one route and every
-error names what was expected), binary bodies, examples, tags.
+"""OpenAPI description of the service: pydantic models of the JSON bodies, binary bodies,
+examples, tags.
+
+The bodies are parsed by :mod:`service.requests` (``FrameInput``, ``BatchInput``: one model for
+every transport, so that JSON, raw float32, .npy, OIP and the stream share its rules and every
+error names what was expected); :class:`Frame` and :class:`BatchRequest` here document those
+models' fields with JSON types (tests/test_service_requests.py holds the field sets equal).
 """
 
 from __future__ import annotations

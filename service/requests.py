@@ -1,0 +1,237 @@
+"""One request model for every transport: :class:`FrameInput` (a frame), built from a JSON body,
+query strings, OIP tensors and parameters or WebSocket messages, and validated here once.
+
+* :class:`FrameOptions` -- ``garment``, ``num_points``, ``selection``: the options every transport
+  takes (query strings, batch defaults, OIP request parameters, the stream's config);
+* :class:`FrameInput` -- the options plus the body: ``vertices`` (V, 3) or ``pose`` (Anny rig
+  parameters), optional ``canonical_vertices`` (V, 3) and ``vtransf`` (V, 3, 3);
+* :meth:`FrameInput.prepare` resolves it against the loaded bundle (garment, point count, shapes)
+  into the engine's :class:`service.inference.PreparedFrame`.
+
+The rules, the same everywhere:
+
+* ``garment``: a name, a garment object, or that object as a JSON string (query strings, OIP BYTES);
+  absent: the batch default, else the bundle's first garment;
+* ``num_points``: an integer; ``null`` / ``"all"`` / ``"none"`` / ``"null"``: all merged points;
+  absent: the batch default, else the bundle's default N (``-1``);
+* ``selection``: ``stable`` | ``fps``; absent: the batch default, else ``DRAPE_DEFAULT_SELECTION``;
+* a batch has 1..``DRAPE_MAX_BATCH`` frames (:func:`check_batch`).
+
+Every refusal is an :class:`service.errors.ApiError` (422) that names what was expected; the
+validators raise it directly, so the messages are ours, not pydantic's.  The OpenAPI document
+describes the JSON body with :class:`service.schemas.Frame`, whose fields are these
+(``tests/test_service_requests.py`` holds them equal).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
+
+from drape.merge import SELECTIONS
+
+from . import formats as fm
+from .errors import ApiError, bad
+from .inference import PreparedFrame
+
+ALL_POINTS = ("all", "none", "null")
+
+
+def check_batch(n: int, max_batch: int) -> None:
+    """ApiError unless 1 <= n <= max_batch (DRAPE_MAX_BATCH)."""
+    if n < 1 or n > max_batch:
+        raise bad(f"a batch must have 1..{max_batch} frames (DRAPE_MAX_BATCH), got {n}", error="batch size out of range")
+
+
+def garment_spec(v):
+    """A garment value as sent -> name | object | None (a JSON object string is parsed)."""
+    if isinstance(v, str) and v.lstrip().startswith("{"):
+        return fm.loads_json(v.encode())
+    if v is not None and not isinstance(v, (str, dict)):
+        raise bad(f"garment must be a name, {{\"mix\": {{...}}}} or {{\"code\": [...]}}, got {type(v).__name__}")
+    return v
+
+
+def num_points_value(v):
+    """A num_points value as sent -> int | None (all merged points); -1 stays the bundle default."""
+    if v is None:
+        return None
+    if isinstance(v, str):
+        if v.strip().lower() in ALL_POINTS:
+            return None
+        try:
+            return int(v)
+        except ValueError:
+            raise bad(f"num_points must be an integer or 'all', got {v!r}", error="num_points out of range") from None
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise bad(f"num_points must be an integer or null / 'all' (all merged points), got {v!r}",
+                  error="num_points out of range")
+    return v
+
+
+class FrameOptions(BaseModel):
+    """What to make of a body: garment, point count and selection (None: not given here)."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True, validate_default=False)
+    #: what the error message calls the object ("body", "batch", "config", "query", "parameters")
+    what: ClassVar[str] = "options"
+    #: keys a transport may carry besides the fields (not validated here)
+    passthrough: ClassVar[frozenset] = frozenset()
+
+    garment: Any = None
+    num_points: Any = -1
+    selection: str | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_fields(cls, obj):
+        if not isinstance(obj, dict):
+            raise bad(f"{cls.what} must be a JSON object with {cls._expected()}, got {type(obj).__name__}")
+        extra = set(obj) - set(cls.model_fields) - cls.passthrough
+        if extra:
+            raise bad(f"unknown fields {sorted(extra)} in the {cls.what}; expected {cls._expected()}")
+        return {k: v for k, v in obj.items() if k not in cls.passthrough}
+
+    @classmethod
+    def _expected(cls) -> str:
+        return ", ".join(sorted(cls.model_fields))
+
+    @field_validator("garment", mode="before")
+    @classmethod
+    def _garment(cls, v):
+        return garment_spec(v)
+
+    @field_validator("num_points", mode="before")
+    @classmethod
+    def _num_points(cls, v):
+        return num_points_value(v)
+
+    @field_validator("selection", mode="before")
+    @classmethod
+    def _selection(cls, v):
+        if v == "":
+            return None
+        if v is not None and v not in SELECTIONS:
+            raise bad(f"selection must be one of {', '.join(SELECTIONS)}, got {v!r}")
+        return v
+
+    @classmethod
+    def parse(cls, obj, where: str = ""):
+        """A dict (JSON object, query, parameters) -> the model; ApiError prefixed with ``where``."""
+        try:
+            return cls.model_validate(obj)
+        except ApiError as e:
+            e.detail = where + e.detail
+            raise
+        except ValidationError as e:  # a type pydantic refused before our validators saw it
+            raise bad(f"{where}{cls.what}: {e.errors()[0]['loc']}: {e.errors()[0]['msg']}") from None
+
+    @classmethod
+    def from_query(cls, q, allowed_extra: tuple = ("format", "token")) -> FrameOptions:
+        """Query parameters (binary bodies, the stream) -> options; unknown names refused."""
+        extra = set(q.keys()) - set(FrameOptions.model_fields) - set(allowed_extra)
+        if extra:
+            raise bad(f"unknown query parameters {sorted(extra)}; expected garment, num_points, selection"
+                      + "".join(f", {a}" for a in allowed_extra if a != "token"))
+        return FrameOptions.parse({k: q.get(k) for k in FrameOptions.model_fields if q.get(k) is not None})
+
+    def given(self) -> dict:
+        """The options this object sets (for defaults further down)."""
+        return {k: getattr(self, k) for k in self.model_fields_set & set(FrameOptions.model_fields)}
+
+    def merged(self, defaults: FrameOptions | None) -> dict:
+        """Options with the gaps filled from ``defaults`` (a batch's or a connection's)."""
+        out = {"garment": None, "num_points": -1, "selection": None}
+        if defaults is not None:
+            out.update(defaults.given())
+        out.update(self.given())
+        return out
+
+
+class FrameInput(FrameOptions):
+    """One frame to clothe, as sent (world frame); arrays are checked against the bundle in
+    :meth:`prepare`."""
+
+    what: ClassVar[str] = "body"
+
+    vertices: Any = None  # (V, 3) nested lists or float32 array
+    pose: Any = None  # Anny rig parameters {rotations, translation}
+    canonical_vertices: Any = None  # (V, 3) rest pose, template frame
+    vtransf: Any = None  # (V, 3, 3) local -> world rotations
+
+    @classmethod
+    def _expected(cls) -> str:
+        return ", ".join(sorted(cls.model_fields))
+
+    def prepare(self, engine, default_selection: str, defaults: FrameOptions | None = None, rig=None,
+                rig_error: str = "", where: str = "") -> PreparedFrame:
+        """Resolve against the loaded bundle -> :class:`PreparedFrame`; ApiError prefixed with ``where``."""
+        try:
+            opts = self.merged(defaults)
+            garment = engine.resolve_garment(opts["garment"])
+            has_v, has_p = self.vertices is not None, self.pose is not None
+            if has_v == has_p:
+                raise bad(f"send exactly one of 'vertices' ({engine.V}, 3) or 'pose' (Anny rig parameters)")
+            verts, vtransf = self.vertices, self.vtransf
+            if has_p:
+                from .posing import PoseError
+
+                if rig is None:
+                    raise bad(f"this bundle cannot pose bodies: {rig_error}")
+                try:
+                    verts, vt = rig.pose(self.pose)
+                except PoseError as e:
+                    raise bad(str(e)) from None
+                vtransf = vt if vtransf is None else vtransf
+            f = PreparedFrame(verts, garment, self.canonical_vertices, vtransf, opts["num_points"],
+                              opts["selection"] or default_selection)
+            return engine.validate_frame(f)
+        except ApiError as e:
+            e.detail = where + e.detail
+            raise
+
+
+class BatchInput(FrameOptions):
+    """``{"frames": [FrameInput, ...]}`` plus defaults for the frames without their own."""
+
+    what: ClassVar[str] = "batch"
+
+    frames: list[Any]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _has_frames(cls, obj):
+        if not isinstance(obj, dict) or not isinstance(obj.get("frames"), list):
+            raise bad("batch body must be {\"frames\": [{\"vertices\": ...}, ...]} (+ optional garment, num_points, "
+                      "selection defaults)")
+        return obj
+
+    def frame_inputs(self, max_batch: int) -> list[FrameInput]:
+        check_batch(len(self.frames), max_batch)
+        return [FrameInput.parse(fr, f"frames[{i}]: ") for i, fr in enumerate(self.frames)]
+
+
+class StreamConfig(FrameOptions):
+    """A WebSocket config message (or the connection's query): options, smoothing, rest pose."""
+
+    what: ClassVar[str] = "config"
+    passthrough: ClassVar[frozenset] = frozenset({"type"})
+
+    smoothing: Any = 0.0
+    canonical_vertices: Any = None
+
+    @field_validator("smoothing", mode="before")
+    @classmethod
+    def _smoothing(cls, v):
+        import math
+
+        if isinstance(v, str):
+            try:
+                v = float(v or 0.0)
+            except ValueError:
+                raise bad(f"smoothing must be a number in [0, 1), got {v!r}") from None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= v < 1.0) or not math.isfinite(v):
+            raise bad(f"smoothing must be a number in [0, 1) (weight of the previous frame's generated points), "
+                      f"got {v!r}")
+        return float(v)

@@ -1,0 +1,187 @@
+"""The WebSocket /v1/stream: binary frames in, clothed frames out, latest frame wins.
+
+Protocol (docs/SERVICE.md): the connection's query (``garment``, ``num_points``, ``selection``,
+``smoothing``) and later ``{"type": "config", ...}`` text messages are
+:class:`service.requests.StreamConfig`; each binary message is one frame (``fm.ws_decode_request``),
+answered by ``fm.ws_encode_response`` or a JSON ``{"type": "error" | "dropped", "frame_id": ...}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+
+import numpy as np
+from fastapi import APIRouter, Depends, WebSocket
+from starlette.websockets import WebSocketDisconnect
+
+from .. import formats as fm
+from ..errors import ApiError, bad
+from ..inference import PreparedFrame, as_array
+from ..logs import request_id_var
+from ..requests import StreamConfig
+from ..state import ServiceState, ws_state
+
+log = logging.getLogger("drape.service")
+router = APIRouter()
+
+
+class StreamSettings:
+    """A connection's current options (applied on the event loop, snapshotted per frame)."""
+
+    def __init__(self, state: ServiceState, query):
+        self.state = state
+        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing") if query.get(k) is not None}
+        start = StreamConfig.parse(q)
+        self.garment_spec = start.garment
+        self.num_points = start.num_points
+        self.selection = start.selection or state.settings.default_selection
+        self.smoothing = start.smoothing if "smoothing" in start.model_fields_set else 0.0
+        self.canonical = None
+        self.version = 0
+        self.apply(StreamConfig())
+
+    def apply(self, cfg: StreamConfig) -> None:
+        """Apply a validated config message (fields it does not set keep their values)."""
+        eng = self.state.engine
+        given = cfg.model_fields_set
+        spec = cfg.garment if "garment" in given else self.garment_spec
+        garment = eng.resolve_garment(spec)
+        n = eng.check_num_points(cfg.num_points if "num_points" in given else self.num_points, garment)
+        sel = (cfg.selection or self.state.settings.default_selection) if "selection" in given else self.selection
+        sm = cfg.smoothing if "smoothing" in given else self.smoothing
+        if sm > 0 and sel != "stable":
+            raise bad("smoothing needs selection 'stable' (same index = same point across frames)")
+        cano = self.canonical
+        if "canonical_vertices" in given:
+            cano = None if cfg.canonical_vertices is None else as_array(cfg.canonical_vertices, (eng.V, 3),
+                                                                         "canonical_vertices")
+        self.garment_spec, self.garment, self.num_points, self.selection = spec, garment, n, sel
+        self.smoothing, self.canonical = float(sm), cano
+        self.prev = None
+        self.version += 1
+
+    def describe(self) -> dict:
+        return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
+                "selection": self.selection, "smoothing": self.smoothing,
+                "custom_body": self.canonical is not None, "vertices": self.state.engine.V}
+
+    def snapshot(self) -> dict:
+        return {"garment": self.garment, "canonical": self.canonical, "num_points": self.num_points,
+                "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version}
+
+
+def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
+    """One binary stream message -> (encoded response, (points, normals) for smoothing)."""
+    eng = state.engine
+    _, verts = fm.ws_decode_request(msg, eng.V)
+    # the options were validated when the config arrived; only the body is new
+    f = PreparedFrame(verts, snap["garment"], snap["canonical"], None, snap["num_points"], snap["selection"])
+    o = eng.run([eng.validate_frame(f)])[0]
+    pts, nml = o.points, o.normals
+    a, prev = snap["smoothing"], snap["prev"]
+    if a > 0 and prev is not None and prev[0].shape == pts.shape:
+        g = o.labels == 2
+        pts = pts.copy()
+        nml = nml.copy()
+        pts[g] = a * prev[0][g] + (1 - a) * pts[g]
+        nn = a * prev[1][g] + (1 - a) * nml[g]
+        nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+    state.metrics.frames.inc()
+    return fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable"), (pts, nml)
+
+
+@router.websocket("/v1/stream")
+async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None:
+    await ws.accept()
+    if state.engine is None:
+        await ws.send_text(json.dumps({"type": "error", "frame_id": None, "error": "not ready",
+                                       "detail": state.not_ready_reason()}))
+        await ws.close(1013)
+        return
+    state.metrics.streams.inc()
+    pending: dict = {"msg": None}
+    wake = asyncio.Event()
+    closed = asyncio.Event()
+
+    async def send_json(d):
+        await ws.send_text(json.dumps(d))
+
+    try:
+        cfg = StreamSettings(state, ws.query_params)
+    except ApiError as e:
+        await send_json({"type": "error", "frame_id": None, **e.body()})
+        await ws.close(1008)
+        state.metrics.streams.dec()
+        return
+    await send_json(cfg.describe())
+
+    async def worker():
+        while True:
+            await wake.wait()
+            wake.clear()
+            msg, pending["msg"] = pending["msg"], None
+            if msg is None:
+                if closed.is_set():
+                    return
+                continue
+            fid = int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else 0
+            snap = cfg.snapshot()
+            try:
+                async with state.admit():
+                    out, last = await state.run(infer_frame, state, fid, msg, snap)
+                if snap["smoothing"] > 0 and cfg.version == snap["version"]:
+                    cfg.prev = last
+                await ws.send_bytes(out)
+            except ApiError as e:
+                await send_json({"type": "error", "frame_id": fid, **e.body()})
+            except (WebSocketDisconnect, RuntimeError):
+                return
+            except Exception as e:  # noqa: BLE001 - report, keep the connection
+                log.exception("stream frame failed")
+                await send_json({"type": "error", "frame_id": fid, "error": "internal error",
+                                 "detail": f"{type(e).__name__}; request id {request_id_var.get()}"})
+
+    task = asyncio.create_task(worker())
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+            if msg.get("bytes") is not None:
+                data = msg["bytes"]
+                if len(data) > state.settings.max_body_bytes:
+                    await send_json({"type": "error", "frame_id": None, "error": "frame too large",
+                                     "detail": f"frames are limited to {state.settings.max_body_bytes} bytes"})
+                    continue
+                if pending["msg"] is not None:  # latest frame wins
+                    old = pending["msg"]
+                    state.metrics.dropped.inc()
+                    await send_json({"type": "dropped", "frame_id": int.from_bytes(old[4:8], "little")
+                                     if len(old) >= 8 else None, "detail": "replaced by a newer frame"})
+                pending["msg"] = data
+                wake.set()
+            elif msg.get("text") is not None:
+                try:
+                    obj = json.loads(msg["text"])
+                    if not isinstance(obj, dict) or obj.get("type") != "config":
+                        raise bad("text messages must be {\"type\": \"config\", ...}")
+                    cfg.apply(StreamConfig.parse(obj))
+                    await send_json(cfg.describe())
+                except json.JSONDecodeError as e:
+                    await send_json({"type": "error", "frame_id": None, "error": "invalid request",
+                                     "detail": f"text message is not JSON: {e}"})
+                except ApiError as e:
+                    await send_json({"type": "error", "frame_id": None, **e.body()})
+    except WebSocketDisconnect:
+        pass
+    finally:
+        closed.set()
+        wake.set()
+        task.cancel()
+        try:
+            await task
+        except (asyncio.CancelledError, Exception):  # noqa: BLE001
+            pass
+        state.metrics.streams.dec()

@@ -1,0 +1,139 @@
+"""Per-app state and the dependencies that hand it to the routes.
+
+:class:`ServiceState` holds the settings, the :class:`service.inference.Engine`, the metrics and
+the admission counter; :func:`load` and :func:`warm_up` fill it (the lifespan calls them in a
+worker thread).  Routes reach it through ``Depends(get_state)`` (HTTP) or :func:`ws_state`
+(WebSocket), never through a closure.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+import time
+from contextlib import asynccontextmanager
+
+import anyio
+from fastapi import Request, WebSocket
+
+from .errors import ApiError
+from .inference import Engine, open_bundle
+from .metrics import Metrics
+from .settings import Settings
+
+log = logging.getLogger("drape.service")
+
+
+class ServiceState:
+    """Per-app state: settings, engine, metrics, admission counter."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.engine: Engine | None = None
+        self.bundle = None
+        self.rig = None
+        self.rig_error = "the bundle is not loaded"
+        self.inflight = 0
+        self.limiter: anyio.CapacityLimiter | None = None
+        self.draining = False
+        self.warmup_s: float | None = None
+        self.warmup_error: str | None = None
+        self.started = time.time()
+        self._stable_seen = 0
+
+    def sync_stable_metric(self) -> None:
+        """Count stable subsets computed since the last call (event-loop side, so exact)."""
+        if self.engine is not None:
+            n = self.engine.stable.computed
+            if n > self._stable_seen:
+                self.metrics.stable.inc(n - self._stable_seen)
+                self._stable_seen = n
+
+    @property
+    def ready(self) -> bool:
+        return self.engine is not None and self.engine.ready.is_set() and not self.draining
+
+    def not_ready_reason(self) -> str:
+        if self.draining:
+            return "draining: the server is shutting down"
+        if self.engine is None:
+            return "loading the bundle"
+        if self.warmup_error:
+            return f"warm-up failed: {self.warmup_error}"
+        return "warming up (first inference per garment)"
+
+    def require_engine(self) -> Engine:
+        if self.engine is None:
+            raise ApiError(503, "not ready", self.not_ready_reason(), {"Retry-After": str(self.settings.retry_after_s)})
+        return self.engine
+
+    @asynccontextmanager
+    async def admit(self):
+        """Admission control: 503 + Retry-After at once when DRAPE_MAX_IN_FLIGHT are in."""
+        self.require_engine()
+        if self.inflight >= self.settings.max_in_flight:
+            self.metrics.rejected.labels("busy").inc()
+            raise ApiError(503, "busy", f"{self.inflight} requests in flight (DRAPE_MAX_IN_FLIGHT="
+                           f"{self.settings.max_in_flight}); retry after {self.settings.retry_after_s} s",
+                           {"Retry-After": str(self.settings.retry_after_s)})
+        self.inflight += 1
+        self.metrics.inflight.set(self.inflight)
+        try:
+            yield
+        finally:
+            self.inflight -= 1
+            self.metrics.inflight.set(self.inflight)
+
+    async def run(self, fn, *args):
+        """Run blocking work in a worker thread, at most DRAPE_LANES at a time."""
+        ctx = contextvars.copy_context()
+        return await anyio.to_thread.run_sync(lambda: ctx.run(fn, *args), limiter=self.limiter)
+
+
+def load(state: ServiceState) -> None:
+    """Bundle -> backend -> engine (blocking; the lifespan calls it)."""
+    from .backends import create_backend
+    from .posing import PoseError, Rig
+
+    s = state.settings
+    t0 = time.perf_counter()
+    bundle = open_bundle(s.bundle)
+    backend = create_backend(s.backend, s.intra_op_threads, s.precision)
+    m = state.metrics
+
+    def observe(stage, sec):
+        m.observe_stage(stage, sec)
+
+    engine = Engine(bundle, backend, s.precision, observe=observe, max_generated=s.max_generated,
+                    stable_cache=s.stable_cache)
+    for name, sess in engine.sessions.items():
+        m.session_load.labels(name).set(sess.load_seconds)
+    try:
+        state.rig, state.rig_error = Rig(bundle.template), ""
+    except PoseError as e:
+        state.rig, state.rig_error = None, str(e)
+    state.bundle, state.engine = bundle, engine
+    log.info("bundle loaded", extra={"fields": {"bundle": str(s.bundle), "name": bundle.name,
+                                                "backend": backend.describe(), "seconds": round(time.perf_counter() - t0, 3)}})
+
+
+def warm_up(state: ServiceState) -> None:
+    """The warm-up inference; failures are kept for /readyz, not raised."""
+    try:
+        state.warmup_s = state.engine.warm_up()
+        state.metrics.ready.set(1)
+        log.info("warm-up done", extra={"fields": {"seconds": round(state.warmup_s, 3)}})
+    except Exception as e:  # noqa: BLE001 - reported by /readyz
+        state.warmup_error = f"{type(e).__name__}: {e}"
+        log.exception("warm-up failed")
+
+
+def get_state(request: Request) -> ServiceState:
+    """Dependency: the app's :class:`ServiceState`."""
+    return request.app.state.drape
+
+
+def ws_state(ws: WebSocket) -> ServiceState:
+    """Dependency for WebSocket routes: the app's :class:`ServiceState`."""
+    return ws.app.state.drape
