@@ -1,0 +1,43 @@
+# Test override (make docker-test): everything on the host network, loopback only -- no Docker
+# bridge.  Two replicas on two loopback ports, nginx in front with nginx.conf rendered for them by
+# docker/render_nginx.py (DRAPE_TEST_NGINX_CONF).
+#   docker-compose -f docker/compose.yaml -f docker/compose.test.yaml up -d --no-build
+services:
+  drape:
+    network_mode: host
+    deploy:
+      replicas: 1
+    command: ["--host", "127.0.0.1", "--port", "${DRAPE_TEST_PORT_A:-18181}"]
+    environment:
+      DRAPE_THREADS: "1"
+      DRAPE_DRAIN_S: "2"
+    healthcheck:
+      interval: 2s
+      retries: 30
+  drape-b:
+    image: ${DRAPE_IMAGE:-drape:latest}
+    network_mode: host
+    command: ["--host", "127.0.0.1", "--port", "${DRAPE_TEST_PORT_B:-18182}"]
+    environment:
+      DRAPE_THREADS: "1"
+      DRAPE_DRAIN_S: "2"
+      DRAPE_LOG_FORMAT: json
+    healthcheck:
+      test: ["CMD", "python3", "/opt/drape/healthcheck.py"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+      start_period: 60s
+    stop_grace_period: 45s
+  nginx:
+    image: ${DRAPE_NGINX_IMAGE:-drape-test-nginx}
+    network_mode: host
+    volumes:
+      - ${DRAPE_TEST_NGINX_CONF:-./nginx.conf}:/etc/nginx/nginx.conf:ro
+    depends_on:
+      drape-b:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:${DRAPE_TEST_PORT_LB:-18180}/nginx-health', timeout=2)"]
+      interval: 2s
+      retries: 15

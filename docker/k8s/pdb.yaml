@@ -1,0 +1,9 @@
+# Voluntary disruptions (node drains, upgrades) keep at least one replica serving.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: drape
+spec:
+  minAvailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: drape}
