@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.onnx_export", "export a trained run to an ONNX model bundle"),
     "export-triton": ("export.triton", "write a Triton model repository from a bundle"),
     "serve": ("service.cli", "run the HTTP service"),
+    "render": ("drape.render", "front/back PNG renders of a point cloud (file, dataset frame or service)"),
 }
 
 
@@ -38,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         module = importlib.import_module(SUBCOMMANDS[name][0])
     except ModuleNotFoundError as e:
-        print(f"drape {name}: needs {e.name!r}; install the extra: pip install 'drape[train]'", file=sys.stderr)
+        extra = "render" if name == "render" else "train"
+        print(f"drape {name}: needs {e.name!r}; install the extra: pip install 'drape[{extra}]'", file=sys.stderr)
         return 2
     p = argparse.ArgumentParser(prog=f"drape {name}", description=SUBCOMMANDS[name][1])
     module.add_arguments(p)
