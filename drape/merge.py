@@ -36,9 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
-LABEL_NAMES = {LABEL_UNCLOTHED: "unclothed", LABEL_DEFORMED: "deformed", LABEL_GENERATED: "generated"}
-VARIANTS = ("hybrid", "deform-only", "no-cutmap")
+from .bundle_format import LABEL_DEFORMED, LABEL_GENERATED, LABEL_NAMES, LABEL_UNCLOTHED  # noqa: F401
+from .bundle_format import MODEL_VARIANTS as VARIANTS
+
 SELECTIONS = ("stable", "fps")
 
 #: above this many source points, "fps" uses the bucket QuickFPS instead of exact FPS

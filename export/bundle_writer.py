@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drape.template import BodyTemplate
-from service.bundle import FORMAT_VERSION, MANIFEST, grid_shape, sha256_file
+from drape.bundle_format import FORMAT_VERSION, MANIFEST, grid_shape, sha256_file
 
 TEMPLATE_FILE, CODES_FILE, EXAMPLES_FILE = "template.npz", "garments.npz", "examples.npz"
 

@@ -25,27 +25,18 @@ graph constants.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from drape.bundle_format import GRAPH_NAMES, TensorInfo, expected_graph_specs  # noqa: F401
 from models.networks import NUM_LEG_PARTS, Dense, DrapeModel, Generator, _unit, fold_batchnorm_
 
-GRAPH_NAMES = ("pose_encoder", "shape_decoder", "generator")
 BATCH, GRID, GEN_POINTS = "B", "M", "KM"
 
 
-@dataclass(frozen=True)
-class TensorSpec:
-    """One graph input or output: name, shape (ints and dimension names), dtype."""
-
-    name: str
-    shape: tuple
-    dtype: str = "float32"
-
-    def to_json(self) -> dict:
-        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
+#: a graph input or output as the exporter writes it (the bundle format's record)
+TensorSpec = TensorInfo
 
 
 class FusedGenerator(nn.Module):
@@ -149,22 +140,14 @@ def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
 
 
 def graph_specs(model: DrapeModel) -> dict[str, dict[str, list[TensorSpec]]]:
-    """Input/output specs of each graph of a model, in the order of the forward arguments."""
+    """Input/output specs of each graph of a model, in the order of the forward arguments: the
+    bundle format's :func:`drape.bundle_format.expected_graph_specs` for this model's sizes (the
+    exported generator keeps its optional ``cano_verts``)."""
     V = int(model.codes.local_codes.shape[1])
     P = model.decoder.num_points
     C = model.pose_encoder.code_dim
     Cg, Cl = int(model.codes.global_codes.shape[1]), int(model.codes.local_codes.shape[2])
-    B = BATCH
-    verts = [TensorSpec("cano_verts", (B, V, 3)), TensorSpec("posed_verts", (B, V, 3))]
-    specs = {
-        "pose_encoder": {"inputs": verts, "outputs": [TensorSpec("pose_code", (B, V, C))]},
-        "shape_decoder": {
-            "inputs": [TensorSpec("pose_code", (B, V, C)), *verts, TensorSpec("vtransf", (B, V, 3, 3)),
-                       TensorSpec("code_global", (B, Cg)), TensorSpec("code_local", (B, V, Cl))],
-            "outputs": [TensorSpec("points", (B, P, 3)), TensorSpec("normals", (B, P, 3))]},
-    }
-    if model.generator is not None:
-        specs["generator"] = {
-            "inputs": [*verts, TensorSpec("code_global", (B, Cg)), TensorSpec("grid", (GRID, 2))],
-            "outputs": [TensorSpec("points", (B, GEN_POINTS, 3)), TensorSpec("normals", (B, GEN_POINTS, 3))]}
-    return specs
+    table = expected_graph_specs(V, P, C, Cg, Cl)
+    names = [g for g in GRAPH_NAMES if g != "generator" or model.generator is not None]
+    return {g: {side: [TensorSpec(n, tuple(shape), dtype) for n, shape, dtype, _optional in table[g][side]]
+                for side in ("inputs", "outputs")} for g in names}

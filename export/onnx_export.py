@@ -35,7 +35,8 @@ from .bundle_writer import (build_manifest, garment_entries, publish, staging_di
                             write_manifest, write_template)
 from .graphs import GRAPH_NAMES, export_modules, graph_specs
 from .parity import batch_inputs, compare, frames_from_data, frames_from_examples, trivial_examples
-from service.bundle import Bundle, grid_shape, sha256_file
+from drape.bundle_format import grid_shape, sha256_file, unit_grid
+from service.bundle import Bundle
 
 DEFAULT_OPSET = 18
 EXPORTERS = ("dynamo", "torchscript")
@@ -310,7 +311,6 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
 
 
 def _grid(m: int) -> np.ndarray:
-    from service.bundle import unit_grid
 
     return unit_grid(m)
 

@@ -22,7 +22,7 @@ import torch
 
 from drape.normalise import body_frame
 from drape.template import BodyTemplate
-from service.bundle import unit_grid
+from drape.bundle_format import unit_grid
 
 #: fp32 limits of the issue: metres on points, unit-vector components on normals
 TOL_POINTS_M = 1e-4

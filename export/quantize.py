@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .parity import Frame, batch_inputs, run_onnx
-from service.bundle import unit_grid
+from drape.bundle_format import unit_grid
 
 INT8_OPS = ("MatMul", "Gemm")
 #: graphs the int8 variant quantises; the generator stays fp32 (the loader falls back to it):

@@ -26,7 +26,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from service.bundle import MANIFEST, Bundle, BundleError
+from drape.bundle_format import MANIFEST
+from service.bundle import Bundle, BundleError
 
 _DTYPE = {"float32": "TYPE_FP32", "float16": "TYPE_FP16", "int64": "TYPE_INT64", "int32": "TYPE_INT32",
           "uint8": "TYPE_UINT8", "bool": "TYPE_BOOL", "float64": "TYPE_FP64"}

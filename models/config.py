@@ -17,7 +17,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-VARIANTS = ("hybrid", "deform-only", "no-cutmap")
+from drape.bundle_format import MODEL_VARIANTS as VARIANTS
+
 Variant = Literal["hybrid", "deform-only", "no-cutmap"]
 
 

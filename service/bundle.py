@@ -29,25 +29,18 @@ e.g. ``shape_decoder.onnx: sha256 mismatch (manifest 12ab..., file 9f3c...)``.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from drape.bundle_format import (BASE_VARIANT, CONTROL_FLOW, FORMAT_VERSION, GRAPH_NAMES, LABEL_GENERATED,  # noqa: F401
+                                  MANIFEST, VARIANT_DOMAINS, TensorInfo, expected_graph_specs, grid_shape,
+                                  sha256_bytes, sha256_file, unit_grid)
 from drape.template import BodyTemplate
 
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-GRAPH_NAMES = ("pose_encoder", "shape_decoder", "generator")
-BASE_VARIANT = "fp32"
-#: extra operator domains a variant's graphs may use (dynamic quantisation may emit contrib ops)
-VARIANT_DOMAINS = {"int8": {"com.microsoft"}, "fp16": set()}
-CONTROL_FLOW = {"Loop", "If", "Scan"}
-LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
 
 # ONNX TensorProto.DataType -> numpy dtype name
 _ONNX_DTYPES = {1: "float32", 2: "uint8", 3: "int8", 4: "uint16", 5: "int16", 6: "int32", 7: "int64", 8: "string",
@@ -64,18 +57,6 @@ class BundleError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------ records
-
-
-@dataclass(frozen=True)
-class TensorInfo:
-    """A graph input or output.  ``shape`` holds ints and dimension names ("B", "M", "KM")."""
-
-    name: str
-    shape: tuple
-    dtype: str
-
-    def to_json(self) -> dict:
-        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
 
 
 @dataclass(frozen=True)
@@ -115,61 +96,6 @@ class GarmentInfo:
 
 
 # ------------------------------------------------------------------------------------------ helpers
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def unit_grid(n: int) -> np.ndarray:
-    """The generator's patch grid of ``n`` points on [-1, 1]^2, float32 (n, 2).
-
-    The same lattice as ``models.networks.unit_grid`` (tested; values equal to 1 ulp, since
-    torch.linspace's float32 rounding depends on the CPU's vector width): powers of two give a
-    ``2^floor(log2 n / 2) x 2^ceil(log2 n / 2)`` lattice, other counts a
-    ``round(sqrt n) x ceil(n / rows)`` lattice truncated to ``n`` points; rows vary the first
-    coordinate.
-    """
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"unit_grid: need n >= 1, got {n}")
-    rows = 2 ** int(math.floor(math.log2(n) / 2)) if n & (n - 1) == 0 else max(int(round(math.sqrt(n))), 1)
-    cols = int(math.ceil(n / rows))
-    u = np.linspace(-1.0, 1.0, rows, dtype=np.float32) if rows > 1 else np.zeros(1, np.float32)
-    v = np.linspace(-1.0, 1.0, cols, dtype=np.float32) if cols > 1 else np.zeros(1, np.float32)
-    g = np.stack(np.meshgrid(u, v, indexing="ij"), -1).reshape(-1, 2)
-    return np.ascontiguousarray(g[:n], dtype=np.float32)
-
-
-def grid_shape(n: int) -> tuple[int, int]:
-    """(rows, cols) of :func:`unit_grid` (n)."""
-    n = int(n)
-    rows = 2 ** int(math.floor(math.log2(n) / 2)) if n & (n - 1) == 0 else max(int(round(math.sqrt(n))), 1)
-    return rows, int(math.ceil(n / rows))
-
-
-def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int) -> dict:
-    """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
-    of (name, shape, dtype, optional) tuples."""
-    B = "B"
-    f = "float32"
-    verts = [("cano_verts", [B, V, 3], f, False), ("posed_verts", [B, V, 3], f, False)]
-    return {
-        "pose_encoder": {"inputs": verts, "outputs": [("pose_code", [B, V, pose_dim], f, False)]},
-        "shape_decoder": {
-            "inputs": [("pose_code", [B, V, pose_dim], f, False), *verts, ("vtransf", [B, V, 3, 3], f, False),
-                       ("code_global", [B, global_dim], f, False), ("code_local", [B, V, local_dim], f, False)],
-            "outputs": [("points", [B, P, 3], f, False), ("normals", [B, P, 3], f, False)]},
-        # the generator does not use cano_verts (grouping is baked); a graph may leave it out
-        "generator": {
-            "inputs": [("cano_verts", [B, V, 3], f, True), ("posed_verts", [B, V, 3], f, False),
-                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False)],
-            "outputs": [("points", [B, "KM", 3], f, False), ("normals", [B, "KM", 3], f, False)]},
-    }
 
 
 # --------------------------------------------------------------------- ONNX protobuf (wire format)
@@ -666,7 +592,7 @@ class Bundle:
 
         info = self.graph(name, variant)
         data = info.file.read_bytes()
-        actual = hashlib.sha256(data).hexdigest()
+        actual = sha256_bytes(data)
         rel = str(info.file.relative_to(self.path))
         if actual != info.sha256:
             raise BundleError(rel, f"sha256 mismatch (manifest {info.sha256[:12]}..., file {actual[:12]}...)")

@@ -44,7 +44,7 @@ import struct
 
 import numpy as np
 
-from drape.merge import LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED
+from drape.bundle_format import LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED
 
 from .errors import ApiError
 

@@ -40,11 +40,10 @@ import numpy as np
 from drape.frames import estimate_vtransf
 from drape.merge import SELECTIONS, Merged, StableSelector, merge, merged_count, select_fps
 from drape.normalise import Frame, body_frame
-from service.bundle import unit_grid
+from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
 
-GRAPHS = ("pose_encoder", "shape_decoder", "generator")
 #: largest |coordinate| accepted, metres (beyond it float32 loses millimetres)
 MAX_COORD = 1.0e4
 
@@ -184,7 +183,7 @@ class Engine:
         if self.graph_set not in data.variants:
             raise ValueError(f"DRAPE_PRECISION={precision} needs the bundle's {self.graph_set} variant; "
                              f"{data.path} has {', '.join(data.variants)}")
-        self.graph_files = {name: data.graph(name, self.graph_set).file for name in GRAPHS if name in data.graphs}
+        self.graph_files = {name: data.graph(name, self.graph_set).file for name in GRAPH_NAMES if name in data.graphs}
         self.sessions = {name: backend.load(path, name) for name, path in self.graph_files.items()}
         self.K = int(data.num_patches) if data.has_generator else 1
         self.variant = data.model_variant

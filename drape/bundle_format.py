@@ -1,0 +1,108 @@
+"""The model bundle format (docs/BUNDLE.md), written once: export writes it, the service reads it.
+
+numpy + hashlib only (no torch, no onnx, no web framework), so ``export/`` and ``service/`` both
+import it and neither owns it:
+
+* file and graph names, the format version, the graph variants and which extra operator domains
+  each may use;
+* the point labels and the model variants;
+* :class:`TensorInfo` and :func:`expected_graph_specs`: the documented inputs and outputs of each
+  graph for a template and code sizes (``B`` batch, ``M`` grid points, ``KM`` generated points);
+* :func:`unit_grid` / :func:`grid_shape`: the generator's patch grid (the torch twin is
+  ``models.networks.unit_grid``, tested equal);
+* :func:`sha256_file` / :func:`sha256_bytes`: the manifest's checksums.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+#: the three graphs, in pipeline order
+GRAPH_NAMES = ("pose_encoder", "shape_decoder", "generator")
+BASE_VARIANT = "fp32"
+#: extra operator domains a variant's graphs may use (dynamic quantisation may emit contrib ops)
+VARIANT_DOMAINS = {"int8": {"com.microsoft"}, "fp16": set()}
+CONTROL_FLOW = {"Loop", "If", "Scan"}
+
+#: per-point labels of a clothed cloud (and the regions of a cut map)
+LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
+LABEL_NAMES = {LABEL_UNCLOTHED: "unclothed", LABEL_DEFORMED: "deformed", LABEL_GENERATED: "generated"}
+#: model variants (manifest ``training.variant``): the hybrid model and the two ablations
+MODEL_VARIANTS = ("hybrid", "deform-only", "no-cutmap")
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    """A graph input or output.  ``shape`` holds ints and dimension names ("B", "M", "KM")."""
+
+    name: str
+    shape: tuple
+    dtype: str = "float32"
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
+
+
+def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int) -> dict:
+    """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
+    of (name, shape, dtype, optional) tuples.  V vertices, P body points."""
+    B = "B"
+    f = "float32"
+    verts = [("cano_verts", [B, V, 3], f, False), ("posed_verts", [B, V, 3], f, False)]
+    return {
+        "pose_encoder": {"inputs": verts, "outputs": [("pose_code", [B, V, pose_dim], f, False)]},
+        "shape_decoder": {
+            "inputs": [("pose_code", [B, V, pose_dim], f, False), *verts, ("vtransf", [B, V, 3, 3], f, False),
+                       ("code_global", [B, global_dim], f, False), ("code_local", [B, V, local_dim], f, False)],
+            "outputs": [("points", [B, P, 3], f, False), ("normals", [B, P, 3], f, False)]},
+        # the generator does not use cano_verts (grouping is baked); a graph may leave it out
+        "generator": {
+            "inputs": [("cano_verts", [B, V, 3], f, True), ("posed_verts", [B, V, 3], f, False),
+                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False)],
+            "outputs": [("points", [B, "KM", 3], f, False), ("normals", [B, "KM", 3], f, False)]},
+    }
+
+
+def grid_shape(n: int) -> tuple[int, int]:
+    """(rows, cols) of :func:`unit_grid` (n): powers of two give ``2^floor(log2 n / 2) x
+    2^ceil(log2 n / 2)``, other counts ``round(sqrt n) x ceil(n / rows)``."""
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"unit_grid: need n >= 1, got {n}")
+    rows = 2 ** int(math.floor(math.log2(n) / 2)) if n & (n - 1) == 0 else max(int(round(math.sqrt(n))), 1)
+    return rows, int(math.ceil(n / rows))
+
+
+def unit_grid(n: int) -> np.ndarray:
+    """The generator's patch grid of ``n`` points on [-1, 1]^2, float32 (n, 2).
+
+    The lattice of :func:`grid_shape`, truncated to ``n`` points; rows vary the first coordinate.
+    The same values as ``models.networks.unit_grid`` (tested; equal to 1 ulp, since
+    torch.linspace's float32 rounding depends on the CPU's vector width).
+    """
+    rows, cols = grid_shape(n)
+    u = np.linspace(-1.0, 1.0, rows, dtype=np.float32) if rows > 1 else np.zeros(1, np.float32)
+    v = np.linspace(-1.0, 1.0, cols, dtype=np.float32) if cols > 1 else np.zeros(1, np.float32)
+    g = np.stack(np.meshgrid(u, v, indexing="ij"), -1).reshape(-1, 2)
+    return np.ascontiguousarray(g[:int(n)], dtype=np.float32)
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of bytes (a graph read once: checked, then handed to the runtime)."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
