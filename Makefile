@@ -17,6 +17,7 @@ env: $(VENV)/.installed
 
 ## Create the full environment if missing and run the whole test suite.
 test: $(VENV)/.installed
+	scripts/install-system-deps.sh
 	$(VENV)/bin/python -m pytest -q tests
 
 $(SERVE_VENV)/.installed: pyproject.toml constraints.txt
@@ -34,6 +35,13 @@ SERVE_HOST ?= 127.0.0.1
 SERVE_PORT ?= 8000
 serve: $(SERVE_VENV)/.installed
 	$(SERVE_VENV)/bin/drape serve --bundle $(SERVE_BUNDLE) --host $(SERVE_HOST) --port $(SERVE_PORT)
+
+## The deployment for real: a private Docker daemon (loopback only), the image built and run, the
+## compose test override behind nginx (docs/DEPLOY.md).  Installs docker.io and mmdebstrap when missing.
+.PHONY: docker-test
+docker-test: $(VENV)/.installed
+	scripts/install-system-deps.sh docker.io mmdebstrap
+	scripts/docker-test.sh
 
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) .cache

@@ -19,8 +19,11 @@ COPY pyproject.toml constraints.txt README.md ./
 COPY drape/ drape/
 COPY service/ service/
 # Only drape/ and service/ are copied, so the wheel holds the serving code and nothing of models/ or export/.
+# websockets: uvicorn serves the /v1/stream WebSocket only with a WebSocket library installed, and
+# the base set of pyproject.toml has none (pinned by constraints.txt like the rest).
 RUN if [ "$OPENVINO" = "1" ]; then extra='[openvino]'; else extra=''; fi \
- && /opt/venv/bin/pip install -c constraints.txt ".${extra}" \
+ && /opt/venv/bin/pip install -c constraints.txt ".${extra}" websockets \
+ && /opt/venv/bin/python -c "import websockets" \
  && /opt/venv/bin/python -c "import sys, service.app; assert 'torch' not in sys.modules" \
  && if /opt/venv/bin/python -c "import torch" 2>/dev/null; then echo "torch must not be in the serving image" >&2; exit 1; fi
 
