@@ -28,6 +28,8 @@ from drape.template import AXES
 
 #: label colours (0 unclothed body, 1 deformed body, 2 generated garment), RGB in [0, 1]; the viewer uses the same
 LABEL_COLOURS = np.array([[0.62, 0.62, 0.62], [0.25, 0.48, 0.85], [0.93, 0.45, 0.16]])
+#: heights in pixels of the title strip and of each panel's caption strip in :func:`render_panels`
+TITLE_PX, CAPTION_PX = 18, 16
 
 
 @dataclass
@@ -156,8 +158,8 @@ def render_panels(clouds: Sequence[Cloud | tuple], size: int = 512, radius: int 
     allp = np.concatenate([np.asarray(c.points, np.float64).reshape(-1, 3) for c in cl])
     bases = {v: view_basis(up, front, back=(v == "back")) for v in views}
     windows = {v: fit_extent(allp, b) for v, b in bases.items()}
-    cap = 16 if captions else 0
-    top = 18 if title else 0
+    cap = CAPTION_PX if captions else 0
+    top = TITLE_PX if title else 0
     out = Image.new("RGB", (size * len(cl), top + (size + cap) * len(views)), (255, 255, 255))
     draw = ImageDraw.Draw(out)
     if title:
