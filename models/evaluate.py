@@ -32,11 +32,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree as _cKDTree
 
+from drape.bundle_format import LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED
+from drape.merge import select_fps
+
 from .data import FrameDataset
 from .networks import DrapeModel, unit_grid
-from .ops import farthest_point_sample_fast
 
-LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED = 0, 1, 2
 METRICS = ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "gt_uniformity")
 UNITS = {"cd": 1e-4, "loose_cd": 1e-4, "nml": 1e-1, "loose_nml": 1e-1}
 
@@ -81,10 +82,11 @@ def predict(model: DrapeModel, sample: dict, garment: int, num_generated: int | 
 
 
 def select_points(pred: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
-    """Farthest point sampling of a prediction to ``n`` points (all of them if fewer)."""
+    """The service's "fps" selection (:func:`drape.merge.select_fps`) of a prediction to ``n``
+    points (all of them if fewer), so evaluation scores the subset the service returns."""
     if len(pred["points"]) <= n:
         return pred
-    idx = farthest_point_sample_fast(pred["points"], n)
+    idx = select_fps(pred["points"], n)
     return {k: v[idx] for k, v in pred.items()}
 
 

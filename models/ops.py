@@ -16,62 +16,10 @@ import numpy as np
 import torch
 
 # ---------------------------------------------------------------------------------------------
-# farthest point sampling (numpy)
-
-
-def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Exact farthest point sampling (``fpsample.fps_sampling``, Rust).
-
-    Args:
-        points: (N, D) float coordinates.
-        n: number of samples, 1 <= n <= N.
-        start: index of the first sample (fixed, so the result is deterministic).
-    Returns:
-        (n,) int64 indices; the first is ``start``.
-    """
-    points = np.ascontiguousarray(points, dtype=np.float32)
-    _check_count(n, len(points), "farthest_point_sample")
-    if n == len(points):  # fpsample rejects n == N
-        return farthest_point_sample_reference(points, n, start)
-    import fpsample
-
-    return np.asarray(fpsample.fps_sampling(points, n, start_idx=start), dtype=np.int64)
-
-
-def farthest_point_sample_fast(points: np.ndarray, n: int, start: int = 0, height: int = 7) -> np.ndarray:
-    """Approximate FPS for large clouds (``fpsample`` bucket/kd-line QuickFPS): evaluation only.
-
-    Same Args/Returns as :func:`farthest_point_sample`; ``height`` is the kd-tree height.
-    """
-    points = np.ascontiguousarray(points, dtype=np.float32)
-    _check_count(n, len(points), "farthest_point_sample_fast")
-    if n == len(points):
-        return np.arange(n, dtype=np.int64)
-    import fpsample
-
-    return np.asarray(fpsample.bucket_fps_kdline_sampling(points, n, h=height, start_idx=start), dtype=np.int64)
-
-
-def farthest_point_sample_reference(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Readable FPS: repeatedly take the point farthest from the chosen set (float64 distances).
-
-    Same Args/Returns as :func:`farthest_point_sample`.
-    """
-    p = np.asarray(points, np.float64)
-    _check_count(n, len(p), "farthest_point_sample_reference")
-    out = np.empty(n, np.int64)
-    dist = np.full(len(p), np.inf)
-    cur = start
-    for i in range(n):
-        out[i] = cur
-        dist = np.minimum(dist, ((p - p[cur]) ** 2).sum(1))
-        cur = int(np.argmax(dist))
-    return out
-
-
-def _check_count(n: int, total: int, name: str) -> None:
-    if not 1 <= n <= total:
-        raise ValueError(f"{name}: need 1 <= n <= {total} (number of points), got n={n}")
+# farthest point sampling (numpy): one home, the shared core (drape/merge.py), so the template
+# tables, evaluation and the service pick points by the same code
+from drape.merge import (farthest_point_sample, farthest_point_sample_fast,  # noqa: E402,F401
+                         farthest_point_sample_reference)
 
 
 # ---------------------------------------------------------------------------------------------
