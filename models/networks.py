@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -469,15 +468,6 @@ class Generator(nn.Module):
 
 
 # ------------------------------------------------------------------------------------ the whole model
-
-
-@dataclass
-class GarmentInfo:
-    """A garment of a model: name, its generator point count, and its cut map over body points."""
-
-    name: str
-    num_generated: int
-    meta: dict
 
 
 class DrapeModel(nn.Module):

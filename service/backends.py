@@ -190,8 +190,7 @@ class OpenVinoBackend(Backend):
                 "precision": self.precision, "intra_op_threads": self.threads}
 
 
-def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32",
-                   cache_dir: Path | None = None) -> Backend:
+def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32") -> Backend:
     """The backend for a setting (``DRAPE_BACKEND``).  Raises :class:`BackendUnavailable`."""
     prov = ort_providers()
     if kind == "auto":
@@ -212,7 +211,7 @@ def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32"
         return OrtBackend(["CUDAExecutionProvider", "CPUExecutionProvider"], threads, name="onnxruntime-cuda",
                           precision=precision)
     if kind == "tensorrt":
-        cache = str(cache_dir or Path.home() / ".cache" / "drape" / "trt")
+        cache = str(Path.home() / ".cache" / "drape" / "trt")
         Path(cache).mkdir(parents=True, exist_ok=True)
         opts = [{"trt_engine_cache_enable": "True", "trt_engine_cache_path": cache, "trt_timing_cache_enable": "True",
                  "trt_fp16_enable": "False"}, {}, {}]

@@ -614,8 +614,3 @@ def _fmt(t) -> str:
         return "(nothing)"
     name, shape, dtype = t
     return f"{name} {shape} {dtype}"
-
-
-def load_bundle(path: str | Path) -> Bundle:
-    """:meth:`Bundle.load`."""
-    return Bundle.load(path)

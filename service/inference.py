@@ -33,7 +33,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -49,13 +48,6 @@ MAX_COORD = 1.0e4
 
 
 # ------------------------------------------------------------------------------------ the bundle
-def open_bundle(path: str | Path):
-    """Load and verify a bundle (:class:`service.bundle.Bundle`; raises ``BundleError``)."""
-    from service.bundle import Bundle
-
-    return Bundle.load(path)
-
-
 def examples_of(bundle) -> dict[str, np.ndarray]:
     """{name: (V, 3) posed world vertices} of the bundle's example bodies."""
     ex = bundle.examples
@@ -161,7 +153,7 @@ class Engine:
     """Sessions + bundle arrays + the stable-selection cache.  Thread-safe; one per process.
 
     Args:
-        data: the bundle (:func:`open_bundle`).
+        data: the verified bundle (:meth:`service.bundle.Bundle.load`).
         backend: a :class:`service.backends.Backend`.
         precision: ``fp32``, ``int8`` / ``fp16`` (the bundle's variant graphs where it has them,
             fp32 for the others) or ``bf16`` (a backend hint; the fp32 files).

@@ -17,7 +17,8 @@ import anyio
 from fastapi import Request, WebSocket
 
 from .errors import ApiError
-from .inference import Engine, open_bundle
+from .bundle import Bundle
+from .inference import Engine
 from .metrics import Metrics
 from .settings import Settings
 
@@ -98,7 +99,7 @@ def load(state: ServiceState) -> None:
 
     s = state.settings
     t0 = time.perf_counter()
-    bundle = open_bundle(s.bundle)
+    bundle = Bundle.load(s.bundle)
     backend = create_backend(s.backend, s.intra_op_threads, s.precision)
     m = state.metrics
 
