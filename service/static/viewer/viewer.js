@@ -136,8 +136,8 @@ function parseCloud(buf, n, offset = 0) {
 // ------------------------------------------------------------------------------------ readout
 const cloudTimes = [];
 let drawCount = 0, drawSince = performance.now();
-function perSecond(times, now) {
-  while (times.length && now - times[0] > 2000) times.shift();
+function perSecond(times, now) { // over the last 10 s (the default model on 2 CPU cores makes ~1 cloud a second)
+  while (times.length && now - times[0] > 10000) times.shift();
   return times.length >= 2 ? (times.length - 1) / ((times[times.length - 1] - times[0]) / 1000) : null;
 }
 function showLatency(rttMs, serverMs) {
