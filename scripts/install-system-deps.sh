@@ -16,6 +16,8 @@ set -euo pipefail
 PACKAGES=(
   nginx           # tests/test_deploy.py: the load balancer in front of two replicas
   docker-compose  # tests/test_deploy.py: `docker-compose config` validates docker/compose*.yaml
+  chromium        # tests/test_viewer.py: the viewer in headless Chromium (WebGL on SwiftShader)
+  chromium-driver # tests/test_viewer.py: chromedriver, driven by selenium
 )
 
 PACKAGES+=("$@")
