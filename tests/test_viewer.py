@@ -277,3 +277,17 @@ def test_drape_render_from_the_service(server, tmp_path):
     img = np.asarray(Image.open(out).convert("RGB")).astype(np.int16)
     assert img.shape[1] == 96 and img.shape[0] > 2 * 96
     assert (np.abs(img - [237, 115, 41]) < 20).all(axis=2).sum() > 20  # generated points, label colours
+
+    # a dataset frame's body clothed by the service, its scan beside (one more column)
+    ex = httpx.get(server["url"] + "/v1/examples").json()["examples"][0]
+    body = np.frombuffer(httpx.get(f"{server['url']}/v1/examples/{ex}",
+                                   headers={"Accept": "application/octet-stream"}).content, "<f4").reshape(-1, 3)
+    frame = tmp_path / "frame.npz"
+    np.savez(frame, body_verts=body, scan_pc=body + [0.3, 0, 0], scan_n=np.tile([[0.0, -1.0, 0.0]], (len(body), 1)))
+    out = tmp_path / "pair.png"
+    assert main(["render", server["url"], "--body", str(frame), "--out", str(out), "--size", "96"]) == 0
+    pair = np.asarray(Image.open(out).convert("RGB")).astype(np.int16)
+    assert pair.shape[1] == 2 * 96
+    gt = pair[16:16 + 96, 96:]  # the GT's front panel: normals -y, n*127.5+128 = (128, 0.5, 128)
+    drawn = (np.abs(gt - 255) > 12).any(axis=2)
+    assert drawn.mean() > 0.01 and (np.abs(gt[drawn] - [128, 1, 128]) < 4).all(axis=1).mean() > 0.9
