@@ -16,12 +16,25 @@ import numpy as np
 from .template import BodyTemplate
 
 
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors (axis * angle, radians) -> (..., 3, 3) float64 rotations (Rodrigues).
+
+    The one Rodrigues formula of the code base (the service's pose input uses it too).
+    """
+    rv = np.asarray(rv, np.float64)
+    theta = np.linalg.norm(rv, axis=-1, keepdims=True)
+    k = np.where(theta > 1e-12, rv / np.maximum(theta, 1e-300), 0.0)
+    x, y, z = k[..., 0], k[..., 1], k[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(rv.shape[:-1] + (3, 3))
+    s, c = np.sin(theta)[..., None], np.cos(theta)[..., None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
 def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) float64 rotation by ``angle`` radians about unit ``axis`` (Rodrigues)."""
+    """(3, 3) float64 rotation by ``angle`` radians about ``axis`` (normalised here)."""
     a = np.asarray(axis, np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    return rotvec_to_matrix(a / np.linalg.norm(a) * float(angle))
 
 
 @dataclass(frozen=True)

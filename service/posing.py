@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from drape.frames import blend_rotations
+from drape.normalise import rotvec_to_matrix
 from drape.template import BodyTemplate
 
 RIG_ASSET = Path(__file__).resolve().parent / "assets" / "anny_rig.npz"
@@ -35,18 +36,6 @@ RIG_ASSET = Path(__file__).resolve().parent / "assets" / "anny_rig.npz"
 
 class PoseError(ValueError):
     """A pose that cannot be applied (the message says what was expected)."""
-
-
-def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors (axis * angle, radians) -> (..., 3, 3) rotations (Rodrigues)."""
-    rv = np.asarray(rv, np.float64)
-    theta = np.linalg.norm(rv, axis=-1, keepdims=True)
-    k = np.where(theta > 1e-12, rv / np.maximum(theta, 1e-300), 0.0)
-    x, y, z = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(rv.shape[:-1] + (3, 3))
-    s, c = np.sin(theta)[..., None], np.cos(theta)[..., None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
 @lru_cache(maxsize=4)
