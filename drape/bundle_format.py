@@ -1,6 +1,6 @@
 """The model bundle format (docs/BUNDLE.md), written once: export writes it, the service reads it.
 
-numpy + hashlib only (no torch, no onnx, no web framework), so ``export/`` and ``service/`` both
+numpy + hashlib + pydantic only (no torch, no onnx, no web framework), so ``export/`` and ``service/`` both
 import it and neither owns it:
 
 * file and graph names, the format version, the graph variants and which extra operator domains
@@ -10,7 +10,9 @@ import it and neither owns it:
   graph for a template and code sizes (``B`` batch, ``M`` grid points, ``KM`` generated points);
 * :func:`unit_grid` / :func:`grid_shape`: the generator's patch grid (the torch twin is
   ``models.networks.unit_grid``, tested equal);
-* :func:`sha256_file` / :func:`sha256_bytes`: the manifest's checksums.
+* :func:`sha256_file` / :func:`sha256_bytes`: the manifest's checksums;
+* :class:`Manifest` / :func:`parse_manifest`: ``manifest.json`` as a pydantic model (strict types,
+  unknown fields kept) and its validation with messages that name the field.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -106,3 +110,139 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------ the manifest
+# manifest.json as a pydantic model (strict types: "1" is not 1), written once: the loader validates
+# with it, then checks the files it names.  Unknown fields are kept (a manifest may record more,
+# e.g. parity figures, export provenance).
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(extra="allow", strict=True)
+
+
+class FileSpec(_Spec):
+    """A file of the bundle: a relative path and its sha256 (hex)."""
+
+    file: str
+    sha256: str
+
+
+class TemplateSpec(FileSpec):
+    id: str
+    num_verts: int
+    num_faces: int
+    num_points: int
+    up_axis: str
+    front_axis: str
+    units: str
+
+
+class GarmentSpec(_Spec):
+    name: str
+    index: int
+    description: str
+    length: float | None
+    flare: float | None
+    tightness: float | None
+    num_generated: int = Field(ge=0)
+
+
+class CodesSpec(FileSpec):
+    global_dim: int
+    local_dim: int
+
+
+class TensorSpec(_Spec):
+    name: str
+    shape: list[int | str]
+    dtype: str
+
+
+class GraphSpec(FileSpec):
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+
+
+class VariantGraphSpec(FileSpec):
+    """A variant's graph: the file; inputs and outputs default to the fp32 graph's."""
+
+    inputs: list[TensorSpec] | None = None
+    outputs: list[TensorSpec] | None = None
+
+
+class VariantSpec(_Spec):
+    graphs: dict[str, VariantGraphSpec]
+
+
+class GeneratorSpec(_Spec):
+    patches: int = Field(ge=1)
+    default_grid: list[int] = Field(min_length=2, max_length=2)
+
+
+class TrainingSpec(_Spec):
+    preset: str
+    variant: Literal[MODEL_VARIANTS]  # type: ignore[valid-type]
+
+
+class Manifest(_Spec):
+    """manifest.json, format version :data:`FORMAT_VERSION` (docs/BUNDLE.md)."""
+
+    format_version: int  # == FORMAT_VERSION (checked first, by parse_manifest)
+    name: str
+    opset: int
+    onnxruntime_version: str
+    num_output_points: int
+    parity: dict
+    training: TrainingSpec
+    template: TemplateSpec
+    garments: list[GarmentSpec] = Field(min_length=1)
+    codes: CodesSpec
+    examples: FileSpec
+    graphs: dict[str, GraphSpec]
+    generator: GeneratorSpec | None = None
+    variants: dict[str, VariantSpec] = Field(default_factory=dict)
+
+
+class ManifestError(ValueError):
+    """manifest.json does not match :class:`Manifest`; the message names the field."""
+
+
+_TYPE_NAMES = {"int_type": "int", "int_parsing": "int", "string_type": "str", "dict_type": "object",
+               "model_type": "object", "list_type": "list", "float_type": "number", "bool_type": "bool",
+               "model_attributes_type": "object"}
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("int", "str", "float", "none", "function-after", "nullable") or "[" in str(part):
+            continue  # union branch names pydantic adds to the location
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def parse_manifest(obj) -> Manifest:
+    """A parsed manifest.json -> :class:`Manifest`, or :class:`ManifestError` naming the first bad field
+    (``missing field 'codes.global_dim'``, ``field 'opset' must be int, got str '18'``, ...)."""
+    if not isinstance(obj, dict):
+        raise ManifestError(f"must be a JSON object, got {type(obj).__name__}")
+    v = obj.get("format_version")
+    if isinstance(v, int) and not isinstance(v, bool) and v != FORMAT_VERSION:
+        raise ManifestError(f"format_version {v} is not supported (this loader reads {FORMAT_VERSION})")
+    try:
+        return Manifest.model_validate(obj)
+    except ValidationError as e:
+        err = e.errors(include_url=False)[0]
+        where, kind = _loc(err["loc"]), err["type"]
+        if kind == "missing":
+            raise ManifestError(f"missing field '{where}'") from None
+        got = err.get("input")
+        if kind in _TYPE_NAMES:
+            raise ManifestError(f"field '{where}' must be {_TYPE_NAMES[kind]}, got {type(got).__name__} "
+                                f"{got!r:.60}") from None
+        raise ManifestError(f"field '{where}': {err['msg']}, got {got!r:.60}") from None

@@ -178,8 +178,9 @@ class BodyTemplate:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "BodyTemplate":
-        path = Path(path)
+    def load(cls, path) -> "BodyTemplate":
+        """From a template .npz: a path, or a binary file object (bytes already verified)."""
+        path = path if hasattr(path, "read") else Path(path)
         with np.load(path, allow_pickle=False) as z:
             version = int(z["format_version"]) if "format_version" in z else -1
             if version != FORMAT_VERSION:

@@ -9,10 +9,12 @@
 
 :meth:`Bundle.load` checks, before anything is used:
 
-* ``manifest.json``: valid JSON, ``format_version`` 1, every required field present with the
-  right type;
+* ``manifest.json``: valid JSON and a :class:`drape.bundle_format.Manifest` (pydantic, strict
+  types; ``format_version`` 1), so every required field is present with the right type;
 * every file the manifest names (template, codes, examples, each graph of each variant): present,
-  inside the bundle folder, and its sha256 equal to the manifest's;
+  inside the bundle folder, and its sha256 equal to the manifest's; each is read once and parsed
+  from the bytes that were hashed, and :meth:`Bundle.graph_bytes` gives the runtime the graph's
+  bytes checked again (never a path to reopen after the check);
 * ``template.npz`` loads as a :class:`drape.template.BodyTemplate` whose id, vertex, face and
   body-point counts and axes are the manifest's; ``garments.npz`` and ``examples.npz`` hold the
   documented arrays with the documented shapes and dtypes (loaded without pickle);
@@ -29,6 +31,7 @@ e.g. ``shape_decoder.onnx: sha256 mismatch (manifest 12ab..., file 9f3c...)``.
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from drape.bundle_format import (BASE_VARIANT, CONTROL_FLOW, FORMAT_VERSION, GRAPH_NAMES, LABEL_GENERATED,  # noqa: F401
-                                  MANIFEST, VARIANT_DOMAINS, TensorInfo, expected_graph_specs, grid_shape,
-                                  sha256_bytes, sha256_file, unit_grid)
+                                  MANIFEST, VARIANT_DOMAINS, GraphSpec, ManifestError, TensorInfo, TensorSpec,
+                                  expected_graph_specs, grid_shape, parse_manifest, sha256_bytes, sha256_file,
+                                  unit_grid)
 from drape.template import BodyTemplate
 
 
@@ -222,23 +226,6 @@ def read_onnx_header(data: bytes) -> dict:
 # ------------------------------------------------------------------------------------------ bundle
 
 
-def _need(d: Any, key: str, types, where: str, file: str = MANIFEST):
-    if not isinstance(d, dict) or key not in d:
-        raise BundleError(file, f"missing field '{where}{key}'")
-    v = d[key]
-    if types is not None and (not isinstance(v, types) or (isinstance(v, bool) and bool not in _tuple(types))):
-        names = "/".join(t.__name__ for t in _tuple(types))
-        raise BundleError(file, f"field '{where}{key}' must be {names}, got {type(v).__name__} {v!r:.60}")
-    return v
-
-
-def _tuple(t):
-    return t if isinstance(t, tuple) else (t,)
-
-
-_NUM = (int, float)
-
-
 class Bundle:
     """A verified model bundle (use :meth:`load`).
 
@@ -287,72 +274,54 @@ class Bundle:
         b._verify()
         return b
 
-    def _file(self, rel: str, sha: str, what: str) -> Path:
-        if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
+    def _file(self, rel: str, sha: str, what: str) -> bytes:
+        """A file the manifest names, read once: its bytes, after checking they hash to ``sha``."""
+        if not rel or Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise BundleError(MANIFEST, f"{what}: file must be a relative path inside the bundle, got {rel!r}")
         p = self.path / rel
         if not p.is_file():
             raise BundleError(rel, f"missing (named by {what} in {MANIFEST})")
-        if not isinstance(sha, str) or len(sha) != 64:
+        if len(sha) != 64 or any(ch not in "0123456789abcdefABCDEF" for ch in sha):
             raise BundleError(MANIFEST, f"{what}: sha256 must be 64 hex digits, got {sha!r:.70}")
-        actual = sha256_file(p)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise BundleError(rel, f"unreadable ({e})") from None
+        actual = sha256_bytes(data)
         if actual != sha.lower():
             raise BundleError(rel, f"sha256 mismatch (manifest {sha[:12]}..., file {actual[:12]}...)")
-        return p
+        return data
 
     def _verify(self) -> None:
-        m = self.manifest
-        version = _need(m, "format_version", int, "")
-        if version != FORMAT_VERSION:
-            raise BundleError(MANIFEST, f"format_version {version} is not supported (this loader reads {FORMAT_VERSION})")
-        self.format_version = version
-        self.name = _need(m, "name", str, "")
-        self.opset = _need(m, "opset", int, "")
-        _need(m, "onnxruntime_version", str, "")
-        self.parity = _need(m, "parity", dict, "")
-        self.training = _need(m, "training", dict, "")
-        _need(self.training, "preset", str, "training.")
-        self.model_variant = _need(self.training, "variant", str, "training.")
-        if self.model_variant not in ("hybrid", "deform-only", "no-cutmap"):
-            raise BundleError(MANIFEST, f"training.variant must be hybrid, deform-only or no-cutmap, "
-                                        f"got {self.model_variant!r}")
-        self.num_output_points = _need(m, "num_output_points", int, "")
+        try:
+            spec = parse_manifest(self.manifest)
+        except ManifestError as e:
+            raise BundleError(MANIFEST, str(e)) from None
+        self.spec = spec
+        self.format_version, self.name, self.opset = spec.format_version, spec.name, spec.opset
+        self.parity, self.training = spec.parity, self.manifest["training"]
+        self.model_variant = spec.training.variant
+        self.num_output_points = spec.num_output_points
 
         # template
-        t = _need(m, "template", dict, "")
-        for k, ty in (("id", str), ("file", str), ("sha256", str), ("num_verts", int), ("num_faces", int),
-                      ("num_points", int), ("up_axis", str), ("front_axis", str), ("units", str)):
-            _need(t, k, ty, "template.")
-        tfile = self._file(t["file"], t["sha256"], "template")
+        t = spec.template
+        tdata = self._file(t.file, t.sha256, "template")
         try:
-            self.template = BodyTemplate.load(tfile)
+            self.template = BodyTemplate.load(io.BytesIO(tdata))
         except Exception as e:  # noqa: BLE001 - any failure to read is a broken bundle
-            raise BundleError(t["file"], f"not a valid template ({e})") from None
+            raise BundleError(t.file, f"not a valid template ({e})") from None
         tpl = self.template
         for k, actual in (("id", tpl.template_id), ("num_verts", tpl.num_verts), ("num_faces", tpl.num_faces),
                           ("num_points", tpl.num_points), ("up_axis", tpl.up_axis), ("front_axis", tpl.front_axis)):
-            if t[k] != actual:
-                raise BundleError(t["file"], f"{k} is {actual!r} but the manifest says template.{k} = {t[k]!r}")
-        if t["units"] != "m":
-            raise BundleError(MANIFEST, f"template.units must be 'm', got {t['units']!r}")
+            if getattr(t, k) != actual:
+                raise BundleError(t.file, f"{k} is {actual!r} but the manifest says template.{k} = {getattr(t, k)!r}")
+        if t.units != "m":
+            raise BundleError(MANIFEST, f"template.units must be 'm', got {t.units!r}")
         V, P = tpl.num_verts, tpl.num_points
 
         # garments and codes
-        garments = _need(m, "garments", list, "")
-        if not garments:
-            raise BundleError(MANIFEST, "garments is empty")
-        infos = []
-        for i, g in enumerate(garments):
-            w = f"garments[{i}]."
-            name = _need(g, "name", str, w)
-            desc = _need(g, "description", str, w)
-            for k in ("length", "flare", "tightness"):
-                _need(g, k, _NUM + (type(None),), w)
-            ng = _need(g, "num_generated", int, w)
-            idx = _need(g, "index", int, w)
-            if ng < 0:
-                raise BundleError(MANIFEST, f"{w}num_generated must be >= 0, got {ng}")
-            infos.append(GarmentInfo(name, idx, desc, g["length"], g["flare"], g["tightness"], ng, dict(g)))
+        infos = [GarmentInfo(g.name, g.index, g.description, g.length, g.flare, g.tightness, g.num_generated,
+                             dict(self.manifest["garments"][i])) for i, g in enumerate(spec.garments)]
         G = len(infos)
         if sorted(g.index for g in infos) != list(range(G)):
             raise BundleError(MANIFEST, f"garment indices must be 0..{G - 1} once each, got {[g.index for g in infos]}")
@@ -361,40 +330,36 @@ class Bundle:
         self.garments = sorted(infos, key=lambda g: g.index)
         self.garment_names = [g.name for g in self.garments]
 
-        c = _need(m, "codes", dict, "")
-        for k, ty in (("file", str), ("sha256", str), ("global_dim", int), ("local_dim", int)):
-            _need(c, k, ty, "codes.")
-        self.global_dim, self.local_dim = c["global_dim"], c["local_dim"]
-        arrays = self._npz(self._file(c["file"], c["sha256"], "codes"), c["file"], {
+        c = spec.codes
+        self.global_dim, self.local_dim = c.global_dim, c.local_dim
+        arrays = self._npz(self._file(c.file, c.sha256, "codes"), c.file, {
             "code_global": ((G, self.global_dim), "float32"),
             "code_local": ((G, V, self.local_dim), "float32"),
             "cut_maps": ((G, P), "uint8")})
         if arrays["cut_maps"].size and arrays["cut_maps"].max() > LABEL_GENERATED:
-            raise BundleError(c["file"], "cut_maps values must be 0, 1 or 2")
+            raise BundleError(c.file, "cut_maps values must be 0, 1 or 2")
         for k in ("code_global", "code_local"):
             if not np.isfinite(arrays[k]).all():
-                raise BundleError(c["file"], f"{k} has non-finite values")
+                raise BundleError(c.file, f"{k} has non-finite values")
         self.code_global, self.code_local, self.cut_maps = arrays["code_global"], arrays["code_local"], arrays["cut_maps"]
 
         # examples
-        e = _need(m, "examples", dict, "")
-        _need(e, "file", str, "examples.")
-        _need(e, "sha256", str, "examples.")
-        efile = self._file(e["file"], e["sha256"], "examples")
-        ex = self._npz(efile, e["file"], {"vertices": ((None, V, 3), "float32"), "cano_verts": ((V, 3), "float32"),
-                                          "names": ((None,), "str")}, optional={
+        e = spec.examples
+        ex = self._npz(self._file(e.file, e.sha256, "examples"), e.file, {"vertices": ((None, V, 3), "float32"), "cano_verts": ((V, 3), "float32"),
+                                       "names": ((None,), "str")}, optional={
             "rest_verts": ((None, V, 3), "float32"), "vtransf": ((None, V, 3, 3), "float32"),
             "garments": ((None,), "str")})
         E = len(ex["vertices"])
         for k, a in ex.items():
             if k != "cano_verts" and len(a) != E:
-                raise BundleError(e["file"], f"{k} has {len(a)} rows, vertices has {E}")
+                raise BundleError(e.file, f"{k} has {len(a)} rows, vertices has {E}")
         self.examples = ex
 
         # graphs
-        graphs = _need(m, "graphs", dict, "")
+        graphs = spec.graphs
         for g in ("pose_encoder", "shape_decoder"):
-            _need(graphs, g, dict, "graphs.")
+            if g not in graphs:
+                raise BundleError(MANIFEST, f"missing field 'graphs.{g}'")
         unknown = set(graphs) - set(GRAPH_NAMES)
         if unknown:
             raise BundleError(MANIFEST, f"unknown graphs {sorted(unknown)} (known: {', '.join(GRAPH_NAMES)})")
@@ -404,47 +369,43 @@ class Bundle:
         if self.model_variant != "deform-only" and not self.has_generator:
             raise BundleError(MANIFEST, f"missing field 'graphs.generator' (training.variant {self.model_variant})")
         if self.has_generator:
-            gen = _need(m, "generator", dict, "")
-            self.num_patches = _need(gen, "patches", int, "generator.")
-            grid = _need(gen, "default_grid", list, "generator.")
-            if len(grid) != 2 or not all(isinstance(x, int) and x > 0 for x in grid):
-                raise BundleError(MANIFEST, f"generator.default_grid must be [rows, cols], got {grid}")
-            self.default_grid = list(grid)
+            if spec.generator is None:
+                raise BundleError(MANIFEST, "missing field 'generator'")
+            if not all(x > 0 for x in spec.generator.default_grid):
+                raise BundleError(MANIFEST, f"generator.default_grid must be [rows, cols], got {spec.generator.default_grid}")
+            self.num_patches, self.default_grid = spec.generator.patches, list(spec.generator.default_grid)
         else:
             self.num_patches, self.default_grid = 0, []
-        pe_out = _need(graphs["pose_encoder"], "outputs", list, "graphs.pose_encoder.")
-        try:
-            self.pose_dim = int(pe_out[0]["shape"][2])
-        except (IndexError, KeyError, TypeError, ValueError):
-            raise BundleError(MANIFEST, f"graphs.pose_encoder.outputs[0] must be pose_code (B, V, C), got {pe_out!r:.120}") from None
+        pe_out = graphs["pose_encoder"].outputs
+        if not pe_out or len(pe_out[0].shape) != 3 or not isinstance(pe_out[0].shape[2], int):
+            raise BundleError(MANIFEST, f"graphs.pose_encoder.outputs[0] must be pose_code (B, V, C), "
+                                        f"got {[t.model_dump() for t in pe_out]!r:.120}")
+        self.pose_dim = pe_out[0].shape[2]
         expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim)
         self.graphs = {}
-        for gname, spec in graphs.items():
-            self.graphs[gname] = self._graph(gname, BASE_VARIANT, spec, expected[gname], f"graphs.{gname}.")
+        for gname, gspec in graphs.items():
+            self.graphs[gname] = self._graph(gname, BASE_VARIANT, gspec, expected[gname], f"graphs.{gname}.")
         self.variants = {BASE_VARIANT: dict(self.graphs)}
         self.variant_info = {BASE_VARIANT: {}}
-        variants = m.get("variants", {})
-        if not isinstance(variants, dict):
-            raise BundleError(MANIFEST, "field 'variants' must be an object")
-        for vname, v in variants.items():
+        for vname, v in spec.variants.items():
             w = f"variants.{vname}."
             if vname == BASE_VARIANT:
                 raise BundleError(MANIFEST, f"variant name {BASE_VARIANT!r} is reserved for the graphs")
-            vg = _need(v, "graphs", dict, w)
-            bad = set(vg) - set(self.graphs)
+            bad = set(v.graphs) - set(self.graphs)
             if bad:
                 raise BundleError(MANIFEST, f"{w}graphs names graphs the bundle lacks: {sorted(bad)}")
             self.variants[vname] = {}
-            for gname, spec in vg.items():
+            for gname, vg in v.graphs.items():
                 base = self.graphs[gname]
-                full = {"inputs": [t.to_json() for t in base.inputs], "outputs": [t.to_json() for t in base.outputs],
-                        **spec}
+                full = GraphSpec(file=vg.file, sha256=vg.sha256,
+                                 inputs=vg.inputs if vg.inputs is not None else [TensorSpec(**t.to_json()) for t in base.inputs],
+                                 outputs=vg.outputs if vg.outputs is not None else [TensorSpec(**t.to_json()) for t in base.outputs])
                 self.variants[vname][gname] = self._graph(gname, vname, full, expected[gname], f"{w}graphs.{gname}.")
-            self.variant_info[vname] = {k: val for k, val in v.items() if k != "graphs"}
+            self.variant_info[vname] = {k: val for k, val in self.manifest["variants"][vname].items() if k != "graphs"}
 
-    def _npz(self, path: Path, rel: str, required: dict, optional: dict | None = None) -> dict[str, np.ndarray]:
+    def _npz(self, data: bytes, rel: str, required: dict, optional: dict | None = None) -> dict[str, np.ndarray]:
         try:
-            z = np.load(path, allow_pickle=False)
+            z = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception as e:  # noqa: BLE001
             raise BundleError(rel, f"not a readable .npz ({e})") from None
         out = {}
@@ -466,18 +427,10 @@ class Bundle:
                 out[key] = a
         return out
 
-    def _graph(self, gname: str, variant: str, spec: dict, expected: dict, where: str) -> GraphInfo:
-        rel = _need(spec, "file", str, where)
-        sha = _need(spec, "sha256", str, where)
-        declared = {}
-        for side in ("inputs", "outputs"):
-            items = _need(spec, side, list, where)
-            decl = []
-            for i, t in enumerate(items):
-                w = f"{where}{side}[{i}]."
-                decl.append(TensorInfo(_need(t, "name", str, w), tuple(_need(t, "shape", list, w)),
-                                       _need(t, "dtype", str, w)))
-            declared[side] = decl
+    def _graph(self, gname: str, variant: str, spec: GraphSpec, expected: dict, where: str) -> GraphInfo:
+        rel, sha = spec.file, spec.sha256
+        declared = {side: [TensorInfo(t.name, tuple(t.shape), t.dtype) for t in getattr(spec, side)]
+                    for side in ("inputs", "outputs")}
         # the manifest's spec must be the documented one for this template and these codes
         for side in ("inputs", "outputs"):
             exp = {e[0]: e for e in expected[side]}
@@ -496,9 +449,10 @@ class Bundle:
             order = [e[0] for e in expected[side] if e[0] in names]
             if names != order:
                 raise BundleError(MANIFEST, f"{where}{side}: order must be {order}, got {names}")
-        path = self._file(rel, sha, f"{where[:-1]}")
+        data = self._file(rel, sha, f"{where[:-1]}")
+        path = self.path / rel
         try:
-            head = read_onnx_header(path.read_bytes())
+            head = read_onnx_header(data)
         except ValueError as e:
             raise BundleError(rel, f"not a readable ONNX model ({e})") from None
         std = head["opsets"].get("")
@@ -590,15 +544,23 @@ class Bundle:
         """
         import onnxruntime as ort
 
-        info = self.graph(name, variant)
-        data = info.file.read_bytes()
-        actual = sha256_bytes(data)
-        rel = str(info.file.relative_to(self.path))
-        if actual != info.sha256:
-            raise BundleError(rel, f"sha256 mismatch (manifest {info.sha256[:12]}..., file {actual[:12]}...)")
-        return ort.InferenceSession(data, sess_options=options,
+        return ort.InferenceSession(self.graph_bytes(name, variant), sess_options=options,
                                     providers=providers or ["CPUExecutionProvider"],
                                     provider_options=provider_options)
+
+    def graph_bytes(self, name: str, variant: str = BASE_VARIANT) -> bytes:
+        """The bytes of one graph, read once and checked against the manifest's sha256: build the
+        runtime's session from these (not from the path, which could change after the check)."""
+        info = self.graph(name, variant)
+        rel = str(info.file.relative_to(self.path))
+        try:
+            data = info.file.read_bytes()
+        except OSError as e:
+            raise BundleError(rel, f"unreadable ({e})") from None
+        actual = sha256_bytes(data)
+        if actual != info.sha256:
+            raise BundleError(rel, f"sha256 mismatch (manifest {info.sha256[:12]}..., file {actual[:12]}...)")
+        return data
 
     def sessions(self, variant: str = BASE_VARIANT, options=None, providers=None, provider_options=None) -> dict:
         """{graph name: InferenceSession} of every graph of a variant."""
