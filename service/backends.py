@@ -10,8 +10,8 @@
 * ``auto`` -- TensorRT is never picked implicitly (engine builds take minutes); CUDA when the
   installed ONNX Runtime offers it, else CPU.
 
-A backend turns a graph file into a :class:`Session` with ``input_names``, ``output_names`` and
-``run(feeds) -> {output name: array}``; every session is created once per process (the app's
+A backend turns a graph (its verified bytes, or a file) into a :class:`Session` with
+``input_names``, ``output_names`` and ``run(feeds) -> {output name: array}``; every session is created once per process (the app's
 lifespan) and shared by all requests (ONNX Runtime's ``run`` is thread-safe and releases the GIL).
 ``describe()`` is what ``GET /v1/model`` reports as the backend that actually runs.
 """
@@ -63,12 +63,22 @@ def available() -> dict[str, bool]:
     }
 
 
+def _session_name(model, name: str | None) -> str:
+    if name:
+        return name
+    return "graph" if isinstance(model, (bytes, bytearray, memoryview)) else Path(model).stem
+
+
 class Backend:
-    """Base class: ``load(path)`` -> :class:`Session`; ``describe()`` -> dict."""
+    """Base class: ``load(model, name)`` -> :class:`Session`; ``describe()`` -> dict.
+
+    ``model`` is the graph's bytes (what the service passes: the bytes whose sha256 the bundle
+    loader checked, so nothing is reopened by path after the check) or a path (tools, tests).
+    """
 
     name = "base"
 
-    def load(self, path: Path, name: str | None = None) -> Session:  # pragma: no cover - interface
+    def load(self, model: bytes | Path, name: str | None = None) -> Session:  # pragma: no cover - interface
         raise NotImplementedError
 
     def describe(self) -> dict:  # pragma: no cover - interface
@@ -114,21 +124,22 @@ class OrtBackend(Backend):
         so.log_severity_level = 3
         return so
 
-    def load(self, path: Path, name: str | None = None) -> Session:
+    def load(self, model: bytes | Path, name: str | None = None) -> Session:
         import onnxruntime as ort
 
         t0 = time.perf_counter()
         kw = {"providers": self.providers}
         if self.provider_options is not None:
             kw["provider_options"] = self.provider_options
-        sess = ort.InferenceSession(str(path), sess_options=self._options(), **kw)
+        src = bytes(model) if isinstance(model, (bytes, bytearray, memoryview)) else str(model)
+        sess = ort.InferenceSession(src, sess_options=self._options(), **kw)
         self._active = sess.get_providers()
         outs = [o.name for o in sess.get_outputs()]
 
         def run(feeds):
             return dict(zip(outs, sess.run(outs, feeds)))
 
-        return Session(name or Path(path).stem, [i.name for i in sess.get_inputs()], outs, run,
+        return Session(_session_name(model, name), [i.name for i in sess.get_inputs()], outs, run,
                        sess.get_providers(), time.perf_counter() - t0)
 
     def describe(self) -> dict:
@@ -154,14 +165,15 @@ class OpenVinoBackend(Backend):
         self.precision = precision
         self.device = device
 
-    def load(self, path: Path, name: str | None = None) -> Session:  # pragma: no cover - needs openvino
+    def load(self, model: bytes | Path, name: str | None = None) -> Session:  # pragma: no cover - needs openvino
         """Read the graph once; compile it per set of input shapes (OpenVINO's CPU plugin cannot
         compile some of these graphs with a dynamic batch: "Can't create dummy inputs if argument
         shapes ranks are not equal"), so each new (batch, grid) shape costs one compile."""
         import threading
 
         t0 = time.perf_counter()
-        model = self.core.read_model(str(path))
+        src = model
+        model = self.core.read_model(bytes(src) if isinstance(src, (bytes, bytearray, memoryview)) else str(src))
         ins = [i.get_any_name() for i in model.inputs]
         outs = [o.get_any_name() for o in model.outputs]
         config = {"INFERENCE_NUM_THREADS": self.threads,
@@ -183,7 +195,7 @@ class OpenVinoBackend(Backend):
             res = c.create_infer_request().infer({n: feeds[n] for n in ins})  # one request per call: thread-safe
             return {o.get_any_name(): np.asarray(res[o]) for o in c.outputs}
 
-        return Session(name or Path(path).stem, ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
+        return Session(_session_name(src, name), ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
 
     def describe(self) -> dict:  # pragma: no cover - needs openvino
         return {"name": self.name, "runtime": f"openvino {self._ov.__version__}", "providers": [f"openvino:{self.device}"],

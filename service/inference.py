@@ -176,7 +176,8 @@ class Engine:
             raise ValueError(f"DRAPE_PRECISION={precision} needs the bundle's {self.graph_set} variant; "
                              f"{data.path} has {', '.join(data.variants)}")
         self.graph_files = {name: data.graph(name, self.graph_set).file for name in GRAPH_NAMES if name in data.graphs}
-        self.sessions = {name: backend.load(path, name) for name, path in self.graph_files.items()}
+        # built from the bytes whose sha256 was checked (Bundle.graph_bytes), not by reopening the path
+        self.sessions = {name: backend.load(data.graph_bytes(name, self.graph_set), name) for name in self.graph_files}
         self.K = int(data.num_patches) if data.has_generator else 1
         self.variant = data.model_variant
         self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)
