@@ -13,6 +13,13 @@ ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE} AS build
 ARG OPENVINO=0
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
+# fpsample 1.0.2 is an sdist only (a C++ extension): a compiler, and Python's headers where the base
+# lacks them (Debian's python3 without -dev).  They stay in this stage; the runtime gets the venv only.
+RUN apt-get update -q \
+ && pkgs=g++ \
+ && if ! python3 -c "import sysconfig, os, sys; sys.exit(not os.path.exists(sysconfig.get_paths()['include'] + '/Python.h'))"; then pkgs="$pkgs python3-dev"; fi \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends $pkgs \
+ && rm -rf /var/lib/apt/lists/*
 RUN python3 -m venv /opt/venv
 WORKDIR /src
 COPY pyproject.toml constraints.txt README.md ./

@@ -62,11 +62,20 @@ if [ ! -s "$TAR" ] || [ "${DRAPE_REBUILD_BASE:-0}" = 1 ]; then
   log "mmdebstrap bookworm (python3, python3-venv, ca-certificates) -> $TAR"
   t0=$(date +%s)
   mmdebstrap --quiet --variant=minbase --include=python3,python3-venv,ca-certificates \
-    bookworm "$TAR.tmp" && mv "$TAR.tmp" "$TAR"
+    bookworm "$CACHE/partial.tar" && mv "$CACHE/partial.tar" "$TAR"  # the .tar name tells mmdebstrap the format
   log "base rootfs made in $(( $(date +%s) - t0 )) s"
 fi
 "$DOCKER" import -c 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' -c 'ENV LANG=C.UTF-8' \
-  "$TAR" "$BASE" >/dev/null
+  "$TAR" drape-base-raw:bookworm >/dev/null
+# This machine's CA bundle goes into the local base: PyPI may be reached through a TLS-inspecting
+# proxy whose CA only the host trusts (pip in the image would fail with CERTIFICATE_VERIFY_FAILED).
+mkdir -p "$WORK/base"
+cp /etc/ssl/certs/ca-certificates.crt "$WORK/base/"
+"$DOCKER" build -q --network host -t "$BASE" -f - "$WORK/base" >/dev/null <<'DOCKERFILE'
+FROM drape-base-raw:bookworm
+COPY ca-certificates.crt /etc/ssl/certs/ca-certificates.crt
+ENV PIP_CERT=/etc/ssl/certs/ca-certificates.crt SSL_CERT_FILE=/etc/ssl/certs/ca-certificates.crt
+DOCKERFILE
 log "base image $BASE: $("$DOCKER" image inspect -f '{{.Size}}' "$BASE") bytes"
 
 # Debian's nginx on the same base, for the compose test (the official nginx image is not reachable).

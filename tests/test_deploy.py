@@ -109,21 +109,27 @@ def test_compose_validates_and_follows_the_rules():
 
 def test_compose_test_override_is_host_network_two_replicas():
     cfg = _compose_config("compose.yaml", "compose.test.yaml")
-    s = cfg["services"]
+    s = {n: v for n, v in cfg["services"].items() if not v.get("profiles")}  # what `up` starts
+    assert set(cfg["services"]) - set(s) == {"nginx"}, "only the published-port nginx is left out"
+    # a service on the default network, even one never started, makes compose create a bridge network
+    assert all(v.get("network_mode") == "host" for v in cfg["services"].values())
     replicas = [n for n in s if n.startswith("drape")]
     assert len(replicas) == 2
     ports = set()
     for n in s:
         assert s[n]["network_mode"] == "host", f"{n}: the test override keeps everything on the host network"
-        assert not s[n].get("networks")
+        assert not s[n].get("networks") and not s[n].get("ports")
     for n in replicas:
         cmd = s[n]["command"]
         assert cmd[cmd.index("--host") + 1] == "127.0.0.1"
         ports.add(cmd[cmd.index("--port") + 1])
         assert int(s[n].get("deploy", {}).get("replicas", 1)) == 1
+        assert "healthcheck" in s[n]
     assert len(ports) == 2
-    assert set(s["nginx"]["depends_on"]) == set(replicas)
-    assert all(d["condition"] == "service_healthy" for d in s["nginx"]["depends_on"].values())
+    lb = s["nginx-host"]
+    assert set(lb["depends_on"]) == set(replicas)
+    assert all(d["condition"] == "service_healthy" for d in lb["depends_on"].values())
+    assert any((v["target"] if isinstance(v, dict) else v.split(":")[1]) == "/etc/nginx/nginx.conf" for v in lb["volumes"])
     assert "networks" not in cfg or not cfg["networks"]
 
 

@@ -224,6 +224,12 @@ def test_compose_two_replicas_behind_nginx(image):
         after = [_replica_counts(f"http://127.0.0.1:{p}", "/v1/garments") for p in (pa, pb)]
         spread = [x - y for x, y in zip(after, before)]
         assert sum(spread) == 6 and min(spread) >= 1, spread
+        # the WebSocket stream through nginx into the image (uvicorn needs a WebSocket library there)
+        from service.client import DrapeClient
+
+        with DrapeClient(lb) as c, c.stream(num_points=300) as st:
+            cloud = st.send(c.example(c.examples()[0]))
+            assert len(cloud) == 300
         t1 = time.time()
         example = golden_over_binary_http(lb)
         _report(compose_up_to_ready_s=round(up_s, 1), nginx_golden_example=example,
