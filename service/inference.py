@@ -28,6 +28,7 @@ every frame; ``fps`` -- farthest point sampling of each frame's merged cloud.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import threading
 import time
@@ -85,10 +86,14 @@ def as_array(value, shape: tuple, name: str, dtype=np.float32) -> np.ndarray:
             raise bad(f"{name} must be {want} float32, got dtype {a.dtype}")
     else:
         try:
-            a = np.asarray(value, dtype=np.float64)
+            a = np.asarray(value)  # no dtype: strings and booleans stay what they are, and are refused
         except (ValueError, TypeError):
-            raise bad(f"{name} must be {want} float32 (nested lists of numbers), got a ragged or non-numeric "
-                      f"array") from None
+            a = None
+        if a is None or a.dtype.kind not in "iuf" or _has_bool(value, a.ndim):
+            kind = {"U": "strings", "S": "strings", "b": "booleans"}.get(getattr(a, "dtype", np.dtype("O")).kind,
+                                                                           "a ragged or non-numeric array")
+            raise bad(f"{name} must be {want} float32 (nested lists of JSON numbers), got {kind}") from None
+        a = a.astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):  # too large -> inf, refused below
             a = a.astype(np.float32)
     if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
@@ -99,6 +104,16 @@ def as_array(value, shape: tuple, name: str, dtype=np.float32) -> np.ndarray:
     if np.abs(a).max(initial=0.0) > MAX_COORD and name != "vtransf":
         raise bad(f"{name} must be metres within +-{MAX_COORD:g}, got a coordinate of {float(np.abs(a).max()):g}")
     return np.ascontiguousarray(a)
+
+
+def _has_bool(value, ndim: int) -> bool:
+    """Whether nested lists hold a JSON true/false among numbers (numpy would read it as 1/0)."""
+    if not isinstance(value, (list, tuple)) or ndim < 1:
+        return isinstance(value, bool)
+    flat = value
+    for _ in range(ndim - 1):
+        flat = itertools.chain.from_iterable(flat)
+    return bool in set(map(type, flat))
 
 
 def check_rotations(vt: np.ndarray, name: str = "vtransf", tol: float = 1e-2) -> None:

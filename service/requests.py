@@ -25,6 +25,7 @@ describes the JSON body with :class:`service.schemas.Frame`, whose fields are th
 
 from __future__ import annotations
 
+import re
 from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
@@ -44,6 +45,15 @@ def check_batch(n: int, max_batch: int) -> None:
         raise bad(f"a batch must have 1..{max_batch} frames (DRAPE_MAX_BATCH), got {n}", error="batch size out of range")
 
 
+def check_single(q) -> None:
+    """ApiError if a query parameter is given twice (which one would win is a guess, so neither)."""
+    if hasattr(q, "multi_items"):
+        seen = [k for k, _ in q.multi_items()]
+        twice = sorted({k for k in seen if seen.count(k) > 1})
+        if twice:
+            raise bad(f"query parameters {twice} are given more than once; give each at most once")
+
+
 def garment_spec(v):
     """A garment value as sent -> name | object | None (a JSON object string is parsed)."""
     if isinstance(v, str) and v.lstrip().startswith("{"):
@@ -53,17 +63,25 @@ def garment_spec(v):
     return v
 
 
-def num_points_value(v):
-    """A num_points value as sent -> int | None (all merged points); -1 stays the bundle default."""
+_INT_TEXT = re.compile(r"-?[0-9]{1,18}")
+
+
+def num_points_value(v, text: bool = False):
+    """A num_points value as sent -> int | None (all merged points); -1 stays the bundle default.
+
+    ``text``: the value comes from a query string or OIP parameter, where digits are text
+    ("20000"); in a JSON body a number must be a JSON number (``"20000"`` is refused, not read).
+    Text is ASCII digits only: no spaces, ``1_000`` or other Unicode digits that ``int()`` accepts.
+    """
     if v is None:
         return None
     if isinstance(v, str):
-        if v.strip().lower() in ALL_POINTS:
+        if v.lower() in ALL_POINTS:
             return None
-        try:
+        if text and _INT_TEXT.fullmatch(v):
             return int(v)
-        except ValueError:
-            raise bad(f"num_points must be an integer or 'all', got {v!r}", error="num_points out of range") from None
+        want = "an integer or 'all'" if text else "a JSON integer, null or \"all\" (not a number in a string)"
+        raise bad(f"num_points must be {want}, got {v!r}", error="num_points out of range")
     if isinstance(v, bool) or not isinstance(v, int):
         raise bad(f"num_points must be an integer or null / 'all' (all merged points), got {v!r}",
                   error="num_points out of range")
@@ -104,23 +122,22 @@ class FrameOptions(BaseModel):
 
     @field_validator("num_points", mode="before")
     @classmethod
-    def _num_points(cls, v):
-        return num_points_value(v)
+    def _num_points(cls, v, info):
+        return num_points_value(v, text=bool((info.context or {}).get("text")))
 
     @field_validator("selection", mode="before")
     @classmethod
     def _selection(cls, v):
-        if v == "":
-            return None
         if v is not None and v not in SELECTIONS:
             raise bad(f"selection must be one of {', '.join(SELECTIONS)}, got {v!r}")
         return v
 
     @classmethod
-    def parse(cls, obj, where: str = ""):
-        """A dict (JSON object, query, parameters) -> the model; ApiError prefixed with ``where``."""
+    def parse(cls, obj, where: str = "", text: bool = False):
+        """A dict (JSON object, query, parameters) -> the model; ApiError prefixed with ``where``.
+        ``text``: values are text (a query string), see :func:`num_points_value`."""
         try:
-            return cls.model_validate(obj)
+            return cls.model_validate(obj, context={"text": text})
         except ApiError as e:
             e.detail = where + e.detail
             raise
@@ -134,7 +151,8 @@ class FrameOptions(BaseModel):
         if extra:
             raise bad(f"unknown query parameters {sorted(extra)}; expected garment, num_points, selection"
                       + "".join(f", {a}" for a in allowed_extra if a != "token"))
-        return FrameOptions.parse({k: q.get(k) for k in FrameOptions.model_fields if q.get(k) is not None})
+        check_single(q)
+        return FrameOptions.parse({k: q.get(k) for k in FrameOptions.model_fields if q.get(k) is not None}, text=True)
 
     def given(self) -> dict:
         """The options this object sets (for defaults further down)."""

@@ -19,10 +19,24 @@ MODELS = (FrameInput, FrameOptions, OipParameters, StreamConfig)
 
 
 @pytest.mark.parametrize("model", MODELS)
-@pytest.mark.parametrize("sent,want", [(None, None), ("all", None), ("None", None), ("null", None), ("12", 12),
-                                       (12, 12), (-1, -1)])
+@pytest.mark.parametrize("sent,want", [(None, None), ("all", None), ("None", None), ("null", None), (12, 12),
+                                       (-1, -1)])
 def test_num_points_same_rule_everywhere(model, sent, want):
     assert model.parse({"num_points": sent}).num_points == want
+    assert model.parse({"num_points": sent}, text=True).num_points == want
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_num_points_digits_only_as_text(model):
+    """Digits in a string are a number only where values are text (query strings, OIP parameters);
+    in a JSON body "12" is refused rather than read as 12, and text is ASCII digits only."""
+    assert model.parse({"num_points": "12"}, text=True).num_points == 12
+    assert model.parse({"num_points": "-1"}, text=True).num_points == -1
+    with pytest.raises(ApiError, match="not a number in a string"):
+        model.parse({"num_points": "12"})
+    for sent in (" 5", "5 ", "1_000", "\uff15", "+5", "0x10", "1e3", "9" * 30):
+        with pytest.raises(ApiError, match="num_points must be an integer or 'all'"):
+            model.parse({"num_points": sent}, text=True)
 
 
 @pytest.mark.parametrize("model", MODELS)

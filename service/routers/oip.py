@@ -20,6 +20,7 @@ the same way (``Content-Type: application/octet-stream`` and the same header).  
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -29,7 +30,7 @@ from fastapi.responses import JSONResponse, Response
 from .. import API_VERSION, schemas
 from .. import formats as fm
 from ..errors import ApiError, bad
-from ..inference import PreparedFrame
+from ..inference import PreparedFrame, _has_bool
 from ..requests import FrameInput, FrameOptions, check_batch
 from ..state import ServiceState, get_state
 
@@ -61,11 +62,33 @@ def _decode_bytes_tensor(raw: bytes, count: int, name: str) -> list[str]:
             raise bad(f"input {name!r}: BYTES data ends early (each element is a 4-byte length + bytes)")
         n = int.from_bytes(raw[i:i + 4], "little")
         i += 4
-        out.append(raw[i:i + n].decode("utf-8", errors="replace"))
+        try:
+            out.append(raw[i:i + n].decode("utf-8"))
+        except UnicodeDecodeError:
+            raise bad(f"input {name!r}: BYTES element {len(out)} is not UTF-8 text") from None
         i += n
     if i != len(raw):
         raise bad(f"input {name!r}: {len(raw) - i} bytes left over after {count} BYTES elements")
     return out
+
+
+def _json_numbers(data, name: str, dt: str) -> np.ndarray:
+    """JSON ``data`` of a numeric input: numbers only (no strings or booleans read as numbers, except
+    for BOOL), integers only for the integer datatypes (1.5 is refused, not truncated)."""
+    try:
+        a = np.asarray(data)
+    except (ValueError, TypeError):
+        a = None
+    if dt == "BOOL":
+        if a is None or a.dtype.kind != "b":
+            raise bad(f"input {name!r}: BOOL data must be true/false")
+        return a
+    kinds = "iuf" if dt.startswith("FP") else "iu"
+    if a is None or a.dtype.kind not in kinds or _has_bool(data, a.ndim):
+        what = "numbers" if dt.startswith("FP") else "integers"
+        raise bad(f"input {name!r}: {dt} data must be JSON {what} (flat or nested, row-major), got "
+                  f"{'a ragged or non-numeric array' if a is None else a.dtype.kind + ' values'}")
+    return a.astype(np.float64 if dt.startswith("FP") else np.int64)
 
 
 def _tensors(req: dict, tail: bytes) -> dict[str, np.ndarray | list[str]]:
@@ -83,15 +106,19 @@ def _tensors(req: dict, tail: bytes) -> dict[str, np.ndarray | list[str]]:
             raise bad(f"inputs[{i}] must have name (string), shape (list of non-negative ints) and datatype")
         if name in out:
             raise bad(f"input {name!r} given twice")
-        count = int(np.prod(shape)) if shape else 1
+        count = math.prod(shape)  # Python ints: no overflow for absurd shapes
         params = t.get("parameters") or {}
+        if not isinstance(params, dict):
+            raise bad(f"input {name!r}: parameters must be an object, got {type(params).__name__}")
         size = params.get("binary_data_size")
+        if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 0):
+            raise bad(f"input {name!r}: binary_data_size must be a non-negative integer, got {size!r:.40}")
         if dt == "BYTES":
             if size is not None:
-                raw = tail[offset:offset + int(size)]
-                if len(raw) != int(size):
+                raw = tail[offset:offset + size]
+                if len(raw) != size:
                     raise bad(f"input {name!r}: binary_data_size {size} but only {len(tail) - offset} bytes remain")
-                offset += int(size)
+                offset += size
                 out[name] = _decode_bytes_tensor(raw, count, name)
             else:
                 data = t.get("data")
@@ -103,8 +130,6 @@ def _tensors(req: dict, tail: bytes) -> dict[str, np.ndarray | list[str]]:
         if dt not in DTYPES:
             raise bad(f"input {name!r}: datatype must be one of {', '.join(DTYPES)} or BYTES, got {dt!r}")
         if size is not None:
-            if isinstance(size, bool) or not isinstance(size, int) or size < 0:
-                raise bad(f"input {name!r}: binary_data_size must be a non-negative integer")
             want = count * DTYPES[dt].itemsize
             if size != want:
                 raise bad(f"input {name!r}: binary_data_size must be {want} for shape {shape} {dt}, got {size}")
@@ -118,10 +143,7 @@ def _tensors(req: dict, tail: bytes) -> dict[str, np.ndarray | list[str]]:
             data = t.get("data")
             if data is None:
                 raise bad(f"input {name!r}: needs 'data' or parameters.binary_data_size")
-            try:
-                a = np.asarray(data, dtype=np.float64 if dt.startswith("FP") else np.int64)
-            except (ValueError, TypeError):
-                raise bad(f"input {name!r}: data must be numbers (flat or nested, row-major)") from None
+            a = _json_numbers(data, name, dt)
             if a.size != count:
                 raise bad(f"input {name!r}: data has {a.size} elements, shape {shape} needs {count}")
             a = a.reshape(shape).astype(DTYPES[dt])
@@ -202,7 +224,7 @@ def parse(state: ServiceState, req: dict, tail: bytes) -> list[PreparedFrame]:
     params = req.get("parameters") or {}
     if not isinstance(params, dict):
         raise bad("parameters must be an object")
-    opts = OipParameters.parse(params)
+    opts = OipParameters.parse(params, text=True)  # OIP parameters often carry numbers as strings
     specs = [None] * B
     if "garment" in tensors:
         g = tensors["garment"]
