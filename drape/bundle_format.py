@@ -54,18 +54,25 @@ class TensorInfo:
         return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
 
 
-def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int) -> dict:
+def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int,
+                         decoder_point_idx: bool = False) -> dict:
     """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
-    of (name, shape, dtype, optional) tuples.  V vertices, P body points."""
+    of (name, shape, dtype, optional) tuples.  V vertices, P body points.
+
+    ``decoder_point_idx``: the shape decoder takes ``point_idx`` (Q,) int64, the body points to
+    decode (gathered before its MLP, ``export.rewrite.gather_points``), and gives (B, Q, 3)
+    outputs; without it the decoder decodes all P points."""
     B = "B"
     f = "float32"
+    Pout = "Q" if decoder_point_idx else P
     verts = [("cano_verts", [B, V, 3], f, False), ("posed_verts", [B, V, 3], f, False)]
     return {
         "pose_encoder": {"inputs": verts, "outputs": [("pose_code", [B, V, pose_dim], f, False)]},
         "shape_decoder": {
             "inputs": [("pose_code", [B, V, pose_dim], f, False), *verts, ("vtransf", [B, V, 3, 3], f, False),
-                       ("code_global", [B, global_dim], f, False), ("code_local", [B, V, local_dim], f, False)],
-            "outputs": [("points", [B, P, 3], f, False), ("normals", [B, P, 3], f, False)]},
+                       ("code_global", [B, global_dim], f, False), ("code_local", [B, V, local_dim], f, False),
+                       *([("point_idx", ["Q"], "int64", False)] if decoder_point_idx else [])],
+            "outputs": [("points", [B, Pout, 3], f, False), ("normals", [B, Pout, 3], f, False)]},
         # the generator does not use cano_verts (grouping is baked); a graph may leave it out
         "generator": {
             "inputs": [("cano_verts", [B, V, 3], f, True), ("posed_verts", [B, V, 3], f, False),

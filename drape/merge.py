@@ -112,6 +112,100 @@ def merge(body_points: np.ndarray, body_normals: np.ndarray, cut_map: np.ndarray
     return Merged(np.concatenate(pts), np.concatenate(nml), np.concatenate(lab))
 
 
+# ------------------------------------------------------------------------------------ served points
+@dataclass(frozen=True)
+class ServedSet:
+    """Which points of a frame are computed and returned, known before the graphs run.
+
+    The shape decoder is asked for ``body_idx`` only (the graph's ``point_idx``: rows are gathered
+    before its MLP), the generator's outputs are cut to ``gen_rows``, and :func:`merge_served`
+    puts them together in merged order, so the service never decodes a body point it throws away.
+
+    Attributes:
+        body_idx: (Q,) int64 ascending body-point ids to decode (regions 0 and 1 of the cut map
+            that the selection keeps; a variant that keeps region 2 includes those).  The
+            per-frame coverage rule of issue 9 adds region-2 candidates here (``extra_body`` of
+            :func:`served_set`) and decides in :func:`merge_served` which of them stay.
+        body_labels: (Q,) uint8 labels of those points.
+        gen_rows: (G',) int64 ascending rows of the generator output that are served, or None
+            for all of them.
+        num_generated: generator points of the garment (G).
+    """
+
+    body_idx: np.ndarray
+    body_labels: np.ndarray
+    gen_rows: np.ndarray | None
+    num_generated: int
+
+    def __len__(self) -> int:
+        g = self.num_generated if self.gen_rows is None else len(self.gen_rows)
+        return int(len(self.body_idx) + g)
+
+    @property
+    def key(self) -> tuple:
+        """Hashable identity (frames with equal keys share one decoder call)."""
+        return (self.body_idx.tobytes(), None if self.gen_rows is None else self.gen_rows.tobytes(), self.num_generated)
+
+
+def served_set(cut_map: np.ndarray, num_generated: int, variant: str = "hybrid",
+               selected: np.ndarray | None = None, extra_body: np.ndarray | None = None) -> ServedSet:
+    """The points a frame serves: all merged points (``selected`` None) or the merged-cloud
+    indices ``selected`` (ascending, e.g. a stable subset), split into body ids and generator rows.
+
+    Args:
+        cut_map: (P,) region per body point; num_generated: G; variant: as :func:`merge`.
+        selected: ascending indices into the merged cloud (:func:`merge`'s order), or None.
+        extra_body: body-point ids decoded in addition (the per-frame coverage candidates); they
+            carry label ``LABEL_DEFORMED`` and come after the selected body points.
+    """
+    cut_map = np.asarray(cut_map)
+    keep = np.flatnonzero(body_point_mask(cut_map, variant)).astype(np.int64)
+    G = 0 if variant == "deform-only" else int(num_generated)
+    if selected is None:
+        body, gen = keep, None
+    else:
+        sel = np.asarray(selected, np.int64)
+        nb = len(keep)
+        body = keep[sel[sel < nb]]
+        gen = sel[sel >= nb] - nb
+    labels = np.where(cut_map[body] == 0, LABEL_UNCLOTHED, LABEL_DEFORMED).astype(np.uint8)
+    if extra_body is not None and len(extra_body):
+        extra = np.setdiff1d(np.asarray(extra_body, np.int64), body)
+        body = np.concatenate([body, extra])
+        labels = np.concatenate([labels, np.full(len(extra), LABEL_DEFORMED, np.uint8)])
+    for a in (body, labels) + (() if gen is None else (gen,)):
+        a.setflags(write=False)
+    return ServedSet(body, labels, gen, G)
+
+
+def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: ServedSet,
+                 gen_points: np.ndarray | None = None, gen_normals: np.ndarray | None = None) -> Merged:
+    """One frame's served cloud from the decoder's rows for ``served.body_idx`` and the generator.
+
+    Equal to ``merge(...)`` followed by ``take(selected)`` on the full outputs (tested), without
+    decoding or copying the points that are not served.  This is where the per-frame coverage rule
+    belongs (keep the region-2 candidates the garment does not cover, drop generated points inside
+    the body): it sees both parts of the frame before they are concatenated.
+    """
+    Q = len(served.body_idx)
+    if body_points.shape != (Q, 3) or body_normals.shape != (Q, 3):
+        raise ValueError(f"body points/normals must be ({Q}, 3) (the served body points), got {body_points.shape} / "
+                         f"{body_normals.shape}")
+    pts = [np.asarray(body_points, np.float32)]
+    nml = [np.asarray(body_normals, np.float32)]
+    lab = [served.body_labels]
+    if served.num_generated and gen_points is not None:
+        if gen_normals is None or gen_points.shape != gen_normals.shape or gen_points.ndim != 2:
+            raise ValueError(f"generated points/normals must both be (G, 3), got {gen_points.shape} / "
+                             f"{None if gen_normals is None else gen_normals.shape}")
+        if served.gen_rows is not None:
+            gen_points, gen_normals = gen_points[served.gen_rows], gen_normals[served.gen_rows]
+        pts.append(np.asarray(gen_points, np.float32))
+        nml.append(np.asarray(gen_normals, np.float32))
+        lab.append(np.full(len(gen_points), LABEL_GENERATED, np.uint8))
+    return Merged(np.concatenate(pts), np.concatenate(nml), np.concatenate(lab))
+
+
 # ------------------------------------------------------------------------------------ point sampling
 def _check_count(n: int, total: int, name: str) -> None:
     if not 1 <= n <= total:

@@ -381,7 +381,9 @@ class Bundle:
             raise BundleError(MANIFEST, f"graphs.pose_encoder.outputs[0] must be pose_code (B, V, C), "
                                         f"got {[t.model_dump() for t in pe_out]!r:.120}")
         self.pose_dim = pe_out[0].shape[2]
-        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim)
+        # a shape decoder rewritten to decode only the points asked for (export.rewrite) takes point_idx
+        gathered = any(t.name == "point_idx" for t in graphs["shape_decoder"].inputs)
+        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered)
         self.graphs = {}
         for gname, gspec in graphs.items():
             self.graphs[gname] = self._graph(gname, BASE_VARIANT, gspec, expected[gname], f"graphs.{gname}.")

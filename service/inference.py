@@ -32,13 +32,15 @@ import itertools
 import math
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from drape.frames import estimate_vtransf
-from drape.merge import SELECTIONS, Merged, StableSelector, merge, merged_count, select_fps
+from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
+                         served_set)
 from drape.normalise import Frame, body_frame
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
@@ -175,11 +177,14 @@ class Engine:
         observe: optional callback ``(stage, seconds)`` for metrics.
         max_generated: upper bound for a raw code's ``num_generated``.
         stable_cache: stable subsets kept.
+        concurrent: run the generator in a second thread while the pose encoder and the shape
+            decoder run (both release the GIL); pays when the backend's threads leave cores idle
+            (``drape bench`` measures it), off by default.
     """
 
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
-                 stable_cache: int = 64):
+                 stable_cache: int = 64, concurrent: bool = False):
         self.data = data
         self.tpl = data.template
         self.backend = backend
@@ -207,6 +212,11 @@ class Engine:
         self._index = {n: i for i, n in enumerate(self.names)}
         self.default_garment = self.names[0] if self.names else None
         self.ready = threading.Event()
+        # decoders rewritten by export.rewrite.gather_points decode only the served points
+        self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
+        self.concurrent = bool(concurrent)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="drape-generator") if self.concurrent else None
+        self._served: dict = {}
 
     # -------------------------------------------------------------- garments
     def garment(self, index: int) -> Garment:
@@ -358,15 +368,27 @@ class Engine:
         self.observe(stage, dt)
         return out
 
-    def _forward(self, posed: np.ndarray, cano: np.ndarray, vt: np.ndarray, garments: list[Garment],
-                 timings: dict) -> list[Merged]:
-        """Normalised batch (B, V, 3) / (B, V, 3, 3) -> merged clouds in the normalised frame."""
+    def served(self, f: PreparedFrame) -> ServedSet:
+        """The points frame ``f`` serves (:func:`drape.merge.served_set`): with stable selection
+        the cached subset, so only those body points are decoded; with ``fps`` or all points every
+        merged point (fps selects after the merge)."""
+        g = f.garment
+        if f.num_points is not None and f.selection == "stable":
+            key = (g.key, self.body_key(f.canonical), g.num_generated)
+            idx = self.stable.get(key, lambda: self._rest_points(g, f.canonical), f.num_points)
+            skey = (key, f.num_points)
+        else:
+            idx, skey = None, (g.key, g.num_generated, "all")
+        s = self._served.get(skey)
+        if s is None:
+            s = served_set(g.cut_map, g.num_generated, self.variant, idx)
+            if len(self._served) >= 4 * self.stable.capacity:
+                self._served.clear()
+            self._served[skey] = s
+        return s
+
+    def _generate(self, cano, posed, cg, garments, timings) -> tuple[list, list]:
         B = len(garments)
-        cg = np.stack([g.code_global for g in garments]).astype(np.float32)
-        cl = np.stack([g.code_local for g in garments]).astype(np.float32)
-        feeds = {"cano_verts": cano, "posed_verts": posed, "vtransf": vt, "code_global": cg, "code_local": cl}
-        feeds["pose_code"] = self._timed(timings, "pose_encoder", self.sessions["pose_encoder"].run, feeds)["pose_code"]
-        dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, feeds)
         gen_pts: list = [None] * B
         gen_nml: list = [None] * B
         if "generator" in self.sessions and self.variant != "deform-only":
@@ -379,10 +401,43 @@ class Engine:
                 out = self._timed(timings, "generator", self.sessions["generator"].run, sub)
                 for j, i in enumerate(rows):
                     gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
+        return gen_pts, gen_nml
+
+    def _forward(self, posed: np.ndarray, cano: np.ndarray, vt: np.ndarray, garments: list[Garment],
+                 served: list[ServedSet], timings: dict) -> list[Merged]:
+        """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame."""
+        cg = np.stack([g.code_global for g in garments]).astype(np.float32)
+        cl = np.stack([g.code_local for g in garments]).astype(np.float32)
+        gen_timings: dict = {}
+        job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings) if self._pool else None
+        feeds = {"cano_verts": cano, "posed_verts": posed, "vtransf": vt, "code_global": cg, "code_local": cl}
+        feeds["pose_code"] = self._timed(timings, "pose_encoder", self.sessions["pose_encoder"].run, feeds)["pose_code"]
+        body: list = [None] * len(garments)
+        if self.gathers:
+            groups: dict = {}
+            for i, s in enumerate(served):  # one decoder call per distinct point set
+                groups.setdefault(s.key, []).append(i)
+            for rows in groups.values():
+                sub = {k: v[rows] for k, v in feeds.items()}
+                sub["point_idx"] = served[rows[0]].body_idx
+                dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, sub)
+                for j, i in enumerate(rows):
+                    body[i] = (dec["points"][j], dec["normals"][j])
+        else:  # a decoder of all P points (older bundles): keep the served rows
+            dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, feeds)
+            for i, s in enumerate(served):
+                body[i] = (dec["points"][i][s.body_idx], dec["normals"][i][s.body_idx])
+        if job is not None:
+            gen_pts, gen_nml = job.result()
+        else:
+            gen_pts, gen_nml = self._generate(cano, posed, cg, garments, gen_timings)
+        for k, v in gen_timings.items():
+            timings[k] = timings.get(k, 0.0) + v
         t0 = time.perf_counter()
-        res = [merge(dec["points"][i], dec["normals"][i], g.cut_map, gen_pts[i], gen_nml[i], self.variant)
-               for i, g in enumerate(garments)]
-        timings["merge"] = timings.get("merge", 0.0) + (time.perf_counter() - t0) * 1e3
+        res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i]) for i, (b, s) in enumerate(zip(body, served))]
+        dt = time.perf_counter() - t0
+        timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
+        self.observe("merge", dt)
         return res
 
     def _rest_points(self, g: Garment, cano: np.ndarray | None) -> np.ndarray:
@@ -391,7 +446,8 @@ class Engine:
         fr = body_frame(c, self.tpl, self.undo_yaw)
         posed = fr.to_local(c)[None]
         vt = fr.frames_to_local(np.asarray(self._eye))[None]
-        return self._forward(posed, c[None], vt, [g], {})[0].points
+        every = served_set(g.cut_map, g.num_generated, self.variant)
+        return self._forward(posed, c[None], vt, [g], [every], {})[0].points
 
     def body_key(self, cano: np.ndarray | None) -> str:
         if cano is None:
@@ -420,21 +476,17 @@ class Engine:
         dt = time.perf_counter() - t0
         timings["vtransf"] = dt * 1e3
         self.observe("vtransf", dt)
-        merged = self._forward(posed, cano, vt, [f.garment for f in frames], timings)
+        t0 = time.perf_counter()
+        served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
+        t_sel = time.perf_counter() - t0
+        merged = self._forward(posed, cano, vt, [f.garment for f in frames], served, timings)
         outs = []
-        t_sel = t_rest = 0.0
-        for r, f, m in zip(fr, frames, merged):
+        t_rest = 0.0
+        for r, f, m, s in zip(fr, frames, merged, served):
             t0 = time.perf_counter()
-            n_merged = len(m)
-            if f.num_points is None:
-                idx = None
-            elif f.selection == "stable":
-                key = (f.garment.key, self.body_key(f.canonical), f.garment.num_generated)
-                idx = self.stable.get(key, lambda f=f: self._rest_points(f.garment, f.canonical), f.num_points)
-            else:
-                idx = select_fps(m.points, f.num_points)
-            if idx is not None:
-                m = m.take(idx)
+            n_merged = self.merged_count(f.garment)
+            if f.num_points is not None and f.selection == "fps":
+                m = m.take(select_fps(m.points, f.num_points))
             t1 = time.perf_counter()
             pts, nml = r.to_world(m.points), r.dirs_to_world(m.normals)
             t2 = time.perf_counter()

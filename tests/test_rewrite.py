@@ -1,0 +1,129 @@
+"""Graph rewrites (export.rewrite) against the graphs they start from, and the served-point merge
+(drape.merge.served_set / merge_served) against merge + take."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+from drape.merge import merge, merge_served, served_set  # noqa: E402
+from export.rewrite import POINT_IDX, fuse_softplus, gather_points, rewrite_bundle  # noqa: E402
+from export.testing import make_smoke_bundle  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "models" / "bundles" / "default"
+
+
+def _session(model) -> "ort.InferenceSession":
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+
+def _decoder_feeds(sess, rng, B=2):
+    feeds = {}
+    for i in sess.get_inputs():
+        if i.name == POINT_IDX:
+            continue
+        shape = [B if isinstance(d, str) or d is None else d for d in i.shape]
+        feeds[i.name] = rng.normal(0, 0.3, shape).astype(np.float32)
+    if "vtransf" in feeds:  # rotations-ish: identity + noise
+        feeds["vtransf"] = (np.eye(3, dtype=np.float32) + 0.1 * feeds["vtransf"]).astype(np.float32)
+    return feeds
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    # the dynamo exporter, as the default bundle (the torchscript one folds the point tables away)
+    return make_smoke_bundle(tmp_path_factory.mktemp("rewrite"), exporter="dynamo")
+
+
+@pytest.mark.parametrize("variant", ["", "int8/"])
+def test_gather_points_equals_the_rows_of_the_full_decoder(smoke, variant):
+    src = onnx.load(str(smoke / f"{variant}shape_decoder.onnx"))
+    full = _session(src)
+    new = gather_points(onnx.load(str(smoke / f"{variant}shape_decoder.onnx")))
+    assert [i.name for i in new.graph.input][-1] == POINT_IDX or POINT_IDX in [i.name for i in new.graph.input]
+    q = _session(new)
+    rng = np.random.default_rng(0)
+    feeds = _decoder_feeds(full, rng)
+    ref = full.run(None, feeds)
+    P = ref[0].shape[1]
+    for idx in (np.arange(P), np.sort(rng.choice(P, P // 3, replace=False)), np.array([5, 1, 1, P - 1])):
+        # int8: activations are quantised per tensor at run time, so a subset of rows gets its own
+        # scale (up to 5e-3 for 4 rows here; the int8 variant itself is about 1e-2 off fp32)
+        tol = 2e-6 if not variant or len(idx) == P else 2e-2
+        out = q.run(None, {**feeds, POINT_IDX: idx.astype(np.int64)})
+        assert out[0].shape == (2, len(idx), 3)
+        np.testing.assert_allclose(out[0], ref[0][:, idx], atol=tol)
+        np.testing.assert_allclose(out[1], ref[1][:, idx], atol=tol)
+    with pytest.raises(ValueError, match="already"):
+        gather_points(new)
+
+
+def test_fuse_softplus_matches_the_exported_form():
+    m = onnx.load(str(DEFAULT / "shape_decoder.onnx"))
+    ref = _session(m)
+    fused, n = fuse_softplus(onnx.load(str(DEFAULT / "shape_decoder.onnx")))
+    assert n == 9  # 4 trunk + skip + 2 x 2 head layers
+    ops = [x.op_type for x in fused.graph.node]
+    assert ops.count("Softplus") == 9 and "Log" not in ops
+    s = _session(fused)
+    rng = np.random.default_rng(1)
+    feeds = _decoder_feeds(ref, rng, B=1)
+    feeds[POINT_IDX] = np.sort(rng.choice(ref.get_inputs()[0].shape[1] * 3, 2000, replace=False)).astype(np.int64)
+    for a, b in zip(ref.run(None, feeds), s.run(None, feeds)):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    dst = tmp_path / "gathered"
+    shutil.copytree(smoke, dst)
+    done = rewrite_bundle(dst, log=lambda m: None)
+    assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx"}
+    engines = {k: Engine(Bundle.load(p), create_backend("cpu", 1)) for k, p in (("old", smoke), ("new", dst))}
+    assert not engines["old"].gathers and engines["new"].gathers
+    body = engines["old"]._canon_default * np.float32(1.01)
+    for sel, n in (("stable", -1), ("fps", 100), ("stable", None)):
+        outs = {}
+        for k, e in engines.items():
+            f = e.validate_frame(PreparedFrame(body.copy(), e.garment(1), num_points=n, selection=sel))
+            outs[k] = e.run([f, e.validate_frame(PreparedFrame(body.copy(), e.garment(0), num_points=n,
+                                                               selection=sel))])
+        for a, b in zip(outs["old"], outs["new"]):
+            np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+            np.testing.assert_allclose(a.normals, b.normals, atol=1e-4)
+            np.testing.assert_array_equal(a.labels, b.labels)
+            assert a.merged == b.merged
+
+
+@pytest.mark.parametrize("variant", ["hybrid", "no-cutmap", "deform-only"])
+def test_merge_served_equals_merge_then_take(variant):
+    rng = np.random.default_rng(2)
+    P, G = 400, 96
+    cut = rng.integers(0, 3, P).astype(np.uint8)
+    bp, bn = rng.normal(size=(P, 3)).astype(np.float32), rng.normal(size=(P, 3)).astype(np.float32)
+    gp, gn = rng.normal(size=(G, 3)).astype(np.float32), rng.normal(size=(G, 3)).astype(np.float32)
+    full = merge(bp, bn, cut, gp, gn, variant)
+    for sel in (None, np.sort(rng.choice(len(full), len(full) // 2, replace=False))):
+        s = served_set(cut, G, variant, sel)
+        got = merge_served(bp[s.body_idx], bn[s.body_idx], s, gp, gn)
+        want = full if sel is None else full.take(sel)
+        np.testing.assert_array_equal(got.points, want.points)
+        np.testing.assert_array_equal(got.normals, want.normals)
+        np.testing.assert_array_equal(got.labels, want.labels)
+        assert len(s) == len(want)
+    extra = np.flatnonzero(cut == 2)[:5]
+    s = served_set(cut, G, variant, None, extra_body=extra)
+    assert set(extra) <= set(s.body_idx.tolist())
