@@ -111,6 +111,15 @@ paths:
               example: 'drape_http_requests_total{method="POST",route="/v1/clothe",status="200"} 12.0
 
                 '
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/garments:
     get:
       tags:
@@ -146,6 +155,15 @@ paths:
                   (region 2) if it is region 2 for any garment with weight > 0, deformed if region 1 for any of
                   them, else unclothed (the element-wise maximum of the cut maps); generator points: the largest
                   num_generated among them'
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/template:
     get:
       tags:
@@ -199,11 +217,23 @@ paths:
                 error: not acceptable
                 detail: Accept must allow one of application/json, ...
         '422':
-          description: Validation Error
+          description: 'malformed request: the detail says what was expected'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/HTTPValidationError'
+                $ref: '#/components/schemas/Error'
+              example:
+                error: invalid request
+                detail: vertices must be (13718, 3) float32, got (100, 3)
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/model:
     get:
       tags:
@@ -262,6 +292,15 @@ paths:
                 settings:
                   max_in_flight: 4
                 service_version: 1.0.0
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/examples:
     get:
       tags:
@@ -279,6 +318,15 @@ paths:
                 examples:
                 - walk_000
                 - sit_000
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/examples/{name}:
     get:
       tags:
@@ -344,11 +392,23 @@ paths:
                 error: not acceptable
                 detail: Accept must allow one of application/json, ...
         '422':
-          description: Validation Error
+          description: 'malformed request: the detail says what was expected'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/HTTPValidationError'
+                $ref: '#/components/schemas/Error'
+              example:
+                error: invalid request
+                detail: vertices must be (13718, 3) float32, got (100, 3)
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/clothe:
     post:
       tags:
@@ -823,6 +883,15 @@ paths:
                 version: 1.0.0
                 extensions:
                 - binary_tensor_data
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v2/health/live:
     get:
       tags:
@@ -916,11 +985,23 @@ paths:
                 error: unknown model
                 detail: unknown model 'x'; this server has 'drape'
         '422':
-          description: Validation Error
+          description: 'malformed request: the detail says what was expected'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/HTTPValidationError'
+                $ref: '#/components/schemas/Error'
+              example:
+                error: invalid request
+                detail: vertices must be (13718, 3) float32, got (100, 3)
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v2/models/{model_name}/versions/{version}:
     get:
       tags:
@@ -976,11 +1057,23 @@ paths:
                 error: unknown model
                 detail: unknown model 'x'; this server has 'drape'
         '422':
-          description: Validation Error
+          description: 'malformed request: the detail says what was expected'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/HTTPValidationError'
+                $ref: '#/components/schemas/Error'
+              example:
+                error: invalid request
+                detail: vertices must be (13718, 3) float32, got (100, 3)
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v2/models/{model_name}/ready:
     get:
       tags:
@@ -1014,11 +1107,23 @@ paths:
                 error: unknown model
                 detail: unknown model 'x'; this server has 'drape'
         '422':
-          description: Validation Error
+          description: 'malformed request: the detail says what was expected'
           content:
             application/json:
               schema:
-                $ref: '#/components/schemas/HTTPValidationError'
+                $ref: '#/components/schemas/Error'
+              example:
+                error: invalid request
+                detail: vertices must be (13718, 3) float32, got (100, 3)
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v2/models/{model_name}/infer:
     post:
       tags:
@@ -1831,15 +1936,6 @@ components:
         mix_rule: 'weights are normalised to sum 1 and the codes interpolated; a body point is generated (region
           2) if it is region 2 for any garment with weight > 0, deformed if region 1 for any of them, else unclothed
           (the element-wise maximum of the cut maps); generator points: the largest num_generated among them'
-    HTTPValidationError:
-      properties:
-        detail:
-          items:
-            $ref: '#/components/schemas/ValidationError'
-          type: array
-          title: Detail
-      type: object
-      title: HTTPValidationError
     Health:
       properties:
         status:
@@ -2454,32 +2550,6 @@ components:
         units: m
         up_axis: +z
         vertex_order: the rows of the bundle's template.npz 'verts' (the canonical mesh served as PLY)
-    ValidationError:
-      properties:
-        loc:
-          items:
-            anyOf:
-            - type: string
-            - type: integer
-          type: array
-          title: Location
-        msg:
-          type: string
-          title: Message
-        type:
-          type: string
-          title: Error Type
-        input:
-          title: Input
-        ctx:
-          type: object
-          title: Context
-      type: object
-      required:
-      - loc
-      - msg
-      - type
-      title: ValidationError
 tags:
 - name: clothe
   description: Clothe posed bodies (one frame, a batch; the WebSocket `/v1/stream` is described in docs/SERVICE.md)

@@ -9,6 +9,7 @@ models' fields with JSON types (tests/test_service_requests.py holds the field s
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -485,8 +486,31 @@ OIP_INFER_RESPONSES = {
 }
 
 
+PUBLIC_ROUTES = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
+
+
+def _errors_everywhere(doc: dict) -> None:
+    """Every 422 is our ``Error`` body (never FastAPI's HTTPValidationError: the error handlers
+    answer ``{"error", "detail"}``), and every route but the probes may answer 401 (DRAPE_API_KEY)."""
+    for path, ops in doc.get("paths", {}).items():
+        for op in ops.values():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            r = op["responses"]
+            if "422" in r and "HTTPValidationError" in str(r["422"]):
+                r["422"] = copy.deepcopy({k: ERRORS[422][k] for k in ("description", "content")})
+            if path not in PUBLIC_ROUTES:
+                r.setdefault("401", copy.deepcopy({k: ERRORS[401][k] for k in ("description", "content")}))
+    comps = doc.get("components", {}).get("schemas", {})
+    if "HTTPValidationError" not in str(doc.get("paths")):
+        comps.pop("HTTPValidationError", None)
+        comps.pop("ValidationError", None)
+
+
 def complete(doc: dict) -> dict:
-    """Add the documentation-only models to components.schemas (hoisting their $defs)."""
+    """Add the documentation-only models to components.schemas (hoisting their $defs); 422 and
+    401 responses as the service gives them."""
+    _errors_everywhere(doc)
     comps = doc.setdefault("components", {}).setdefault("schemas", {})
     for m in DOC_MODELS:
         s = m.model_json_schema(ref_template="#/components/schemas/{model}")

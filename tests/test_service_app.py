@@ -350,8 +350,10 @@ def test_bearer_auth(bundle_dir, example):  # noqa: F811
         _error(c.get("/v1/garments", headers={"authorization": "Bearer wrong"}), 401)
         assert c.get("/v1/garments", headers={"authorization": "Bearer s3cret"}).status_code == 200
         assert c.post("/v1/clothe", json=example, headers={"authorization": "bearer s3cret"}).status_code == 200
-        for public in ("/healthz", "/readyz", "/metrics", "/v2/health/live", "/openapi.json"):
+        for public in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"):
             assert c.get(public).status_code == 200, public
+        for private in ("/metrics", "/openapi.json", "/v2"):  # only the probes are public (issue 14)
+            assert c.get(private).status_code == 401, private
         from starlette.websockets import WebSocketDisconnect
 
         with pytest.raises(WebSocketDisconnect):

@@ -20,7 +20,8 @@ from .. import formats as fm
 from ..errors import ApiError, bad
 from ..inference import PreparedFrame, as_array
 from ..logs import request_id_var
-from ..requests import StreamConfig
+from ..middleware import WS_PROTOCOL
+from ..requests import StreamConfig, check_single
 from ..state import ServiceState, ws_state
 
 log = logging.getLogger("drape.service")
@@ -32,8 +33,9 @@ class StreamSettings:
 
     def __init__(self, state: ServiceState, query):
         self.state = state
+        check_single(query)
         q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing") if query.get(k) is not None}
-        start = StreamConfig.parse(q)
+        start = StreamConfig.parse(q, text=True)
         self.garment_spec = start.garment
         self.num_points = start.num_points
         self.selection = start.selection or state.settings.default_selection
@@ -94,7 +96,8 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
 
 @router.websocket("/v1/stream")
 async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None:
-    await ws.accept()
+    # a browser that passed its key as a subprotocol offered drape.v1 too: select it (else it drops us)
+    await ws.accept(subprotocol=WS_PROTOCOL if WS_PROTOCOL in (ws.scope.get("subprotocols") or []) else None)
     if state.engine is None:
         await ws.send_text(json.dumps({"type": "error", "frame_id": None, "error": "not ready",
                                        "detail": state.not_ready_reason()}))

@@ -12,6 +12,23 @@ const MAX_FPS = 30;
 const LABEL_RGB = [[0.62, 0.62, 0.62], [0.25, 0.48, 0.85], [0.93, 0.45, 0.16]];
 const AXES = { "+x": [1, 0, 0], "-x": [-1, 0, 0], "+y": [0, 1, 0], "-y": [0, -1, 0], "+z": [0, 0, 1], "-z": [0, 0, -1] };
 
+// With DRAPE_API_KEY set, open the page as /viewer?token=<key>: the key is kept for this tab
+// (sessionStorage), taken out of the address bar, and sent as "Authorization: Bearer" on every API
+// call; the stream gets it as a WebSocket subprotocol (browsers cannot set headers there).
+const TOKEN = (() => {
+  const url = new URL(location.href);
+  const t = url.searchParams.get("token");
+  if (t !== null) {
+    sessionStorage.setItem("drape-token", t);
+    url.searchParams.delete("token");
+    history.replaceState(null, "", url);
+  }
+  return sessionStorage.getItem("drape-token") || "";
+})();
+const auth = (headers) => (TOKEN ? { ...headers, Authorization: `Bearer ${TOKEN}` } : headers);
+const b64url = (s) => btoa(String.fromCharCode(...new TextEncoder().encode(s)))
+  .replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+
 const $ = (id) => document.getElementById(id);
 const ui = {
   garment: $("garment"), garmentB: $("garment-b"), mix: $("mix"), mixValue: $("mix-value"), pose: $("pose"),
@@ -31,13 +48,13 @@ function setStatus(text, isError = false) {
 }
 
 async function getJSON(path) {
-  const r = await fetch(path, { headers: { Accept: "application/json" } });
+  const r = await fetch(path, { headers: auth({ Accept: "application/json" }) });
   if (!r.ok) throw new Error(`${path}: ${r.status} ${await r.text()}`);
   return r.json();
 }
 
 async function getFloats(path) {
-  const r = await fetch(path, { headers: { Accept: "application/octet-stream" } });
+  const r = await fetch(path, { headers: auth({ Accept: "application/octet-stream" }) });
   if (!r.ok) return null;
   return { data: new Float32Array(await r.arrayBuffer()), headers: r.headers };
 }
@@ -205,7 +222,7 @@ async function clotheExample() {
       const t0 = performance.now();
       const r = await fetch(`v1/clothe?garment=${encodeURIComponent(garmentParam(spec))}`, {
         method: "POST", body: v,
-        headers: { "Content-Type": "application/octet-stream", Accept: "application/octet-stream" },
+        headers: auth({ "Content-Type": "application/octet-stream", Accept: "application/octet-stream" }),
       });
       if (!r.ok) { setStatus(`clothe: ${r.status} ${await r.text()}`, true); break; }
       const buf = await r.arrayBuffer();
@@ -262,7 +279,7 @@ async function startStream() {
   const c = await motionClip();
   const url = new URL(`v1/stream?garment=${encodeURIComponent(garmentParam(garmentSpec()))}`, location.href);
   url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(url);
+  const ws = TOKEN ? new WebSocket(url, ["drape.v1", `drape.bearer.${b64url(TOKEN)}`]) : new WebSocket(url);
   ws.binaryType = "arraybuffer";
   const st = { ws, stopped: false, inFlight: false, nextId: 0, sentAt: 0, t0: performance.now(), garment: null };
   stream = st;
