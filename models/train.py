@@ -61,7 +61,7 @@ def load_run(run: str | Path, map_location: str | torch.device = "cpu") -> tuple
         ``ckpt["template"]`` the :class:`BodyTemplate`).
     """
     run = Path(run)
-    ckpt = torch.load(run / "checkpoint.pt", map_location=map_location, weights_only=False)
+    ckpt = torch.load(run / "checkpoint.pt", map_location=map_location, weights_only=True)
     if ckpt.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{run}/checkpoint.pt: checkpoint version {ckpt.get('version')} != {CHECKPOINT_VERSION}")
     tpl = BodyTemplate.load(run / "template.npz")
@@ -192,7 +192,7 @@ def train(args: argparse.Namespace) -> int:
             print(f"drape train: {ckpt_path} exists; pass --resume to continue it or choose another --out",
                   file=sys.stderr)
             return 2
-        resume = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        resume = torch.load(ckpt_path, map_location="cpu", weights_only=True)
     if resume is not None:
         cfg = from_dict(resume["config"])
         if args.steps is not None:

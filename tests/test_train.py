@@ -75,7 +75,7 @@ def test_checkpoint_round_trip_and_resume(data, tmp_path):
     assert train_cli(data, run, "--steps", "4") == 0  # 8 frames, batch 2: one epoch
     for f in ("checkpoint.pt", "template.npz", "tables.npz", "config.json", "log.csv"):
         assert (run / f).exists(), f
-    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 4 and ckpt["config"]["preset"] == "smoke"
     assert [g["name"] for g in ckpt["garments"]] == list_garments(data)
     assert ckpt["template_id"] == "toy"
@@ -97,12 +97,12 @@ def test_checkpoint_round_trip_and_resume(data, tmp_path):
     assert train_cli(data, run, "--steps", "8") == 2
     run = tmp_path / "interrupted"
     assert train_cli(data, run, "--steps", "8", "--stop-after", "4") == 0
-    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 4
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
     assert train_cli(data, run, "--resume") == 0
     straight = tmp_path / "straight"
     assert train_cli(data, straight, "--steps", "8") == 0
-    r = torch.load(run / "checkpoint.pt", weights_only=False)
-    s8 = torch.load(straight / "checkpoint.pt", weights_only=False)
+    r = torch.load(run / "checkpoint.pt", weights_only=True)
+    s8 = torch.load(straight / "checkpoint.pt", weights_only=True)
     assert r["step"] == s8["step"] == 8
     for k in s8["model"]:
         torch.testing.assert_close(r["model"][k], s8["model"][k], atol=1e-6, rtol=1e-5, msg=k)
@@ -114,12 +114,12 @@ def test_checkpoint_round_trip_and_resume(data, tmp_path):
 def test_resume_inside_an_epoch(data, tmp_path):
     run, straight = tmp_path / "mid", tmp_path / "straight"
     assert train_cli(data, run, "--steps", "6", "--stop-after", "3") == 0  # inside the first epoch
-    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    ck = torch.load(run / "checkpoint.pt", weights_only=True)
     assert (ck["step"], ck["epoch"], ck["batch_in_epoch"]) == (3, 0, 3)
     assert train_cli(data, run, "--resume") == 0
     assert train_cli(data, straight, "--steps", "6") == 0
-    a = torch.load(run / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(straight / "checkpoint.pt", weights_only=False)["model"]
+    a = torch.load(run / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(straight / "checkpoint.pt", weights_only=True)["model"]
     for k in b:
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5, msg=k)
 
@@ -134,7 +134,7 @@ def test_ddp_two_processes(data, tmp_path):
     res = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "2 process(es) x batch 2" in res.stdout
-    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 3
     model, _ = train_mod.load_run(out)
     assert all(torch.isfinite(p).all() for p in model.parameters())
