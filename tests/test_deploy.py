@@ -349,7 +349,8 @@ class Replica:
         self.port, self.log = port, log
         self.url = f"http://127.0.0.1:{port}"
         env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_LOG_FORMAT": "text",
-               "DRAPE_THREADS": "1", "DRAPE_DRAIN_S": "0"}
+               "DRAPE_THREADS": "1", "DRAPE_DRAIN_S": "0",
+               "DRAPE_WARMUP": "off"}  # the balancer is under test here, not the warm-up (test_service_e2e)
         with open(log, "wb") as f:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "service.cli", "--bundle", str(BUNDLE), "--host", "127.0.0.1",
