@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.onnx_export", "export a trained run to an ONNX model bundle"),
     "export-triton": ("export.triton", "write a Triton model repository from a bundle"),
     "serve": ("service.cli", "run the HTTP service"),
+    "bench": ("export.bench", "per-frame speed of the model and the service against PyTorch, in one run"),
     "render": ("drape.render", "front/back PNG renders of a point cloud (file, dataset frame or service)"),
 }
 

@@ -8,7 +8,8 @@
 * ``cuda`` / ``tensorrt`` -- ONNX Runtime's CUDA / TensorRT execution providers (the
   ``onnxruntime-gpu`` build), with the CPU provider as the fallback for unsupported nodes.
 * ``auto`` -- TensorRT is never picked implicitly (engine builds take minutes); CUDA when the
-  installed ONNX Runtime offers it, else CPU.
+  installed ONNX Runtime offers it, else OpenVINO when it is installed on an x86 CPU (the fast
+  path there: docs/PERFORMANCE.md), else ONNX Runtime CPU (the portable default).
 
 A backend turns a graph (its verified bytes, or a file) into a :class:`Session` with
 ``input_names``, ``output_names`` and ``run(feeds) -> {output name: array}``; every session is created once per process (the app's
@@ -19,6 +20,9 @@ lifespan) and shared by all requests (ONNX Runtime's ``run`` is thread-safe and 
 from __future__ import annotations
 
 import importlib.util
+import os
+import platform
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +54,35 @@ def ort_providers() -> list[str]:
     import onnxruntime as ort
 
     return list(ort.get_available_providers())
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``; empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU runs bf16 GEMMs natively (AMX-BF16 or AVX512-BF16)."""
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_flags())
+
+
+def allowed_cpus() -> list[int]:
+    """The logical CPUs this process may run on (its affinity mask)."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return list(range(os.cpu_count() or 1))
+
+
+def openvino_installed() -> bool:
+    return importlib.util.find_spec("openvino") is not None
 
 
 def available() -> dict[str, bool]:
@@ -150,11 +183,29 @@ class OrtBackend(Backend):
 
 
 class OpenVinoBackend(Backend):
-    """The ``openvino`` runtime compiling the ONNX graphs for the CPU (f32 or bf16 inference precision)."""
+    """The ``openvino`` runtime compiling the ONNX graphs for the CPU.
+
+    * precision ``bf16``: the bf16 inference hint where the CPU has AMX-BF16 or AVX512-BF16
+      (:func:`cpu_has_bf16`), f32 otherwise (``describe()`` says which ran); every other precision
+      runs f32 (the int8 graph set is ONNX Runtime's contrib ops and is not used here).
+    * the softplus chains of the exported decoder are fused into ``Softplus`` nodes before
+      compiling (:func:`drape.graph_rewrite.fuse_softplus`, when ``onnx`` is installed: the
+      ``openvino`` extra brings it), which OpenVINO fuses into the MatMuls;
+    * compiled per set of static input shapes and cached: OpenVINO's CPU plugin cannot compile the
+      generator with a dynamic batch ("Can't create dummy inputs if argument shapes ranks are not
+      equal"), and static shapes compile to faster kernels; a stream reuses one shape, so only the
+      first frame of a new (batch, grid, point count) pays a compile;
+    * ``threads`` inference threads (the settings derive them from the CPUs this process may use:
+      affinity mask and cgroup quota); ``pin`` pins them to cores (``ENABLE_CPU_PINNING``), off by
+      default: on this shared 2-core machine pinned threads ran the generator 23% slower (317 vs 391
+      ms), since a pinned thread cannot move off a core another job holds; one infer request per
+      compiled shape and thread (reused, not re-created).
+    """
 
     name = "openvino"
 
-    def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU"):
+    def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU", fuse: bool = True,
+                 pin: bool = False):
         try:
             import openvino as ov
         except ImportError as e:  # pragma: no cover - depends on the install
@@ -164,22 +215,45 @@ class OpenVinoBackend(Backend):
         self.threads = int(threads)
         self.precision = precision
         self.device = device
+        self.fuse = fuse
+        self.pin = bool(pin)
+        self.hint = "bf16" if precision == "bf16" and cpu_has_bf16() else "f32"
+        self.fused: dict[str, int] = {}
 
-    def load(self, model: bytes | Path, name: str | None = None) -> Session:  # pragma: no cover - needs openvino
-        """Read the graph once; compile it per set of input shapes (OpenVINO's CPU plugin cannot
-        compile some of these graphs with a dynamic batch: "Can't create dummy inputs if argument
-        shapes ranks are not equal"), so each new (batch, grid) shape costs one compile."""
+    def _read(self, model):
+        data = bytes(model) if isinstance(model, (bytes, bytearray, memoryview)) else Path(model).read_bytes()
+        fused = 0
+        if self.fuse:
+            try:
+                import onnx
+
+                from drape.graph_rewrite import fuse_softplus
+            except ImportError:
+                onnx = None
+            if onnx is not None:
+                proto, fused = fuse_softplus(onnx.load_from_string(data))
+                if fused:
+                    data = proto.SerializeToString()
+        with tempfile.TemporaryDirectory(prefix="drape-ov-") as d:  # the ONNX frontend reads files
+            p = Path(d) / "graph.onnx"
+            p.write_bytes(data)
+            return self.core.read_model(str(p)), fused
+
+    def load(self, model: bytes | Path, name: str | None = None) -> Session:
         import threading
 
         t0 = time.perf_counter()
         src = model
-        model = self.core.read_model(bytes(src) if isinstance(src, (bytes, bytearray, memoryview)) else str(src))
+        model, fused = self._read(src)
+        sname = _session_name(src, name)
+        self.fused[sname] = fused
         ins = [i.get_any_name() for i in model.inputs]
         outs = [o.get_any_name() for o in model.outputs]
-        config = {"INFERENCE_NUM_THREADS": self.threads,
-                  "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16" else "f32"}
+        config = {"INFERENCE_NUM_THREADS": self.threads, "INFERENCE_PRECISION_HINT": self.hint,
+                  "ENABLE_CPU_PINNING": self.pin, "PERFORMANCE_HINT": "LATENCY"}
         compiled: dict = {}
         lock = threading.Lock()
+        local = threading.local()
 
         def get(shapes):
             with lock:
@@ -191,22 +265,35 @@ class OpenVinoBackend(Backend):
                 return c
 
         def run(feeds):
-            c = get(tuple(tuple(feeds[n].shape) for n in ins))
-            res = c.create_infer_request().infer({n: feeds[n] for n in ins})  # one request per call: thread-safe
-            return {o.get_any_name(): np.asarray(res[o]) for o in c.outputs}
+            shapes = tuple(tuple(feeds[n].shape) for n in ins)
+            c = get(shapes)
+            reqs = getattr(local, "reqs", None)
+            if reqs is None:
+                reqs = local.reqs = {}
+            r = reqs.get(shapes)
+            if r is None:  # one request per thread and shape: thread-safe, no per-call allocation
+                r = reqs[shapes] = c.create_infer_request()
+            res = r.infer({n: feeds[n] for n in ins})
+            return {o.get_any_name(): np.array(res[o]) for o in c.outputs}
 
-        return Session(_session_name(src, name), ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
+        return Session(sname, ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
 
-    def describe(self) -> dict:  # pragma: no cover - needs openvino
+    def describe(self) -> dict:
         return {"name": self.name, "runtime": f"openvino {self._ov.__version__}", "providers": [f"openvino:{self.device}"],
-                "precision": self.precision, "intra_op_threads": self.threads}
+                "precision": self.precision, "inference_precision": self.hint, "intra_op_threads": self.threads,
+                "cpu_pinning": self.pin, "softplus_fused": dict(self.fused)}
 
 
 def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32") -> Backend:
     """The backend for a setting (``DRAPE_BACKEND``).  Raises :class:`BackendUnavailable`."""
     prov = ort_providers()
     if kind == "auto":
-        kind = "cuda" if "CUDAExecutionProvider" in prov else "cpu"
+        if "CUDAExecutionProvider" in prov:
+            kind = "cuda"
+        elif openvino_installed() and platform.machine().lower() in ("x86_64", "amd64"):
+            kind = "openvino"
+        else:
+            kind = "cpu"
     if kind == "cpu":
         return OrtBackend(["CPUExecutionProvider"], threads, name="onnxruntime-cpu", precision=precision)
     if kind == "openvino":

@@ -45,12 +45,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(bundle: str, threads: int | None = None) -> tuple[subprocess.Popen, str]:
+def start_server(bundle: str, threads: int | None = None, backend: str | None = None,
+                 precision: str | None = None, max_in_flight: int | None = None) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     cmd = [sys.executable, "-m", "service.cli", "--bundle", bundle, "--port", str(port), "--warmup", "blocking",
            "--log-level", "warning"]
     if threads:
         cmd += ["--threads", str(threads)]
+    if backend:
+        cmd += ["--backend", backend]
+    if precision:
+        cmd += ["--precision", precision]
+    if max_in_flight:
+        cmd += ["--max-in-flight", str(max_in_flight)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     url = f"http://127.0.0.1:{port}"
     import httpx

@@ -13,7 +13,8 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from drape.merge import merge, merge_served, served_set  # noqa: E402
-from export.rewrite import POINT_IDX, fuse_softplus, gather_points, rewrite_bundle  # noqa: E402
+from drape.graph_rewrite import POINT_IDX, fuse_softplus, gather_points  # noqa: E402
+from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

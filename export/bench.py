@@ -1,0 +1,612 @@
+"""``drape bench``: per-frame speed of the model and the service, measured against PyTorch in one run.
+
+    drape bench [--bundle models/bundles/default] [--json docs/results/bench.json] [--smoke]
+
+Everything in one process run on the same machine state, so ratios are comparable even where the
+CPUs are shared (absolute times are not):
+
+* **machine**: CPU model, cores given to this process, bf16 support, load average before and after;
+  a **GEMM peak** measured now (numpy fp32 and PyTorch bf16 autocast at the decoder's shape).
+* **model level** for the bundle (``default``) and for the ``paper`` preset (random weights): per
+  graph (pose encoder, shape decoder on the served points, generator) and the whole frame
+  (``Engine.run``, vtransf estimate, merge and selection included) for PyTorch eager fp32,
+  PyTorch bf16 autocast, ONNX Runtime fp32 / int8 and OpenVINO fp32 / bf16; median and
+  inter-quartile range; FLOPs per graph and achieved GFLOPS (roofline line).  PyTorch runs a model
+  of the bundle's preset with random weights (the bundle's checkpoint is not committed): same
+  shapes, same points, same FLOPs.
+* **accuracy** of every fast path against ONNX Runtime fp32 on held-out frames (the bundle's
+  example bodies and a walk of its rig): mean / max displacement of same-index points and the
+  chamfer distance between the clouds, relative to the model's own test CD.
+* **service level**: a real server on loopback, JSON / binary / WebSocket, p50 / p95 and frames per
+  second at concurrency 1, 2, 4; the share of the frame spent outside the model.
+* **temporal coherence** on a walk measured in the body's own frame (root and yaw removed), stable
+  vs fps selection.
+
+``--smoke`` (``make test`` runs it on the smoke bundle): one repeat of everything, no paper preset,
+concurrency 1 only; no timing is asserted anywhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_BUNDLE = ROOT / "models" / "bundles" / "default"
+
+#: model-level paths: name -> (backend kind, precision) for the service Engine; torch ones are separate
+ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
+                "openvino_fp32": ("openvino", "fp32"), "openvino_bf16": ("openvino", "bf16")}
+STAGES = ("pose_encoder", "shape_decoder", "generator")
+
+
+def _stats(xs: list[float]) -> dict:
+    xs = sorted(xs)
+    q = lambda p: xs[min(len(xs) - 1, int(round(p * (len(xs) - 1))))]  # noqa: E731
+    return {"median": round(statistics.median(xs), 2), "iqr": round(q(0.75) - q(0.25), 2),
+            "p95": round(q(0.95), 2), "n": len(xs)}
+
+
+def machine() -> dict:
+    from service.backends import allowed_cpus, cpu_flags, cpu_has_bf16
+
+    name = platform.processor() or ""
+    with contextlib.suppress(OSError):
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    flags = cpu_flags()
+    return {"cpu": name, "cpus_given": len(allowed_cpus()), "bf16": cpu_has_bf16(),
+            "amx": "amx_bf16" in flags, "avx512": "avx512f" in flags, "load_avg": list(os.getloadavg()),
+            "python": platform.python_version()}
+
+
+# ------------------------------------------------------------------------------------ GEMM peak
+def gemm_peak(threads: int, m: int = 20000, k: int = 128, n: int = 128, repeats: int = 5) -> dict:
+    """GFLOPS of one (m, k) @ (k, n) GEMM now: numpy fp32, PyTorch fp32 and bf16 (the decoder's shape)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a = np.random.default_rng(0).standard_normal((m, k), np.float32)
+    b = np.random.default_rng(1).standard_normal((k, n), np.float32)
+    flops = 2.0 * m * k * n
+    out = {}
+
+    def best(fn):
+        fn()
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return flops / min(ts) / 1e9
+
+    out["numpy_fp32"] = round(best(lambda: a @ b), 1)
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    out["torch_fp32"] = round(best(lambda: ta @ tb), 1)
+    a16, b16 = ta.bfloat16(), tb.bfloat16()
+    out["torch_bf16"] = round(best(lambda: a16 @ b16), 1)
+    out["shape"] = [m, k, n]
+    return out
+
+
+# ------------------------------------------------------------------------------------ FLOPs
+def decoder_flops(model, q: int) -> float:
+    """Multiply-adds x 2 of the shape decoder's Linear layers on q points."""
+    from torch import nn
+
+    return 2.0 * q * sum(m.in_features * m.out_features for m in model.decoder.modules() if isinstance(m, nn.Linear))
+
+
+def generator_flops(model, km: int) -> float:
+    """The K patch decoders on km points (the per-point Linear layers; the part encoder is small)."""
+    gen = model.generator
+    if gen is None:
+        return 0.0
+    p = gen.patches[0]
+    per_point = sum(l.in_features * l.out_features for l in p.linears) + p.out.in_features * p.out.out_features
+    return 2.0 * km * per_point
+
+
+def encoder_flops(model) -> float:
+    """The pose encoder's shared MLPs on their grouped points (rows of each SA / FP level)."""
+    from torch import nn
+
+    enc = model.pose_encoder
+    total = 0.0
+    for l, mlp in enumerate(enc.sa):
+        rows = int(np.prod(getattr(enc, f"sa{l}_nbr").shape))
+        total += rows * sum(m.in_features * m.out_features for m in mlp.modules() if isinstance(m, nn.Linear))
+    for i, mlp in enumerate(enc.fp):
+        l = enc.levels - 1 - i
+        rows = int(getattr(enc, f"fp{l}_idx").shape[0])
+        total += rows * sum(m.in_features * m.out_features for m in mlp.modules() if isinstance(m, nn.Linear))
+    return 2.0 * total
+
+
+# ------------------------------------------------------------------------------------ torch
+def torch_model(preset: str, bundle, seed: int = 0):
+    """A random-weight DrapeModel of ``preset`` on the bundle's template and cut maps (eval mode)."""
+    import torch
+
+    from drape.template import BodyTemplate  # noqa: F401
+    from models.config import PRESETS
+    from models.networks import DrapeModel
+    from models.precompute import load_or_compute
+
+    torch.manual_seed(seed)
+    cfg = PRESETS[preset]()
+    tpl = bundle.template
+    cache = Path(tempfile.gettempdir()) / f"drape-bench-tables-{preset}-{tpl.num_verts}-{tpl.num_points}.npz"
+    tables = load_or_compute(tpl, cfg.model, cache)
+    model = DrapeModel(cfg.model, tables, tpl.num_verts, bundle.cut_maps,
+                       [g.num_generated for g in bundle.garments], bundle.model_variant).eval()
+    with torch.no_grad():  # random, but BatchNorm statistics that keep activations in range
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_var.fill_(1.0)
+    return model, cfg
+
+
+def time_torch(model, frame: dict, served, m_grid: int, repeats: int, bf16: bool, threads: int) -> dict:
+    """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast)."""
+    import torch
+
+    from models.networks import unit_grid
+
+    torch.set_num_threads(threads)
+    x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame.items()}
+    idx = torch.from_numpy(np.array(served.body_idx, np.int64))[None]
+    grid = unit_grid(m_grid)
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    res = {s: [] for s in (*STAGES, "model")}
+    for r in range(repeats + 1):
+        with torch.inference_mode(), ctx():
+            t0 = time.perf_counter()
+            pc = model.pose_encoder(x["cano_verts"], x["posed_verts"])
+            t1 = time.perf_counter()
+            model.decoder.decode(pc, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
+                                 x["code_local"], idx)
+            t2 = time.perf_counter()
+            if model.generator is not None:
+                model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid)
+            t3 = time.perf_counter()
+        if r:  # the first run warms up
+            for s, dt in zip((*STAGES, "model"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                res[s].append(dt * 1e3)
+    return {s: _stats(v) for s, v in res.items()}
+
+
+# ------------------------------------------------------------------------------------ engine paths
+def make_engine(bundle, kind: str, precision: str, threads: int, concurrent: bool = False):
+    from service.backends import create_backend
+    from service.inference import Engine
+
+    return Engine(bundle, create_backend(kind, threads, precision), precision, concurrent=concurrent)
+
+
+def time_engine(engine, frames: list, garment, repeats: int) -> dict:
+    """Per-stage and whole-frame milliseconds of Engine.run on one frame (stable selection, default N)."""
+    from service.inference import PreparedFrame
+
+    res: dict[str, list[float]] = {}
+    for r in range(repeats + 1):
+        v = frames[r % len(frames)]
+        f = engine.validate_frame(PreparedFrame(v.copy(), garment, num_points=-1, selection="stable"))
+        t0 = time.perf_counter()
+        o = engine.run([f])[0]
+        wall = (time.perf_counter() - t0) * 1e3
+        if r:
+            for k, val in o.timings_ms.items():
+                res.setdefault(k, []).append(val)
+            res.setdefault("frame", []).append(wall)
+            res.setdefault("model", []).append(sum(o.timings_ms.get(s, 0.0) for s in STAGES))
+            res.setdefault("merge_select", []).append(o.timings_ms.get("merge", 0.0) + o.timings_ms.get("select", 0.0))
+    return {k: _stats(v) for k, v in res.items()}
+
+
+def clouds(engine, frames: list, garment, num_points=-1) -> list:
+    """Engine outputs of frames (stable selection; ``num_points=None``: every merged point, so two
+    engines give index-aligned clouds whatever subset each one's stable selection chose)."""
+    from service.inference import PreparedFrame
+
+    out = []
+    for v in frames:
+        f = engine.validate_frame(PreparedFrame(v.copy(), garment, num_points=num_points, selection="stable"))
+        out.append(engine.run([f])[0])
+    return out
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean squared nearest-neighbour distance (m^2), the POP/FreeCloth CD."""
+    from scipy.spatial import cKDTree
+
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float((da ** 2).mean() + (db ** 2).mean())
+
+
+def accuracy(ref: list, fast: list, model_cd_m2: float | None) -> dict:
+    disp = [np.linalg.norm(a.points.astype(np.float64) - b.points, axis=1) for a, b in zip(ref, fast)]
+    cds = [chamfer(a.points, b.points) for a, b in zip(ref, fast)]
+    out = {"frames": len(ref), "mean_displacement_mm": round(1e3 * float(np.mean([d.mean() for d in disp])), 4),
+           "max_displacement_mm": round(1e3 * float(max(d.max() for d in disp)), 3),
+           "cd_to_fp32_1e4m2": round(1e4 * float(np.mean(cds)), 5)}
+    if model_cd_m2:
+        # |CD(fast, GT) - CD(fp32, GT)| is bounded by about CD(fast, fp32) for clouds this close;
+        # the change relative to the model's own test CD
+        out["cd_change_rel"] = round(float(np.mean(cds)) / model_cd_m2, 5)
+    return out
+
+
+# ------------------------------------------------------------------------------------ frames
+def walk_frames(bundle, n: int) -> list[np.ndarray]:
+    """A walk of the bundle's rig (world frame), or example interpolations when it has none."""
+    from service.inference import examples_of
+
+    ex = list(examples_of(bundle).values())
+    try:
+        from service.posing import Rig
+
+        rig = Rig(bundle.template)
+    except Exception:  # noqa: BLE001 - no rig in this template
+        rig = None
+    seq = []
+    for k in range(n):
+        if rig is not None:
+            ph = 2 * np.pi * k / 30.0
+            rot = {"upperleg01.L": [-0.45 * np.sin(ph), 0, 0], "upperleg01.R": [0.45 * np.sin(ph), 0, 0],
+                   "lowerleg01.L": [0.5 * max(0.0, np.sin(ph + 1.2)), 0, 0],
+                   "lowerleg01.R": [0.5 * max(0.0, -np.sin(ph + 1.2)), 0, 0]}
+            seq.append(rig.pose({"rotations": rot, "translation": [0.0, -0.04 * k, 0.0]})[0].astype(np.float32))
+        else:
+            s = 0.5 - 0.5 * np.cos(np.pi * k / max(1, n - 1))
+            seq.append(((1 - s) * ex[0] + s * ex[1 % len(ex)] + np.float32([0.01 * k, 0, 0])).astype(np.float32))
+    return seq
+
+
+def engine_frame_inputs(engine, v: np.ndarray, garment) -> dict:
+    """The normalised graph inputs of one frame, as the engine builds them (for PyTorch)."""
+    from drape.frames import estimate_vtransf
+    from drape.normalise import body_frame
+
+    fr = body_frame(v, engine.tpl, engine.undo_yaw)
+    posed = fr.to_local(v).astype(np.float32)
+    cano = engine._canon_default
+    vt = estimate_vtransf(posed, cano, engine.tpl).astype(np.float32)
+    return {"cano_verts": cano[None], "posed_verts": posed[None], "vtransf": vt[None],
+            "code_global": garment.code_global[None].astype(np.float32),
+            "code_local": garment.code_local[None].astype(np.float32)}
+
+
+# ------------------------------------------------------------------------------------ model level
+def model_level(bundle, label: str, threads: int, repeats: int, frames: list, acc_frames: list | None,
+                preset: str, log) -> dict:
+    from service.backends import available
+
+    have = available()
+    engines = {}
+    for name, (kind, prec) in ENGINE_PATHS.items():
+        if kind == "openvino" and not have["openvino"]:
+            continue
+        if prec not in ("fp32", "bf16") and prec not in bundle.variants:
+            continue
+        engines[name] = make_engine(bundle, kind, prec, threads)
+    g = engines["ort_fp32"].garment(0)
+    served = engines["ort_fp32"].served(
+        engines["ort_fp32"].validate_frame(__import__("service.inference", fromlist=["PreparedFrame"]).PreparedFrame(
+            frames[0].copy(), g, num_points=-1)))
+    out: dict = {"garment": g.label, "decoded_points": int(len(served.body_idx)),
+                 "generated_points": int(g.num_generated), "served_points": len(served), "preset": preset}
+    # torch (random weights of the preset: same shapes and FLOPs)
+    tm, _cfg = torch_model(preset, bundle)
+    x = engine_frame_inputs(engines["ort_fp32"], frames[0], g)
+    fl = {"pose_encoder": encoder_flops(tm), "shape_decoder": decoder_flops(tm, len(served.body_idx)),
+          "generator": generator_flops(tm, g.num_generated)}
+    fl["model"] = sum(fl.values())
+    out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
+    per: dict = {}
+    log(f"{label}: torch eager fp32")
+    per["torch"] = time_torch(tm, x, served, g.num_generated // max(1, engines["ort_fp32"].K), repeats, False, threads)
+    log(f"{label}: torch bf16 autocast")
+    per["torch_bf16"] = time_torch(tm, x, served, g.num_generated // max(1, engines["ort_fp32"].K), repeats, True,
+                                   threads)
+    for name, e in engines.items():
+        log(f"{label}: {name}")
+        clouds(e, frames[:1], g)  # compile / warm every shape first
+        per[name] = time_engine(e, frames, g, repeats)
+    for name, r in per.items():
+        out[f"{name}_ms"] = r["model"]["median"]
+        if "frame" in r:
+            out[f"{name}_frame_ms"] = r["frame"]["median"]
+    out["per_graph_ms"] = {name: {s: r[s]["median"] for s in (*STAGES, "model") if s in r} for name, r in per.items()}
+    out["spread_ms"] = {name: {s: r[s]["iqr"] for s in (*STAGES, "model") if s in r} for name, r in per.items()}
+    out["frame_stages_ms"] = {name: {k: v["median"] for k, v in r.items()} for name, r in per.items() if "frame" in r}
+    out["achieved_gflops"] = {name: {s: round(fl[s] / (r[s]["median"] / 1e3) / 1e9, 1) for s in (*STAGES, "model")
+                                     if s in r and r[s]["median"] > 0} for name, r in per.items()}
+    best = min((n for n in per if not n.startswith("torch")), key=lambda n: per[n]["model"]["median"])
+    out["best"] = best
+    out["speedup_vs_torch"] = round(per["torch"]["model"]["median"] / per[best]["model"]["median"], 2)
+    out["speedup_vs_torch_bf16"] = round(per["torch_bf16"]["model"]["median"] / per[best]["model"]["median"], 2)
+    if acc_frames:
+        log(f"{label}: accuracy on {len(acc_frames)} frames")
+        model_cd = ((bundle.manifest.get("training") or {}).get("metrics") or {}).get("overall", {}).get("cd")
+        ref = clouds(engines["ort_fp32"], acc_frames, g, None)
+        out["accuracy_vs_ort_fp32"] = {
+            name: accuracy(ref, clouds(e, acc_frames, g, None), model_cd * 1e-4 if model_cd else None)
+            for name, e in engines.items() if name != "ort_fp32"}
+    for e in engines.values():
+        if e._pool is not None:
+            e._pool.shutdown()
+    return out
+
+
+def paper_bundle(tmp: Path, bundle, log) -> Path:
+    """A bundle of the ``paper`` preset with random weights on the default template (graphs exported
+    now, decoder rewritten to take point_idx), for model-level timing only."""
+    import shutil
+
+    import onnx
+
+    from drape.graph_rewrite import gather_points
+    from drape.bundle_format import sha256_file
+    from export.graphs import export_modules, graph_specs
+    from export.onnx_export import to_onnx
+
+    import torch
+
+    model, cfg = torch_model("paper", bundle)
+    dst = tmp / "paper"
+    shutil.copytree(bundle.path, dst, ignore=shutil.ignore_patterns("int8", "*.onnx"))
+    man = json.loads((dst / "manifest.json").read_text())
+    specs = graph_specs(model)
+    mods = export_modules(model)
+    V = bundle.template.num_verts
+    gz = np.load(dst / "garments.npz")
+    cg, cl = gz["code_global"], gz["code_local"]
+    # the paper preset's code sizes differ: random codes of its sizes in a garments file of its own
+    Cg, Cl = cfg.model.codes.global_dim, cfg.model.codes.local_dim
+    rng = np.random.default_rng(0)
+    cg = (0.01 * rng.standard_normal((len(cg), Cg))).astype(np.float32)
+    cl = (0.01 * rng.standard_normal((len(cl), V, Cl))).astype(np.float32)
+    np.savez(dst / "garments.npz", code_global=cg, code_local=cl, cut_maps=gz["cut_maps"])
+    ex = np.load(dst / "examples.npz")
+    cano = torch.from_numpy(ex["rest_verts"][:2].astype(np.float32))
+    posed = torch.from_numpy(ex["vertices"][:2].astype(np.float32))
+    vt = torch.from_numpy(ex["vtransf"][:2].astype(np.float32))
+    with torch.no_grad():
+        pc = mods["pose_encoder"](cano, posed)
+    from drape.bundle_format import unit_grid
+
+    args = {"pose_encoder": (cano, posed),
+            "shape_decoder": (pc, cano, posed, vt, torch.from_numpy(cg[:2]), torch.from_numpy(cl[:2])),
+            "generator": (cano, posed, torch.from_numpy(cg[:2]), torch.from_numpy(unit_grid(64)))}
+    for g in mods:
+        log(f"paper: exporting {g}")
+        to_onnx(mods[g], args[g], specs[g], dst / f"{g}.onnx", "dynamo", 18, g)
+        if g == "shape_decoder":
+            m = onnx.load(str(dst / f"{g}.onnx"))
+            gather_points(m, bundle.template.num_points)
+            onnx.save(m, str(dst / f"{g}.onnx"))
+        e = man["graphs"][g]
+        e["sha256"], e["bytes"] = sha256_file(dst / f"{g}.onnx"), (dst / f"{g}.onnx").stat().st_size
+        if g == "shape_decoder":
+            pass
+        else:
+            e["inputs"] = [t.to_json() for t in specs[g]["inputs"]]
+            e["outputs"] = [t.to_json() for t in specs[g]["outputs"]]
+    dec = man["graphs"]["shape_decoder"]
+    dec["inputs"] = [t.to_json() for t in specs["shape_decoder"]["inputs"]] + [
+        {"name": "point_idx", "shape": ["Q"], "dtype": "int64"}]
+    dec["outputs"] = [{**t.to_json(), "shape": ["B", "Q", 3]} for t in specs["shape_decoder"]["outputs"]]
+    man["variants"] = {}
+    man["codes"]["sha256"] = sha256_file(dst / "garments.npz")
+    man["codes"]["global_dim"], man["codes"]["local_dim"] = Cg, Cl
+    man["name"] = "paper-random"
+    (dst / "manifest.json").write_text(json.dumps(man, indent=1))
+    return dst
+
+
+# ------------------------------------------------------------------------------------ service level
+def service_level(bundle_path: str, backend: str, precision: str, threads: int, repeats: int,
+                  concurrency: tuple, frames: list, log) -> dict:
+    import httpx
+
+    from drape.merge import frame_jitter
+    from drape.normalise import body_frame
+    from service.bench import _server_total, start_server
+    from service.formats import decode_octet, ws_decode_response, ws_encode_request
+
+    proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16)
+    out: dict = {"backend": backend, "precision": precision}
+    try:
+        c0 = httpx.Client(base_url=url, timeout=300)
+        out["model"] = c0.get("/v1/model").json().get("backend")
+        v = frames[0]
+        raw = np.ascontiguousarray(v, "<f4").tobytes()
+        jbody = json.dumps({"vertices": v.tolist()}).encode()
+        server_stage: dict[str, list] = {}
+
+        def stages(headers):
+            for part in headers.get("server-timing", "").split(","):
+                name, _, dur = part.strip().partition(";dur=")
+                if name and dur:
+                    server_stage.setdefault(name, []).append(float(dur))
+
+        def binary(c):
+            r = c.post("/v1/clothe", content=raw, headers={"Content-Type": "application/octet-stream",
+                                                           "Accept": "application/octet-stream"})
+            r.raise_for_status()
+            decode_octet(r.content, int(r.headers["x-drape-points"]))
+            stages(r.headers)
+
+        def js(c):
+            r = c.post("/v1/clothe", content=jbody, headers={"Content-Type": "application/json"})
+            r.raise_for_status()
+            d = r.json()
+            np.asarray(d["points"], np.float32)
+            stages(r.headers)
+
+        def load(fn, conc, n):
+            lat: list[float] = []
+            lock = threading.Lock()
+
+            def worker():
+                with httpx.Client(base_url=url, timeout=300) as c:
+                    fn(c)  # warm the connection
+                    for _ in range(n):
+                        t = time.perf_counter()
+                        fn(c)
+                        with lock:
+                            lat.append((time.perf_counter() - t) * 1e3)
+            ts = [threading.Thread(target=worker) for _ in range(conc)]
+            t0 = time.perf_counter()
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join()
+            wall = time.perf_counter() - t0
+            s = _stats(lat)
+            return {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2), "n": len(lat)}
+
+        for name, fn in (("binary", binary), ("json", js)):
+            for conc in concurrency:
+                log(f"service {backend}/{precision}: {name} x{conc}")
+                server_stage.clear()
+                out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats)
+                if conc == 1:
+                    out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
+        try:
+            from websockets.sync.client import connect
+
+            log(f"service {backend}/{precision}: websocket")
+            ws_res = {}
+            for conc in concurrency:
+                lat: list[float] = []
+                lock = threading.Lock()
+
+                def worker():
+                    with connect(url.replace("http", "ws") + "/v1/stream", max_size=None) as ws:
+                        for i in range(repeats + 1):
+                            t = time.perf_counter()
+                            ws.send(ws_encode_request(i, v))
+                            while not isinstance(msg := ws.recv(), bytes):
+                                pass
+                            ws_decode_response(msg)
+                            if i:
+                                with lock:
+                                    lat.append((time.perf_counter() - t) * 1e3)
+                ts = [threading.Thread(target=worker) for _ in range(conc)]
+                t0 = time.perf_counter()
+                for t in ts:
+                    t.start()
+                for t in ts:
+                    t.join()
+                wall = time.perf_counter() - t0
+                s = _stats(lat)
+                ws_res[str(conc)] = {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2)}
+            out["websocket"] = ws_res
+        except ImportError:
+            out["websocket"] = "websockets not installed"
+        st = out.get("binary_server_stages_ms", {})
+        model_ms = sum(st.get(s, 0.0) for s in STAGES)
+        wall = out["binary"]["1"]["p50_ms"]
+        out["binary_fps"] = out["binary"]["1"]["fps"]
+        out["json_fps"] = out["json"]["1"]["fps"]
+        out["ws_fps"] = out["websocket"]["1"]["fps"] if isinstance(out["websocket"], dict) else None
+        out["model_ms"] = round(model_ms, 2)
+        out["outside_model_share"] = round(1 - model_ms / wall, 3) if wall else None
+        out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
+        # temporal coherence: the walk, in the body's own frame
+        log(f"service {backend}/{precision}: temporal coherence")
+        tpl_b = __import__("service.bundle", fromlist=["Bundle"]).Bundle.load(bundle_path)
+        coh = {}
+        local_body = [body_frame(x, tpl_b.template).to_local(x) for x in frames]
+        coh["body_vertex_motion_mm"] = round(1e3 * frame_jitter(local_body), 3)
+        for sel in ("stable", "fps"):
+            pts = []
+            for x in frames:
+                r = c0.post("/v1/clothe", params={"selection": sel}, content=np.ascontiguousarray(x, "<f4").tobytes(),
+                            headers={"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"})
+                r.raise_for_status()
+                p = decode_octet(r.content, int(r.headers["x-drape-points"]))[0]
+                pts.append(body_frame(x, tpl_b.template).to_local(p))
+            coh[f"{sel}_mm"] = round(1e3 * frame_jitter(pts), 3)
+        coh["frames"] = len(frames)
+        coh["note"] = "mean frame-to-frame displacement of same-index points in the body frame (root and yaw removed)"
+        out["temporal"] = coh
+        c0.close()
+        _ = _server_total
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    return out
+
+
+# ------------------------------------------------------------------------------------ the command
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="bundle to measure (default: the default bundle)")
+    p.add_argument("--json", help="write the results here (docs/results/bench.json)")
+    p.add_argument("--threads", type=int, default=0, help="threads (default: the CPUs this process may use)")
+    p.add_argument("--repeats", type=int, default=7, help="timed runs per measurement")
+    p.add_argument("--accuracy-frames", type=int, default=20, help="held-out frames for accuracy")
+    p.add_argument("--no-paper", action="store_true", help="skip the paper preset")
+    p.add_argument("--no-service", action="store_true", help="skip the service level")
+    p.add_argument("--service-backend", default=None, help="service backend (default: auto)")
+    p.add_argument("--service-precision", default=None, help="service precision (default: bf16 on OpenVINO where the CPU has it)")
+    p.add_argument("--smoke", action="store_true", help="one repeat, no paper preset, concurrency 1 (make test)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.backends import allowed_cpus, available, cpu_has_bf16
+    from service.bundle import Bundle
+
+    log = lambda m: print(f"drape bench: {m}", flush=True)  # noqa: E731
+    threads = args.threads or len(allowed_cpus())
+    repeats = 1 if args.smoke else args.repeats
+    n_acc = 2 if args.smoke else args.accuracy_frames
+    bundle = Bundle.load(args.bundle)
+    res: dict = {"machine": machine(), "threads": threads, "bundle": str(args.bundle), "smoke": bool(args.smoke)}
+    log(f"machine: {res['machine']}")
+    res["gemm_peak"] = gemm_peak(threads, repeats=2 if args.smoke else 5)
+    res["gemm_peak_gflops"] = max(v for k, v in res["gemm_peak"].items() if k != "shape")
+    walk = walk_frames(bundle, max(n_acc, 4))
+    from service.inference import examples_of
+
+    ex = list(examples_of(bundle).values())
+    acc = (ex + walk)[:max(n_acc, 2)] if not args.smoke else ex[:1] + walk[:1]
+    res["default"] = model_level(bundle, "default", threads, repeats, ex, acc, bundle.manifest.get("training", {}).get(
+        "preset", "cpu") or "cpu", log)
+    if not args.smoke and not args.no_paper:
+        with tempfile.TemporaryDirectory(prefix="drape-bench-") as d:
+            pb = Bundle.load(paper_bundle(Path(d), bundle, log))
+            res["paper"] = model_level(pb, "paper", threads, max(3, repeats // 2), ex, None, "paper", log)
+    if not args.no_service:
+        have = available()
+        be = args.service_backend or ("openvino" if have["openvino"] else "cpu")
+        prec = args.service_precision or ("bf16" if be == "openvino" and cpu_has_bf16() else "fp32")
+        conc = (1,) if args.smoke else (1, 2, 4)
+        svc = service_level(str(args.bundle), be, prec, threads, repeats if args.smoke else 15, conc,
+                            walk[: (3 if args.smoke else 30)] if len(walk) >= 3 else walk, log)
+        res["default"]["service"] = svc
+        if not args.smoke and be != "cpu":
+            res["default"]["service_ort_fp32"] = service_level(str(args.bundle), "cpu", "fp32", threads, 8, (1,),
+                                                               walk[:3], log)
+    res["machine"]["load_avg_after"] = list(os.getloadavg())
+    text = json.dumps(res, indent=1)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    print(text)
+    return 0

@@ -1,0 +1,28 @@
+"""``drape bench --smoke`` runs end to end on the smoke bundle (no timing is asserted)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+from export.testing import make_smoke_bundle  # noqa: E402
+
+
+def test_bench_smoke_writes_the_documented_json(tmp_path):
+    from drape.cli import main
+
+    bundle = make_smoke_bundle(tmp_path / "b")
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--smoke", "--bundle", str(bundle), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert {"machine", "gemm_peak_gflops", "default"} <= set(r)
+    d = r["default"]
+    for k in ("torch_ms", "torch_bf16_ms", "ort_fp32_ms", "ort_int8_ms"):
+        assert d[k] > 0
+    assert set(d["per_graph_ms"]["ort_fp32"]) >= {"pose_encoder", "shape_decoder", "model"}
+    assert d["accuracy_vs_ort_fp32"]["ort_int8"]["frames"] >= 2
+    s = d["service"]
+    assert s["binary_fps"] > 0 and s["json_fps"] > 0 and "temporal" in s
