@@ -352,6 +352,36 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     return out
 
 
+def gpu_level(bundle, frames: list, repeats: int, log, kinds=("cuda", "tensorrt")) -> dict:
+    """CUDA / TensorRT providers (IO binding) at batch 1 and 8: frames per second of Engine.run.
+    Runs only where the installed ONNX Runtime has the provider (``{"skipped": why}`` otherwise)."""
+    from service.backends import available
+    from service.inference import PreparedFrame
+
+    have = available()
+    out = {}
+    for kind in kinds:
+        if not have.get(kind):
+            out[kind] = {"skipped": f"no {kind} provider in this ONNX Runtime"}
+            continue
+        log(f"gpu: {kind}")
+        e = make_engine(bundle, kind, "fp32", 1)
+        g = e.garment(0)
+        res = {}
+        for B in (1, 8):
+            fs = [e.validate_frame(PreparedFrame(frames[i % len(frames)].copy(), g, num_points=-1)) for i in range(B)]
+            e.run(fs)
+            ts = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                e.run(fs)
+                ts.append((time.perf_counter() - t) * 1e3)
+            s = _stats(ts)
+            res[f"batch{B}"] = {"ms": s["median"], "fps": round(1e3 * B / s["median"], 1)}
+        out[kind] = res
+    return out
+
+
 def paper_bundle(tmp: Path, bundle, log) -> Path:
     """A bundle of the ``paper`` preset with random weights on the default template (graphs exported
     now, decoder rewritten to take point_idx), for model-level timing only."""
@@ -603,6 +633,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.smoke and be != "cpu":
             res["default"]["service_ort_fp32"] = service_level(str(args.bundle), "cpu", "fp32", threads, 8, (1,),
                                                                walk[:3], log)
+    res["gpu"] = gpu_level(bundle, ex, repeats, log)
     res["machine"]["load_avg_after"] = list(os.getloadavg())
     text = json.dumps(res, indent=1)
     if args.json:

@@ -126,11 +126,15 @@ class OrtBackend(Backend):
         threads: intra-op threads (inter-op is 1 and execution sequential: the graphs are chains).
         spin: let idle intra-op threads spin (lower latency, burns CPU between requests).
         provider_options: per-provider option dicts, same order as ``providers``.
+        io_binding: run through ONNX Runtime's IO binding (inputs bound once per call, outputs
+            allocated by the runtime on ``device`` and copied back once), what the CUDA / TensorRT
+            backends use; on the CPU provider it is the same computation (tested equal).
+        device: the IO-binding output device (``cuda`` for the GPU providers, else ``cpu``).
     """
 
     def __init__(self, providers: list[str], threads: int = 1, spin: bool = False,
                  provider_options: list[dict] | None = None, name: str = "onnxruntime-cpu",
-                 precision: str = "fp32"):
+                 precision: str = "fp32", io_binding: bool = False, device: str = "cpu"):
         import onnxruntime as ort
 
         missing = [p for p in providers if p not in ort.get_available_providers()]
@@ -143,6 +147,8 @@ class OrtBackend(Backend):
         self.threads = int(threads)
         self.spin = spin
         self.precision = precision
+        self.io_binding = bool(io_binding)
+        self.device = device
         self._active: list[str] = []
 
     def _options(self):
@@ -169,8 +175,20 @@ class OrtBackend(Backend):
         self._active = sess.get_providers()
         outs = [o.name for o in sess.get_outputs()]
 
-        def run(feeds):
-            return dict(zip(outs, sess.run(outs, feeds)))
+        if self.io_binding:
+            device = self.device
+
+            def run(feeds):
+                b = sess.io_binding()
+                for k, v in feeds.items():
+                    b.bind_cpu_input(k, np.ascontiguousarray(v))
+                for o in outs:
+                    b.bind_output(o, device)
+                sess.run_with_iobinding(b)
+                return dict(zip(outs, b.copy_outputs_to_cpu()))
+        else:
+            def run(feeds):
+                return dict(zip(outs, sess.run(outs, feeds)))
 
         return Session(_session_name(model, name), [i.name for i in sess.get_inputs()], outs, run,
                        sess.get_providers(), time.perf_counter() - t0)
@@ -179,7 +197,8 @@ class OrtBackend(Backend):
         import onnxruntime as ort
 
         return {"name": self.name, "runtime": f"onnxruntime {ort.__version__}", "providers": self._active or self.providers,
-                "precision": self.precision, "intra_op_threads": self.threads, "spinning": self.spin}
+                "precision": self.precision, "intra_op_threads": self.threads, "spinning": self.spin,
+                "io_binding": self.io_binding}
 
 
 class OpenVinoBackend(Backend):
@@ -308,12 +327,13 @@ def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32"
                                  "build of ONNX Runtime)")
     if kind == "cuda":
         return OrtBackend(["CUDAExecutionProvider", "CPUExecutionProvider"], threads, name="onnxruntime-cuda",
-                          precision=precision)
+                          precision=precision, io_binding=True, device="cuda")
     if kind == "tensorrt":
         cache = str(Path.home() / ".cache" / "drape" / "trt")
         Path(cache).mkdir(parents=True, exist_ok=True)
         opts = [{"trt_engine_cache_enable": "True", "trt_engine_cache_path": cache, "trt_timing_cache_enable": "True",
                  "trt_fp16_enable": "False"}, {}, {}]
         return OrtBackend(["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"], threads,
-                          provider_options=opts, name="onnxruntime-tensorrt", precision=precision)
+                          provider_options=opts, name="onnxruntime-tensorrt", precision=precision, io_binding=True,
+                          device="cuda")
     raise BackendUnavailable(f"unknown backend {kind!r}; choose auto, cpu, openvino, cuda or tensorrt")

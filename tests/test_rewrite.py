@@ -128,3 +128,16 @@ def test_merge_served_equals_merge_then_take(variant):
     extra = np.flatnonzero(cut == 2)[:5]
     s = served_set(cut, G, variant, None, extra_body=extra)
     assert set(extra) <= set(s.body_idx.tolist())
+
+
+def test_io_binding_path_equals_plain_run():
+    """The CUDA / TensorRT backends run through IO binding; on the CPU provider it is the same graph."""
+    from service.backends import OrtBackend
+
+    data = (DEFAULT / "pose_encoder.onnx").read_bytes()
+    plain = OrtBackend(["CPUExecutionProvider"], 1).load(data, "pose_encoder")
+    bound = OrtBackend(["CPUExecutionProvider"], 1, io_binding=True, device="cpu").load(data, "pose_encoder")
+    ex = np.load(DEFAULT / "examples.npz")
+    for B in (1, 2):
+        feeds = {"cano_verts": ex["rest_verts"][:B].astype(np.float32), "posed_verts": ex["vertices"][:B].astype(np.float32)}
+        np.testing.assert_array_equal(plain.run(feeds)["pose_code"], bound.run(feeds)["pose_code"])
