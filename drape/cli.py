@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "info": ("models.info", "print a preset's parameter count and FLOPs per frame"),
     "export": ("export.onnx_export", "export a trained run to an ONNX model bundle"),
     "export-triton": ("export.triton", "write a Triton model repository from a bundle"),
+    "adapt": ("models.adapt", "register a body template of another topology onto the Anny template (adapter .npz)"),
     "serve": ("service.cli", "run the HTTP service"),
     "bench": ("export.bench", "per-frame speed of the model and the service against PyTorch, in one run"),
     "render": ("drape.render", "front/back PNG renders of a point cloud (file, dataset frame or service)"),

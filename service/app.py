@@ -18,6 +18,7 @@ Where things are (docs/ARCHITECTURE.md):
 ============================ ===========================================================
 ``service.routers.ops``      /healthz, /readyz, /metrics
 ``service.routers.info``     /v1/garments, /v1/template, /v1/model, /v1/examples
+``service.routers.templates`` /v1/templates (the bundle's template and its adapters)
 ``service.routers.clothe``   /v1/clothe, /v1/clothe/batch (parsing and response encoders)
 ``service.routers.stream``   the WebSocket /v1/stream
 ``service.routers.oip``      /v2 (Open Inference Protocol)
@@ -48,7 +49,7 @@ from . import API_VERSION, schemas
 from .errors import install_error_handlers
 from .logs import configure_logging
 from .middleware import ServiceMiddleware
-from .routers import clothe, info, oip, ops, stream
+from .routers import clothe, info, oip, ops, stream, templates
 from .settings import Settings
 from .state import ServiceState, load, warm_up
 
@@ -60,7 +61,7 @@ EXPOSE_HEADERS = ["X-Drape-Points", "X-Drape-Layout", "X-Drape-Frames", "X-Drape
 
 def _routers() -> list:
     """The routers in document order (plus the viewer's, when that module is there)."""
-    routers = [ops.router, info.router, clothe.router, stream.router]
+    routers = [ops.router, info.router, templates.router, clothe.router, stream.router]
     if importlib.util.find_spec("service.viewer") is not None:  # the browser viewer, when installed
         from . import viewer
 

@@ -4,7 +4,8 @@ query strings, OIP tensors and parameters or WebSocket messages, and validated h
 * :class:`FrameOptions` -- ``garment``, ``num_points``, ``selection``: the options every transport
   takes (query strings, batch defaults, OIP request parameters, the stream's config);
 * :class:`FrameInput` -- the options plus the body: ``vertices`` (V, 3) or ``pose`` (Anny rig
-  parameters), optional ``canonical_vertices`` (V, 3) and ``vtransf`` (V, 3, 3);
+  parameters), optional ``canonical_vertices`` (V, 3) and ``vtransf`` (V, 3, 3), optional
+  ``template`` (an adapter's name, docs/ADAPTERS.md; absent: matched by the vertex count);
 * :meth:`FrameInput.prepare` resolves it against the loaded bundle (garment, point count, shapes)
   into the engine's :class:`service.inference.PreparedFrame`.
 
@@ -177,14 +178,26 @@ class FrameInput(FrameOptions):
     pose: Any = None  # Anny rig parameters {rotations, translation}
     canonical_vertices: Any = None  # (V, 3) rest pose, template frame
     vtransf: Any = None  # (V, 3, 3) local -> world rotations
+    template: Any = None  # an adapter's name (GET /v1/templates); None: by vertex count
+
+    @field_validator("template", mode="before")
+    @classmethod
+    def _template(cls, v):
+        if v is not None and not isinstance(v, str):
+            raise bad(f"template must be a template name (GET /v1/templates), got {type(v).__name__}")
+        return v
 
     @classmethod
     def _expected(cls) -> str:
         return ", ".join(sorted(cls.model_fields))
 
     def prepare(self, engine, default_selection: str, defaults: FrameOptions | None = None, rig=None,
-                rig_error: str = "", where: str = "") -> PreparedFrame:
-        """Resolve against the loaded bundle -> :class:`PreparedFrame`; ApiError prefixed with ``where``."""
+                rig_error: str = "", where: str = "", adapters=None) -> PreparedFrame:
+        """Resolve against the loaded bundle -> :class:`PreparedFrame`; ApiError prefixed with ``where``.
+
+        A body of another template (``adapters``: :class:`drape.adapter.AdapterSet`) is mapped onto
+        the bundle's here; the frame then carries ``adapter`` so the answer goes back into the
+        source's frame (:func:`to_source_frame`)."""
         try:
             opts = self.merged(defaults)
             garment = engine.resolve_garment(opts["garment"])
@@ -202,12 +215,52 @@ class FrameInput(FrameOptions):
                 except PoseError as e:
                     raise bad(str(e)) from None
                 vtransf = vt if vtransf is None else vtransf
-            f = PreparedFrame(verts, garment, self.canonical_vertices, vtransf, opts["num_points"],
+            cano, adapter = self.canonical_vertices, None
+            if has_v and (adapters is not None and len(adapters) or self.template is not None):
+                verts, cano, vtransf, adapter = self._adapt(engine, adapters, verts, cano, vtransf)
+            elif has_p and self.template is not None and adapters is not None and \
+                    self.template != adapters.template_id:
+                raise bad(f"'pose' drives the bundle's own template ({adapters.template_id}); send 'vertices' "
+                          f"for template {self.template!r}")
+            f = PreparedFrame(verts, garment, cano, vtransf, opts["num_points"],
                               opts["selection"] or default_selection)
-            return engine.validate_frame(f)
+            f = engine.validate_frame(f)
+            f.adapter = adapter
+            return f
         except ApiError as e:
             e.detail = where + e.detail
             raise
+
+
+    def _adapt(self, engine, adapters, verts, cano, vtransf):
+        """Vertices (+ rest pose, rotations) of an adapter's template -> the bundle template's."""
+        from drape.adapter import AdapterSet
+
+        from .inference import as_array
+
+        adapters = adapters if adapters is not None else AdapterSet({}, engine.tpl.template_id, engine.V)
+        v = as_array(verts, (None, 3), "vertices")
+        try:
+            ad = adapters.resolve(self.template, len(v))
+        except ValueError as e:
+            raise bad(str(e), error="unknown template" if self.template is not None else "bad request") from None
+        if ad is None:
+            return v, cano, vtransf, None
+        Vs = ad.num_verts
+        if len(v) != Vs:
+            raise bad(f"vertices of template {ad.name!r} must be ({Vs}, 3), got ({len(v)}, 3)")
+        out_cano = ad.canonical if cano is None else ad.to_anny(as_array(cano, (Vs, 3), "canonical_vertices"))
+        vt = None if vtransf is None else ad.rotations_to_anny(as_array(vtransf, (Vs, 3, 3), "vtransf"))
+        return ad.to_anny(v), out_cano, vt, ad
+
+
+def to_source_frame(frames: list, outs: list) -> list:
+    """Answers of frames that came through an adapter -> the source's axes and units (in place)."""
+    for f, o in zip(frames, outs):
+        ad = getattr(f, "adapter", None)
+        if ad is not None:
+            o.points, o.normals = ad.points_to_source(o.points), ad.dirs_to_source(o.normals)
+    return outs
 
 
 class BatchInput(FrameOptions):

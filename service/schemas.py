@@ -105,6 +105,10 @@ class Frame(BaseModel):
     selection: Literal["stable", "fps"] | None = Field(None, description="stable (default): the same subset every "
                                                        "frame, index i = the same surface point; fps: farthest "
                                                        "point sampling per frame")
+    template: str | None = Field(None, description="the body's template: an adapter's name from GET /v1/templates "
+                                                   "(vertices, canonical_vertices and vtransf in its order, axes "
+                                                   "and units; the answer comes back in them); absent: the "
+                                                   "template whose vertex count matches")
 
 
 class ClotheRequest(Frame):
@@ -211,6 +215,30 @@ class Template(BaseModel):
         "up_axis": "+z", "front_axis": "-y", "left_axis": "+x",
         "vertex_order": "the rows of the bundle's template.npz 'verts' (the canonical mesh served as PLY)",
         "has_skinning": True, "pose_input": True, "pose_input_note": None, "bones": ["root", "pelvis.L", "..."]}})
+
+
+class TemplateEntry(BaseModel):
+    name: str
+    num_verts: int
+    num_faces: int | None
+    up: str
+    front: str
+    units: str
+    adapter: bool
+    template_id: str
+
+
+class Templates(BaseModel):
+    """GET /v1/templates: the bundle's own template and every verified adapter."""
+
+    default: str
+    templates: list[TemplateEntry]
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "default": "anny-default",
+        "templates": [{"name": "anny-default", "num_verts": 13718, "num_faces": 27420, "up": "z", "front": "-y",
+                       "units": "m", "adapter": False, "template_id": "anny-default"},
+                      {"name": "soma", "num_verts": 18056, "num_faces": 36108, "up": "z", "front": "-y",
+                       "units": "m", "adapter": True, "template_id": "anny-default"}]}})
 
 
 class ModelInfo(BaseModel):

@@ -9,6 +9,7 @@ setting that cannot work, naming the variable and what it expects -- e.g. a bund
 variable                    default                  meaning
 =========================== ======================== ==================================================
 DRAPE_BUNDLE                models/bundles/default   the model bundle folder (docs/BUNDLE.md)
+DRAPE_ADAPTERS              (the bundle's adapters/) folder of body-template adapters (docs/ADAPTERS.md)
 DRAPE_BACKEND               auto                     auto | cpu | openvino | cuda | tensorrt
 DRAPE_PRECISION             fp32                     fp32 | int8 (the bundle's int8 variant) | fp16 (its
                                                      GPU variant; cuda/tensorrt) | bf16 (OpenVINO only:
@@ -79,6 +80,7 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DRAPE_", extra="ignore", validate_default=True)
 
     bundle: Path = DEFAULT_BUNDLE
+    adapters: Path | None = None
     backend: Backend = "auto"
     precision: Literal["fp32", "int8", "fp16", "bf16"] = "fp32"
     threads: int = Field(0, ge=0, le=1024)
@@ -129,6 +131,9 @@ class Settings(BaseSettings):
         if not (b / "manifest.json").is_file():
             raise SettingsError(f"DRAPE_BUNDLE must be a bundle folder with a manifest.json (docs/BUNDLE.md); "
                                 f"{b} has none")
+        if self.adapters is not None and not (Path(self.adapters) / "adapters.json").is_file():
+            raise SettingsError(f"DRAPE_ADAPTERS must be a folder with adapters.json (written by drape adapt; "
+                                f"docs/ADAPTERS.md); {self.adapters} has none")
         cpus = available_cpus()
         used = self.workers * self.lanes * self.intra_op_threads
         if used > cpus:
@@ -149,6 +154,7 @@ class Settings(BaseSettings):
         """The settings as shown by /v1/model (no secrets)."""
         d = self.model_dump(exclude={"api_key"})
         d["bundle"] = str(d["bundle"])
+        d["adapters"] = None if d["adapters"] is None else str(d["adapters"])
         d["auth"] = self.api_key is not None
         d["intra_op_threads"] = self.intra_op_threads
         d["cpus"] = available_cpus()

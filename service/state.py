@@ -12,9 +12,12 @@ import contextvars
 import logging
 import time
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 import anyio
 from fastapi import Request, WebSocket
+
+from drape.adapter import AdapterSet, load_adapters
 
 from .errors import ApiError
 from .bundle import Bundle
@@ -35,6 +38,7 @@ class ServiceState:
         self.bundle = None
         self.rig = None
         self.rig_error = "the bundle is not loaded"
+        self.adapters = AdapterSet()
         self.inflight = 0
         self.limiter: anyio.CapacityLimiter | None = None
         self.draining = False
@@ -114,9 +118,22 @@ def load(state: ServiceState) -> None:
         state.rig, state.rig_error = Rig(bundle.template), ""
     except PoseError as e:
         state.rig, state.rig_error = None, str(e)
+    state.adapters = load_adapter_set(s, bundle)
     state.bundle, state.engine = bundle, engine
     log.info("bundle loaded", extra={"fields": {"bundle": str(s.bundle), "name": bundle.name,
                                                 "backend": backend.describe(), "seconds": round(time.perf_counter() - t0, 3)}})
+
+
+def load_adapter_set(s: Settings, bundle) -> AdapterSet:
+    """The adapters of DRAPE_ADAPTERS, else of the bundle's ``adapters/`` folder (none: an empty set);
+    each verified (sha256, made for this bundle's template) -- a bad one stops the start."""
+    tpl = bundle.template
+    folder = s.adapters if s.adapters is not None else Path(bundle.path) / "adapters"
+    found = {}
+    if s.adapters is not None or (Path(folder) / "adapters.json").is_file():
+        found = load_adapters(folder, tpl.template_id, tpl.faces)
+        log.info("adapters loaded", extra={"fields": {"folder": str(folder), "adapters": sorted(found)}})
+    return AdapterSet(found, tpl.template_id, tpl.num_verts)
 
 
 def warm_up(state: ServiceState) -> None:

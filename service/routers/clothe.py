@@ -12,7 +12,7 @@ from .. import formats as fm
 from .. import schemas
 from ..errors import bad
 from ..inference import FrameOutput, PreparedFrame
-from ..requests import BatchInput, FrameInput, FrameOptions, check_batch
+from ..requests import BatchInput, FrameInput, FrameOptions, check_batch, to_source_frame
 from ..state import ServiceState, get_state
 
 router = APIRouter(tags=["clothe"])
@@ -28,9 +28,10 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
             raise bad("with a JSON body, put garment, num_points and selection in the body, not the query")
         obj = fm.loads_json(body)
         if not batch:
-            return [FrameInput.parse(obj).prepare(eng, sel, rig=state.rig, rig_error=state.rig_error)]
+            return [FrameInput.parse(obj).prepare(eng, sel, rig=state.rig, rig_error=state.rig_error,
+                                                  adapters=state.adapters)]
         b = BatchInput.parse(obj)
-        return [f.prepare(eng, sel, b, state.rig, state.rig_error, f"frames[{i}]: ")
+        return [f.prepare(eng, sel, b, state.rig, state.rig_error, f"frames[{i}]: ", adapters=state.adapters)
                 for i, f in enumerate(b.frame_inputs(s.max_batch))]
     opts = FrameOptions.from_query(query)
     arr = fm.decode_raw(body, eng.V, batch) if ctype == fm.OCTET else fm.decode_npy(body, eng.V, batch)
@@ -97,7 +98,7 @@ async def _clothe(request: Request, state: ServiceState, batch: bool) -> Respons
     async with state.admit():
         def work():
             frames = frames_from_body(state, ctype, body, q, batch)
-            outs = state.engine.run(frames)
+            outs = to_source_frame(frames, state.engine.run(frames))
             state.metrics.frames.inc(len(outs))
             state.metrics.batch.observe(len(outs))
             return encode(state, outs, media, batch)

@@ -1,0 +1,407 @@
+"""``drape adapt``: register a body template of another topology onto the Anny template.
+
+Steps (docs/ADAPTERS.md):
+
+1. read the source's rest mesh (.obj / .ply / .npz with vertices+faces, or a SMPL / SMPL-X model
+   ``.npz`` the user owns: ``v_template`` + ``f`` [+ ``shapedirs`` x ``--betas``], read without pickle);
+   put it into Anny's axes and metres (``--up``, ``--units``);
+2. fit Anny's phenotype (gender, age, muscle, weight, height, proportions) and pose (root
+   translation, every bone's rotation; arm abduction multi-started so a T-pose source is found) to
+   it by gradient descent on a two-sided surface distance through the differentiable Anny model;
+   Anny's own ``AnnyInverter`` needs targets in Anny's vertex order, so it cannot serve here;
+3. refine non-rigidly: Laplacian-regularised closest-point steps move the fitted Anny vertices
+   onto the source surface (the displacement field stays smooth, so vertices do not slide);
+4. project both ways (closest point on triangles): each Anny vertex -> a source triangle
+   (barycentric coordinates + normal offset), each source vertex -> an Anny triangle; store the
+   axes, units and the fitted Anny rest body (:class:`drape.adapter.Adapter`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+
+from drape.adapter import UNITS, UP_ROTATIONS, Adapter, faces_sha256, write_index_entry
+from drape.template import BodyTemplate
+
+DEFAULT_TEMPLATE = Path(__file__).resolve().parent / "assets" / "anny_default.npz"
+PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+
+
+# ------------------------------------------------------------------------------------ reading
+def read_smpl_npz(path: str | Path, betas=None) -> tuple[np.ndarray, np.ndarray]:
+    """A SMPL / SMPL-X / SMPL-H model ``.npz`` (the file you download yourself) -> rest (V, 3), faces (F, 3).
+
+    Reads ``v_template`` and ``f`` (and ``shapedirs`` when ``betas`` are given) with
+    ``allow_pickle=False``: the official files keep a few object arrays, which are never touched.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        if "v_template" not in z.files or "f" not in z.files:
+            raise ValueError(f"{path}: a SMPL-family model .npz needs 'v_template' and 'f'; it has "
+                             f"{', '.join(sorted(z.files)[:12])}")
+        v = z["v_template"].astype(np.float64)
+        f = z["f"].astype(np.int64)
+        if betas is not None and len(betas):
+            b = np.asarray(betas, np.float64)
+            sd = z["shapedirs"].astype(np.float64)  # (V, 3, n_betas [+ expression])
+            if len(b) > sd.shape[2]:
+                raise ValueError(f"{path}: {len(b)} betas given, the model has {sd.shape[2]} shape directions")
+            v = v + sd[:, :, : len(b)] @ b
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"{path}: v_template must be (V, 3) and f (F, 3), got {v.shape} and {f.shape}")
+    return v.astype(np.float32), f.astype(np.int32)
+
+
+def read_mesh(path: str | Path, betas=None) -> tuple[np.ndarray, np.ndarray]:
+    """A rest mesh -> vertices (V, 3) float32, triangles (F, 3) int32 (quads are split)."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            keys = set(z.files)
+        if {"v_template", "f"} <= keys:
+            return read_smpl_npz(path, betas)
+        for vk, fk in (("vertices", "faces"), ("verts", "faces"), ("v", "f")):
+            if {vk, fk} <= keys:
+                with np.load(path, allow_pickle=False) as z:
+                    return z[vk].astype(np.float32), z[fk].astype(np.int32)
+        raise ValueError(f"{path}: .npz needs vertices+faces (or verts/faces, v/f) or a SMPL model's v_template+f")
+    if path.suffix in (".obj", ".ply", ".off", ".stl", ".glb"):
+        import trimesh
+
+        m = trimesh.load(path, process=False, force="mesh")
+        return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
+    raise ValueError(f"{path}: rest mesh must be .obj, .ply, .off, .stl, .glb or .npz")
+
+
+# ------------------------------------------------------------------------------------ geometry
+def _closest_on_triangles(p, a, b, c):
+    """Closest points on triangles (a, b, c) to p, all (N, 3) -> (points, barycentric (N, 3)); Ericson 5.1.5."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    n = len(p)
+    bary = np.zeros((n, 3))
+    done = np.zeros(n, bool)
+
+    def put(mask, w):
+        m = mask & ~done
+        bary[m] = w[m] if w.ndim == 2 else w
+        done[m] = True
+
+    eps = 1e-30
+    put((d1 <= 0) & (d2 <= 0), np.array([1.0, 0, 0]))
+    put((d3 >= 0) & (d4 <= d3), np.array([0, 1.0, 0]))
+    put((d6 >= 0) & (d5 <= d6), np.array([0, 0, 1.0]))
+    v = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
+    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - v, v, 0 * v], 1))
+    w = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
+    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - w, 0 * w, w], 1))
+    den = (d4 - d3) + (d5 - d6)
+    w = (d4 - d3) / np.where(np.abs(den) > eps, den, eps)
+    put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), np.stack([0 * w, 1 - w, w], 1))
+    s = va + vb + vc
+    s = np.where(np.abs(s) > eps, s, eps)
+    put(np.ones(n, bool), np.stack([va / s, vb / s, vc / s], 1))
+    pts = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    return pts, bary
+
+
+class SurfaceQuery:
+    """Closest points on a triangle mesh: candidate faces by their centroids (k nearest), then exact
+    point-triangle distances."""
+
+    def __init__(self, verts: np.ndarray, faces: np.ndarray, k: int = 16):
+        self.v, self.f = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
+        tri = self.v[self.f]
+        self.tree = cKDTree(tri.mean(1))
+        self.k = min(k, len(self.f))
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+    def closest(self, p: np.ndarray):
+        """-> (face (N,), barycentric (N, 3), closest point (N, 3), distance (N,))."""
+        p = np.asarray(p, np.float64)
+        _, cand = self.tree.query(p, k=self.k)
+        cand = cand.reshape(len(p), -1)
+        best_d = np.full(len(p), np.inf)
+        best_f = np.zeros(len(p), np.int64)
+        best_b = np.zeros((len(p), 3))
+        best_x = np.zeros((len(p), 3))
+        for j in range(cand.shape[1]):
+            fi = cand[:, j]
+            t = self.v[self.f[fi]]
+            x, b = _closest_on_triangles(p, t[:, 0], t[:, 1], t[:, 2])
+            d = np.linalg.norm(p - x, axis=1)
+            m = d < best_d
+            best_d[m], best_f[m], best_b[m], best_x[m] = d[m], fi[m], b[m], x[m]
+        return best_f, best_b, best_x, best_d
+
+    def project(self, p: np.ndarray):
+        """-> (face, barycentric, signed offset along the face's unit normal) so that p = embed(...)."""
+        f, b, x, _ = self.closest(p)
+        off = ((np.asarray(p, np.float64) - x) * self.face_normals[f]).sum(1)
+        return f.astype(np.int32), b.astype(np.float32), off.astype(np.float32)
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    n = np.zeros_like(v, dtype=np.float64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def surface_samples(v: np.ndarray, f: np.ndarray, count: int, seed: int = 0):
+    """Area-uniform points and their face normals on a mesh."""
+    rng = np.random.default_rng(seed)
+    t = v[f].astype(np.float64)
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    area = np.linalg.norm(n, axis=1)
+    fi = rng.choice(len(f), count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    pts = np.einsum("nk,nkd->nd", bary, t[fi])
+    return pts, n[fi] / np.maximum(area[fi, None], 1e-12)
+
+
+def uniform_laplacian(num: int, faces: np.ndarray) -> sparse.csr_matrix:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1]])
+    A = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(num, num)).tocsr()
+    A.data[:] = 1.0
+    deg = np.asarray(A.sum(1)).ravel()
+    deg[deg == 0] = 1.0
+    return (sparse.eye(num) - sparse.diags(1.0 / deg) @ A).tocsr()
+
+
+# ------------------------------------------------------------------------------------ fitting
+#: bones the fit may turn (the rest stay at Anny's rest pose: fingers, toes, face)
+FIT_BONES = ("root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "neck02", "neck03", "head",
+             "clavicle.L", "clavicle.R", "shoulder01.L", "shoulder01.R", "upperarm01.L", "upperarm01.R",
+             "lowerarm01.L", "lowerarm01.R", "wrist.L", "wrist.R", "pelvis.L", "pelvis.R", "upperleg01.L",
+             "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R")
+
+
+def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: int = 20000, seed: int = 0,
+             log=print) -> dict:
+    """Fit Anny's phenotype + pose to a rest mesh already in Anny axes and metres.
+
+    Both directions of the distance are point-to-plane (plus a hundredth of point-to-point), so
+    neither pulls Anny's vertices along the surface towards where the other mesh is denser.
+
+    Returns:
+        {"verts": (Va, 3) fitted posed Anny, "rest": (Va, 3) fitted phenotype at Anny's rest pose,
+         "phenotype": {label: value}, "rms_mm": two-sided RMS surface distance (inliers)}.
+    """
+    import roma
+    import torch
+
+    from models.body import load_anny
+
+    m = load_anny()
+    J = m.bone_count
+    labels = list(m.bone_labels)
+    faces = m.faces.numpy().astype(np.int64)
+    faces_t = m.faces.long()
+    pts, nrm = surface_samples(src_v, src_f, samples, seed)
+    tree = cKDTree(pts)
+    pts_t, nrm_t = torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(nrm, dtype=torch.float32)
+    free = torch.as_tensor([labels.index(b) for b in FIT_BONES if b in labels])
+    arm = [int((free == labels.index(b)).nonzero()[0, 0]) for b in ("upperarm01.L", "upperarm01.R")]
+
+    # the pose parameters that give Anny's rest pose (an A-pose; the identity pose is not the rest)
+    with torch.no_grad():
+        rb = m(pose_parameters=torch.eye(4).repeat(1, J, 1, 1))["rest_bone_poses"]
+        P_rest = m.get_pose_parameterization({"rest_bone_poses": rb, "bone_poses": rb}, "local-ref").float()
+
+    def forward(ph, rv, tr):
+        P = P_rest.clone()
+        P[0, free, :3, :3] = roma.rotvec_to_rotmat(rv) @ P_rest[0, free, :3, :3]
+        out = m(pose_parameters=P, phenotype_kwargs={k: torch.sigmoid(ph[i])[None] for i, k in enumerate(PHENOTYPES)})
+        return out["vertices"][0] + tr, out
+
+    def normals(v):
+        t = v[faces_t]
+        fn = torch.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1)
+        n = torch.zeros_like(v).index_add_(0, faces_t.reshape(-1), fn.repeat_interleave(3, 0))
+        return n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+    def losses(v):
+        vn = v.detach().numpy()
+        d1, i1 = tree.query(vn)  # Anny -> source
+        inl1 = torch.as_tensor(d1 < 0.03)
+        q = pts_t[i1]
+        pl1 = ((v - q) * nrm_t[i1]).sum(1) ** 2 + 0.01 * ((v - q) ** 2).sum(1)
+        d2, i2 = cKDTree(vn).query(pts)  # source -> Anny
+        inl2 = torch.as_tensor(d2 < 0.03)
+        n2 = normals(v)[i2].detach()
+        pl2 = ((v[i2] - pts_t) * n2).sum(1) ** 2 + 0.01 * ((v[i2] - pts_t) ** 2).sum(1)
+        return pl1[inl1].mean() + pl2[inl2].mean(), pl1, pl2
+
+    def init(abduct_deg):
+        ph = torch.zeros(len(PHENOTYPES))
+        rv = torch.zeros(len(free), 3)
+        a = np.radians(abduct_deg)
+        rv[arm[0], 1], rv[arm[1], 1] = -a, a
+        tr = torch.zeros(3)
+        with torch.no_grad():
+            v, _ = forward(ph, rv, tr)
+            tr = torch.as_tensor(rigid_translation(v.numpy(), tree, pts, surface_mean(src_v, src_f)
+                                                   - surface_mean(v.numpy(), faces)), dtype=torch.float32)
+            v = v + tr
+            _, i2 = cKDTree(v.numpy()).query(pts)
+            d1, _ = tree.query(v.numpy())
+            score = float(np.mean(np.minimum(d1, 0.1) ** 2) + np.mean(((v.numpy()[i2] - pts) ** 2).sum(1)))
+        return [ph, rv, tr], score
+
+    t0 = time.perf_counter()
+    # arm abduction from Anny's A-pose: a T-pose source (SMPL-X) is about 45 degrees up
+    starts = {a: init(a) for a in (-20.0, 0.0, 20.0, 40.0, 60.0)}
+    best = min(starts, key=lambda a: starts[a][1])
+    params = starts[best][0]
+    log(f"fit: arm start {best:+.0f} deg (scores " + ", ".join(f"{a:+.0f}: {s[1] * 1e4:.2f}" for a, s in starts.items())
+        + f"), translation {np.round(params[2].numpy() * 1e3, 1).tolist()} mm")
+    for p in params:
+        p.requires_grad_(True)
+    ph, rv, tr = params
+    opt = torch.optim.Adam([{"params": [ph], "lr": 0.01}, {"params": [rv], "lr": 0.003},
+                            {"params": [tr], "lr": 0.0005}])
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, steps))
+    for it in range(steps):
+        v, _ = forward(ph, rv, tr)
+        loss, _, _ = losses(v)
+        loss = loss + 1e-5 * (rv[1:] ** 2).sum() + 1e-5 * (ph ** 2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        v, out = forward(ph, rv, tr)
+        _, pl1, pl2 = losses(v)
+        verts = v.numpy().astype(np.float64)
+        rest = out["rest_vertices"][0].numpy().astype(np.float32)
+        phen = {k: round(float(torch.sigmoid(ph[i])), 4) for i, k in enumerate(PHENOTYPES)}
+    d1, _ = tree.query(verts)
+    d2, _ = cKDTree(verts).query(pts)
+    rms = float(np.sqrt(0.5 * (np.mean(d1[d1 < 0.03] ** 2) + np.mean(d2[d2 < 0.03] ** 2))) * 1e3)
+    log(f"fit: {steps} steps in {time.perf_counter() - t0:.1f} s, two-sided RMS {rms:.2f} mm (inliers)")
+    return {"verts": verts, "rest": rest, "faces": faces, "rms_mm": rms, "phenotype": phen}
+
+
+def rigid_translation(v: np.ndarray, tree: cKDTree, pts: np.ndarray, t0: np.ndarray, iters: int = 15) -> np.ndarray:
+    """Translation-only ICP of vertices onto points (inliers within 3 cm, both directions)."""
+    t = np.asarray(t0, np.float64)
+    vt_tree = None
+    for _ in range(iters):
+        x = v + t
+        d1, i1 = tree.query(x)
+        vt_tree = cKDTree(x)
+        d2, i2 = vt_tree.query(pts)
+        r = np.concatenate([(pts[i1] - x)[d1 < 0.03], (pts - x[i2])[d2 < 0.03]])
+        if not len(r):
+            break
+        t = t + r.mean(0)
+    return t
+
+
+def surface_mean(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted centroid of a mesh surface (independent of how densely it is meshed)."""
+    t = v[f]
+    a = np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    return (t.mean(1) * a[:, None]).sum(0) / a.sum()
+
+
+def refine_nonrigid(verts: np.ndarray, faces: np.ndarray, target: SurfaceQuery, iters: int = 3,
+                    lambdas=(300.0, 100.0, 100.0), max_dist: float = 0.01) -> tuple[np.ndarray, dict]:
+    """Move ``verts`` onto the target surface: per step, closest points (kept when nearer than
+    ``max_dist`` and facing the same way) and a solve of (W + lam L^T L) d = W (c - v)."""
+    V = len(verts)
+    L = uniform_laplacian(V, faces)
+    LtL = (L.T @ L).tocsc()
+    x = np.asarray(verts, np.float64).copy()
+    x0 = x.copy()
+    kept = 0
+    for k in range(iters):
+        lam = lambdas[min(k, len(lambdas) - 1)]
+        f, _, c, d = target.closest(x)
+        nv = vertex_normals(x, faces)
+        ok = (d < max_dist) & ((nv * target.face_normals[f]).sum(1) > 0.3)
+        w = ok.astype(np.float64) + 1e-4
+        A = (sparse.diags(w) + lam * LtL).tocsc()
+        solve = splu(A)
+        # displacement relative to the fitted body, so the field stays smooth around it
+        rhs = w[:, None] * (np.where(ok[:, None], c, x) - x0)
+        x = x0 + np.stack([solve.solve(rhs[:, j]) for j in range(3)], 1)
+        kept = int(ok.sum())
+    _, _, _, d = target.closest(x)
+    return x, {"kept": kept, "mean_mm": float(d.mean() * 1e3), "p99_mm": float(np.percentile(d, 99) * 1e3)}
+
+
+# ------------------------------------------------------------------------------------ the adapter
+def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z", units: str = "m",
+                  template: BodyTemplate | None = None, steps: int = 150, samples: int = 20000,
+                  log=print) -> Adapter:
+    """Register a rest mesh (source axes and units) onto the Anny template -> :class:`Adapter`."""
+    if up not in UP_ROTATIONS:
+        raise ValueError(f"up must be one of {', '.join(UP_ROTATIONS)}, got {up!r}")
+    if units not in UNITS:
+        raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    tpl = template or BodyTemplate.load(DEFAULT_TEMPLATE)
+    R, s = UP_ROTATIONS[up], UNITS[units]
+    src_f = np.asarray(src_f, np.int64)
+    x = (np.asarray(src_v, np.float64) @ R.T) * s
+    t0 = time.perf_counter()
+    fit = fit_anny(x, src_f, steps=steps, samples=samples, log=log)
+    if not np.array_equal(fit["faces"], tpl.faces):
+        raise ValueError("the Anny model's faces differ from the template's; rebuild the template (drape template)")
+    src_q = SurfaceQuery(x, src_f)
+    refined, rep = refine_nonrigid(fit["verts"], tpl.faces.astype(np.int64), src_q)
+    log(f"refine: mean {rep['mean_mm']:.2f} mm, p99 {rep['p99_mm']:.2f} mm from the source surface "
+        f"({rep['kept']} of {len(refined)} vertices pulled)")
+    fwd_face, fwd_bary, fwd_off = src_q.project(refined)
+    anny_q = SurfaceQuery(refined, tpl.faces)
+    rev_face, rev_bary, rev_off = anny_q.project(x)
+    meta = {"phenotype": fit["phenotype"], "fit_rms_mm": round(fit["rms_mm"], 3),
+            "refine_mean_mm": round(rep["mean_mm"], 3), "refine_p99_mm": round(rep["p99_mm"], 3),
+            "seconds": round(time.perf_counter() - t0, 1), "fit_steps": steps}
+    return Adapter(name=name, template_id=tpl.template_id, template_faces_sha256=faces_sha256(tpl.faces),
+                   template_num_verts=tpl.num_verts, source_faces=src_f.astype(np.int32),
+                   source_num_verts=len(src_v), fwd_face=fwd_face, fwd_bary=fwd_bary, fwd_offset=fwd_off,
+                   rev_face=rev_face, rev_bary=rev_bary, rev_offset=rev_off, rotation=R.astype(np.float32),
+                   scale=s, up=up, units=units, canonical=fit["rest"], meta=meta)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--mesh", required=True, help="rest mesh: .obj/.ply/.npz (vertices+faces) or a SMPL/SMPL-X model .npz")
+    p.add_argument("--out", required=True, help="adapter file, e.g. adapters/soma.npz (adapters.json beside it is updated)")
+    p.add_argument("--name", default=None, help="template name clients send (default: the file's stem)")
+    p.add_argument("--up", choices=sorted(UP_ROTATIONS), default="z", help="the source's up axis (y: +z front)")
+    p.add_argument("--units", choices=sorted(UNITS), default="m", help="the source's units")
+    p.add_argument("--betas", default="", help="comma-separated shape coefficients for a SMPL-family model file")
+    p.add_argument("--steps", type=int, default=150, help="fit steps (after 3 x 25 multi-start steps)")
+    p.add_argument("--samples", type=int, default=20000, help="surface samples of the source for the fit")
+    p.add_argument("--template", default=str(DEFAULT_TEMPLATE), help="the Anny template (.npz) the bundle uses")
+
+
+def run(args) -> int:
+    betas = [float(b) for b in args.betas.split(",") if b.strip()] if args.betas else None
+    v, f = read_mesh(args.mesh, betas)
+    out = Path(args.out)
+    name = args.name or out.stem
+    ad = build_adapter(name, v, f, up=args.up, units=args.units, template=BodyTemplate.load(args.template),
+                       steps=args.steps, samples=args.samples)
+    ad.save(out)
+    idx = write_index_entry(out.parent, out, ad)
+    print(json.dumps({"adapter": str(out), "index": str(idx), **ad.describe(), **ad.meta}))
+    return 0

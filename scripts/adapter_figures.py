@@ -1,0 +1,151 @@
+"""Figures of docs/ADAPTERS.md -> docs/results/adapters.json and docs/img/adapter_soma.png.
+
+Three sources nobody licenses, each registered with ``models.adapt.build_adapter`` (what ``drape
+adapt`` runs): Anny's SOMA topology (Z-up, metres), a remeshed Anny body scaled by 1.08 and given
+Y-up, and the SOMA body in centimetres.  For random bodies (``models.body.sample_phenotypes``,
+``models.motion.random_poses``) posed in both topologies with the same parameters:
+
+* recovery: Anny vertices from the source body (``Adapter.to_anny``) vs the Anny body, mm;
+* clothing: the service engine (default bundle) on the recovered body vs on the Anny body itself;
+  ``cd_between`` is the POP-protocol CD (x1e-4 m^2) between the two answers (all merged points)
+  and ``cd_change_pct`` = 100 x cd_between / the bundle's own test CD for that garment (squared
+  errors add, so a body that came through the adapter scores at most that much worse);
+* per-frame cost of the mapping (median of 50 calls, ms).
+
+    .venv/bin/python scripts/adapter_figures.py [--bodies 32] [--cloth 8] [--steps 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drape.template import BodyTemplate  # noqa: E402
+from models.adapt import build_adapter  # noqa: E402
+from models.adapt_bodies import pose_embedded, remesh_anny, soma_rest, to_frame  # noqa: E402
+
+
+def pop_cd(pred, pred_n, ref, ref_n) -> float:
+    """POP protocol CD x1e-4 m^2: point-to-plane pred -> ref + squared ref -> pred."""
+    _, i = cKDTree(ref).query(pred)
+    p2p = (((pred - ref[i]) * ref_n[i]).sum(1) ** 2).mean()
+    d, _ = cKDTree(pred).query(ref)
+    return float((p2p + (d ** 2).mean()) * 1e4)
+
+
+def engine():
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine
+
+    b = Bundle.load(ROOT / "models" / "bundles" / "default")
+    return Engine(b, create_backend("cpu", 2, "fp32"), "fp32"), b
+
+
+def clothe(eng, verts, cano, garment):
+    from service.inference import PreparedFrame
+
+    f = eng.validate_frame(PreparedFrame(verts, eng.resolve_garment(garment), cano, None, None, "fps"))
+    return eng.run([f])[0]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bodies", type=int, default=32)
+    ap.add_argument("--cloth", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "adapters.json"))
+    ap.add_argument("--png", default=str(ROOT / "docs" / "img" / "adapter_soma.png"))
+    a = ap.parse_args()
+
+    from models.body import load_anny, pose_bodies, sample_phenotypes
+    from models.motion import random_poses
+
+    tpl = BodyTemplate.load(ROOT / "models" / "assets" / "anny_default.npz")
+    labels = list(load_anny().bone_labels)
+    ph = sample_phenotypes(a.bodies, seed=11)
+    P = random_poses(a.bodies, seed=12, bone_labels=labels)
+    anny = pose_bodies(P, ph).verts
+    soma = pose_bodies(P, ph, topology="soma").verts
+    sv, sf = soma_rest()
+    rv, rf, r_face, r_bary = remesh_anny(tpl.verts, tpl.faces, seed=3)
+    scale = 1.08
+    cases = {
+        "soma": dict(rest=sv, faces=sf, up="z", units="m", posed=soma, truth=anny),
+        "remeshed_yup_x1.08": dict(rest=to_frame(rv * scale, "y"), faces=rf, up="y", units="m",
+                                   posed=to_frame(pose_embedded(anny, tpl.faces, r_face, r_bary) * scale, "y"),
+                                   truth=anny * scale),
+        "soma_cm": dict(rest=to_frame(sv, "z", "cm"), faces=sf, up="z", units="cm",
+                        posed=to_frame(soma, "z", "cm"), truth=anny),
+    }
+    eng, bundle = engine()
+    model_cd = {g: m["cd"] for g, m in bundle.manifest["training"]["metrics"]["garments"].items()}
+    garments = list(eng.names)
+    results = {"bodies": a.bodies, "clothed_bodies": a.cloth, "fit_steps": a.steps,
+               "targets": {"recovery_mean_mm": 3.0, "recovery_max_mm": 15.0, "cd_change_pct": 5.0, "ms_per_frame": 5.0},
+               "cd_rule": "cd_between: POP CD (x1e-4 m^2) between the adapted and the direct answer (all merged points); "
+                          "cd_change_pct: 100 x cd_between / the bundle's test CD of that garment",
+               "cases": {}}
+    pics = {}
+    for name, c in cases.items():
+        t0 = time.perf_counter()
+        ad = build_adapter(name, c["rest"], c["faces"], up=c["up"], units=c["units"], template=tpl, steps=a.steps)
+        build_s = time.perf_counter() - t0
+        rec = np.stack([ad.to_anny(x) for x in c["posed"]])
+        err = np.linalg.norm(rec - c["truth"], axis=-1) * 1e3
+        x = c["posed"][0]
+        for _ in range(5):
+            ad.to_anny(x)
+        ts = []
+        for _ in range(50):
+            t1 = time.perf_counter()
+            ad.to_anny(x)
+            ts.append((time.perf_counter() - t1) * 1e3)
+        cds, changes = [], []
+        for i in range(min(a.cloth, a.bodies)):
+            g = garments[i % len(garments)]
+            direct = clothe(eng, c["truth"][i].astype(np.float32), None, g)
+            via = clothe(eng, rec[i], ad.canonical, g)
+            cd = pop_cd(via.points, via.normals, direct.points, direct.normals)
+            cds.append(cd)
+            changes.append(100 * cd / model_cd[g])
+            if name == "soma" and i == 0:
+                pics = {"direct": direct, "via": via, "garment": g,
+                        "via_src": (ad.points_to_source(via.points), ad.dirs_to_source(via.normals), via.labels)}
+        results["cases"][name] = {
+            "source_verts": int(len(c["rest"])), "up": c["up"], "units": c["units"],
+            "adapter_seconds": round(build_s, 1), "adapter_kb": None, "fit": ad.meta,
+            "recovery_mean_mm": round(float(err.mean()), 3), "recovery_p99_mm": round(float(np.percentile(err, 99)), 3),
+            "recovery_max_mm": round(float(err.max()), 3),
+            "recovery_max_mm_per_body": [round(float(e), 2) for e in err.max(1)],
+            "ms_per_frame": round(float(np.median(ts)), 3),
+            "cd_between_1e4": [round(v, 4) for v in cds], "cd_change_pct": [round(v, 3) for v in changes],
+            "cd_change_pct_max": round(float(max(changes)), 3), "cd_change_pct_mean": round(float(np.mean(changes)), 3)}
+        p = Path("/tmp") / f"adapter_{name}.npz"
+        ad.save(p)
+        results["cases"][name]["adapter_kb"] = round(p.stat().st_size / 1024, 1)
+        print(name, json.dumps({k: v for k, v in results["cases"][name].items() if k != "recovery_max_mm_per_body"}),
+              flush=True)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(results, indent=2) + "\n")
+    if pics:
+        from drape.render import Cloud, render_png
+
+        d, v = pics["direct"], pics["via"]
+        render_png([Cloud(v.points, v.normals, v.labels, "SOMA body via adapter"),
+                    Cloud(d.points, d.normals, d.labels, "Anny body, direct")], a.png, size=384,
+                   title=f"{pics['garment']}: same shape and pose, two topologies", colour="label")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

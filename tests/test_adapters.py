@@ -1,0 +1,256 @@
+"""Adapters (issue 15, docs/ADAPTERS.md): ``drape adapt`` registers Anny's SOMA topology (a body
+template nobody licenses, shipped in the anny wheel) onto the Anny template (a small, fast fit);
+SOMA bodies posed with the same parameters as Anny bodies map back onto them; the file is plain
+arrays, verified by sha256 and template; frames and units; the SMPL-X model reader on a stand-in
+in the official file's layout; and the service clothes a SOMA body end to end over HTTP."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("anny")
+
+from drape.adapter import Adapter, AdapterError, AdapterSet, load_adapters  # noqa: E402
+from drape.template import BodyTemplate  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TEMPLATE = ROOT / "models" / "assets" / "anny_default.npz"
+BUNDLE = ROOT / "models" / "bundles" / "default"
+
+
+@pytest.fixture(scope="module")
+def tpl():
+    return BodyTemplate.load(TEMPLATE)
+
+
+@pytest.fixture(scope="module")
+def soma_adapter(tmp_path_factory):
+    """``drape adapt`` on the SOMA rest mesh, the small version (few fit steps, few samples)."""
+    from drape.cli import main
+    from models.adapt_bodies import soma_rest
+
+    d = tmp_path_factory.mktemp("adapt")
+    v, f = soma_rest()
+    mesh = d / "soma_rest.npz"
+    np.savez(mesh, vertices=v, faces=f)
+    out = d / "adapters" / "soma.npz"
+    assert main(["adapt", "--mesh", str(mesh), "--out", str(out), "--steps", "8", "--samples", "8000"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def bodies():
+    """6 random shapes x poses in both topologies (the same parameters)."""
+    from models.body import load_anny, pose_bodies, sample_phenotypes
+    from models.motion import random_poses
+
+    ph = sample_phenotypes(6, seed=5)
+    P = random_poses(6, seed=6, bone_labels=list(load_anny().bone_labels))
+    return pose_bodies(P, ph).verts, pose_bodies(P, ph, topology="soma").verts
+
+
+def test_adapt_writes_plain_arrays_and_a_verified_index(soma_adapter, tpl):
+    with np.load(soma_adapter, allow_pickle=False) as z:  # no pickle anywhere
+        assert all(z[k].dtype != object for k in z.files)
+    idx = json.loads((soma_adapter.parent / "adapters.json").read_text())
+    assert idx["adapters"]["soma"]["num_verts"] == 18056
+    ads = load_adapters(soma_adapter.parent, tpl.template_id, tpl.faces)
+    ad = ads["soma"]
+    assert ad.num_verts == 18056 and ad.fwd_face.shape == (tpl.num_verts,) and ad.rev_face.shape == (18056,)
+    assert soma_adapter.stat().st_size < 2_000_000
+
+
+def test_soma_bodies_recover_anny_bodies(soma_adapter, bodies, tpl):
+    """Posed SOMA -> Anny vertices for random shapes and poses (the small adapter of make test; the
+    full one's figures are in docs/results/adapters.json)."""
+    ad = Adapter.load(soma_adapter)
+    anny, soma = bodies
+    rec = np.stack([ad.to_anny(s) for s in soma])
+    err = np.linalg.norm(rec - anny, axis=-1) * 1e3
+    assert err.mean() < 3.0, err.mean()
+    assert np.percentile(err, 99) < 15.0
+    assert err.max() < 30.0
+    # a body that is not the one posted gives large errors: the test can fail
+    assert np.linalg.norm(ad.to_anny(soma[1]) - anny[0], axis=-1).mean() * 1e3 > 30
+    # and the reverse: Anny vertices -> the SOMA body
+    back = ad.to_source(anny[0], tpl.faces)
+    assert np.linalg.norm(back - soma[0], axis=-1).mean() * 1e3 < 3.0
+
+
+def test_frames_and_units_go_both_ways(soma_adapter, bodies):
+    """A Y-up body in centimetres maps onto the same Anny body; answers go back into its frame."""
+    from drape.adapter import UNITS, UP_ROTATIONS
+    from models.adapt_bodies import to_frame
+
+    ad = Adapter.load(soma_adapter)
+    yc = Adapter(**{**{k: getattr(ad, k) for k in Adapter.__dataclass_fields__},
+                    "rotation": UP_ROTATIONS["y"].astype(np.float32), "scale": UNITS["cm"], "up": "y", "units": "cm"})
+    soma = bodies[1][0]
+    src = to_frame(soma, "y", "cm")
+    assert np.ptp(src[:, 1]) > 100  # centimetres, y up
+    np.testing.assert_allclose(yc.to_anny(src), ad.to_anny(soma), atol=1e-4)
+    pts = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    np.testing.assert_allclose(yc.source_to_anny_frame(yc.points_to_source(pts)), pts, atol=1e-5)
+    n = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(yc.dirs_to_source(n), axis=1), 1, atol=1e-5)
+    assert yc.dirs_to_source(np.array([[0, 0, 1.0]], np.float32))[0] @ [0, 1, 0] > 0.999  # Anny up -> source y
+
+
+def test_to_anny_under_5_ms(soma_adapter):
+    ad = Adapter.load(soma_adapter)
+    x = np.random.default_rng(0).normal(size=(ad.num_verts, 3)).astype(np.float32)
+    ad.to_anny(x)
+    ts = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        ad.to_anny(x)
+        ts.append(time.perf_counter() - t0)
+    assert np.median(ts) * 1e3 < 5.0 * 3  # 5 ms target; x3 slack for this shared, loaded 2-core machine
+
+
+def test_verification_refuses_a_changed_file_or_another_template(soma_adapter, tpl, tmp_path):
+    d = tmp_path / "ads"
+    shutil.copytree(soma_adapter.parent, d)
+    with open(d / "soma.npz", "ab") as f:
+        f.write(b"x")
+    with pytest.raises(AdapterError, match="sha256"):
+        load_adapters(d, tpl.template_id, tpl.faces)
+    with pytest.raises(AdapterError, match="made for template"):
+        load_adapters(soma_adapter.parent, "smplx", tpl.faces)
+    with pytest.raises(AdapterError, match="made for template"):
+        load_adapters(soma_adapter.parent, tpl.template_id, tpl.faces[:, ::-1])
+    with pytest.raises(AdapterError, match="adapters.json"):
+        load_adapters(tmp_path, tpl.template_id, tpl.faces)
+
+
+def test_vertex_count_matching_names_every_accepted_count(soma_adapter):
+    ad = Adapter.load(soma_adapter)
+    s = AdapterSet({"soma": ad}, "anny-default", 13718)
+    assert s.resolve(None, 13718) is None and s.resolve(None, 18056) is ad and s.resolve("soma", 5) is ad
+    with pytest.raises(ValueError, match=r"\(13718, 3\) \(anny-default\) or \(18056, 3\) \(template 'soma'\)"):
+        s.resolve(None, 100)
+    with pytest.raises(ValueError, match="unknown template 'smplx'"):
+        s.resolve("smplx", 18056)
+    twin = AdapterSet({"soma": ad, "soma2": ad}, "anny-default", 13718)
+    with pytest.raises(ValueError, match="name one"):
+        twin.resolve(None, 18056)
+
+
+def test_smplx_model_file_reader_on_a_stand_in(tmp_path):
+    """The official SMPLX_*.npz layout: v_template (V, 3), f (F, 3), shapedirs (V, 3, 400) and object
+    arrays beside them (never unpickled); betas add shape directions."""
+    from models.adapt import read_mesh
+
+    rng = np.random.default_rng(0)
+    V = 40
+    v = rng.normal(size=(V, 3))
+    f = rng.integers(0, V, size=(60, 3)).astype(np.uint32)
+    sd = rng.normal(size=(V, 3, 400)) * 0.01
+    p = tmp_path / "SMPLX_NEUTRAL.npz"
+    np.savez(p, v_template=v, f=f, shapedirs=sd, joint2num=np.array({"pelvis": 0}, dtype=object),
+             allow_pickle=True)
+    got_v, got_f = read_mesh(p)
+    np.testing.assert_allclose(got_v, v, atol=1e-6)
+    np.testing.assert_array_equal(got_f, f)
+    got_b, _ = read_mesh(p, betas=[1.0, -2.0])
+    np.testing.assert_allclose(got_b, v + sd[:, :, 0] - 2 * sd[:, :, 1], atol=1e-5)
+    bad = tmp_path / "other.npz"
+    np.savez(bad, something=v)
+    with pytest.raises(ValueError, match="v_template"):
+        read_mesh(bad)
+
+
+# ------------------------------------------------------------------------------------ the service
+def test_service_clothes_a_soma_body_over_http(soma_adapter, bodies, tmp_path):
+    """A real uvicorn with DRAPE_ADAPTERS: GET /v1/templates, a SOMA body clothed (matched by vertex
+    count and by name), its answer near the directly clothed Anny body, and the 4xx naming counts."""
+    import httpx
+
+    from tests.test_service_e2e import _free_port
+
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_ADAPTERS": str(soma_adapter.parent),
+           "DRAPE_LOG_FORMAT": "json"}
+    log = tmp_path / "server.log"
+    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(BUNDLE), "--host", "127.0.0.1", "--port", str(port),
+           "--warmup", "off"]
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            assert proc.poll() is None, log.read_text()[-3000:]
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        with httpx.Client(base_url=url, timeout=120) as c:
+            t = c.get("/v1/templates").json()
+            assert t["default"] == "anny-default"
+            by = {e["name"]: e for e in t["templates"]}
+            assert by["anny-default"]["num_verts"] == 13718 and by["soma"]["num_verts"] == 18056
+            assert by["soma"]["up"] == "z" and by["soma"]["adapter"] is True
+            anny, soma = bodies
+            shift = np.array([0.4, -1.0, 0.2], np.float32)  # anywhere in the world
+            opts = {"garment": "knee_skirt", "num_points": None, "selection": "fps"}
+            direct = c.post("/v1/clothe", json={"vertices": (anny[2] + shift).tolist(), **opts})
+            via = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), **opts})
+            named = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), "template": "soma",
+                                               "num_points": 500})
+            assert direct.status_code == via.status_code == named.status_code == 200, via.text
+            d, v = direct.json(), via.json()
+            pd, pv = np.asarray(d["points"]), np.asarray(v["points"])
+            from scipy.spatial import cKDTree
+
+            dist, _ = cKDTree(pd).query(pv)
+            assert np.median(dist) < 0.004 and np.percentile(dist, 95) < 0.015  # the same clothed body
+            assert len(named.json()["points"]) == 500
+            wrong = c.post("/v1/clothe", json={"vertices": np.zeros((100, 3)).tolist()})
+            assert wrong.status_code == 422
+            assert "(13718, 3)" in wrong.json()["detail"] and "(18056, 3)" in wrong.json()["detail"]
+            unknown = c.post("/v1/clothe", json={"vertices": soma[2].tolist(), "template": "smplx"})
+            assert unknown.status_code == 422 and "soma" in unknown.json()["detail"]
+            batch = c.post("/v1/clothe/batch", json={"frames": [{"vertices": soma[0].tolist()},
+                                                                {"vertices": anny[0].tolist()}], "num_points": 300})
+            assert batch.status_code == 200 and len(batch.json()["frames"]) == 2
+    finally:
+        proc.terminate()
+        proc.wait(20)
+
+
+def test_answer_comes_back_in_the_source_frame(soma_adapter, bodies):
+    """Y-up centimetre SOMA bodies: the answer is in centimetres, y up, where the body is."""
+    from fastapi.testclient import TestClient
+
+    from drape.adapter import UNITS, UP_ROTATIONS, write_index_entry
+    from models.adapt_bodies import to_frame
+    from service.app import create_app
+    from service.settings import Settings
+
+    ad = Adapter.load(soma_adapter)
+    yc = Adapter(**{**{k: getattr(ad, k) for k in Adapter.__dataclass_fields__}, "name": "soma-cm-yup",
+                    "rotation": UP_ROTATIONS["y"].astype(np.float32), "scale": UNITS["cm"], "up": "y", "units": "cm"})
+    d = soma_adapter.parent.parent / "ycm"
+    p = yc.save(d / "soma-cm-yup.npz")
+    write_index_entry(d, p, yc)
+    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=d, warmup="off", api_key=None))
+    src = to_frame(bodies[1][3], "y", "cm") + np.array([300.0, 0.0, -50.0], np.float32)
+    with TestClient(app) as c:
+        r = c.post("/v1/clothe", json={"vertices": src.tolist(), "num_points": 2000, "selection": "fps"})
+        assert r.status_code == 200, r.text
+        pts = np.asarray(r.json()["points"])
+        assert abs(np.median(pts[:, 0]) - np.median(src[:, 0])) < 10  # cm, where the body is
+        assert 100 < np.ptp(pts[:, 1]) < 250  # a body's height in cm along y
+        assert c.get("/v1/templates").json()["templates"][1]["units"] == "cm"
