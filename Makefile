@@ -43,5 +43,12 @@ docker-test: $(VENV)/.installed
 	scripts/install-system-deps.sh docker.io mmdebstrap
 	scripts/docker-test.sh
 
+## Reliability at full length (issue 14): 8 clients x 60 s on the default bundle, overload, the stream
+## under a fast sender, memory over 1000 requests, broken bundles, SIGTERM under load, and the contract
+## and decoder fuzzing with more examples; figures to docs/results/reliability.json (docs/RELIABILITY.md).
+.PHONY: soak
+soak: $(VENV)/.installed
+	$(VENV)/bin/python scripts/soak.py
+
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) .cache
