@@ -409,6 +409,47 @@ paths:
               example:
                 error: unauthorized
                 detail: 'this service needs ''Authorization: Bearer <API key>'''
+  /v1/templates:
+    get:
+      tags:
+      - info
+      summary: Body templates accepted (the bundle's and its adapters')
+      operationId: templates_v1_templates_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Templates'
+              example:
+                default: anny-default
+                templates:
+                - name: anny-default
+                  num_verts: 13718
+                  num_faces: 27420
+                  up: z
+                  front: -y
+                  units: m
+                  adapter: false
+                  template_id: anny-default
+                - name: soma
+                  num_verts: 18056
+                  num_faces: 36108
+                  up: z
+                  front: -y
+                  units: m
+                  adapter: true
+                  template_id: anny-default
+        '401':
+          description: DRAPE_API_KEY is set and the bearer token is missing or wrong
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Error'
+              example:
+                error: unauthorized
+                detail: 'this service needs ''Authorization: Bearer <API key>'''
   /v1/clothe:
     post:
       tags:
@@ -1580,6 +1621,15 @@ components:
           description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
             point sampling per frame'
           title: Selection
+        template:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'the body''s template: an adapter''s name from GET /v1/templates (vertices, canonical_vertices
+            and vtransf in its order, axes and units; the answer comes back in them); absent: the template whose
+            vertex count matches'
+          title: Template
       title: ClotheRequest
       type: object
     Clothed:
@@ -1820,6 +1870,15 @@ components:
           description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
             point sampling per frame'
           title: Selection
+        template:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'the body''s template: an adapter''s name from GET /v1/templates (vertices, canonical_vertices
+            and vtransf in its order, axes and units; the answer comes back in them); absent: the template whose
+            vertex count matches'
+          title: Template
       title: Frame
       type: object
     FrameInfo:
@@ -2550,6 +2609,80 @@ components:
         units: m
         up_axis: +z
         vertex_order: the rows of the bundle's template.npz 'verts' (the canonical mesh served as PLY)
+    TemplateEntry:
+      properties:
+        name:
+          type: string
+          title: Name
+        num_verts:
+          type: integer
+          title: Num Verts
+        num_faces:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Num Faces
+        up:
+          type: string
+          title: Up
+        front:
+          type: string
+          title: Front
+        units:
+          type: string
+          title: Units
+        adapter:
+          type: boolean
+          title: Adapter
+        template_id:
+          type: string
+          title: Template Id
+      type: object
+      required:
+      - name
+      - num_verts
+      - num_faces
+      - up
+      - front
+      - units
+      - adapter
+      - template_id
+      title: TemplateEntry
+    Templates:
+      properties:
+        default:
+          type: string
+          title: Default
+        templates:
+          items:
+            $ref: '#/components/schemas/TemplateEntry'
+          type: array
+          title: Templates
+      type: object
+      required:
+      - default
+      - templates
+      title: Templates
+      description: 'GET /v1/templates: the bundle''s own template and every verified adapter.'
+      example:
+        default: anny-default
+        templates:
+        - adapter: false
+          front: -y
+          name: anny-default
+          num_faces: 27420
+          num_verts: 13718
+          template_id: anny-default
+          units: m
+          up: z
+        - adapter: true
+          front: -y
+          name: soma
+          num_faces: 36108
+          num_verts: 18056
+          template_id: anny-default
+          units: m
+          up: z
 tags:
 - name: clothe
   description: Clothe posed bodies (one frame, a batch; the WebSocket `/v1/stream` is described in docs/SERVICE.md)
