@@ -34,12 +34,14 @@ def anny():
     return load_anny()
 
 
+@pytest.mark.slow  # builds the real Anny body
 def test_rig_asset_matches_anny(anny):
     with np.load(RIG_ASSET) as z:
         assert list(z["bone_names"]) == list(anny.bone_labels)
         np.testing.assert_allclose(z["reference_bone_orientations"], anny.reference_bone_orientations.numpy(), atol=1e-6)
 
 
+@pytest.mark.slow  # builds the real Anny body
 def test_pose_matches_anny(anny, anny_template):
     from models.body import pose_bodies
 

@@ -76,6 +76,7 @@ def test_anny_template_shipped(anny_template):
     np.testing.assert_allclose(tpl.skin_w.sum(1), 1, atol=1e-5)
 
 
+@pytest.mark.slow  # builds the real Anny body
 def test_anny_template_builds_like_the_shipped_one(anny_template):
     """Rebuilding from the anny wheel reproduces the committed file (deterministic build)."""
     pytest.importorskip("anny")
