@@ -26,9 +26,9 @@ DRAPE_MAX_BODY_BYTES        33554432                 larger request bodies (and 
 DRAPE_MAX_BATCH             8                        frames per /v1/clothe/batch or OIP request
 DRAPE_MAX_GENERATED         65536                    largest num_generated a raw garment code may ask for
 DRAPE_DEFAULT_SELECTION     stable                   stable | fps, when a request names none
-DRAPE_API_KEY               (none)                   if set, every route except the probes, /metrics and
-                                                     the OpenAPI document needs
-                                                     ``Authorization: Bearer <key>``
+DRAPE_API_KEY               (none)                   if set, every route except the health probes and
+                                                     the viewer's page and static files needs
+                                                     ``Authorization: Bearer <key>`` (SECURITY.md)
 DRAPE_CORS_ORIGINS          (none)                   comma-separated origins allowed by CORS ("*": any)
 DRAPE_LOG_LEVEL             info                     debug | info | warning | error
 DRAPE_LOG_FORMAT            json                     json (one object a line) | text
