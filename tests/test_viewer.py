@@ -291,3 +291,30 @@ def test_drape_render_from_the_service(server, tmp_path):
     gt = pair[16:16 + 96, 96:]  # the GT's front panel: normals -y, n*127.5+128 = (128, 0.5, 128)
     drawn = (np.abs(gt - 255) > 12).any(axis=2)
     assert drawn.mean() > 0.01 and (np.abs(gt[drawn] - [128, 1, 128]) < 4).all(axis=1).mean() > 0.9
+
+
+# ------------------------------------------------------------------------------------ with an API key
+def test_viewer_with_an_api_key(fake_bundle_dir, browser, tmp_path):  # noqa: F811
+    """DRAPE_API_KEY set: the page and its files load without the key; opened as /viewer?token=KEY it
+    keeps the key for the tab, drops it from the address bar and sends it on its API calls (header)
+    and on the stream (WebSocket subprotocol) -- a cloud is drawn and the motion clip streams."""
+    from selenium.webdriver.support.ui import Select
+
+    from tests.live import LiveServer
+
+    key = "viewer-k3y/+="
+    with LiveServer(fake_bundle_dir, api_key=key, log_format="json") as srv:
+        d = browser
+        d.get(srv.url + "/viewer")  # no key: the page loads, its API calls get 401 and it says so
+        _wait(d, lambda: d.execute_script("return window.drapeViewer.errors.length") > 0, 60, "the 401 message")
+        assert "401" in d.execute_script("return window.drapeViewer.errors.join(' ')")
+        from urllib.parse import quote
+
+        d.get(srv.url + "/viewer?token=" + quote(key))
+        _wait(d, lambda: _frames(d) >= 1, 60, "the first frame with the key")
+        assert "token" not in d.current_url
+        n = _frames(d)
+        Select(d.find_element("id", "pose")).select_by_value("motion")
+        _wait(d, lambda: _frames(d) >= n + 3, 60, "three streamed frames with the key")
+        assert d.execute_script("return window.drapeViewer.errors") == []
+        assert srv.metric("drape_rejected_requests_total", {"Authorization": f"Bearer {key}"}) >= 1  # the keyless visit
