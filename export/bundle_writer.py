@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drape.template import BodyTemplate
-from drape.bundle_format import FORMAT_VERSION, MANIFEST, grid_shape, sha256_file
+from drape.bundle_format import FORMAT_VERSION, MANIFEST, ManifestError, grid_shape, parse_manifest, sha256_file
 
 TEMPLATE_FILE, CODES_FILE, EXAMPLES_FILE = "template.npz", "garments.npz", "examples.npz"
 
@@ -114,8 +114,15 @@ def build_manifest(*, name: str, template: dict, garments: list[dict], codes: di
 
 
 def write_manifest(manifest: dict, folder: Path) -> Path:
+    """Write manifest.json after checking it against :class:`drape.bundle_format.Manifest`, the
+    model the service's loader validates with (so export cannot write what the service refuses)."""
+    text = json.dumps(_jsonable(manifest), indent=1) + "\n"
+    try:
+        parse_manifest(json.loads(text))
+    except ManifestError as e:
+        raise ValueError(f"refusing to write an invalid {MANIFEST}: {e}") from None
     path = folder / MANIFEST
-    path.write_text(json.dumps(_jsonable(manifest), indent=1) + "\n", encoding="utf-8")
+    path.write_text(text, encoding="utf-8")
     return path
 
 
