@@ -309,7 +309,9 @@ def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32"
     if kind == "auto":
         if "CUDAExecutionProvider" in prov:
             kind = "cuda"
-        elif openvino_installed() and platform.machine().lower() in ("x86_64", "amd64"):
+        elif (openvino_installed() and platform.machine().lower() in ("x86_64", "amd64")
+              and os.environ.get("DRAPE_AUTO_OPENVINO", "0") == "1"):
+            # opt-in until the fake test bundle's golden output matches on OpenVINO (it differs by 0.3 m)
             kind = "openvino"
         else:
             kind = "cpu"
