@@ -206,13 +206,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--requests", type=int, default=1000)
     ap.add_argument("--skip-fuzz", action="store_true")
+    ap.add_argument("--only", help="comma-separated parts to (re)run, merged into an existing --out file")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "reliability.json"))
     a = ap.parse_args(argv)
     res = {"host": {"cpus": os.cpu_count(), "python": platform.python_version(), "note":
                     "2 shared cores, a cloth simulation running beside it: latencies are this machine's"}}
-    for name, fn in (("load", lambda: load(a.seconds)), ("overload", overload), ("stream", stream),
-                     ("memory", lambda: memory(a.requests)), ("faults", faults), ("sigterm", sigterm),
-                     *([] if a.skip_fuzz else [("fuzz", fuzz)])):
+    parts = (("load", lambda: load(a.seconds)), ("overload", overload), ("stream", stream),
+             ("memory", lambda: memory(a.requests)), ("faults", faults), ("sigterm", sigterm),
+             *([] if a.skip_fuzz else [("fuzz", fuzz)]))
+    if a.only:
+        res = json.loads(Path(a.out).read_text())
+        parts = [p for p in parts if p[0] in a.only.split(",")]
+    for name, fn in parts:
         t0 = time.perf_counter()
         res[name] = fn()
         print(f"{name} ({time.perf_counter() - t0:.0f} s): {json.dumps(res[name])}", flush=True)

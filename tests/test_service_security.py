@@ -145,27 +145,66 @@ def test_size_limit_before_parsing(fake_bundle_dir, monkeypatch):  # noqa: F811
     assert called == []
 
 
-# what unpickles (writing a pickle -- np.save(..., allow_pickle=True), pickle.dumps -- is not loading)
-_UNPICKLE = re.compile(r"pickle\.loads?\(|Unpickler|allow_pickle\s*=\s*True|weights_only\s*=\s*False|"
-                       r"joblib\.load|dill\.|cloudpickle|read_pickle|shelve\.open|marshal\.loads?\(")
-_WRITES = re.compile(r"np\.save\(|_npy\(|pickle\.dumps?\(")
-SELF = "tests/test_service_security.py"  # its patterns name what they look for
+#: calls that unpickle: (module or object name, function) -> the keyword that makes it safe, if any
+_UNPICKLING = {("pickle", "load"), ("pickle", "loads"), ("joblib", "load"), ("dill", "load"), ("dill", "loads"),
+               ("cloudpickle", "load"), ("cloudpickle", "loads"), ("pd", "read_pickle"), ("pandas", "read_pickle"),
+               ("shelve", "open"), ("marshal", "load"), ("marshal", "loads")}
 #: the restricted ReSynth reader: an Unpickler that rebuilds numpy arrays and plain containers only
 RESYNTH = "models/resynth.py"
 
 
+def _unpickling_calls(tree) -> list[tuple[int, str]]:
+    import ast
+
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef) and any("Unpickler" in ast.unparse(b) for b in node.bases):
+            out.append((node.lineno, f"class {node.name}({', '.join(ast.unparse(b) for b in node.bases)})"))
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        name = ast.unparse(f)
+        kw = {k.arg: k.value for k in node.keywords}
+        owner, _, attr = name.rpartition(".")
+        if (owner.split(".")[-1], attr) in _UNPICKLING or attr == "Unpickler":
+            out.append((node.lineno, name))
+        elif attr == "load" and owner in ("np", "numpy"):
+            v = kw.get("allow_pickle")
+            if v is not None and not (isinstance(v, ast.Constant) and v.value is False):
+                out.append((node.lineno, f"{name}(allow_pickle={ast.unparse(v)})"))
+        elif attr == "load" and owner == "torch":
+            v = kw.get("weights_only")
+            if not (isinstance(v, ast.Constant) and v.value is True):
+                out.append((node.lineno, f"{name}(weights_only={ast.unparse(v) if v else 'default'})"))
+    return out
+
+
 def test_nothing_unpickles_outside_the_restricted_resynth_reader():
+    """Parsed, not grepped: np.load(allow_pickle=...) other than False, torch.load without
+    weights_only=True, pickle/joblib/dill/... loads and Unpickler subclasses, anywhere but ReSynth's
+    reader (writing a pickle, as the hostile-input tests do, is not loading one)."""
+    import ast
+
     hits = []
     for folder in ("drape", "service", "models", "export", "scripts", "tests", "docker"):
         for f in sorted((ROOT / folder).rglob("*.py")):
             rel = f.relative_to(ROOT).as_posix()
-            for i, line in enumerate(f.read_text(errors="replace").splitlines(), 1):
-                code = line.split("#", 1)[0]
-                if rel not in (RESYNTH, SELF) and _UNPICKLE.search(code) and not _WRITES.search(code):
-                    hits.append(f"{rel}:{i}: {line.strip()}")
+            if rel == RESYNTH:
+                continue
+            for line, what in _unpickling_calls(ast.parse(f.read_text(errors="replace"))):
+                hits.append(f"{rel}:{line}: {what}")
     assert hits == [], "pickle loading outside " + RESYNTH + ":\n" + "\n".join(hits)
-    src = (ROOT / RESYNTH).read_text()
-    assert "class _ArraysOnly(pickle.Unpickler)" in src and "def find_class" in src
+    found = _unpickling_calls(ast.parse((ROOT / RESYNTH).read_text()))
+    assert [w for _, w in found] == ["class _ArraysOnly(pickle.Unpickler)"], found  # the one, and it is restricted
+    assert "def find_class" in (ROOT / RESYNTH).read_text()
+
+
+def test_the_unpickling_scan_can_fail():
+    import ast
+
+    src = ("import numpy as np, pickle, torch\nnp.load(f, allow_pickle=True)\npickle.loads(b)\n"
+           "torch.load(p)\ntorch.load(p, weights_only=True)\nnp.load(f)\nnp.save(f, a, allow_pickle=True)\n")
+    assert [line for line, _ in _unpickling_calls(ast.parse(src))] == [2, 3, 4]
 
 
 def test_container_runs_as_a_non_root_user():
