@@ -42,11 +42,20 @@ def _bone_part(name: str) -> str:
     return "torso"  # root, pelvis, spine, clavicle, neck
 
 
+def quiet_warp() -> None:
+    """Keep Warp's start-up banner and module-load lines out of the terminal (Anny and Newton use Warp)."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = True  # older Warp releases
+
+
 @functools.lru_cache(maxsize=4)
 def load_anny(topology: str = "anny"):
     """The Anny model (float32, eval mode).  Cached per process."""
     if "ANNY_CACHE_DIR" not in os.environ:
         os.environ["ANNY_CACHE_DIR"] = os.path.join(os.getcwd(), ".cache", "anny")
+    quiet_warp()
     import anny
 
     kwargs = {} if topology == "anny" else {"topology": topology}

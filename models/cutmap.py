@@ -16,8 +16,9 @@ frame has (posed body vertices and the scan's points), so it runs on real data t
    highest and the lowest loose band is loose too; the loose region is the lower-body points of
    the loose bands (arms are excluded even where they hang beside the hips).
 
-The synthetic data also records the simulator's own coverage (``covered``: body points behind
-the cloth); :func:`iou` compares the two.
+The check is independent of the rule that made the scans: a body point is covered in a frame
+when a ray along its outward normal hits the cloth mesh (:func:`ray_coverage`); the truth is the
+points covered in at least half the frames, and :func:`iou` compares it with the loose region.
 """
 
 from __future__ import annotations
@@ -88,6 +89,23 @@ def coverage_truth(covered_frames) -> np.ndarray:
     return stack.mean(0) >= 0.5
 
 
+def ray_coverage(template: BodyTemplate, body_verts: np.ndarray, cloth_verts: np.ndarray, cloth_faces: np.ndarray,
+                 max_dist: float = 0.5) -> np.ndarray:
+    """(P,) bool: body points whose outward normal ray hits the cloth mesh within ``max_dist`` m.
+
+    Args:
+        body_verts: (V, 3) posed body; cloth_verts: (Nc, 3); cloth_faces: (Fc, 3) int.
+    """
+    from drape.template import face_normals
+
+    from .meshquery import ray_hit_distance
+
+    pts = template.points_on(body_verts)
+    n = face_normals(body_verts, template.faces)[template.point_face]
+    hit = ray_hit_distance(pts + 0.001 * n, n, cloth_verts, cloth_faces, max_t=max_dist)
+    return hit >= 0
+
+
 def save_cut_map(path: Path, labels: np.ndarray, meta: dict) -> None:
     np.savez_compressed(path, labels=labels.astype(np.uint8), meta=np.array(json.dumps(meta)))
 
@@ -144,14 +162,18 @@ def compute_dataset_cut_map(root: Path, garment: str, template: BodyTemplate, ta
     labels = cut_map_from_evidence(template, gap_evidence(template, frames(), tau=tau))
     meta = {"rule": "gap evidence + bands (models/cutmap.py)", "tau": tau, "frames": len(pick),
             "counts": np.bincount(labels, minlength=3).tolist()}
-    covered = []
+    covered, rays = [], []
     for f in pick:
         with np.load(f, allow_pickle=False) as z:
             if "covered" in z:
                 covered.append(z["covered"])
-    if covered:
-        truth = coverage_truth(covered) & (labels != UNCLOTHED)
-        meta["iou_vs_simulator"] = iou(labels == GENERATED, truth)
+            if "garment_faces" in z:
+                rays.append(ray_coverage(template, z["body_verts"], z["garment_verts"], z["garment_faces"]))
+    lower = template.part_mask(_LOWER, points=True)
+    if covered:  # the scan rule's own coverage (not independent: it decided what the scans show)
+        meta["iou_vs_scan_rule"] = iou(labels == GENERATED, coverage_truth(covered) & (labels != UNCLOTHED))
+    if rays:  # independent: rays along the body normals against the cloth mesh
+        meta["iou_vs_rays"] = iou(labels == GENERATED, coverage_truth(rays) & lower)
     save_cut_map(root / garment / "cut_map.npz", labels, meta)
     draw_cut_map(template, labels, root / garment / "cut_map.png", title=f"{garment}: cut map")
     return meta
@@ -162,6 +184,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--garment", action="append", help="garment(s); default: every garment folder")
     p.add_argument("--tau", type=float, default=0.012, help="gap threshold, metres")
     p.add_argument("--png-dir", type=Path, default=None, help="also copy the PNGs here (e.g. docs/img)")
+    p.add_argument("--report", type=Path, default=None,
+                   help="also write the dataset's figures here (e.g. docs/results/dataset.json)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,4 +200,10 @@ def run(args: argparse.Namespace) -> int:
             args.png_dir.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(args.data / g / "cut_map.png", args.png_dir / f"cut_map_{g}.png")
         print(g, json.dumps(report[g]))
+    if args.report:
+        from .synth import dataset_report
+
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(json.dumps(dataset_report(args.data), indent=2) + "\n")
+        print("wrote", args.report)
     return 0

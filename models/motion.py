@@ -25,7 +25,14 @@ FPS = 60
 EASE_IN = 0.6  # s
 #: bound on any joint's angular speed (deg/s), about a jogging knee: keeps the cloth simulator stable
 MAX_JOINT_SPEED = 720.0
-MOTIONS = ("walk", "run", "turn", "side_step", "lunge", "sit_stand", "arm_swing", "random")
+#: motion classes; ``HARD_MOTIONS`` are the poses far from walking (raised legs, squats, sitting, kneeling)
+MOTIONS = ("walk", "run", "turn", "side_step", "lunge", "sit_stand", "arm_swing", "random",
+           "kick_front", "kick_side", "squat", "sit", "wide_stance", "kneel", "step_over", "run_long", "walk_turn")
+HARD_MOTIONS = ("kick_front", "kick_side", "squat", "sit", "kneel", "step_over", "wide_stance", "lunge")
+#: motions during which a seat collider appears under the pelvis (see models/scene.py)
+SEATED_MOTIONS = ("sit",)
+#: seconds a motion segment lasts by default inside a chained sequence
+SEGMENT_SECONDS = {"sit": 2.6, "kneel": 2.2, "squat": 2.0, "kick_front": 1.8, "kick_side": 1.8, "step_over": 1.8}
 
 #: hand-tuned joint ranges for random poses: joint -> ((xmin, xmax), (ymin, ymax), (zmin, zmax)) deg,
 #: for the LEFT side (right side mirrored)
@@ -158,16 +165,106 @@ def _keyframes(rng, T: int, period: float, scale: float) -> dict[str, np.ndarray
     return out
 
 
-def make_motion(name: str, duration: float, seed: int) -> Motion:
-    """A smooth motion clip of ``duration`` seconds at :data:`FPS`, deterministic for a seed."""
-    if name not in MOTIONS:
-        raise ValueError(f"motion must be one of {MOTIONS}, got {name!r}")
-    rng = np.random.default_rng(seed)
-    T = int(round(duration * FPS))
+def _hold(t: np.ndarray, rise: float, fall: float, total: float) -> np.ndarray:
+    """(T,) smooth 0 -> 1 (over ``rise`` s) -> hold -> 0 (over the last ``fall`` s) profile."""
+    up = np.clip(t / rise, 0, 1)
+    down = np.clip((total - t) / fall, 0, 1)
+    return np.minimum(up * up * (3 - 2 * up), down * down * (3 - 2 * down))
+
+
+def _joints(T: int, **named) -> dict[str, np.ndarray]:
+    """Angle dict from keyword (T, 3) arrays; ``upperleg01_L`` -> ``upperleg01.L``."""
+    return {k.replace("_L", ".L").replace("_R", ".R"): v for k, v in named.items()}
+
+
+def _x(a: np.ndarray, y: np.ndarray | float = 0.0, z: np.ndarray | float = 0.0) -> np.ndarray:
+    a = np.asarray(a, float)
+    return np.stack([a, np.broadcast_to(y, a.shape), np.broadcast_to(z, a.shape)], -1)
+
+
+def _raw_motion(name: str, T: int, rng: np.random.Generator):
+    """Angles (not eased in), root yaw (T,) and root translation (T, 3) of one motion class."""
     t = np.arange(T) / FPS
     env = _ease(t)
+    dur = T / FPS
     yaw = np.zeros(T)
     trans = np.zeros((T, 3))
+    if name in ("kick_front", "kick_side"):
+        # one leg raised slowly (forward, or sideways), held, lowered; arms out for balance
+        s = _hold(t, 0.6 * dur / 1.8, 0.6 * dur / 1.8, dur)
+        lift = rng.uniform(55, 85)
+        knee = rng.uniform(0, 25)
+        if name == "kick_front":
+            leg = _x(-lift * s)
+        else:
+            leg = _x(-15 * s, -rng.uniform(40, 60) * s)
+        ang = _joints(T, upperleg01_L=leg, lowerleg01_L=_x(knee * s),
+                      upperleg01_R=_x(np.zeros(T), 6 * s), lowerleg01_R=_x(5 * s),
+                      upperarm01_L=_x(np.zeros(T), -35 * s), upperarm01_R=_x(np.zeros(T), 35 * s),
+                      spine04=_x(-8 * s if name == "kick_front" else np.zeros(T), 0.0, 0.0))
+        return ang, yaw, trans
+    if name in ("squat", "sit", "kneel"):
+        s = _hold(t, 0.8 * dur / 2.2, 0.8 * dur / 2.2, dur)
+        if name == "squat":
+            depth = rng.uniform(0.8, 1.0)
+            hip, knee, ank = -105 * depth, 125 * depth, -25 * depth
+            ang = {}
+            for side, sgn in ((".L", 1.0), (".R", -1.0)):
+                ang["upperleg01" + side] = _x(hip * s, -sgn * 12 * s)
+                ang["lowerleg01" + side] = _x(knee * s)
+                ang["foot" + side] = _x(ank * s)
+            ang["spine04"] = _x(30 * depth * s)
+            ang["upperarm01.L"] = _x(-55 * s)
+            ang["upperarm01.R"] = _x(-55 * s)
+        elif name == "sit":
+            # down onto a chair (the scene adds the seat), sit, stand up
+            hip, knee = -rng.uniform(82, 92), rng.uniform(85, 95)
+            ang = {}
+            for side, sgn in ((".L", 1.0), (".R", -1.0)):
+                ang["upperleg01" + side] = _x(hip * s, -sgn * rng.uniform(0, 8) * s)
+                ang["lowerleg01" + side] = _x(knee * s)
+                ang["foot" + side] = _x(-8 * s)
+            ang["spine04"] = _x(rng.uniform(5, 15) * s)
+            ang["lowerarm01.L"] = _x(-50 * s)
+            ang["lowerarm01.R"] = _x(-50 * s)
+            trans[:, 1] = 0.10 * s  # the pelvis moves back over the seat
+        else:  # kneel on one knee: the left thigh forward, the right knee down
+            ang = _joints(T, upperleg01_L=_x(-rng.uniform(80, 95) * s), lowerleg01_L=_x(rng.uniform(85, 100) * s),
+                          upperleg01_R=_x(rng.uniform(0, 10) * s), lowerleg01_R=_x(rng.uniform(95, 110) * s),
+                          foot_R=_x(35 * s), spine04=_x(8 * s))
+        return ang, yaw, trans
+    if name == "wide_stance":
+        s = _hold(t, 0.5, 0.5, dur)
+        abd = rng.uniform(28, 40)
+        ph = 2 * np.pi * rng.uniform(0.3, 0.5) * t
+        sway = 6 * np.sin(ph) * s
+        ang = _joints(T, upperleg01_L=_x(np.zeros(T), -abd * s + sway), upperleg01_R=_x(np.zeros(T), abd * s + sway),
+                      lowerleg01_L=_x(10 * s), lowerleg01_R=_x(10 * s), foot_L=_x(np.zeros(T), abd * 0.6 * s),
+                      foot_R=_x(np.zeros(T), -abd * 0.6 * s), spine04=_x(np.zeros(T), -sway * 0.5))
+        return ang, yaw, trans
+    if name == "step_over":
+        # a high step over an obstacle with each leg in turn, moving forward
+        ph = np.clip(t / dur, 0, 1)
+        a = np.sin(np.pi * np.clip(ph * 2, 0, 1)) ** 2
+        b = np.sin(np.pi * np.clip(ph * 2 - 1, 0, 1)) ** 2
+        hip = rng.uniform(60, 80)
+        ang = _joints(T, upperleg01_L=_x(-hip * a + 10 * b), lowerleg01_L=_x(90 * a + 10 * b),
+                      upperleg01_R=_x(-hip * b + 10 * a), lowerleg01_R=_x(90 * b + 10 * a),
+                      spine04=_x(6 * (a + b)), upperarm01_L=_x(np.zeros(T), -20 * (a + b)),
+                      upperarm01_R=_x(np.zeros(T), 20 * (a + b)))
+        trans[:, 1] = -0.35 * np.cumsum(env) / FPS
+        return ang, yaw, trans
+    if name == "walk_turn":
+        freq = rng.uniform(0.8, 1.0)
+        ang = _gait(t, freq, rng.uniform(18, 28), rng.uniform(35, 50), rng.uniform(15, 25), rng.uniform(10, 25), 2.0)
+        yaw = rng.choice([-1, 1]) * rng.uniform(40, 70) * np.cumsum(env) / FPS
+        trans[:, 1] = -rng.uniform(0.3, 0.5) * np.cumsum(env) / FPS  # forward in the body's (turning) frame
+        return ang, yaw, trans
+    if name == "run_long":
+        freq = rng.uniform(1.0, 1.15)
+        ang = _gait(t, freq, rng.uniform(40, 48), rng.uniform(70, 85), rng.uniform(35, 45), rng.uniform(70, 85), 10.0)
+        trans[:, 1] = -rng.uniform(1.2, 1.6) * np.cumsum(env) / FPS
+        return ang, yaw, trans
     if name in ("walk", "turn"):
         freq = rng.uniform(0.8, 1.0)
         ang = _gait(t, freq, rng.uniform(18, 28), rng.uniform(35, 50), rng.uniform(15, 25), rng.uniform(10, 25), 2.0)
@@ -235,8 +332,100 @@ def make_motion(name: str, duration: float, seed: int) -> Motion:
         ang["spine04"] = sw
     else:  # random
         ang = _keyframes(rng, T, period=rng.uniform(0.9, 1.3), scale=rng.uniform(0.5, 0.9))
+    return ang, yaw, trans
+
+
+def make_motion(name: str, duration: float, seed: int) -> Motion:
+    """A smooth motion clip of ``duration`` seconds at :data:`FPS`, deterministic for a seed.
+
+    It starts in the rest pose and eases in over :data:`EASE_IN` seconds.  Root translations are
+    in the body's own frame at each instant (forward is -y of the current yaw)."""
+    if name not in MOTIONS:
+        raise ValueError(f"motion must be one of {MOTIONS}, got {name!r}")
+    rng = np.random.default_rng(seed)
+    T = int(round(duration * FPS))
+    env = _ease(np.arange(T) / FPS)
+    ang, yaw, trans = _raw_motion(name, T, rng)
     angles = {j: a * env[:, None] for j, a in ang.items()}
-    return Motion(name, angles, yaw, trans)
+    return Motion(name, angles, yaw, _turning_path(yaw, trans))
+
+
+def _turning_path(yaw: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """(T, 3) world root translation from a translation written in the body's frame and its yaw."""
+    step = np.diff(local, axis=0, prepend=local[:1])
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    world = np.stack([c * step[:, 0] - s * step[:, 1], s * step[:, 0] + c * step[:, 1], step[:, 2]], -1)
+    out = np.cumsum(world, axis=0)
+    out[:, 2] = local[:, 2]  # heights are absolute, not integrated
+    return out + local[:1] * np.array([1.0, 1.0, 0.0])
+
+
+@dataclass
+class Segment:
+    """One motion of a chained sequence: class, seconds, its own seed, mirrored or not."""
+
+    name: str
+    duration: float
+    seed: int
+    mirrored: bool = False
+
+
+def chain_motion(segments: list[Segment], blend: float = 0.4) -> tuple[Motion, np.ndarray]:
+    """Chain motions into one smooth clip: each segment cross-fades into the next over ``blend`` s.
+
+    Joint angles are blended with a smoothstep weight; the root's yaw rate and its forward
+    velocity (in the body's frame) are blended the same way and integrated, so the body keeps
+    going where the previous motion left it.  The clip starts at rest (one ease-in for the whole
+    sequence, hence one cloth settle).
+
+    Returns:
+        the motion (named ``a+b+c``), and (T,) int the segment each frame belongs to most.
+    """
+    if not segments:
+        raise ValueError("chain_motion needs at least one segment")
+    nb = int(round(blend * FPS))
+    lens = [int(round(s.duration * FPS)) for s in segments]
+    need = [nb * ((k > 0) + (k < len(lens) - 1)) for k in range(len(lens))]
+    if any(n <= r for n, r in zip(lens, need)):
+        raise ValueError(f"segments must outlast their blends ({blend} s at each joined end), got {lens} frames")
+    starts = np.cumsum([0] + [n - nb for n in lens[:-1]])
+    T = int(starts[-1] + lens[-1])
+    weights = np.zeros((len(segments), T))
+    raw = []
+    for k, (seg, n, st) in enumerate(zip(segments, lens, starts)):
+        ang, yaw, trans = _raw_motion(seg.name, n, np.random.default_rng(seg.seed))
+        m = Motion(seg.name, ang, yaw, trans)
+        if seg.mirrored:
+            m = mirror(m)
+        w = np.ones(n)
+        ramp = np.linspace(0, 1, nb + 2)[1:-1]
+        ramp = ramp * ramp * (3 - 2 * ramp)
+        if k > 0:
+            w[:nb] = ramp
+        if k < len(segments) - 1:
+            w[-nb:] = 1 - ramp
+        weights[k, st:st + n] = w
+        raw.append((m, n, st))
+    weights /= weights.sum(0, keepdims=True)
+    joints = sorted({j for m, _, _ in raw for j in m.angles})
+    angles = {j: np.zeros((T, 3)) for j in joints}
+    dyaw = np.zeros(T)
+    dtrans = np.zeros((T, 3))
+    height = np.zeros(T)
+    for k, (m, n, st) in enumerate(raw):
+        w = weights[k, st:st + n]
+        for j, a in m.angles.items():
+            angles[j][st:st + n] += w[:, None] * a
+        dyaw[st:st + n] += w * np.diff(m.root_yaw, prepend=m.root_yaw[:1])
+        dtrans[st:st + n] += w[:, None] * np.diff(m.root_trans, axis=0, prepend=m.root_trans[:1])
+        height[st:st + n] += w * m.root_trans[:, 2]
+    env = _ease(np.arange(T) / FPS)
+    angles = {j: a * env[:, None] for j, a in angles.items()}
+    yaw = np.cumsum(dyaw * env)
+    local = np.cumsum(dtrans * env[:, None], axis=0)
+    local[:, 2] = height * env
+    label = np.argmax(weights, axis=0)
+    return Motion("+".join(s.name for s in segments), angles, yaw, _turning_path(yaw, local)), label
 
 
 def random_poses(count: int, seed: int, scale: float = 1.0, bone_labels: list[str] | None = None):

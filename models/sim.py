@@ -9,7 +9,8 @@ Set-up (per sequence):
   inflated along its normals, added as zero-mass (kinematic) particles and triangles that are
   overwritten every substep; VBD's particle self-contact then handles cloth-body contact;
 * gravity -z, 60 fps frames of ``substeps`` substeps each, positions of the kinematic parts
-  interpolated linearly inside a frame.
+  interpolated linearly inside a frame;
+* the floor and the seat (:mod:`models.scene`) act by projection after every substep.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from drape.template import vertex_normals
 
 from .garments import ClothMesh
+from .scene import Scene
 
 
 @dataclass
@@ -51,11 +53,15 @@ class ClothSim:
     """
 
     def __init__(self, cloth: ClothMesh, pin_vertex: np.ndarray, pin_offset: np.ndarray,
-                 proxy_rest: np.ndarray, proxy_faces: np.ndarray, params: SimParams | None = None):
-        import newton
+                 proxy_rest: np.ndarray, proxy_faces: np.ndarray, params: SimParams | None = None,
+                 scene: Scene | None = None):
         import warp as wp
 
+        wp.config.log_level = wp.LOG_WARNING  # keep Warp's module-load lines out of the user's terminal
+        import newton
+
         self.p = params or SimParams()
+        self.scene = scene or Scene(radius=self.p.particle_radius)
         self.cloth = cloth
         self.pin_vertex, self.pin_offset = pin_vertex, pin_offset.astype(np.float64)
         self.proxy_faces = proxy_faces.astype(np.int32)
@@ -106,8 +112,10 @@ class ClothSim:
     def reset_kinematic(self, kin: np.ndarray) -> None:
         self._prev_kin = kin
 
-    def step_frame(self, kin_next: np.ndarray) -> np.ndarray:
-        """Advance one frame towards the kinematic targets ``kin_next``; return cloth positions (Nc, 3)."""
+    def step_frame(self, kin_next: np.ndarray, frame: int = 0) -> np.ndarray:
+        """Advance one frame towards the kinematic targets ``kin_next``; return cloth positions (Nc, 3).
+
+        ``frame`` is the index of the frame reached (it selects the scene's colliders)."""
         t0 = time.perf_counter()
         prev = self._prev_kin if self._prev_kin is not None else kin_next
         vel = (kin_next - prev) * self.p.fps
@@ -124,6 +132,13 @@ class ClothSim:
             self.s0.clear_forces()
             self.solver.step(self.s0, self.s1, self.control, self.contacts, self.dt)
             self.s0, self.s1 = self.s1, self.s0
+            q = self.s0.particle_q.numpy()
+            qd = self.s0.particle_qd.numpy()
+            cq, cqd = q[: self.n_cloth], qd[: self.n_cloth]
+            self.scene.project(cq, cqd, frame)
+            q[: self.n_cloth], qd[: self.n_cloth] = cq, cqd
+            self.s0.particle_q.assign(q)
+            self.s0.particle_qd.assign(qd)
         self._prev_kin = kin_next
         self.seconds += time.perf_counter() - t0
         self.frames += 1

@@ -24,7 +24,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,23 +33,28 @@ from scipy.spatial import cKDTree
 from drape.frames import skinning_vtransf
 from drape.template import BodyTemplate, face_normals, sample_surface_points, vertex_normals
 
+from .archive import (ARCHIVE_VERSION, QUALITY_KEYS, cloth_anchors, decode_cloth, encode_cloth, read_archive,
+                      sequences, write_archive)
 from .garments import GARMENTS, ClothMesh, Garment, build_cloth, get_garment, tight_top_offsets
-from .motion import FPS, make_motion, mirror
+from .motion import FPS, HARD_MOTIONS, MOTIONS, SEATED_MOTIONS, SEGMENT_SECONDS, Segment, chain_motion
+from .scene import FLOOR_Z, Scene, ground_offsets, seat_under
+from .sim import SimParams
 
-DURATION = 2.5  # s per sequence
-SETTLE = 0.8  # s simulated before frames are kept (cloth settled from its rest shape)
+SETTLE = 0.5  # s simulated before frames are kept (cloth settled from its rest shape)
+STRIDE = 2  # keep every 2nd simulated frame (30 fps): neighbouring 60 fps frames are near-copies
 SCAN_POINTS = 46000  # sampled before hidden body points are dropped: about 40k remain
-#: default dataset: per garment, train and test sequences (motion names); test sequences are
-#: separate simulations (other shapes and motion parameters), never seen in training.
-TRAIN_MOTIONS = ("walk", "random", "lunge", "sit_stand", "turn", "arm_swing", "run", "side_step")
-TEST_MOTIONS = ("walk", "random", "turn", "lunge")
-
-
-@dataclass
-class FrameQuality:
-    nan: bool
-    penetration: float  # share of cloth particles inside the full-resolution body
-    max_speed: float
+MAX_PENETRATION = 0.005  # quality gate: share of cloth samples inside the body, the floor or the seat
+MAX_REJECTED_SHARE = 0.2  # a sequence losing more frames than this is simulated again
+SEAT_APPEARS_BELOW = 0.08  # m: the seat exists while the hips are this close to their seated height
+#: the default dataset's training motions, in the order sequences walk through them (3 a sequence)
+TRAIN_CYCLE = ("walk", "kick_front", "turn", "squat", "run", "sit", "side_step", "kneel", "arm_swing",
+               "wide_stance", "random", "step_over", "lunge", "kick_side", "run_long", "walk_turn", "sit_stand")
+assert set(TRAIN_CYCLE) == set(MOTIONS)
+#: test sequences (chains), each with a hard class; bodies and motion parameters are new
+TEST_CHAINS = (("walk", "kick_front"), ("squat", "turn"), ("sit",), ("random", "wide_stance"),
+               ("kneel", "walk_turn"), ("run_long", "kick_side"))
+DEFAULT_ARCHIVE = Path(__file__).parent / "archive" / "default"
+DEFAULT_TRAIN_SEQUENCES, DEFAULT_TEST_SEQUENCES = 12, 4
 
 
 def seq_seed(seed: int, garment: str, index: int) -> int:
@@ -143,117 +148,292 @@ def crop_collider(rest: np.ndarray, faces: np.ndarray, max_z: float) -> tuple[np
     return keep, remap[f].astype(np.int32)
 
 
-def simulate_sequence(garment_name: "str | Garment", index: int, split: str, motion_name: str, out: Path, seed: int,
-                      template: BodyTemplate, duration: float = DURATION, settle: float = SETTLE,
-                      stride: int = 1, scan_points: int = SCAN_POINTS, log=print, sim_params=None) -> dict:
-    """Simulate one sequence and write its kept frames.  Returns the sequence record."""
+@dataclass
+class SequenceSpec:
+    """What to simulate: a garment, a chained motion and a body (drawn from ``seed``)."""
+
+    garment: Garment
+    index: int
+    split: str
+    segments: list[Segment]
+    seed: int  # the sequence seed (body shape, scan sampling), from :func:`seq_seed`
+
+    @property
+    def name(self) -> str:
+        return f"{self.garment.name}.{self.index:03d}"
+
+
+def _segments_json(segments) -> list[dict]:
+    return [asdict(g) for g in segments]
+
+
+def archive_path(archive: Path, garment: str, name: str) -> Path:
+    return archive / garment / f"{name}.npz"
+
+
+def simulate_sequence(spec: SequenceSpec, archive: Path, template: BodyTemplate, settle: float = SETTLE,
+                      stride: int = STRIDE, sim_params: SimParams | None = None, retries: int = 2,
+                      log=print) -> Path:
+    """Simulate one sequence and write its archive record (:mod:`models.archive`); returns its path.
+
+    A sequence that loses more than :data:`MAX_REJECTED_SHARE` of its frames to the quality gate
+    is simulated again with 50% more substeps and a 4 mm larger collider, up to ``retries`` times;
+    the attempt with the fewest rejected frames is kept and every attempt is recorded.
+    Resumable: an existing record is returned untouched.
+    """
+    path = archive_path(archive, spec.garment.name, spec.name)
+    if path.exists():
+        return path
+    params = sim_params or SimParams()
+    attempts = []
+    best = None
+    for attempt in range(retries + 1):
+        res = _simulate_once(spec, template, settle, stride, params)
+        attempts.append({"substeps": params.substeps, "proxy_inflate": params.proxy_inflate,
+                         "kept": len(res["frames"]), "rejected": res["rejected"],
+                         "seconds_per_frame": res["seconds_per_frame"]})
+        if best is None or res["rejected"] < best["rejected"]:
+            best = res
+        total = len(res["frames"]) + res["rejected"]
+        if res["rejected"] <= MAX_REJECTED_SHARE * max(total, 1):
+            break
+        log(f"{spec.name}: {res['rejected']}/{total} frames rejected, simulating again with more substeps")
+        params = replace(params, substeps=int(round(params.substeps * 1.5)), proxy_inflate=params.proxy_inflate + 0.004)
+    best["meta"]["attempts"] = attempts
+    write_archive(path, best)
+    m = best["meta"]
+    log(f"{spec.name} [{spec.split}, {m['motion']}] kept {len(best['frames'])} frames, rejected {best['rejected']}, "
+        f"{m['seconds_per_frame']:.2f} s/frame simulated, penetration max {100 * m['penetration_max']:.2f}%")
+    return path
+
+
+def _simulate_once(spec: SequenceSpec, template: BodyTemplate, settle: float, stride: int, params: SimParams) -> dict:
     from .body import PROXY_TOPOLOGY, load_anny, pose_bodies, sample_phenotypes
     from .sim import ClothSim
 
-    garment = garment_name if isinstance(garment_name, Garment) else get_garment(garment_name)
-    garment_name = garment.name
-    s = seq_seed(seed, garment_name, index)
-    rng = np.random.default_rng(s)
-    name = f"{garment_name}.{index:03d}"
-    final = out / garment_name / split
-    done_marker = out / garment_name / "sequences" / f"{name}.json"
-    if done_marker.exists():
-        return json.loads(done_marker.read_text())
     t_start = time.perf_counter()
-    motion = make_motion(motion_name, duration, s)
-    if rng.random() < 0.5:
-        motion = mirror(motion)
+    garment, s = spec.garment, spec.seed
+    motion, label = chain_motion(spec.segments)
     phen = sample_phenotypes(1, s)
     labels = list(load_anny().bone_labels)
     P = motion.pose_parameters(labels)
     T = len(P)
     ph_b = {k: np.repeat(v, T) for k, v in phen.items()}
     body = pose_bodies(P, ph_b)
+    # on the floor: the lowest vertex of every frame at z = 0 (a run's bounce is kept)
+    shift = ground_offsets(body.verts, lift=motion.root_trans[:, 2]).astype(np.float32)
+    P[:, 0, 2, 3] += shift
+    body = pose_bodies(P, ph_b)
     proxy = pose_bodies(P, ph_b, topology=PROXY_TOPOLOGY)
     proxy_faces = load_anny(PROXY_TOPOLOGY).faces.numpy().astype(np.int32)
     rest = body.rest[0]
-    cloth = build_cloth(garment, rest, template)
-    top = tight_top_offsets(rest, template, cloth.waist_z, seed=s)
-    # pins: each waist particle follows its nearest torso vertex
-    torso_idx = np.flatnonzero(template.vert_parts == 5)
+    scene = Scene(radius=params.particle_radius)
+    seated = [k for k, g in enumerate(spec.segments) if g.name in SEATED_MOTIONS]
+    if seated:
+        hips = body.verts[:, template.root_vertices, 2].mean(1)
+        in_sit = np.isin(label, seated)
+        deepest = int(np.argmin(np.where(in_sit, hips, np.inf)))
+        scene.seat = seat_under(body.verts[deepest], template, float(motion.root_yaw[deepest]))
+        scene.seat_active = in_sit & (hips < hips[deepest] + SEAT_APPEARS_BELOW)
+    cloth = build_sim_cloth(garment, rest, template, params)
+    # pins: each waist particle follows its nearest torso or thigh vertex (the hip flesh under a
+    # waistband belongs to the thighs' skinning; pinning to the torso alone let the hips swell through it)
+    torso_idx = np.flatnonzero(np.isin(template.vert_parts, [5, 8, 9]))
     _, j = cKDTree(rest[torso_idx]).query(cloth.verts[cloth.waist_ring])
     pin_vertex = torso_idx[j]
     pin_offset = cloth.verts[cloth.waist_ring] - rest[pin_vertex]
     # the collider only needs the body below the chest (legs, hips, hanging hands)
     keep_v, proxy_faces = crop_collider(proxy.rest[0], proxy_faces, cloth.waist_z + 0.12)
     proxy_verts = proxy.verts[:, keep_v]
-    sim = ClothSim(cloth, pin_vertex, pin_offset, proxy.rest[0][keep_v], proxy_faces, sim_params)
+    # the rest tube is built around the canonical body; the simulation starts with it lifted onto
+    # the grounded first frame (the first pose is the rest pose)
+    lift = np.array([0.0, 0.0, shift[0]], np.float32)
+    start = ClothMesh(cloth.verts + lift, cloth.faces, cloth.rings, cloth.cols, cloth.waist_z + shift[0],
+                      cloth.hem_z + shift[0])
+    sim = ClothSim(start, pin_vertex, pin_offset, proxy.rest[0][keep_v] + lift, proxy_faces, params, scene=scene)
     vtransf = np.stack([skinning_vtransf(body.bone_poses[t], body.rest_bone_poses[t], template.skin_idx,
                                          template.skin_w) for t in range(T)])
     sim.reset_kinematic(sim.kinematic_targets(body.verts[0], vtransf[0], proxy_verts[0]))
-    tmp = out / garment_name / f".tmp-{name}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    anchors = cloth_anchors(cloth, rest)
     first_kept = int(round(settle * FPS))
-    stats = {"penetration": [], "max_speed": [], "kept": 0, "rejected": 0}
-    faces = template.faces
+    frames, offsets, quality, rejected, reasons = [], [], [], 0, {}
     for t in range(1, T):
-        pos = sim.step_frame(sim.kinematic_targets(body.verts[t], vtransf[t], proxy_verts[t]))
+        pos = sim.step_frame(sim.kinematic_targets(body.verts[t], vtransf[t], proxy_verts[t]), frame=t)
         if t < first_kept or (t - first_kept) % stride:
             continue
-        verts_t = body.verts[t]
-        vn = vertex_normals(verts_t, faces)
-        q = FrameQuality(nan=bool(~np.isfinite(pos).all()),
-                         penetration=float(inside_body(pos, verts_t, vn, cKDTree(verts_t), depth=0.001).mean()),
-                         max_speed=sim.cloth_speed())
-        stats["penetration"].append(q.penetration)
-        stats["max_speed"].append(q.max_speed)
-        if q.nan or q.penetration > 0.005 or q.max_speed > sim.p.max_speed:
-            stats["rejected"] += 1
+        q = frame_quality(pos, cloth, body.verts[t], template.faces, scene, t, sim.cloth_speed())
+        bad = [k for k in ("body_penetration", "floor_penetration", "seat_penetration") if q[k] > MAX_PENETRATION]
+        if not q["finite"] or q["max_speed"] > params.max_speed:
+            bad.append("unstable")
+        if bad:
+            rejected += 1
+            for k in bad:
+                reasons[k] = reasons.get(k, 0) + 1
+            if os.environ.get("DRAPE_SYNTH_DEBUG"):
+                print(spec.name, t, str(label[t]), {k: round(v, 4) for k, v in q.items()}, flush=True)
             continue
+        frames.append(t)
+        offsets.append(encode_cloth(pos, body.verts[t], vtransf[t], anchors))
+        quality.append(q)
+    kept_p = {k: np.array([q[k] for q in quality], np.float32) for k in QUALITY_KEYS}
+    meta = {
+        "format": ARCHIVE_VERSION, "name": spec.name, "garment": garment.to_json(), "split": spec.split,
+        "index": spec.index, "seed": s, "segments": _segments_json(spec.segments), "motion": motion.name,
+        "phenotype": {k: float(v[0]) for k, v in phen.items()}, "settle": settle, "stride": stride,
+        "sim": asdict(params), "frames_simulated": T - 1, "frames_kept": len(frames), "frames_rejected": rejected,
+        "rejected_reasons": reasons,
+        "seconds_per_frame": sim.seconds / max(sim.frames, 1), "wall_seconds": time.perf_counter() - t_start,
+        "cloth_particles": int(len(cloth.verts)),
+        "seat": scene.seat.to_array().tolist() if scene.seat is not None else None,
+        **{f"{k}_max": float(v.max(initial=0.0)) for k, v in kept_p.items()},
+    }
+    active = (scene.seat_active[frames] if scene.seat_active is not None else np.zeros(len(frames), bool))
+    return {"meta": meta, "frames": np.array(frames, np.int32), "P": P[frames], "label": label[frames],
+            "offsets": np.array(offsets, np.float16).reshape(len(frames), len(cloth.verts), 3),
+            "seat_active": active, "quality": kept_p, "rejected": rejected,
+            "seconds_per_frame": meta["seconds_per_frame"]}
+
+
+def build_sim_cloth(garment: Garment, rest: np.ndarray, template: BodyTemplate, params: SimParams) -> ClothMesh:
+    """The garment's rest tube, starting clear of the collider's contact zone.
+
+    The collider is the proxy body inflated by ``proxy_inflate``; a particle that starts within
+    it (or within its own radius of it) is pushed to the wrong side by the contact solver and ends
+    up inside the body, so every ring, the pinned waist included, starts 3 mm beyond both.
+    """
+    clear = params.proxy_inflate + params.particle_radius + 0.003
+    return build_cloth(garment, rest, template, waist_margin=clear, margin=clear)
+
+
+def frame_quality(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray, scene: Scene, frame: int,
+                  max_speed: float) -> dict:
+    """The quality gate's figures of one frame.
+
+    ``penetration`` is the share of cloth samples that are inside the closed full-resolution body
+    at any depth (particles and triangle midpoints), below the floor or inside the seat (particles,
+    1 mm tolerance).  Midpoints are not held against the seat: a 3-4 cm cloth triangle draped over
+    the box's sharp edge cuts its corner by up to 2.5 cm with every particle outside.
+    """
+    from .meshquery import inside_mesh
+
+    finite = bool(np.isfinite(pos).all())
+    if not finite:
+        return {"finite": False, "penetration": 1.0, "body_penetration": 1.0, "floor_penetration": 1.0,
+                "seat_penetration": 1.0, "max_speed": float("inf")}
+    samples = np.concatenate([pos, pos[cloth.faces].mean(1)])
+    body = inside_mesh(samples, verts, faces)
+    floor = samples[:, 2] < FLOOR_Z - 0.001
+    seat = np.zeros(len(samples), bool)
+    if scene.seat is not None and scene.seat_active is not None and scene.seat_active[frame]:
+        seat[: len(pos)] = scene.seat.inside(pos, margin=0.001)
+    return {"finite": True, "penetration": float((body | floor | seat).mean()), "body_penetration": float(body.mean()),
+            "floor_penetration": float(floor.mean()), "seat_penetration": float(seat.mean()),
+            "max_speed": float(max_speed)}
+
+
+def plan(garments, train_sequences: int, test_sequences: int, seed: int = 0,
+         segments_per_sequence: int = 3) -> list[SequenceSpec]:
+    """Every sequence of the dataset: chained motions, a new body (seed) for each.
+
+    Training sequences walk through :data:`TRAIN_CYCLE` (every class is seen by every garment
+    when ``train_sequences * segments_per_sequence`` covers it); each test sequence comes from
+    :data:`TEST_CHAINS` (a hard class in each), with its own seeds, so neither bodies nor motion
+    parameters are shared with training.
+    """
+    specs = []
+    for gi, gname in enumerate(garments):
+        g = gname if isinstance(gname, Garment) else get_garment(gname)
+        n = len(TRAIN_CYCLE)
+        for i in range(train_sequences):
+            s = seq_seed(seed, g.name, i)
+            rng = np.random.default_rng(s)
+            names = [TRAIN_CYCLE[(segments_per_sequence * i + 5 * gi + k) % n] for k in range(segments_per_sequence)]
+            segs = [Segment(m, SEGMENT_SECONDS.get(m, 1.4), int(rng.integers(2**31)), bool(rng.random() < 0.5))
+                    for m in names]
+            specs.append(SequenceSpec(g, i, "train", segs, s))
+        for k in range(test_sequences):
+            s = seq_seed(seed, g.name, 100 + k)
+            rng = np.random.default_rng(s)
+            names = TEST_CHAINS[(k + gi) % len(TEST_CHAINS)]
+            segs = [Segment(m, SEGMENT_SECONDS.get(m, 1.4), int(rng.integers(2**31)), bool(rng.random() < 0.5))
+                    for m in names]
+            specs.append(SequenceSpec(g, 100 + k, "test", segs, s))
+    # longest simulations first so the two workers finish together
+    return sorted(specs, key=lambda sp: -(sp.garment.rings * sum(x.duration for x in sp.segments)))
+
+
+def _worker(job):
+    spec, cfg = job
+    template = BodyTemplate.load(cfg["template"])
+    path = simulate_sequence(spec, Path(cfg["archive"]), template, stride=cfg["stride"],
+                             log=lambda *a: None if cfg.get("quiet") else print(*a, flush=True))
+    return rebuild_sequence(path, Path(cfg["out"]), template, scan_points=cfg["scan_points"])
+
+
+def _rebuild_worker(job):
+    path, cfg = job
+    template = BodyTemplate.load(cfg["template"])
+    return rebuild_sequence(Path(path), Path(cfg["out"]), template, scan_points=cfg["scan_points"])
+
+
+def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points: int = SCAN_POINTS) -> dict:
+    """Write the ReSynth-format frames of one archived sequence (deterministic); returns its record.
+
+    Each frame: ``scan_pc``/``scan_n`` sampled on the visible clothed surface, ``body_verts``,
+    ``vtransf``, ``cano_verts``, ``covered``, ``garment_verts``/``garment_faces``, ``pose``, ``shape``,
+    and the scene (``floor_z``, ``seat`` (7,), ``seat_active``) plus the motion class (``motion``).
+    Resumable: a sequence whose record exists in ``out`` is skipped.
+    """
+    from .body import pose_bodies
+
+    rec = read_archive(path)
+    m = rec["meta"]
+    g = Garment(**m["garment"])
+    name, split, s = m["name"], m["split"], m["seed"]
+    marker = out / g.name / "sequences" / f"{name}.json"
+    if marker.exists():
+        return json.loads(marker.read_text())
+    tmp = out / g.name / f".tmp-{name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    frames = rec["frames"]
+    phen = m["phenotype"]
+    shape = np.array([phen[k] for k in sorted(phen)], np.float32)
+    seat = np.asarray(m["seat"] if m["seat"] is not None else np.zeros(7), np.float32)
+    if len(frames):
+        body = pose_bodies(rec["P"], {k: np.full(len(frames), v, np.float32) for k, v in phen.items()})
+        rest = body.rest[0]
+        cloth = build_sim_cloth(g, rest, template, SimParams(**m["sim"]))
+        top = tight_top_offsets(rest, template, cloth.waist_z, seed=s)
+        anchors = cloth_anchors(cloth, rest)
+    for k, t in enumerate(frames):
+        verts = body.verts[k]
+        vt = skinning_vtransf(body.bone_poses[k], body.rest_bone_poses[k], template.skin_idx, template.skin_w)
+        pos = decode_cloth(rec["cloth"][k], verts, vt, anchors)
         cover = Coverage(cloth, pos)
-        scan_pc, scan_n = make_scan(verts_t, faces, top, cloth, pos, cover, seed=s * 1000 + t, total=scan_points)
-        covered = cover.hidden(template.points_on(verts_t))
-        frame_name = f"{name}.{t:05d}"
+        scan_pc, scan_n = make_scan(verts, template.faces, top, cloth, pos, cover, seed=s * 1000 + int(t),
+                                    total=scan_points)
+        frame_name = f"{name}.{int(t):05d}"
         np.savez_compressed(
-            tmp / f"{frame_name}.npz", scan_pc=scan_pc, scan_n=scan_n, body_verts=verts_t.astype(np.float32),
-            vtransf=vtransf[t].astype(np.float32), scan_name=np.array(frame_name), garment=np.array(garment_name),
-            pose=P[t].astype(np.float32), shape=np.array([phen[k][0] for k in sorted(phen)], np.float32),
-            cano_verts=rest.astype(np.float32), garment_verts=pos.astype(np.float32), covered=covered)
-        stats["kept"] += 1
+            tmp / f"{frame_name}.npz", scan_pc=scan_pc, scan_n=scan_n, body_verts=verts.astype(np.float32),
+            vtransf=vt.astype(np.float32), scan_name=np.array(frame_name), garment=np.array(g.name),
+            pose=rec["P"][k].astype(np.float32), shape=shape, cano_verts=rest.astype(np.float32),
+            garment_verts=pos, garment_faces=cloth.faces, covered=cover.hidden(template.points_on(verts)),
+            floor_z=np.float32(FLOOR_Z), seat=seat, seat_active=np.bool_(rec["seat_active"][k]),
+            motion=np.array(m["segments"][int(rec["label"][k])]["name"]))
+    final = out / g.name / split
     final.mkdir(parents=True, exist_ok=True)
     for f in sorted(tmp.glob("*.npz")):
         os.replace(f, final / f.name)
     shutil.rmtree(tmp, ignore_errors=True)
-    record = {
-        "name": name, "garment": garment_name, "split": split, "motion": motion.name, "seed": s,
-        "phenotype": {k: float(v[0]) for k, v in phen.items()}, "frames_simulated": T - 1,
-        "frames_kept": stats["kept"], "frames_rejected": stats["rejected"],
-        "cloth_particles": int(len(cloth.verts)), "seconds_per_frame": sim.seconds / max(sim.frames, 1),
-        "penetration_max": float(max(stats["penetration"], default=0.0)),
-        "penetration_mean": float(np.mean(stats["penetration"])) if stats["penetration"] else 0.0,
-        "max_speed": float(max(stats["max_speed"], default=0.0)), "wall_seconds": time.perf_counter() - t_start,
-        "cloth_faces": cloth.faces.tolist(),
-    }
-    done_marker.parent.mkdir(parents=True, exist_ok=True)
-    done_marker.write_text(json.dumps(record))
-    log(f"{name} [{split}, {motion.name}] kept {stats['kept']} frames, {record['seconds_per_frame']:.2f} s/frame "
-        f"simulated, penetration max {100 * record['penetration_max']:.2f}%, max speed {record['max_speed']:.1f} m/s")
+    record = {k: v for k, v in m.items() if k not in ("garment",)}
+    record["garment"] = g.name
+    record["archive"] = str(path)
+    record["motions"] = sorted({seg["name"] for seg in m["segments"]})
+    record["kept_seconds"] = (m["frames_simulated"] + 1 - int(round(m["settle"] * FPS))) / FPS
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps(record))
     return record
-
-
-def plan(garments, train_sequences: int, test_sequences: int) -> list[tuple[str, int, str, str]]:
-    """(garment, index, split, motion) for every sequence of the dataset."""
-    jobs = []
-    for gi, g in enumerate(garments):  # motions rotate across garments so that every motion is seen
-        for i in range(train_sequences):
-            jobs.append((g, i, "train", TRAIN_MOTIONS[(i + 3 * gi) % len(TRAIN_MOTIONS)]))
-        for k in range(test_sequences):
-            jobs.append((g, 100 + k, "test", TEST_MOTIONS[(k + gi) % len(TEST_MOTIONS)]))
-    # longest simulations first so the two workers finish together
-    return sorted(jobs, key=lambda j: -get_garment(j[0]).rings)
-
-
-def _worker(job_and_cfg):
-    (g, i, split, motion), cfg = job_and_cfg
-    template = BodyTemplate.load(cfg["template"])
-    return simulate_sequence(g, i, split, motion, Path(cfg["out"]), cfg["seed"], template, duration=cfg["duration"],
-                             stride=cfg["stride"], scan_points=cfg["scan_points"])
 
 
 def write_garment_info(out: Path, garments) -> None:
@@ -264,20 +444,40 @@ def write_garment_info(out: Path, garments) -> None:
 
 
 def dataset_report(root: Path) -> dict:
-    """Per garment: frames, rejected frames, seconds per simulated frame, penetration, cut-map IoU, size."""
+    """Per garment, the figures of ``docs/results/dataset.json``, measured from the sequence records.
+
+    ``train_seconds``: simulated motion kept for training (after the settle); ``rejected_share``:
+    frames the quality gate rejected over frames gated; ``penetration_max`` / ``floor_penetration_max``
+    over kept frames; ``cut_map_iou`` from the cut map's check (``drape cutmap``) when it exists.
+    """
     report = {}
     for gdir in sorted(p for p in root.iterdir() if (p / "garment.json").exists()):
         recs = [json.loads(f.read_text()) for f in sorted((gdir / "sequences").glob("*.json"))]
-        frames = {s: sum(r["frames_kept"] for r in recs if r["split"] == s) for s in ("train", "test")}
-        g = {"frames": frames, "sequences": [
-            {k: r[k] for k in ("name", "split", "motion", "frames_kept", "frames_rejected", "seconds_per_frame",
-                               "penetration_max", "penetration_mean", "max_speed", "cloth_particles")} for r in recs],
-             "seconds_per_frame": float(np.mean([r["seconds_per_frame"] for r in recs])) if recs else None,
-             "bytes": int(sum(f.stat().st_size for f in gdir.rglob("*.npz")))}
+        train = [r for r in recs if r["split"] == "train"]
+        test = [r for r in recs if r["split"] == "test"]
+        kept = sum(r["frames_kept"] for r in recs)
+        rej = sum(r["frames_rejected"] for r in recs)
+        g = {
+            "train_seconds": round(float(sum(r["kept_seconds"] for r in train)), 2),
+            "train_bodies": len({json.dumps(r["phenotype"], sort_keys=True) for r in train}),
+            "motions": sorted({mo for r in train for mo in r["motions"]}),
+            "test_sequences": len(test),
+            "test_hard_sequences": sum(any(mo in HARD_MOTIONS for mo in r["motions"]) for r in test),
+            "frames": {sp: int(sum(r["frames_kept"] for r in recs if r["split"] == sp)) for sp in ("train", "test")},
+            "rejected_share": round(rej / max(kept + rej, 1), 4),
+            "rejected_share_per_sequence": {r["name"]: round(r["frames_rejected"] / max(r["frames_kept"] + r["frames_rejected"], 1), 4)
+                                            for r in recs},
+            "penetration_max": float(max((r["penetration_max"] for r in recs), default=0.0)),
+            "floor_penetration_max": float(max((r["floor_penetration_max"] for r in recs), default=0.0)),
+            "seat_penetration_max": float(max((r["seat_penetration_max"] for r in recs), default=0.0)),
+            "seconds_per_frame": float(np.mean([r["seconds_per_frame"] for r in recs])) if recs else None,
+            "resimulated_sequences": sum(len(r.get("attempts", [])) > 1 for r in recs),
+        }
         cm = gdir / "cut_map.npz"
         if cm.exists():
             with np.load(cm, allow_pickle=False) as z:
-                g["cut_map"] = json.loads(str(z["meta"]))
+                meta = json.loads(str(z["meta"]))
+            g["cut_map_iou"] = meta.get("iou_vs_rays")
         report[gdir.name] = g
     return report
 
@@ -305,11 +505,14 @@ def render_examples(root: Path, garments, out_dir: Path, per_garment: int = 3) -
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--garment", action="append", choices=sorted(GARMENTS), help="garment(s) to simulate")
-    p.add_argument("--all", action="store_true", help="the default dataset: every garment")
-    p.add_argument("--sequences", type=int, default=3, help="training sequences per garment")
-    p.add_argument("--test-sequences", type=int, default=1, help="test sequences per garment")
-    p.add_argument("--duration", type=float, default=DURATION, help="seconds per sequence")
-    p.add_argument("--stride", type=int, default=1, help="keep every n-th frame after settling")
+    p.add_argument("--all", action="store_true", help="the default dataset: every garment, archived in models/archive/default")
+    p.add_argument("--rebuild", type=Path, default=None, metavar="ARCHIVE",
+                   help="rebuild the ReSynth-format frames of an archive (no simulator needed)")
+    p.add_argument("--archive", type=Path, default=None,
+                   help=f"where simulated sequences are archived (default with --all: {DEFAULT_ARCHIVE})")
+    p.add_argument("--sequences", type=int, default=DEFAULT_TRAIN_SEQUENCES, help="training sequences per garment")
+    p.add_argument("--test-sequences", type=int, default=DEFAULT_TEST_SEQUENCES, help="test sequences per garment")
+    p.add_argument("--stride", type=int, default=STRIDE, help="keep every n-th frame after settling")
     p.add_argument("--scan-points", type=int, default=SCAN_POINTS)
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--seed", type=int, default=0)
@@ -322,40 +525,59 @@ def default_template_path() -> Path:
     return Path(__file__).parent / "assets" / "anny_default.npz"
 
 
-def run(args: argparse.Namespace) -> int:
+def _pool_map(fn, jobs, n_jobs: int, desc: str):
+    """Run ``fn`` over ``jobs`` in ``n_jobs`` spawned processes, with a progress bar; yields results."""
     from tqdm import tqdm
 
-    garments = sorted(GARMENTS) if args.all else (args.garment or [])
-    if not garments:
-        raise SystemExit("drape synth: name --garment NAME (repeatable) or --all")
+    with tqdm(total=len(jobs), desc=desc, unit="seq") as bar:
+        if n_jobs > 1 and len(jobs) > 1:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(n_jobs, maxtasksperchild=4) as pool:
+                for r in pool.imap_unordered(fn, jobs):
+                    bar.update()
+                    bar.set_postfix(s_per_frame=f"{r['seconds_per_frame']:.2f}")
+                    yield r
+        else:
+            for j in jobs:
+                r = fn(j)
+                bar.update()
+                yield r
+
+
+def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     tpl_path = args.template or default_template_path()
     shutil.copyfile(tpl_path, out / "template.npz")
-    write_garment_info(out, garments)
-    jobs = plan(garments, args.sequences, args.test_sequences)
-    cfg = {"template": str(out / "template.npz"), "out": str(out), "seed": args.seed, "duration": args.duration,
-           "stride": args.stride, "scan_points": args.scan_points}
-    records = []
-    with tqdm(total=len(jobs), desc="sequences", unit="seq") as bar:
-        if args.jobs > 1:
-            import multiprocessing as mp
-
-            with mp.get_context("spawn").Pool(args.jobs, maxtasksperchild=4) as pool:
-                for r in pool.imap_unordered(_worker, [(j, cfg) for j in jobs]):
-                    records.append(r)
-                    bar.update()
-                    bar.set_postfix(s_per_frame=f"{r['seconds_per_frame']:.2f}")
-        else:
-            for j in jobs:
-                records.append(_worker((j, cfg)))
-                bar.update()
+    cfg = {"template": str(out / "template.npz"), "out": str(out), "stride": args.stride,
+           "scan_points": args.scan_points, "quiet": True}
+    if args.rebuild:
+        paths = sequences(args.rebuild)
+        if not paths:
+            raise SystemExit(f"drape synth --rebuild: {args.rebuild} holds no archived sequences (<garment>/<name>.npz)")
+        garments = sorted({p.parent.name for p in paths})
+        for p in paths:  # the garment spec travels in the archive
+            gj = read_archive_meta(p)["garment"]
+            (out / gj["name"]).mkdir(parents=True, exist_ok=True)
+            (out / gj["name"] / "garment.json").write_text(json.dumps(gj, indent=2))
+        records = list(_pool_map(_rebuild_worker, [(str(p), cfg) for p in paths], args.jobs, "rebuild"))
+    else:
+        garments = sorted(GARMENTS) if args.all else (args.garment or [])
+        if not garments:
+            raise SystemExit("drape synth: name --garment NAME (repeatable), --all, or --rebuild ARCHIVE")
+        archive = args.archive or (DEFAULT_ARCHIVE if args.all else out / "archive")
+        cfg["archive"] = str(archive)
+        write_garment_info(out, garments)
+        specs = plan(garments, args.sequences, args.test_sequences, seed=args.seed)
+        records = list(_pool_map(_worker, [(sp, cfg) for sp in specs], args.jobs, "sequences"))
     summary = {
         "sequences": len(records),
         "frames": {s: int(sum(r["frames_kept"] for r in records if r["split"] == s)) for s in ("train", "test")},
         "rejected_frames": int(sum(r["frames_rejected"] for r in records)),
         "seconds_per_frame": float(np.mean([r["seconds_per_frame"] for r in records])),
         "penetration_max": float(max(r["penetration_max"] for r in records)),
+        "floor_penetration_max": float(max(r["floor_penetration_max"] for r in records)),
     }
     print(json.dumps(summary, indent=2))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -363,3 +585,8 @@ def run(args: argparse.Namespace) -> int:
         for p in render_examples(out, garments, args.png_dir):
             print("wrote", p)
     return 0
+
+
+def read_archive_meta(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["meta"]))
