@@ -28,7 +28,7 @@ from service.routers.clothe import frames_from_body  # noqa: E402
 from tests.service_fixtures import fake_bundle_dir, make_client  # noqa: E402,F401
 
 EXAMPLES = int(os.environ.get("DRAPE_FUZZ_EXAMPLES", "60"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True,
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
 
