@@ -312,3 +312,31 @@ def test_npy_pickle_is_refused_and_never_loaded(state, tmp_path):
         fm.decode_npy(buf.getvalue(), s.engine.V)
     assert e.value.status == 422 and "Object arrays cannot be loaded" in e.value.detail
     assert not marker.exists()
+
+
+@FUZZ
+@given(data=st.data())
+def test_websocket_config_messages(state, data):
+    """Text messages on the stream: {"type": "config", ...} with any values, or anything else."""
+    from service.requests import StreamConfig
+    from service.routers.stream import StreamSettings
+
+    s, ex = state
+    cfg = StreamSettings(s, QueryParams(""))
+    msg = data.draw(st.one_of(
+        st.fixed_dictionaries({"type": st.just("config")}, optional={
+            "garment": json_values, "num_points": json_values, "selection": json_values,
+            "smoothing": st.one_of(json_leaf, st.sampled_from([0.5, 1.0, -0.1, float("nan"), "0.3"])),
+            "canonical_vertices": st.one_of(json_values, st.just(ex.tolist())), "x": json_values}),
+        json_values))
+
+    def apply():
+        if not isinstance(msg, dict) or msg.get("type") != "config":
+            raise ApiError(422, "invalid request", "not a config message")
+        cfg.apply(StreamConfig.parse(msg))
+        return cfg.describe()
+
+    out = _ok_or_4xx(apply)
+    if out is not None:
+        assert out["type"] == "config" and 0 <= out["smoothing"] < 1
+        json.dumps(out)  # what the server sends back is JSON
