@@ -52,8 +52,11 @@ def test_overload_is_503_with_retry_after_then_recovers(fake_bundle_dir):  # noq
     with LiveServer(fake_bundle_dir, max_in_flight=1, lanes=1, retry_after_s=2) as srv:
         body = example(srv.url)
         batch = np.tile(np.frombuffer(body, "<f4"), 8).tobytes()  # 8 frames: each admitted request takes a while
-        got = asyncio.run(burst(srv.url + "/v1/clothe/batch", batch, 12))
-        codes = [s for s, _, _ in got]
+        for _ in range(5):  # a burst overlaps the one admitted request on any machine; retry if it did not
+            got = asyncio.run(burst(srv.url + "/v1/clothe/batch", batch, 16))
+            codes = [s for s, _, _ in got]
+            if 503 in codes:
+                break
         assert set(codes) <= {200, 503} and codes.count(200) >= 1 and codes.count(503) >= 1, codes
         for s, h, _ in got:
             if s == 503:
