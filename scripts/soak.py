@@ -169,11 +169,17 @@ def sigterm() -> dict:
         threads = [threading.Thread(target=client) for _ in range(4)]
         for t in threads:
             t.start()
-        while len(results) < 4:
+        deadline = time.monotonic() + 300
+        while len(results) < 4 and time.monotonic() < deadline:
             time.sleep(0.1)
         t0 = time.monotonic()
         srv.terminate()
-        ready = httpx.get(srv.url + "/readyz", timeout=10).status_code
+        ready = None
+        while time.monotonic() < t0 + 1.9:  # poll: the signal lands asynchronously
+            ready = httpx.get(srv.url + "/readyz", timeout=10).status_code
+            if ready == 503:
+                break
+            time.sleep(0.02)
         code = srv.proc.wait(120)
         exited = time.monotonic() - t0
         stop.set()

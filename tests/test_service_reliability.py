@@ -76,7 +76,7 @@ def test_stream_fast_sender_slow_reader_latest_frame_wins_bounded_memory(server)
     v = np.frombuffer(server.body, "<f4").reshape(-1, 3)
     frame = fm.ws_encode_request(0, v)
     rss0 = server.rss_bytes()
-    n = 1500  # 1500 x ~20 kB = 30 MB sent without reading a single answer
+    n = 3000  # 3000 x ~20 kB = 60 MB sent without reading a single answer
     with connect(server.url.replace("http", "ws") + "/v1/stream", max_size=None, max_queue=4) as ws:
         assert json.loads(ws.recv())["type"] == "config"
         for i in range(n):
@@ -166,12 +166,19 @@ def test_sigterm_under_load_finishes_in_flight_and_exits(fake_bundle_dir):  # no
         threads = [threading.Thread(target=client) for _ in range(3)]
         for t in threads:
             t.start()
-        while len(results) < 3:
+        deadline = time.monotonic() + 60
+        while len(results) < 3 and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert len(results) >= 3, (results, errors)
         t0 = time.monotonic()
         srv.terminate()
-        ready = [httpx.get(srv.url + "/readyz", timeout=10) for _ in range(2)]
-        assert all(r.status_code == 503 and "draining" in r.json()["detail"] for r in ready)
+        ready = None
+        while time.monotonic() < t0 + 1.4:  # the signal lands asynchronously: poll within the drain window
+            ready = httpx.get(srv.url + "/readyz", timeout=10)
+            if ready.status_code == 503:
+                break
+            time.sleep(0.02)
+        assert ready is not None and ready.status_code == 503 and "draining" in ready.json()["detail"], ready
         code = srv.proc.wait(60)
         exited = time.monotonic() - t0
         stop.set()
