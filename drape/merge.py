@@ -179,13 +179,19 @@ def served_set(cut_map: np.ndarray, num_generated: int, variant: str = "hybrid",
 
 
 def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: ServedSet,
-                 gen_points: np.ndarray | None = None, gen_normals: np.ndarray | None = None) -> Merged:
+                 gen_points: np.ndarray | None = None, gen_normals: np.ndarray | None = None,
+                 extra: tuple[np.ndarray, np.ndarray] | None = None, gen_keep: np.ndarray | None = None) -> Merged:
     """One frame's served cloud from the decoder's rows for ``served.body_idx`` and the generator.
 
     Equal to ``merge(...)`` followed by ``take(selected)`` on the full outputs (tested), without
     decoding or copying the points that are not served.  This is where the per-frame coverage rule
     belongs (keep the region-2 candidates the garment does not cover, drop generated points inside
     the body): it sees both parts of the frame before they are concatenated.
+
+    Args:
+        extra: (points (E, 3), normals (E, 3)) region-2 body points the per-frame coverage keeps
+            (:mod:`drape.coverage`), appended after the served body points as deformed points.
+        gen_keep: (G',) bool over the served generated rows: False drops a point (inside the body).
     """
     Q = len(served.body_idx)
     if body_points.shape != (Q, 3) or body_normals.shape != (Q, 3):
@@ -194,12 +200,18 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
     pts = [np.asarray(body_points, np.float32)]
     nml = [np.asarray(body_normals, np.float32)]
     lab = [served.body_labels]
+    if extra is not None and len(extra[0]):
+        pts.append(np.asarray(extra[0], np.float32))
+        nml.append(np.asarray(extra[1], np.float32))
+        lab.append(np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))
     if served.num_generated and gen_points is not None:
         if gen_normals is None or gen_points.shape != gen_normals.shape or gen_points.ndim != 2:
             raise ValueError(f"generated points/normals must both be (G, 3), got {gen_points.shape} / "
                              f"{None if gen_normals is None else gen_normals.shape}")
         if served.gen_rows is not None:
             gen_points, gen_normals = gen_points[served.gen_rows], gen_normals[served.gen_rows]
+        if gen_keep is not None:
+            gen_points, gen_normals = gen_points[gen_keep], gen_normals[gen_keep]
         pts.append(np.asarray(gen_points, np.float32))
         nml.append(np.asarray(gen_normals, np.float32))
         lab.append(np.full(len(gen_points), LABEL_GENERATED, np.uint8))

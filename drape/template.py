@@ -132,15 +132,18 @@ class BodyTemplate:
         labels = self.point_parts if points else self.vert_parts
         return np.isin(labels, ids)
 
-    def points_on(self, verts: np.ndarray) -> np.ndarray:
+    def points_on(self, verts: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
         """Body points evaluated on a mesh with this topology.
 
         Args:
-            verts: (..., V, 3) vertices (any pose or shape).
+            verts: (..., V, 3) vertices (any pose or shape); ids: (M,) body points to evaluate
+                (default: all P).
         Returns:
-            (..., P, 3) points, same dtype.
+            (..., P, 3) points (or (..., M, 3)), same dtype.
         """
-        return barycentric_interpolate(verts, self.faces, self.point_face, self.point_bary)
+        if ids is None:
+            return barycentric_interpolate(verts, self.faces, self.point_face, self.point_bary)
+        return barycentric_interpolate(verts, self.faces, self.point_face[ids], self.point_bary[ids])
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:

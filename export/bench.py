@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drape.metrics import chamfer
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BUNDLE = ROOT / "models" / "bundles" / "default"
 
@@ -226,15 +228,6 @@ def clouds(engine, frames: list, garment, num_points=-1) -> list:
         f = engine.validate_frame(PreparedFrame(v.copy(), garment, num_points=num_points, selection="stable"))
         out.append(engine.run([f])[0])
     return out
-
-
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Symmetric mean squared nearest-neighbour distance (m^2), the POP/FreeCloth CD."""
-    from scipy.spatial import cKDTree
-
-    da, _ = cKDTree(b).query(a)
-    db, _ = cKDTree(a).query(b)
-    return float((da ** 2).mean() + (db ** 2).mean())
 
 
 def accuracy(ref: list, fast: list, model_cd_m2: float | None) -> dict:

@@ -30,6 +30,7 @@ import numpy as np
 
 from .parity import Frame, batch_inputs, run_onnx
 from drape.bundle_format import unit_grid
+from drape.metrics import chamfer
 
 INT8_OPS = ("MatMul", "Gemm")
 #: graphs the int8 variant quantises; the generator stays fp32 (the loader falls back to it):
@@ -178,15 +179,6 @@ def merged_cloud(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_vari
                  None if gn is None else gn[b], variant=model_variant)
 
 
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Symmetric squared chamfer distance mean |a - NN_b(a)|^2 + mean |b - NN_a(b)|^2 (m^2)."""
-    from scipy.spatial import cKDTree
-
-    da, _ = cKDTree(b).query(a)
-    db, _ = cKDTree(a).query(b)
-    return float((da ** 2).mean() + (db ** 2).mean())
-
-
 def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global: np.ndarray,
                      code_local: np.ndarray, cut_maps: np.ndarray, num_patches: int, num_generated: list[int],
                      model_variant: str, timing_runs: int = 5, time_it: bool = True) -> dict:
@@ -197,7 +189,7 @@ def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global
         frames: parity frames (GT scans used when present).
         timing_runs: timed runs per variant after one warm-up (median).
     """
-    from models.evaluate import cd_nml
+    from drape.metrics import cd_nml
 
     worst_p = worst_n = 0.0
     cd_ref, cd_var, cd_between = [], [], []

@@ -30,21 +30,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree as _cKDTree
 
 from drape.bundle_format import LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED
 from drape.merge import select_fps
+from drape.metrics import METRICS, by_motion, frame_metrics, leg_vertex_mask, summarise
 
 from .data import FrameDataset
 from .networks import DrapeModel, unit_grid
 
-METRICS = ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "gt_uniformity")
-UNITS = {"cd": 1e-4, "loose_cd": 1e-4, "nml": 1e-1, "loose_nml": 1e-1}
-
-
-def cKDTree(points: np.ndarray) -> _cKDTree:
-    """A KD-tree built for one-off queries (unbalanced, uncompacted: builds ~2x faster)."""
-    return _cKDTree(points, balanced_tree=False, compact_nodes=False)
+#: points every variant is selected to (farthest point sampling) before scoring: fewer than any
+#: variant merges (deform-only has exactly the 47911 body points), so all of them are selected alike
+FAIR_POINTS = 40000
 
 
 @torch.no_grad()
@@ -90,64 +86,6 @@ def select_points(pred: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
     return {k: v[idx] for k, v in pred.items()}
 
 
-def cd_nml(pred: np.ndarray, pred_n: np.ndarray, gt: np.ndarray, gt_n: np.ndarray) -> tuple[float, float]:
-    """POP-protocol (CD, NML) in m^2 and raw L1 units; NaN if either set is empty."""
-    if len(pred) == 0 or len(gt) == 0:
-        return math.nan, math.nan
-    _, i = cKDTree(gt).query(pred, workers=-1)
-    d2, _ = cKDTree(pred).query(gt, workers=-1)
-    m2s = float(((((gt[i] - pred) * gt_n[i]).sum(1)) ** 2).mean())
-    s2m = float((d2 ** 2).mean())
-    nml = float(np.abs(pred_n - gt_n[i]).mean())
-    return m2s + s2m, nml
-
-
-def spacing_cv(points: np.ndarray) -> float:
-    """Coefficient of variation of nearest-neighbour distances (NaN below 3 points)."""
-    if len(points) < 3:
-        return math.nan
-    d, _ = cKDTree(points).query(points, k=2, workers=-1)
-    s = d[:, 1]
-    return float(s.std() / max(s.mean(), 1e-12))
-
-
-def frame_metrics(pred: dict[str, np.ndarray], gt: np.ndarray, gt_n: np.ndarray, body_points: np.ndarray,
-                  cut: np.ndarray) -> dict[str, float]:
-    """Metrics of one frame (raw units: m^2 and L1).
-
-    Args:
-        pred: selected prediction (points, normals, labels).
-        gt, gt_n: (M, 3) GT scan points / normals.
-        body_points: (P, 3) the template's body points on the posed body (loose-region rule).
-        cut: (P,) the garment's cut map.
-    """
-    cd, nml = cd_nml(pred["points"], pred["normals"], gt, gt_n)
-    tree = cKDTree(body_points)
-    loose_gt = cut[tree.query(gt, workers=-1)[1]] == 2
-    loose_pred = cut[tree.query(pred["points"], workers=-1)[1]] == 2
-    lcd, lnml = cd_nml(pred["points"][loose_pred], pred["normals"][loose_pred], gt[loose_gt], gt_n[loose_gt])
-    return {"cd": cd, "nml": nml, "loose_cd": lcd, "loose_nml": lnml,
-            "uniformity": spacing_cv(pred["points"][loose_pred]), "gt_uniformity": spacing_cv(gt[loose_gt]),
-            "points": int(len(pred["points"])), "loose_points": int(loose_pred.sum())}
-
-
-def _mean(rows: list[dict], key: str) -> float | None:
-    v = [r[key] for r in rows if r[key] is not None and not math.isnan(r[key])]
-    return float(np.mean(v)) if v else None
-
-
-def summarise(rows: list[dict]) -> dict:
-    """Mean of the frames' metrics, in reported units (cd x1e-4 m^2, nml x1e-1)."""
-    out = {}
-    for k in METRICS:
-        m = _mean(rows, k)
-        out[k] = None if m is None else m / UNITS.get(k, 1.0)
-    out["frames"] = len(rows)
-    out["points"] = _mean(rows, "points")
-    out["loose_points"] = _mean(rows, "loose_points")
-    return out
-
-
 def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
              num_points: int | None = None, max_frames: int = 0, render_dir: str | Path | None = None,
              device: str = "cpu", progress: bool = True, generated_points: int | None = None,
@@ -169,7 +107,7 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
     missing = set(wanted) - set(names)
     if missing:
         raise SystemExit(f"drape eval: the run has no garments {sorted(missing)} (it has {names})")
-    n_out = num_points or cfg.eval.num_points
+    n_out = num_points or min(cfg.eval.num_points, FAIR_POINTS)
     from .data import load_template
     from .precompute import template_digest
 
@@ -195,10 +133,14 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
         s = ds[i]
         gi = names.index(name)
         n_gen = generated_points or cfg.eval.generated_points or None
-        pred = select_points(predict(model, s, gi, n_gen, device), n_out)
+        full = predict(model, s, gi, n_gen, device)
+        pred = {k: v[select_fps(full["points"], n_out)] for k, v in full.items()} if len(full["points"]) > n_out \
+            else full
         body_pts = tpl.points_on(s["posed_verts"])
-        row = frame_metrics(pred, s["scan_pc"], s["scan_n"], body_pts, model.cut_labels[gi].cpu().numpy())
+        row = frame_metrics(pred, s["scan_pc"], s["scan_n"], body_pts, model.cut_labels[gi].cpu().numpy(),
+                            leg_verts=s["posed_verts"][leg_vertex_mask(tpl.vert_parts)])
         row["frame"] = s["scan_name"]
+        row["motion"] = s.get("motion")
         per_garment[name].append(row)
         if render_dir is not None and seen[name] == 1:
             from .render import render_clouds
@@ -214,13 +156,18 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
                   "uniformity": "coefficient of variation of nearest-neighbour spacing"},
         "garments": {g: summarise(rows) for g, rows in per_garment.items() if rows},
         "overall": summarise(all_rows),
+        "motions": by_motion(all_rows),
         "frames": {g: rows for g, rows in per_garment.items()},
         "seconds": time.time() - t0,
     }
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="run folder (checkpoint.pt)")
+    p.add_argument("run", nargs="?", help="run folder (checkpoint.pt); or --bundle")
+    p.add_argument("--bundle", help="score an exported bundle through the service's engine instead "
+                                    "(export/evaluate_bundle.py): what a user receives")
+    p.add_argument("--no-coverage", action="store_true", help="--bundle: without the per-frame coverage rule")
+    p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--split", default="test")
@@ -237,6 +184,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bundle:
+        from export.evaluate_bundle import evaluate_bundle, print_table, write_json
+
+        res = evaluate_bundle(args.bundle, args.data, args.split, args.garments,
+                              -1 if args.num_points is None else args.num_points, args.selection,
+                              coverage=not args.no_coverage, every=args.every, max_frames=args.max_frames,
+                              threads=args.threads or 0, progress=not args.quiet)
+        print_table(res)
+        if args.json:
+            write_json(res, args.json)
+        return 0
+    if not args.run:
+        raise SystemExit("drape eval: name a run folder, or --bundle DIR")
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.run, args.data, args.split, args.garments, args.num_points, args.max_frames,

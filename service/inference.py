@@ -39,9 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from drape.frames import estimate_vtransf
+from drape.coverage import inside_body, uncovered
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
 from drape.normalise import Frame, body_frame
+from drape.template import vertex_normals
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
@@ -180,12 +182,16 @@ class Engine:
         concurrent: run the generator in a second thread while the pose encoder and the shape
             decoder run (both release the GIL); pays when the backend's threads leave cores idle
             (``drape bench`` measures it), off by default.
+        coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
+            body points are decoded and appended (label deformed), generated points inside the
+            posed body are dropped.  ``drape eval --bundle`` scores with it on.
     """
 
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
-                 stable_cache: int = 64, concurrent: bool = False):
+                 stable_cache: int = 64, concurrent: bool = False, coverage: bool = False):
         self.data = data
+        self.coverage = bool(coverage)
         self.tpl = data.template
         self.backend = backend
         self.observe = observe or (lambda stage, s: None)
@@ -404,8 +410,11 @@ class Engine:
         return gen_pts, gen_nml
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt: np.ndarray, garments: list[Garment],
-                 served: list[ServedSet], timings: dict) -> list[Merged]:
-        """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame."""
+                 served: list[ServedSet], timings: dict, coverage: bool = True) -> list[Merged]:
+        """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
+
+        ``coverage`` applies the per-frame coverage rule (when the engine has it on); the stable
+        subset is chosen on the rule-free merged order, so its rest cloud is made without it."""
         cg = np.stack([g.code_global for g in garments]).astype(np.float32)
         cl = np.stack([g.code_local for g in garments]).astype(np.float32)
         gen_timings: dict = {}
@@ -434,11 +443,63 @@ class Engine:
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
         t0 = time.perf_counter()
-        res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i]) for i, (b, s) in enumerate(zip(body, served))]
+        extra: list = [None] * len(garments)
+        keep: list = [None] * len(garments)
+        if coverage and self.coverage and self.variant == "hybrid":
+            for i, (g, s) in enumerate(zip(garments, served)):
+                if gen_pts[i] is not None:
+                    extra[i], keep[i] = self._coverage(feeds, i, g, s, gen_pts[i], gen_nml[i], timings)
+        res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i], extra[i], keep[i])
+               for i, (b, s) in enumerate(zip(body, served))]
         dt = time.perf_counter() - t0
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def _coverage(self, feeds: dict, i: int, g: Garment, s: ServedSet, gen_pts: np.ndarray, gen_nml: np.ndarray,
+                  timings: dict):
+        """The per-frame coverage rule (:mod:`drape.coverage`) for frame ``i`` of the batch.
+
+        Region-2 candidates (every ``stride``-th one when a stable subset is served, so their
+        density matches the subset's) are tested on the naked posed body; only the uncovered ones
+        are decoded.  Returns (extra (points, normals) or None, (G',) bool generated rows kept).
+        """
+        t0 = time.perf_counter()
+        posed = feeds["posed_verts"][i]
+        rows = gen_pts if s.gen_rows is None else gen_pts[s.gen_rows]
+        nrm = gen_nml if s.gen_rows is None else gen_nml[s.gen_rows]
+        vn = vertex_normals(posed, self.tpl.faces)
+        keep = ~inside_body(rows, posed, vn)
+        cand = self._candidates(g, s)
+        cand_pts = self.tpl.points_on(posed, ids=cand)
+        ids = cand[uncovered(cand_pts, rows[keep], nrm[keep])]
+        extra = None
+        if len(ids):
+            if self.gathers:
+                sub = {k: v[i:i + 1] for k, v in feeds.items()}
+                sub["point_idx"] = ids
+                dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, sub)
+                extra = (dec["points"][0], dec["normals"][0])
+            else:
+                dec = self.sessions["shape_decoder"].run({k: v[i:i + 1] for k, v in feeds.items()})
+                extra = (dec["points"][0][ids], dec["normals"][0][ids])
+        dt = time.perf_counter() - t0
+        timings["coverage"] = timings.get("coverage", 0.0) + dt * 1e3
+        self.observe("coverage", dt)
+        return extra, keep
+
+    def _candidates(self, g: Garment, s: ServedSet) -> np.ndarray:
+        """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached)."""
+        key = ("candidates", g.key, len(s))
+        c = self._served.get(key)
+        if c is None:
+            region2 = np.flatnonzero(np.asarray(g.cut_map) == 2).astype(np.int64)
+            total = merged_count(g.cut_map, g.num_generated, self.variant)
+            stride = max(1, int(round(total / max(len(s), 1))))
+            c = region2[::stride]
+            c.setflags(write=False)
+            self._served[key] = c
+        return c
 
     def _rest_points(self, g: Garment, cano: np.ndarray | None) -> np.ndarray:
         """Merged rest-pose points (normalised frame) of a garment on a body (stable selection)."""
@@ -447,7 +508,7 @@ class Engine:
         posed = fr.to_local(c)[None]
         vt = fr.frames_to_local(np.asarray(self._eye))[None]
         every = served_set(g.cut_map, g.num_generated, self.variant)
-        return self._forward(posed, c[None], vt, [g], [every], {})[0].points
+        return self._forward(posed, c[None], vt, [g], [every], {}, coverage=False)[0].points
 
     def body_key(self, cano: np.ndarray | None) -> str:
         if cano is None:

@@ -92,6 +92,10 @@ class Settings(BaseSettings):
     max_batch: int = Field(8, ge=1, le=1024)
     max_generated: int = Field(65536, ge=1)
     default_selection: Literal["stable", "fps"] = "stable"
+    #: per-frame coverage (drape/coverage.py): append the loose-region body points the garment
+    #: does not cover, drop generated points inside the body.  Off by default for now: it changes
+    #: the point count and shifts generated indices, which the stable selection promises to keep
+    coverage: bool = False
     api_key: SecretStr | None = None
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     log_level: Literal["debug", "info", "warning", "error"] = "info"

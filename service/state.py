@@ -111,7 +111,7 @@ def load(state: ServiceState) -> None:
         m.observe_stage(stage, sec)
 
     engine = Engine(bundle, backend, s.precision, observe=observe, max_generated=s.max_generated,
-                    stable_cache=s.stable_cache)
+                    stable_cache=s.stable_cache, coverage=s.coverage)
     for name, sess in engine.sessions.items():
         m.session_load.labels(name).set(sess.load_seconds)
     try:

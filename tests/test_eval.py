@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from drape import metrics as dm
 from models import evaluate as ev
 from models import train as train_mod
 from models.render import render_clouds, splat, view_basis
@@ -35,21 +36,21 @@ def test_cd_nml_hand_values():
     gt_n = np.array([[0.0, 0, 1], [0.0, 0, 1]])
     pred = np.array([[0.0, 0, 0.1], [1.0, 0.2, 0]])
     pred_n = np.array([[0.0, 0, 1], [1.0, 0, 0]])
-    cd, nml = ev.cd_nml(pred, pred_n, gt, gt_n)
+    cd, nml = dm.cd_nml(pred, pred_n, gt, gt_n)
     m2s = (0.1 ** 2 + 0.0) / 2  # point-to-plane: the second point lies in its nearest GT plane
     s2m = (0.1 ** 2 + 0.2 ** 2) / 2
     assert cd == pytest.approx(m2s + s2m)
     assert nml == pytest.approx((0 + 2 / 3) / 2)
-    assert all(math.isnan(v) for v in ev.cd_nml(pred[:0], pred_n[:0], gt, gt_n))
+    assert all(math.isnan(v) for v in dm.cd_nml(pred[:0], pred_n[:0], gt, gt_n))
 
 
 def test_spacing_cv():
     g = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2)
     grid = np.concatenate([g, np.zeros((len(g), 1))], 1)
-    assert ev.spacing_cv(grid) == pytest.approx(0.0, abs=1e-9)
+    assert dm.spacing_cv(grid) == pytest.approx(0.0, abs=1e-9)
     clumpy = np.concatenate([grid, grid[:50] + 0.01])
-    assert ev.spacing_cv(clumpy) > 0.5
-    assert math.isnan(ev.spacing_cv(grid[:2]))
+    assert dm.spacing_cv(clumpy) > 0.5
+    assert math.isnan(dm.spacing_cv(grid[:2]))
 
 
 def test_select_points_fps():

@@ -1,0 +1,80 @@
+"""Per-frame coverage: which loose-region body points the generated garment really covers.
+
+The cut map says what is loose at rest.  When a leg leaves the skirt (a kick, a wide step) the
+static map would drop body points that nothing replaces, and the leg vanishes.  Per frame:
+
+* a region-2 body point stays (as a deformed point) when the generated garment does not cover it:
+  no generated point within ``margin`` and the point is not behind the garment surface (against
+  the outward normal of its nearest generated point, within ``behind_max``);
+* a generated point goes when it lies inside the body: behind the surface of its nearest body
+  point by more than ``depth`` (the collision loss's 5 mm), within ``reach`` of it.
+
+Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
+(the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force
+twins for the tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True)
+class CoverageRule:
+    """Distances of the per-frame coverage rule (metres)."""
+
+    margin: float = 0.03  # a generated point this close covers a body point
+    behind_max: float = 0.15  # "behind the garment" only counts this close to it
+    depth: float = 0.005  # generated points deeper than this inside the body are dropped
+    reach: float = 0.05  # ... when the nearest body point is this close
+
+
+DEFAULT_RULE = CoverageRule()
+
+
+def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
+              rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
+    """(M,) bool: candidate body points (M, 3) the generated garment (G, 3) + normals does not cover."""
+    if len(cand) == 0:
+        return np.zeros(0, bool)
+    if len(gen_pts) == 0:
+        return np.ones(len(cand), bool)
+    d, i = cKDTree(gen_pts).query(cand, k=1, workers=1)
+    behind = np.einsum("ij,ij->i", cand - gen_pts[i], gen_nrm[i]) < 0
+    return (d > rule.margin) & ~(behind & (d < rule.behind_max))
+
+
+def uncovered_reference(cand, gen_pts, gen_nrm, rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
+    """Brute-force twin of :func:`uncovered`."""
+    out = np.ones(len(cand), bool)
+    for m, p in enumerate(cand):
+        d = np.linalg.norm(gen_pts - p, axis=1)
+        if not len(d):
+            continue
+        j = int(np.argmin(d))
+        behind = float((p - gen_pts[j]) @ gen_nrm[j]) < 0
+        out[m] = d[j] > rule.margin and not (behind and d[j] < rule.behind_max)
+    return out
+
+
+def inside_body(gen_pts: np.ndarray, body_pts: np.ndarray, body_nrm: np.ndarray,
+                rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
+    """(G,) bool: generated points deeper than ``rule.depth`` behind the nearest body point's surface."""
+    if len(gen_pts) == 0 or len(body_pts) == 0:
+        return np.zeros(len(gen_pts), bool)
+    d, i = cKDTree(body_pts).query(gen_pts, k=1, workers=1)
+    signed = np.einsum("ij,ij->i", gen_pts - body_pts[i], body_nrm[i])
+    return (signed < -rule.depth) & (d < rule.reach)
+
+
+def inside_body_reference(gen_pts, body_pts, body_nrm, rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
+    """Brute-force twin of :func:`inside_body`."""
+    out = np.zeros(len(gen_pts), bool)
+    for k, g in enumerate(gen_pts):
+        d = np.linalg.norm(body_pts - g, axis=1)
+        j = int(np.argmin(d))
+        out[k] = float((g - body_pts[j]) @ body_nrm[j]) < -rule.depth and d[j] < rule.reach
+    return out

@@ -1,0 +1,104 @@
+"""``drape eval --bundle DIR --data DIR``: score an exported bundle through the service's own engine.
+
+What a user receives is what is scored: each test frame's posed vertices (world frame) go through
+:class:`service.inference.Engine` exactly as a request would -- normalisation, the vtransf
+estimated from the vertices (the frame's own vtransf is not given), the graphs, the merge, the
+service's default selection and point count -- with the body's rest vertices as
+``canonical_vertices`` (what a client that knows its body sends).  The per-frame coverage rule is
+on unless ``--no-coverage``.  Metrics (:mod:`drape.metrics`) are computed on every returned
+point, per garment, overall and per motion class.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drape.metrics import METRICS, by_motion, frame_metrics, leg_vertex_mask, summarise
+
+
+def _frames(data: Path, split: str, garments: list[str], every: int, max_frames: int):
+    for g in garments:
+        files = sorted((data / g / split).glob("*.npz"))[::max(1, every)]
+        if max_frames:
+            files = files[:max_frames]
+        for f in files:
+            yield g, f
+
+
+def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
+                    num_points: int | None = -1, selection: str = "stable", coverage: bool = True,
+                    every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
+                    progress: bool = True) -> dict:
+    """Results dict of a bundle on a dataset split (see the module docstring).
+
+    ``num_points``: -1 the service's default count, None all merged points, else that many.
+    """
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    data = Path(data)
+    b = Bundle.load(bundle)
+    engine = Engine(b, create_backend(backend, threads), coverage=coverage)
+    names = engine.names
+    wanted = garments or [g for g in names if (data / g / split).is_dir()]
+    missing = set(wanted) - set(names)
+    if missing:
+        raise SystemExit(f"drape eval --bundle: the bundle has no garments {sorted(missing)} (it has {names})")
+    tpl = engine.tpl
+    legs = leg_vertex_mask(tpl.vert_parts)
+    jobs = list(_frames(data, split, wanted, every, max_frames))
+    if not jobs:
+        raise SystemExit(f"drape eval --bundle: no {split} frames of {wanted} under {data}")
+    if progress:
+        from tqdm import tqdm
+
+        jobs = tqdm(jobs, desc="eval bundle", dynamic_ncols=True)
+    per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
+    t0 = time.time()
+    for g, f in jobs:
+        with np.load(f, allow_pickle=False) as z:
+            fr = {k: z[k] for k in z.files}
+        verts = fr["body_verts"].astype(np.float32)
+        if verts.shape != (tpl.num_verts, 3):
+            raise SystemExit(f"{f}: body_verts must be ({tpl.num_verts}, 3) for the bundle's template, got {verts.shape}")
+        pf = PreparedFrame(verts, engine.garment(engine._index[g]), num_points=num_points, selection=selection,
+                           canonical=fr["cano_verts"].astype(np.float32) if "cano_verts" in fr else None)
+        out = engine.run([engine.validate_frame(pf)])[0]
+        pred = {"points": out.points, "normals": out.normals, "labels": out.labels}
+        seat = fr["seat"] if bool(fr.get("seat_active", False)) else None
+        row = frame_metrics(pred, fr["scan_pc"], fr["scan_n"], tpl.points_on(verts), engine.garment(
+            engine._index[g]).cut_map, leg_verts=verts[legs],
+            floor_z=float(fr["floor_z"]) if "floor_z" in fr else None, seat=seat)
+        row["frame"] = str(fr["scan_name"])
+        row["motion"] = str(fr["motion"]) if "motion" in fr else None
+        row["ms"] = float(sum(out.timings_ms.values()))
+        per_garment[g].append(row)
+    rows = [r for rs in per_garment.values() for r in rs]
+    return {
+        "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
+        "num_points": num_points, "coverage": coverage, "backend": backend,
+        "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
+                  "uniformity": "coefficient of variation of nearest-neighbour spacing",
+                  "leg_holes": "share of leg vertices", "below_floor": "share of points"},
+        "garments": {g: summarise(rs) for g, rs in per_garment.items() if rs},
+        "overall": summarise(rows),
+        "motions": by_motion(rows),
+        "frames": per_garment,
+        "seconds": time.time() - t0,
+    }
+
+
+def print_table(res: dict) -> None:
+    for g, m in list(res["garments"].items()) + [("overall", res["overall"])]:
+        print(f"{g:>18}: " + "  ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in METRICS)
+              + f"  ({m['frames']} frames)")
+
+
+def write_json(res: dict, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(res, indent=1))

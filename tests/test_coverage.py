@@ -1,0 +1,58 @@
+"""Per-frame coverage: the fast rule against its brute-force twin, and the engine applying it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tests.service_fixtures import fake_bundle_dir  # noqa: F401
+
+from drape.coverage import CoverageRule, inside_body, inside_body_reference, uncovered, uncovered_reference
+
+
+def _sphere(n, r, rng):
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * r, d
+
+
+def test_uncovered_matches_reference_and_means_what_it_says():
+    rng = np.random.default_rng(0)
+    gen, gn = _sphere(800, 0.3, rng)  # a garment shell of radius 30 cm, normals outward
+    inner, _ = _sphere(200, 0.2, rng)  # a body inside it: behind the garment, covered
+    outer, _ = _sphere(200, 0.5, rng)  # a leg that left it: in front of it, uncovered
+    cand = np.concatenate([inner, outer])
+    rule = CoverageRule()
+    got = uncovered(cand, gen, gn, rule)
+    np.testing.assert_array_equal(got, uncovered_reference(cand, gen, gn, rule))
+    assert not got[:200].any() and got[200:].all()
+    assert uncovered(cand, gen[:0], gn[:0]).all()
+
+
+def test_inside_body_matches_reference_and_keeps_the_outside():
+    rng = np.random.default_rng(1)
+    body, bn = _sphere(3000, 0.1, rng)
+    deep, _ = _sphere(100, 0.08, rng)  # 2 cm inside: dropped
+    shallow, _ = _sphere(100, 0.098, rng)  # 2 mm inside: within the tolerance, kept
+    out, _ = _sphere(100, 0.13, rng)
+    g = np.concatenate([deep, shallow, out])
+    got = inside_body(g, body, bn)
+    np.testing.assert_array_equal(got, inside_body_reference(g, body, bn))
+    assert got[:100].all() and not got[100:].any()
+
+
+def test_engine_applies_the_rule(fake_bundle_dir):  # noqa: F811
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(fake_bundle_dir)
+    off = Engine(b, create_backend("cpu", 1))
+    on = Engine(b, create_backend("cpu", 1), coverage=True)
+    v = b.examples["vertices"][0].astype(np.float32)
+    g = off.names[-1]
+    a = off.run([off.validate_frame(PreparedFrame(v.copy(), off.garment(off._index[g]), num_points=None))])[0]
+    c = on.run([on.validate_frame(PreparedFrame(v.copy(), on.garment(on._index[g]), num_points=None))])[0]
+    # random weights: the generated garment covers little, so uncovered loose points come back
+    assert (a.labels == 1).sum() < (c.labels == 1).sum()
+    assert (c.labels == 2).sum() <= (a.labels == 2).sum()
+    assert len(c.points) == len(c.normals) == len(c.labels)
