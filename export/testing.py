@@ -1,6 +1,6 @@
 """A complete, real bundle for tests, in seconds: :func:`make_smoke_bundle`.
 
-The smoke preset's model on the toy template (``tests/toy.py``: about 1700 vertices, 2000 body
+The smoke preset's model on the toy template (``models/toy.py``: about 1700 vertices, 2000 body
 points), trained for a couple of steps on a tiny toy dataset and exported by the real exporter
 (parity, checks, int8 variant, manifest, verification by the service's loader).  It uses the
 ``torchscript`` exporter because the dynamo one takes about a minute here for the three graphs;
@@ -36,7 +36,7 @@ def make_smoke_run(folder: Path, *, train_steps: int = 2, garments=("skirt", "dr
     import torch
 
     from models import train as train_mod
-    from tests.toy import write_toy_dataset
+    from models.toy import write_toy_dataset
 
     folder = Path(folder)
     data = write_toy_dataset(folder / "data", garments=tuple(garments), frames=1, test_frames=1, seed=seed)
@@ -67,7 +67,7 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
         int8, fp16: variants to include (fp16 is left out, and said so in the manifest, if it
             cannot be checked here).
         exporter: "torchscript" (fast) or "dynamo".
-        garments: toy garments (tests/toy.py GARMENTS).
+        garments: toy garments (models/toy.py GARMENTS).
         variant: the model variant (hybrid, deform-only, no-cutmap).
         cache: reuse a bundle built earlier in this process with the same arguments.
     """

@@ -5,7 +5,7 @@ Three presets (:data:`PRESETS`):
 * ``paper`` -- the numbers of FreeCloth's released code (10.83 M parameters without codes when
   ``generator.condition_on_garment`` is off; see ``drape info --preset paper``);
 * ``cpu``   -- sized for a 2-core CPU: trains one variant in about 15 minutes, bundle < 30 MB;
-* ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``tests/toy.py``).
+* ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``models/toy.py``).
 
 A :class:`Config` round-trips through a plain dict (:func:`to_dict` / :func:`from_dict`), which is
 what checkpoints carry.

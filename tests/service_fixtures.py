@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.toy import GARMENTS, cut_map, make_toy_template, pose_body
+from models.toy import GARMENTS, cut_map, make_toy_template, pose_body
 
 K_PATCHES = 8
 POSE_DIM, GLOBAL_DIM, LOCAL_DIM = 8, 6, 4
@@ -275,7 +275,7 @@ def make_fake_bundle(out: Path, garments=FAKE_GARMENTS, seed: int = 0, template=
         "opset": 18,
         "onnxruntime_version": "1.32.0",
         "parity": {},
-        "training": {"preset": "fake", "variant": "hybrid", "data": "tests/toy.py", "checkpoint": None, "metrics": {}},
+        "training": {"preset": "fake", "variant": "hybrid", "data": "models/toy.py", "checkpoint": None, "metrics": {}},
         "examples": {"file": "examples.npz", "sha256": _sha256(out / "examples.npz")},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))

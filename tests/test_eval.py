@@ -13,7 +13,7 @@ from drape import metrics as dm
 from models import evaluate as ev
 from models import train as train_mod
 from models.render import render_clouds, splat, view_basis
-from tests.toy import write_toy_dataset
+from models.toy import write_toy_dataset
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")

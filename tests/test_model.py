@@ -19,7 +19,7 @@ from models.networks import (
     unit_grid,
 )
 from models.precompute import compute_tables
-from tests.toy import make_toy_template, write_toy_dataset
+from models.toy import make_toy_template, write_toy_dataset
 
 
 

@@ -9,7 +9,7 @@ import torch
 from models import ops
 from models.config import preset
 from models.precompute import compute_tables, load_or_compute
-from tests.toy import make_toy_template
+from models.toy import make_toy_template
 
 
 

@@ -96,7 +96,7 @@ def test_pose_request_forms(anny_template):
 
 
 def test_no_skinning_refused():
-    from tests.toy import make_toy_template
+    from models.toy import make_toy_template
 
     tpl = make_toy_template(num_points=200)
     assert reference_orientations(tpl) is None

@@ -7,7 +7,7 @@ import pytest
 
 from drape.template import (PART, PART_NAMES, BodyTemplate, barycentric_interpolate, mirror_part_ids,
                             sample_surface_points)
-from tests.toy import make_toy_template
+from models.toy import make_toy_template
 
 
 def test_save_load_round_trip(tmp_path):

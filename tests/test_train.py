@@ -17,7 +17,7 @@ from models.config import preset
 from models.data import FrameDataset, collate, list_garments, load_garment
 from models.losses import total_loss
 from models.networks import unit_grid
-from tests.toy import write_toy_dataset
+from models.toy import write_toy_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,5 @@
-"""A tiny synthetic body and dataset, made in code, for tests.
+"""A tiny synthetic body and dataset, made in code: the fixtures of the tests and of
+:mod:`export.testing` (shipped, so that shipped code never imports ``tests/``).
 
 * :func:`make_toy_template` -- a left/right symmetric "body" of capsule-like primitives with all
   12 parts of :data:`drape.template.PART_NAMES` (Anny's conventions: metres, +z up, -y front,
@@ -10,7 +11,7 @@
 
 Usage::
 
-    from tests.toy import make_toy_template, write_toy_dataset
+    from models.toy import make_toy_template, write_toy_dataset
     root = write_toy_dataset(tmp_path / "data", garments=("skirt", "dress"), frames=4)
 """
 
