@@ -143,10 +143,10 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
         row["motion"] = s.get("motion")
         per_garment[name].append(row)
         if render_dir is not None and seen[name] == 1:
-            from .render import render_clouds
+            from drape.render import render_png
 
-            render_clouds([("prediction", pred["points"], pred["normals"]), ("GT", s["scan_pc"], s["scan_n"])],
-                          Path(render_dir) / f"{name}.png", title=f"{ckpt['variant']} - {s['scan_name']}")
+            render_png([("prediction", pred["points"], pred["normals"]), ("GT", s["scan_pc"], s["scan_n"])],
+                       Path(render_dir) / f"{name}.png", title=f"{ckpt['variant']} - {s['scan_name']}")
     all_rows = [r for rows in per_garment.values() for r in rows]
     return {
         "run": str(run), "variant": ckpt["variant"], "preset": cfg.preset, "step": ckpt["step"],
