@@ -154,17 +154,6 @@ def finalize(proto, spec: dict, name: str, opset: int) -> None:
 # ------------------------------------------------------------------------------------- bundle
 
 
-def _sessions(folder: Path, files: dict[str, str], threads: int) -> dict:
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    if threads:
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-    return {g: ort.InferenceSession(str(folder / f), sess_options=opts, providers=["CPUExecutionProvider"])
-            for g, f in files.items()}
-
-
 def _metrics(eval_json: Path | None, step: int) -> dict:
     if eval_json is None or not eval_json.is_file():
         return {}
@@ -240,18 +229,7 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
             to_onnx(modules[g], args[g], specs[g], stage / files[g], exporter, opset, g)
             log(f"{files[g]}: {(stage / files[g]).stat().st_size / 2 ** 20:.2f} MB ({exporter})")
 
-        # parity
-        sessions = _sessions(stage, files, threads)
-        parity = compare(model, sessions, parity_frames, code_global, code_local, default_m, K, num_generated)
-        parity["source"] = source
-        log(f"parity: points {parity['max_abs_points_m']:.2e} m, normals {parity['max_abs_normals']:.2e} "
-            f"(limits {parity['tolerance']['points_m']:g}, {parity['tolerance']['normals']:g})")
-        if not parity["passed"]:
-            raise ExportError(f"parity failed: max |torch - onnx| {parity['max_abs_points_m']:.3e} m on points, "
-                              f"{parity['max_abs_normals']:.3e} on normals (limits 1e-4 m, 1e-3); "
-                              f"per output {parity['outputs']}")
-
-        # files
+        # the files, and a first manifest (no parity yet) so that the service's loader and engine can run
         template = write_template(tpl, stage)
         template["digest"] = template_digest(tpl)
         codes = write_codes(code_global, code_local, cut_maps, stage)
@@ -260,24 +238,6 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                       "inputs": [t.to_json() for t in specs[g]["inputs"]],
                       "outputs": [t.to_json() for t in specs[g]["outputs"]],
                       "bytes": (stage / f).stat().st_size} for g, f in files.items()}
-
-        # variants
-        variants, skipped = {}, {}
-        for vname, wanted in (("int8", int8), ("fp16", fp16)):
-            if not wanted:
-                continue
-            try:
-                variants[vname] = _variant(vname, stage, files, sessions, parity_frames, code_global, code_local,
-                                           cut_maps, K, num_generated, ckpt["variant"], threads, timing_runs,
-                                           time_variants)
-                v = variants[vname]
-                log(f"{vname}: max |{vname} - fp32| points {v['max_abs_points_m']:.2e} m, normals "
-                    f"{v['max_abs_normals']:.2e}, cd_change {v['cd_change']}, speed ratio {v.get('speed_ratio')}")
-            except _VariantUnavailable as e:
-                shutil.rmtree(stage / vname, ignore_errors=True)
-                skipped[vname] = str(e)
-                log(f"{vname}: left out ({e})")
-
         generator = None
         if K:
             generator = {"patches": K, "default_grid": list(grid_shape(default_m)), "points_per_patch": default_m,
@@ -293,13 +253,47 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                        "onnx_version": __import__("onnx").__version__,
                        "created_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")},
         }
-        if skipped:
-            extra["variants_left_out"] = skipped
-        manifest = build_manifest(name=name or out.name, template=template,
-                                  garments=garment_entries(garments, K), codes=codes, generator=generator,
-                                  num_output_points=cfg.eval.num_points, graphs=graphs, variants=variants,
-                                  opset=opset, parity=parity, training=training, examples=examples_entry, extra=extra)
-        write_manifest(manifest, stage)
+
+        def manifest_with(parity: dict, variants: dict, skipped: dict) -> dict:
+            m = build_manifest(name=name or out.name, template=template, garments=garment_entries(garments, K),
+                               codes=codes, generator=generator, num_output_points=cfg.eval.num_points,
+                               graphs=graphs, variants=variants, opset=opset, parity=parity, training=training,
+                               examples=examples_entry, extra={**extra, "variants_left_out": skipped} if skipped
+                               else extra)
+            write_manifest(m, stage)
+            return m
+
+        manifest_with({}, {}, {})
+
+        # parity: PyTorch against the service's engine on the staged bundle
+        fp32 = _engine(stage, "fp32", threads)
+        parity = compare(model, fp32, parity_frames, ckpt["variant"])
+        parity["source"] = source
+        log(f"parity: points {parity['max_abs_points_m']:.2e} m, normals {parity['max_abs_normals']:.2e} "
+            f"(limits {parity['tolerance']['points_m']:g}, {parity['tolerance']['normals']:g})")
+        if not parity["passed"]:
+            raise ExportError(f"parity failed: max |torch - onnx| {parity['max_abs_points_m']:.3e} m on points, "
+                              f"{parity['max_abs_normals']:.3e} on normals (limits 1e-4 m, 1e-3); "
+                              f"per output {parity['outputs']}")
+
+        # variants
+        variants, skipped = {}, {}
+        for vname, wanted in (("int8", int8), ("fp16", fp16)):
+            if not wanted:
+                continue
+            try:
+                variants[vname] = _variant(vname, stage, files, fp32, parity_frames, threads, timing_runs,
+                                           time_variants, lambda v: manifest_with(parity, v, skipped), variants)
+                v = variants[vname]
+                log(f"{vname}: max |{vname} - fp32| points {v['max_abs_points_m']:.2e} m, normals "
+                    f"{v['max_abs_normals']:.2e}, cd_change {v['cd_change']}, speed ratio {v.get('speed_ratio')}")
+            except _VariantUnavailable as e:
+                variants.pop(vname, None)
+                shutil.rmtree(stage / vname, ignore_errors=True)
+                skipped[vname] = str(e)
+                log(f"{vname}: left out ({e})")
+
+        manifest = manifest_with(parity, variants, skipped)
         Bundle.load(stage)  # exactly what the service will check
         publish(stage, out, force)
         total = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
@@ -319,11 +313,18 @@ class _VariantUnavailable(RuntimeError):
     pass
 
 
-def _variant(vname, stage, files, fp32_sessions, frames, code_global, code_local, cut_maps, K, num_generated,
-             model_variant, threads, timing_runs, time_it) -> dict:
-    from .quantize import convert_fp16, evaluate_variant, quantize_int8
+def _engine(stage: Path, precision: str, threads: int):
+    """The service's engine on the staged bundle (verified by the service's loader), ORT CPU."""
+    from service.backends import create_backend
+    from service.inference import Engine
 
-    from .quantize import INT8_GRAPHS
+    return Engine(Bundle.load(stage), create_backend("cpu", threads=threads), precision=precision)
+
+
+def _variant(vname, stage, files, fp32, frames, threads, timing_runs, time_it, write, done) -> dict:
+    """Write one variant's graphs, stage a manifest naming them, and measure it through the engine
+    (:func:`export.quantize.evaluate_variant`) against the fp32 engine ``fp32``."""
+    from .quantize import INT8_GRAPHS, convert_fp16, evaluate_variant, quantize_int8
 
     (stage / vname).mkdir(exist_ok=True)
     entries, info = {}, {}
@@ -336,16 +337,15 @@ def _variant(vname, stage, files, fp32_sessions, frames, code_global, code_local
         except Exception as e:  # noqa: BLE001 - report which graph and why
             raise _VariantUnavailable(f"{g}: conversion failed ({type(e).__name__}: {e})") from e
         entries[g] = {"file": f"{vname}/{f}", "sha256": sha256_file(dst), "bytes": dst.stat().st_size, **info[g]}
+    write({**done, vname: {"graphs": entries}})  # graphs the variant leaves out run in fp32, as in the service
     try:
-        sessions = dict(fp32_sessions)  # graphs the variant leaves out run in fp32, as in the service
-        sessions.update(_sessions(stage, {g: e["file"] for g, e in entries.items()}, threads))
+        engine = _engine(stage, vname, threads)
     except Exception as e:  # noqa: BLE001
         if vname == "fp16":
             raise _VariantUnavailable(f"ONNX Runtime's CPU provider cannot run it here ({str(e)[:200]}); "
                                       f"the fp16 variant is for GPU providers and was not validated") from e
         raise
-    res = evaluate_variant(fp32_sessions, sessions, frames, code_global, code_local, cut_maps, K, num_generated,
-                           model_variant, timing_runs, time_it=time_it and vname == "int8")
+    res = evaluate_variant(fp32, engine, frames, timing_runs, time_it=time_it and vname == "int8")
     res = {"graphs": entries, **res}
     if vname == "int8":
         res["method"] = ("onnxruntime.quantization.quantize_dynamic, MatMul/Gemm with constant weights, QInt8 "

@@ -1,14 +1,17 @@
-"""PyTorch vs ONNX Runtime on held-out frames, run by the export itself.
+"""PyTorch vs the service's own engine on held-out frames, run by the export itself.
 
 Frames come from a dataset's test split (``--data``) or, without data, from the bundle's example
-bodies (normalised as the service normalises a request).  Each frame is run
+bodies.  The exported graphs are run through :class:`service.inference.Engine` on the staged,
+verified bundle, i.e. the code the service runs (normalise -> vtransf -> the three graphs -> merge,
+all merged points, no selection), and compared with the original PyTorch model (eval mode,
+BatchNorm not folded, generator patches separate: the reference) fed the same normalised inputs
+and merged by the same rule (:func:`drape.merge.merge`), both in the world frame.  Each frame is run
 
-* in one batch of all frames (B >= 2, the default grid), and
-* alone (B = 1) with its garment's own grid (M = num_generated // K),
+* in one engine batch of all frames (B >= 2), and
+* alone (B = 1),
 
-through the original PyTorch model (eval mode, BatchNorm not folded, generator patches separate:
-the reference) and through the exported graphs chained as the service chains them (the ONNX pose
-code feeds the ONNX decoder).  Each graph is also compared on the reference's own inputs.
+each with its garment's own grid (M = num_generated // K), as the service runs it.  Each graph is
+also run alone through the engine's sessions on the reference's own inputs (``graphs_alone``).
 The maxima of |torch - onnx| over all of that are the parity numbers of the manifest.
 """
 
@@ -41,6 +44,9 @@ class Frame:
     scan_pc: np.ndarray | None = None
     scan_n: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    #: the world-frame body the service would be sent: vertices, canonical (rest pose), vtransf
+    #: (local -> world, or None: the engine estimates it)
+    body: dict | None = None
 
 
 def frames_from_examples(examples: dict[str, np.ndarray], tpl: BodyTemplate, num_garments: int) -> list[Frame]:
@@ -57,7 +63,10 @@ def frames_from_examples(examples: dict[str, np.ndarray], tpl: BodyTemplate, num
 
             vt = fr.frames_to_local(estimate_vtransf(v, rest, tpl))
         out.append(Frame(str(examples["names"][e]), e % num_garments, rest.astype(np.float32), fr.to_local(v),
-                         vt.astype(np.float32)))
+                         vt.astype(np.float32),
+                         body={"vertices": np.asarray(v, np.float32), "canonical": np.asarray(rest, np.float32),
+                               "vtransf": None if "vtransf" not in examples
+                               else np.asarray(examples["vtransf"][e], np.float32)}))
     return out
 
 
@@ -93,13 +102,15 @@ def frames_from_data(data: str | Path, tpl: BodyTemplate, garment_names: list[st
         gi_ds, path = ds.items[i]
         s = ds[i]
         name = available[gi_ds]
-        frames.append(Frame(s["scan_name"], garment_names.index(name), s["cano_verts"], s["posed_verts"],
-                            s["vtransf"], s["scan_pc"], s["scan_n"]))
         raw = read_frame(path)
-        ex["vertices"].append(np.asarray(raw["body_verts"], np.float32))
         cano = raw["cano_verts"] if raw["cano_verts"] is not None else tpl.verts
-        ex["rest_verts"].append(np.asarray(cano, np.float32))
-        ex["vtransf"].append(np.asarray(raw["vtransf"], np.float32))
+        body = {"vertices": np.asarray(raw["body_verts"], np.float32), "canonical": np.asarray(cano, np.float32),
+                "vtransf": np.asarray(raw["vtransf"], np.float32)}
+        frames.append(Frame(s["scan_name"], garment_names.index(name), s["cano_verts"], s["posed_verts"],
+                            s["vtransf"], s["scan_pc"], s["scan_n"], body=body))
+        ex["vertices"].append(body["vertices"])
+        ex["rest_verts"].append(body["canonical"])
+        ex["vtransf"].append(body["vtransf"])
         ex["names"].append(raw["scan_name"])
         ex["garments"].append(name)
     examples = {k: np.stack(v) if k not in ("names", "garments") else np.asarray(v) for k, v in ex.items()}
@@ -135,24 +146,6 @@ def batch_inputs(frames: list[Frame], code_global: np.ndarray, code_local: np.nd
             "code_local": np.ascontiguousarray(code_local[g], np.float32)}
 
 
-def _feed(sess, values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {i.name: values[i.name] for i in sess.get_inputs()}
-
-
-def run_onnx(sessions: dict, inputs: dict[str, np.ndarray], grid: np.ndarray | None,
-             pose_code: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The graphs chained as the service chains them (``pose_code`` given: the decoder takes it)."""
-    vals = dict(inputs)
-    out = {}
-    out["pose_code"] = sessions["pose_encoder"].run(None, _feed(sessions["pose_encoder"], vals))[0]
-    vals["pose_code"] = out["pose_code"] if pose_code is None else pose_code
-    out["points"], out["normals"] = sessions["shape_decoder"].run(None, _feed(sessions["shape_decoder"], vals))
-    if "generator" in sessions and grid is not None:
-        vals["grid"] = grid
-        out["gen_points"], out["gen_normals"] = sessions["generator"].run(None, _feed(sessions["generator"], vals))
-    return out
-
-
 @torch.no_grad()
 def run_torch(model, inputs: dict[str, np.ndarray], grid: np.ndarray | None) -> dict[str, np.ndarray]:
     """The reference: the original model's modules on the same inputs."""
@@ -172,42 +165,105 @@ def _maxdiff(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max()) if a.size else 0.0
 
 
-def compare(model, sessions: dict, frames: list[Frame], code_global: np.ndarray, code_local: np.ndarray,
-            default_m: int | None, num_patches: int, num_generated: list[int]) -> dict:
-    """Max |torch - onnx| per output over the batched run and each frame alone.
+def prepared(engine, f: Frame):
+    """A parity frame as the service receives it (:class:`service.inference.PreparedFrame`, every
+    merged point, validated by the engine)."""
+    from service.inference import PreparedFrame
 
+    if f.body is None:
+        raise ValueError(f"parity frame {f.name}: no world-frame body")
+    b = f.body
+    return engine.validate_frame(PreparedFrame(b["vertices"], engine.garment(f.garment), canonical=b["canonical"],
+                                               vtransf=b["vtransf"], num_points=None))
+
+
+def normalised(engine, f: Frame) -> Frame:
+    """The frame normalised as the engine normalises it (:func:`drape.normalise.body_frame` with the
+    bundle's ``undo_yaw``; vtransf turned into that frame, or estimated): the reference's inputs."""
+    from drape.frames import estimate_vtransf
+
+    b = f.body
+    fr = body_frame(b["vertices"], engine.tpl, engine.undo_yaw)
+    posed = fr.to_local(b["vertices"])
+    vt = fr.frames_to_local(b["vtransf"]) if b["vtransf"] is not None else \
+        estimate_vtransf(posed, b["canonical"], engine.tpl)
+    n = Frame(f.name, f.garment, b["canonical"], posed.astype(np.float32), np.asarray(vt, np.float32), f.scan_pc,
+              f.scan_n, f.extra, b)
+    n.extra = {**f.extra, "frame": fr}
+    return n
+
+
+def reference(model, engine, f: Frame, model_variant: str):
+    """The torch reference of one frame: (merged cloud in the world frame, raw outputs, inputs, grid)."""
+    from drape.merge import merge
+
+    n = normalised(engine, f)
+    g = engine.garment(f.garment)
+    grid = unit_grid(g.num_generated // engine.K) if g.num_generated else None
+    x = batch_inputs([n], engine.data.code_global, engine.data.code_local)
+    ref = run_torch(model, x, grid)
+    m = merge(ref["points"][0], ref["normals"][0], g.cut_map, ref["gen_points"][0] if "gen_points" in ref else None,
+              ref["gen_normals"][0] if "gen_normals" in ref else None, variant=model_variant)
+    fr = n.extra["frame"]
+    return (fr.to_world(m.points), fr.dirs_to_world(m.normals), m.labels), ref, x, grid
+
+
+def graphs_alone(engine, x: dict[str, np.ndarray], grid: np.ndarray | None, ref: dict) -> dict[str, float]:
+    """Each graph through the engine's sessions on the reference's own inputs: max |torch - onnx|."""
+    s = engine.sessions
+    feeds = dict(x, pose_code=ref["pose_code"])
+    out = {"pose_encoder": _maxdiff(s["pose_encoder"].run(feeds)["pose_code"], ref["pose_code"])}
+    if "point_idx" in s["shape_decoder"].input_names:  # a gathering decoder (export.rewrite): every point
+        feeds["point_idx"] = np.arange(engine.P, dtype=np.int64)
+    dec = s["shape_decoder"].run(feeds)
+    out["shape_decoder"] = max(_maxdiff(dec["points"], ref["points"]), _maxdiff(dec["normals"], ref["normals"]))
+    if "gen_points" in ref and "generator" in s:
+        gen = s["generator"].run(dict(feeds, grid=grid))
+        out["generator"] = max(_maxdiff(gen["points"], ref["gen_points"]), _maxdiff(gen["normals"], ref["gen_normals"]))
+    return out
+
+
+def compare(model, engine, frames: list[Frame], model_variant: str) -> dict:
+    """Max |torch - engine| per output over one batched engine run and each frame alone.
+
+    Args:
+        model: the PyTorch model (eval mode).
+        engine: a :class:`service.inference.Engine` on the staged, verified bundle (fp32).
+        frames: parity frames with their world-frame bodies.
+        model_variant: hybrid, deform-only or no-cutmap (the merge rule).
     Returns:
-        dict with max_abs_points_m, max_abs_normals (all points and normals, chained), per-graph
-        maxima (``graphs``), batch sizes, frame names.
+        dict with max_abs_points_m, max_abs_normals (every merged point, world frame), per-output
+        maxima (``outputs``: points / normals of the body points, gen_points / gen_normals of the
+        generated ones, pose_code), per-graph maxima (``graphs_alone``), batch sizes, frame names.
     """
+    from drape.bundle_format import LABEL_GENERATED
+
     if len(frames) < 1:
         raise ValueError("parity needs at least one frame")
-    runs = []
-    batch = frames if len(frames) >= 2 else frames * 2  # B >= 2 in the batched run
-    runs.append((batch, unit_grid(default_m) if default_m else None))
-    for f in frames:
-        m = max(1, num_generated[f.garment] // num_patches) if num_patches else None
-        runs.append(([f], unit_grid(m) if m else None))
+    refs = [reference(model, engine, f, model_variant) for f in frames]
     worst: dict[str, float] = {}
     per_graph: dict[str, float] = {}
-    for fs, grid in runs:
-        x = batch_inputs(fs, code_global, code_local)
-        ref = run_torch(model, x, grid)
-        chained = run_onnx(sessions, x, grid)
-        isolated = run_onnx(sessions, x, grid, pose_code=ref["pose_code"])
-        for k, v in ref.items():
-            worst[k] = max(worst.get(k, 0.0), _maxdiff(chained[k], v))
-        g = {"pose_encoder": _maxdiff(isolated["pose_code"], ref["pose_code"]),
-             "shape_decoder": max(_maxdiff(isolated["points"], ref["points"]),
-                                  _maxdiff(isolated["normals"], ref["normals"]))}
-        if "gen_points" in ref:
-            g["generator"] = max(_maxdiff(isolated["gen_points"], ref["gen_points"]),
-                                 _maxdiff(isolated["gen_normals"], ref["gen_normals"]))
-        for k, v in g.items():
+    for (_, ref, x, grid) in refs:
+        for k, v in graphs_alone(engine, x, grid, ref).items():
             per_graph[k] = max(per_graph.get(k, 0.0), v)
-    pts = max(worst["points"], worst.get("gen_points", 0.0))
-    nml = max(worst["normals"], worst.get("gen_normals", 0.0))
+    worst["pose_code"] = per_graph["pose_encoder"]  # the pose encoder takes only the body
+    batch = list(range(len(frames))) if len(frames) >= 2 else [0, 0]  # B >= 2 in the batched run
+    runs = [batch] + [[i] for i in range(len(frames))]
+    for rows in runs:
+        outs = engine.run([prepared(engine, frames[i]) for i in rows])
+        for i, o in zip(rows, outs):
+            pts, nml, labels = refs[i][0]
+            if not np.array_equal(o.labels, labels):
+                raise AssertionError(f"{frames[i].name}: the engine's labels differ from the merge rule's")
+            gen = labels == LABEL_GENERATED
+            for kp, kn, sel in (("points", "normals", ~gen), ("gen_points", "gen_normals", gen)):
+                if sel.any():
+                    worst[kp] = max(worst.get(kp, 0.0), _maxdiff(o.points[sel], pts[sel]))
+                    worst[kn] = max(worst.get(kn, 0.0), _maxdiff(o.normals[sel], nml[sel]))
+    pts = max(worst.get("points", 0.0), worst.get("gen_points", 0.0))
+    nml = max(worst.get("normals", 0.0), worst.get("gen_normals", 0.0))
     return {"max_abs_points_m": pts, "max_abs_normals": nml, "max_abs_pose_code": worst["pose_code"],
-            "outputs": worst, "graphs_alone": per_graph, "batch_sizes": sorted({len(fs) for fs, _ in runs}),
+            "outputs": worst, "graphs_alone": per_graph, "batch_sizes": sorted({len(r) for r in runs}),
             "frames": [f.name for f in frames], "tolerance": {"points_m": TOL_POINTS_M, "normals": TOL_NORMALS},
+            "through": "service.inference.Engine (all merged points, world frame)",
             "passed": bool(pts <= TOL_POINTS_M and nml <= TOL_NORMALS)}

@@ -14,22 +14,23 @@ variant (tensor-core GEMMs): fp16 ran 2x slower than fp32 on this CPU (serving f
 speed ratio is claimed; the export checks its accuracy against fp32 on the CPU provider and
 records it, or leaves the variant out and says why.
 
-:func:`evaluate_variant` measures what the manifest records for a variant: max |variant - fp32| on
-the parity frames, the change of the chamfer distance against the GT scans (or, without GT, the
-chamfer distance between the variant's and fp32's clouds), and the speed ratio fp32 / variant of
-the chained graphs on one frame (one measurement in one process; never asserted in tests).
+:func:`evaluate_variant` measures what the manifest records for a variant, through the service's
+engine (:class:`service.inference.Engine` on the staged bundle, one per graph set, every merged
+point): max |variant - fp32| on the parity frames, the change of the chamfer distance against the
+GT scans (or, without GT, the chamfer distance between the variant's and fp32's clouds), and the
+speed ratio fp32 / variant of the three graphs (the engine's own stage timings) on one frame (one
+measurement in one process; never asserted in tests).
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
 
-from .parity import Frame, batch_inputs, run_onnx
-from drape.bundle_format import unit_grid
+from .parity import Frame, prepared
+from drape.bundle_format import GRAPH_NAMES
 from drape.metrics import chamfer
 
 INT8_OPS = ("MatMul", "Gemm")
@@ -170,23 +171,14 @@ def topological_sort(graph) -> None:
 # ----------------------------------------------------------------------------- measurements
 
 
-def merged_cloud(out: dict[str, np.ndarray], b: int, cut: np.ndarray, model_variant: str):
-    """The clothed cloud of sample ``b`` (drape.merge.merge: the service's own merge rule)."""
-    from drape.merge import merge
-
-    g, gn = out.get("gen_points"), out.get("gen_normals")
-    return merge(out["points"][b], out["normals"][b], cut, None if g is None else g[b],
-                 None if gn is None else gn[b], variant=model_variant)
-
-
-def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global: np.ndarray,
-                     code_local: np.ndarray, cut_maps: np.ndarray, num_patches: int, num_generated: list[int],
-                     model_variant: str, timing_runs: int = 5, time_it: bool = True) -> dict:
+def evaluate_variant(fp32, variant, frames: list[Frame], timing_runs: int = 5, time_it: bool = True) -> dict:
     """What the manifest records for a variant (see the module docstring).
 
     Args:
-        fp32, variant: {graph name: InferenceSession}.
-        frames: parity frames (GT scans used when present).
+        fp32, variant: :class:`service.inference.Engine` on the same bundle, precision fp32 and the
+            variant's (graphs the variant leaves out run in fp32, as in the service).
+        frames: parity frames with their world-frame bodies (GT scans used when present; they are
+            in the normalised frame, so the clouds are compared there).
         timing_runs: timed runs per variant after one warm-up (median).
     """
     from drape.metrics import cd_nml
@@ -194,20 +186,14 @@ def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global
     worst_p = worst_n = 0.0
     cd_ref, cd_var, cd_between = [], [], []
     for f in frames:
-        m = max(1, num_generated[f.garment] // num_patches) if num_patches else None
-        grid = unit_grid(m) if m else None
-        x = batch_inputs([f], code_global, code_local)
-        a, b = run_onnx(fp32, x, grid), run_onnx(variant, x, grid)
-        for kp, kn in (("points", "normals"), ("gen_points", "gen_normals")):
-            if kp in a:
-                worst_p = max(worst_p, float(np.abs(a[kp] - b[kp]).max()))
-                worst_n = max(worst_n, float(np.abs(a[kn] - b[kn]).max()))
-        cut = cut_maps[f.garment]
-        ma, mb = merged_cloud(a, 0, cut, model_variant), merged_cloud(b, 0, cut, model_variant)
-        cd_between.append(chamfer(ma.points, mb.points))
+        (a,), (b,) = fp32.run([prepared(fp32, f)]), variant.run([prepared(variant, f)])
+        worst_p = max(worst_p, float(np.abs(a.points - b.points).max()))
+        worst_n = max(worst_n, float(np.abs(a.normals - b.normals).max()))
+        pa, pb = a.frame.to_local(a.points), b.frame.to_local(b.points)
+        cd_between.append(chamfer(pa, pb))
         if f.scan_pc is not None:
-            cd_ref.append(cd_nml(ma.points, ma.normals, f.scan_pc, f.scan_n)[0])
-            cd_var.append(cd_nml(mb.points, mb.normals, f.scan_pc, f.scan_n)[0])
+            cd_ref.append(cd_nml(pa, a.frame.dirs_to_local(a.normals), f.scan_pc, f.scan_n)[0])
+            cd_var.append(cd_nml(pb, b.frame.dirs_to_local(b.normals), f.scan_pc, f.scan_n)[0])
     out = {"max_abs_points_m": worst_p, "max_abs_normals": worst_n,
            "cd_to_fp32_m2": float(np.mean(cd_between)), "frames": len(frames)}
     if cd_ref:
@@ -217,23 +203,21 @@ def evaluate_variant(fp32: dict, variant: dict, frames: list[Frame], code_global
     else:
         out.update(cd_change=None, cd_reference="no GT frames (no --data): see cd_to_fp32_m2")
     if time_it:
-        f = frames[0]
-        m = max(1, num_generated[f.garment] // num_patches) if num_patches else None
-        x = batch_inputs([f], code_global, code_local)
-        grid = unit_grid(m) if m else None
-        t_ref = _median_time(fp32, x, grid, timing_runs)
-        t_var = _median_time(variant, x, grid, timing_runs)
+        t_ref = _median_time(fp32, frames[0], timing_runs)
+        t_var = _median_time(variant, frames[0], timing_runs)
         out.update(speed_ratio=t_ref / t_var, seconds_fp32=t_ref, seconds_variant=t_var,
-                   timing=f"median of {timing_runs} runs of the chained graphs on one frame (B=1), "
-                          f"one process, after a warm-up run; a ratio > 1 means the variant is faster")
+                   timing=f"median of {timing_runs} engine runs on one frame (B=1, every merged point), the three "
+                          f"graphs' stage times, one process, after a warm-up run; a ratio > 1 means the variant "
+                          f"is faster")
     return out
 
 
-def _median_time(sessions: dict, x: dict, grid, runs: int) -> float:
-    run_onnx(sessions, x, grid)  # warm-up
+def _median_time(engine, f: Frame, runs: int) -> float:
+    """Median seconds of the graphs' stages of ``engine.run`` on one frame."""
+    frame = prepared(engine, f)
+    engine.run([frame])  # warm-up
     ts = []
     for _ in range(max(1, runs)):
-        t0 = time.perf_counter()
-        run_onnx(sessions, x, grid)
-        ts.append(time.perf_counter() - t0)
+        (o,) = engine.run([frame])
+        ts.append(sum(o.timings_ms.get(g, 0.0) for g in GRAPH_NAMES) / 1e3)
     return float(np.median(ts))

@@ -10,13 +10,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drape.normalise import body_frame
 from export import onnx_export, parity
 from export.testing import make_smoke_bundle, make_smoke_run
 from service.bundle import Bundle, unit_grid
 
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
+
+
+def run_onnx(sessions: dict, x: dict[str, np.ndarray], grid: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The three graphs chained on normalised inputs, outside the engine: the graph-level checks."""
+    out = {"pose_code": sessions["pose_encoder"].run(None, _feed(sessions["pose_encoder"], x))[0]}
+    x = dict(x, pose_code=out["pose_code"])
+    out["points"], out["normals"] = sessions["shape_decoder"].run(None, _feed(sessions["shape_decoder"], x))
+    if "generator" in sessions and grid is not None:
+        x["grid"] = grid
+        out["gen_points"], out["gen_normals"] = sessions["generator"].run(None, _feed(sessions["generator"], x))
+    return out
+
+
+def _feed(sess, values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {i.name: values[i.name] for i in sess.get_inputs()}
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +87,7 @@ def test_onnx_runtime_matches_pytorch_on_new_inputs(smoke, run_folder, B, M):
     x = _random_inputs(ckpt["template"], b, B, seed=B)
     grid = unit_grid(M)
     ref = parity.run_torch(model, x, grid)
-    out = parity.run_onnx(b.sessions(), x, grid)
+    out = run_onnx(b.sessions(), x, grid)
     assert out["gen_points"].shape == (B, b.num_patches * M, 3)
     for k in ("points", "gen_points"):
         np.testing.assert_allclose(out[k], ref[k], atol=1e-4, rtol=0)
@@ -81,7 +95,7 @@ def test_onnx_runtime_matches_pytorch_on_new_inputs(smoke, run_folder, B, M):
         np.testing.assert_allclose(out[k], ref[k], atol=1e-3, rtol=0)
     np.testing.assert_allclose(out["pose_code"], ref["pose_code"], atol=1e-4, rtol=1e-4)
     # deterministic: bit-identical on a second run
-    again = parity.run_onnx(b.sessions(), x, grid)
+    again = run_onnx(b.sessions(), x, grid)
     for k in out:
         np.testing.assert_array_equal(out[k], again[k])
 
@@ -116,21 +130,19 @@ def test_int8_variant_loads_and_stays_within_its_recorded_error(smoke):
     rec = b.variant_info["int8"]
     assert rec["cd_change"] is not None and np.isfinite(rec["cd_change"]) and rec["speed_ratio"] > 0
     assert rec["max_abs_points_m"] > 0  # it did change something: the weights are int8
-    fp32, int8 = b.sessions("fp32"), b.sessions("int8")
+    from service.backends import create_backend
+    from service.inference import Engine, PreparedFrame
+
+    fp32, int8 = (Engine(b, create_backend("cpu", threads=1), precision=p) for p in ("fp32", "int8"))
     ex = b.examples
-    tpl = b.template
     worst_p = worst_n = 0.0
     for e in range(len(ex["vertices"])):  # the examples are the frames the export measured on
-        fr = body_frame(ex["vertices"][e], tpl)
         g = b.garment_index(str(ex["garments"][e]))
-        x = {"cano_verts": ex["rest_verts"][e][None], "posed_verts": fr.to_local(ex["vertices"][e])[None],
-             "vtransf": fr.frames_to_local(ex["vtransf"][e])[None], "code_global": b.code_global[g][None],
-             "code_local": b.code_local[g][None]}
-        grid = b.grid_for(g)
-        a, q = parity.run_onnx(fp32, x, grid), parity.run_onnx(int8, x, grid)
-        for kp, kn in (("points", "normals"), ("gen_points", "gen_normals")):
-            worst_p = max(worst_p, float(np.abs(a[kp] - q[kp]).max()))
-            worst_n = max(worst_n, float(np.abs(a[kn] - q[kn]).max()))
+        a, q = ([eng.run([eng.validate_frame(PreparedFrame(ex["vertices"][e], eng.garment(g), ex["rest_verts"][e],
+                                                             ex["vtransf"][e], num_points=None))])[0]
+                 for eng in (fp32, int8)])
+        worst_p = max(worst_p, float(np.abs(a.points - q.points).max()))
+        worst_n = max(worst_n, float(np.abs(a.normals - q.normals).max()))
     assert worst_p <= rec["max_abs_points_m"] * (1 + 1e-5) + 1e-7
     assert worst_n <= rec["max_abs_normals"] * (1 + 1e-5) + 1e-7
     assert worst_p < 0.01  # and that recorded error is small: millimetres on a smoke model
@@ -150,8 +162,8 @@ def test_fp16_variant_is_a_checked_gpu_variant(tmp_path):
         assert halves and all(n.op_type in ("MatMul", "Gemm") for n in m.graph.node if set(n.input) & halves)
     x = parity.batch_inputs(parity.frames_from_examples(b.examples, b.template, len(b.garments)), b.code_global,
                             b.code_local)
-    a = parity.run_onnx(b.sessions("fp32"), x, b.grid())
-    h = parity.run_onnx(b.sessions("fp16"), x, b.grid())
+    a = run_onnx(b.sessions("fp32"), x, b.grid())
+    h = run_onnx(b.sessions("fp16"), x, b.grid())
     assert np.abs(a["points"] - h["points"]).max() <= rec["max_abs_points_m"] + 1e-3
 
 
