@@ -136,9 +136,16 @@ class TrainConfig:
     lr_deformer: float = 3e-4
     lr_generator: float = 5e-4
     lr_codes: float = 5e-4
-    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_schedule: Literal["constant", "cosine", "step"] = "constant"
+    """after the warmup: constant, cosine decay to ``lr_final_fraction``, or step decay
+    (x ``lr_step_gamma`` at each fraction of ``lr_step_at``)"""
     lr_final_fraction: float = 0.1
     """cosine schedule: final lr as a fraction of the initial one"""
+    lr_warmup: float = 0.0
+    """fraction of the total steps over which the lr ramps linearly from ~0 to its initial value"""
+    lr_step_at: tuple[float, ...] = (0.6, 0.85)
+    """step schedule: fractions of the total steps at which the lr is multiplied by ``lr_step_gamma``"""
+    lr_step_gamma: float = 0.3
     grad_clip: float = 0.1
     flip_prob: float = 0.5
     body_points: int = 0
@@ -149,8 +156,18 @@ class TrainConfig:
     """generator points per sample in training (grid size x K)"""
     seed: int = 42
     log_every: int = 10
+    """log.csv rows average this many steps (log.jsonl has every step)"""
     checkpoint_every: int = 500
+    eval_every: int = 0
+    """held-out CD on ``eval_frames`` test frames every this many steps (and at the end); 0 = never"""
+    eval_frames: int = 4
+    """test frames of the held-out check, evenly spaced over the test split"""
     num_workers: int = 0
+    """data-loader worker processes (1 thread each); 0 loads in the training process"""
+    threads: int = 0
+    """torch CPU threads per process; 0 = the CPUs this process may use, divided among the local processes"""
+    autocast: Literal["off", "bf16"] = "off"
+    """mixed precision of the forward pass (``torch.autocast``, CPU with AMX or CUDA); losses in fp32"""
 
 
 @dataclass
@@ -184,11 +201,14 @@ def cpu() -> Config:
     Smaller than ``paper`` everywhere the compute goes: fewer SA centroids and neighbours,
     narrower decoder (128) and patch decoders (256/128/64), 512 samples per leg part, small codes
     (global 32, local 16 per vertex: 4 garments x 13718 vertices x 16 x 4 B = 3.5 MB), and random
-    subsets of 6000 body points / 8000 GT points / 4096 generated points per sample per step,
-    batch 4, lr 1e-3 with a cosine decay (short training).  Measured on the 2-vCPU machine with
-    one core taken by another job: 1.9-2.4 s a step with 1 thread, so 600 steps take about 20 min
-    (about 12-15 min with both cores free).  Evaluation uses each garment's ``num_generated``
-    (the generator's grid is an input, so it can be denser than in training).
+    subsets of 6000 body points / 8000 GT points per sample per step through the decoder and the
+    loss (the generator's 4096 points all reach the loss), batch 4, fp32 (bf16 autocast is an
+    option, ``--autocast bf16``), one loader worker, threads = the CPUs.  Schedule (docs/TRAINING.md says why): 4000 steps
+    (~14 epochs of the 1,109 default training frames), lr 1e-3 (codes 2e-3: each garment's codes
+    see a quarter of the batch) with a 2 % linear warmup and a cosine decay to 5 %, the normal
+    loss off (weight 0) until 30 % of the steps, then 1.  Step cost: docs/TRAINING.md.
+    Evaluation uses each garment's ``num_generated`` (the generator's grid is an input, so it can
+    be denser than in training).
     """
     return Config(
         preset="cpu",
@@ -213,17 +233,24 @@ def cpu() -> Config:
         ),
         train=TrainConfig(
             batch_size=4,
-            steps=600,
+            steps=4000,
             lr_deformer=1e-3,
             lr_generator=1e-3,
-            lr_codes=1e-3,
+            lr_codes=2e-3,
             lr_schedule="cosine",
+            lr_warmup=0.02,
+            lr_final_fraction=0.05,
             body_points=6000,
             gt_points=8000,
             generated_points=4096,
             log_every=10,
             checkpoint_every=100,
+            eval_every=250,
+            eval_frames=4,
+            num_workers=1,
+            autocast="off",  # bf16 measured no faster here yet (docs/TRAINING.md); --autocast bf16 to try
         ),
+        loss=LossConfig(nml_start=0.3, nml_pre_factor=0.0),
         eval=EvalConfig(num_points=47911),
     )
 

@@ -62,6 +62,12 @@ def collision_loss(points: torch.Tensor, body_verts: torch.Tensor, body_normals:
     return pen.sum(1).mean()
 
 
+def normal_weight(cfg: LossConfig, progress: float) -> float:
+    """Weight of the normal term at ``progress`` (fraction of the total steps done): ``w_nml`` from
+    ``nml_start`` on, ``w_nml * nml_pre_factor`` before (the reference switches it on late)."""
+    return cfg.w_nml * (1.0 if progress >= cfg.nml_start else cfg.nml_pre_factor)
+
+
 def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: LossConfig,
                progress: float) -> tuple[torch.Tensor, dict[str, float]]:
     """All terms of one batch.
@@ -86,7 +92,7 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
                                             cfg.collision_margin, cfg.nn_chunk)
     else:
         terms["collision"] = torch.zeros((), device=pred.device)
-    nml_w = cfg.w_nml * (1.0 if progress >= cfg.nml_start else cfg.nml_pre_factor)
+    nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
     logs = {k: float(v.detach()) for k, v in terms.items()}

@@ -171,10 +171,21 @@ def _triangle_normals(corners: torch.Tensor) -> torch.Tensor:
 
 
 def _buffers(module: nn.Module, tables: dict, names: Sequence[str], prefix: str = "") -> None:
+    """Register template tables as buffers (named in ``module.table_buffers``: they are rebuilt
+    from the template, so a weights-only checkpoint may leave them out, :func:`table_buffer_keys`)."""
+    if "table_buffers" not in module.__dict__:
+        module.table_buffers = []
     for n in names:
         a = np.asarray(tables[prefix + n])
         t = torch.as_tensor(a, dtype=torch.long if a.dtype.kind in "iu" else torch.float32)
         module.register_buffer(n, t)
+        module.table_buffers.append(n)
+
+
+def table_buffer_keys(model: nn.Module) -> set[str]:
+    """State-dict keys of the template-table buffers of ``model`` (derived data, not weights)."""
+    return {f"{name}.{b}" if name else b for name, m in model.named_modules()
+            for b in m.__dict__.get("table_buffers", ())}
 
 
 # ------------------------------------------------------------------------------------ (1) pose encoder
@@ -420,6 +431,11 @@ class PatchDecoder(nn.Module):
             mean, std = params[:, off:off + w], params[:, off + w:off + 2 * w]
             off += 2 * w
             x = torch.relu(se(bn(adain(lin(x), mean, std))))
+        if torch.is_autocast_enabled(x.device.type):
+            # mixed-precision training: the absolute xyz come out of this layer, and bf16 would
+            # round them to ~4 mm at 1 m, so the output layer runs in fp32
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.tanh(self.out(x.float()))
         return torch.tanh(self.out(x))
 
 

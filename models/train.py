@@ -2,14 +2,19 @@
 
     drape train --preset cpu --data DIR --out RUN [--variant hybrid|deform-only|no-cutmap]
                 [--garments A B ...] [--steps N | --epochs N] [--seed S] [--resume]
-                [--set train.batch_size=2 ...] [--threads T]
+                [--set train.batch_size=2 ...] [--threads T] [--device cpu|cuda] [--autocast off|bf16]
+    drape train --plot --out RUN [--png FILE]        # loss and held-out CD against steps
 
     torchrun --nproc_per_node=2 -m drape.cli train ...     # DDP (gloo on CPU, nccl on GPU)
 
 A run folder holds ``checkpoint.pt`` (model, optimiser, step, the resolved config as a dict,
-variant, garments, template id and digest), ``template.npz`` (the template the model was built
-on), ``tables.npz`` (its index tables, :mod:`models.precompute`), ``config.json`` and ``log.csv``.
-:func:`load_run` rebuilds the model from a run folder alone.
+variant, garments, template id and digest: what ``--resume`` needs), ``weights.pt`` (the same
+without the optimiser and without the template tables, fp32: the small copy to commit;
+:func:`load_run` and ``--resume`` accept it alone), ``template.npz`` (the template the model was
+built on), ``tables.npz`` (its index tables, :mod:`models.precompute`), ``config.json``,
+``log.csv`` (averages every ``log_every`` steps) and ``log.jsonl`` (one line per step with every
+loss term, the lr and the normal weight, and ``"kind": "eval"`` lines with the held-out metrics
+every ``eval_every`` steps).  :func:`load_run` rebuilds the model from a run folder alone.
 
 The batch size of the config is the global batch: each of N processes takes batch_size // N.
 """
@@ -17,6 +22,7 @@ The batch size of the config is the global batch: each of N processes takes batc
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -32,8 +38,8 @@ from drape.template import BodyTemplate
 
 from .config import VARIANTS, Config, from_dict, override, preset, to_dict
 from .data import FrameDataset, Garment, collate, list_garments, load_garment, load_template
-from .losses import total_loss
-from .networks import DrapeModel, count_parameters, unit_grid
+from .losses import normal_weight, total_loss
+from .networks import DrapeModel, count_parameters, table_buffer_keys, unit_grid
 from .precompute import load_or_compute, template_digest
 
 CHECKPOINT_VERSION = 1
@@ -61,9 +67,7 @@ def load_run(run: str | Path, map_location: str | torch.device = "cpu") -> tuple
         ``ckpt["template"]`` the :class:`BodyTemplate`).
     """
     run = Path(run)
-    ckpt = torch.load(run / "checkpoint.pt", map_location=map_location, weights_only=True)
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{run}/checkpoint.pt: checkpoint version {ckpt.get('version')} != {CHECKPOINT_VERSION}")
+    ckpt = read_checkpoint(run, map_location)
     tpl = BodyTemplate.load(run / "template.npz")
     if template_digest(tpl) != ckpt["template_digest"]:
         raise ValueError(f"{run}/template.npz does not match the checkpoint's template digest")
@@ -72,15 +76,40 @@ def load_run(run: str | Path, map_location: str | torch.device = "cpu") -> tuple
     garments = [Garment(g["name"], int(g["num_generated"]), labels[i], g.get("meta", {}))
                 for i, g in enumerate(ckpt["garments"])]
     model = build_model(cfg, tpl, garments, ckpt["variant"], cache=run / "tables.npz")
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt["model"])
     model.eval()
     ckpt["cfg"], ckpt["template"] = cfg, tpl
     return model, ckpt
 
 
+WEIGHTS = "weights.pt"
+
+
+def read_checkpoint(run: Path, map_location: str | torch.device = "cpu") -> dict:
+    """``run/checkpoint.pt``, else the weights-only ``run/weights.pt`` (no ``optimizer`` key)."""
+    path = run / "checkpoint.pt"
+    if not path.exists() and (run / WEIGHTS).exists():
+        path = run / WEIGHTS
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {ckpt.get('version')} != {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def load_weights(model: DrapeModel, state: dict) -> None:
+    """Load a state dict; a weights-only one may lack the template-table buffers (the model's own,
+    built from the run's template, stay), nothing else."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    bad = sorted(set(missing) - table_buffer_keys(model)) + sorted(unexpected)
+    if bad:
+        raise RuntimeError(f"checkpoint does not match the model: missing or unexpected keys {bad[:8]}")
+
+
 def save_checkpoint(path: Path, model: DrapeModel, optimizer, step: int, epoch: int, cfg: Config,
                     garments: list[Garment], tpl: BodyTemplate, batch_in_epoch: int = 0) -> None:
-    """Write ``path`` atomically.  ``batch_in_epoch`` batches of ``epoch`` are done (resume skips them)."""
+    """Write ``path`` atomically, and beside it ``weights.pt``: the same without the optimiser and
+    the template tables, fp32 (about a third of the size; what a repository keeps next to a
+    bundle).  ``batch_in_epoch`` batches of ``epoch`` are done (resume skips them)."""
     state = {
         "version": CHECKPOINT_VERSION,
         "model": model.state_dict(),
@@ -97,7 +126,14 @@ def save_checkpoint(path: Path, model: DrapeModel, optimizer, step: int, epoch: 
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
+    tables = table_buffer_keys(model)
+    small = dict(state, model={k: (v.float() if v.is_floating_point() else v).cpu()
+                               for k, v in state["model"].items() if k not in tables})
+    del small["optimizer"], small["torch_rng"]
+    wtmp = path.with_name(WEIGHTS + ".tmp")
+    torch.save(small, wtmp)
     tmp.replace(path)
+    wtmp.replace(path.with_name(WEIGHTS))
 
 
 def make_optimizer(model: DrapeModel, cfg: Config) -> torch.optim.Optimizer:
@@ -110,10 +146,69 @@ def make_optimizer(model: DrapeModel, cfg: Config) -> torch.optim.Optimizer:
 
 
 def lr_factor(cfg: Config, step: int, total: int) -> float:
-    if cfg.train.lr_schedule == "constant":
+    """Multiplier of every group's initial lr at ``step`` of ``total``: a linear warmup over the
+    first ``lr_warmup`` of the steps, then constant, cosine (to ``lr_final_fraction``) or step
+    decay (x ``lr_step_gamma`` at each fraction in ``lr_step_at``)."""
+    t = cfg.train
+    total = max(total, 1)
+    warm = int(round(t.lr_warmup * total))
+    if step < warm:
+        return (step + 1) / (warm + 1)
+    if t.lr_schedule == "constant":
         return 1.0
-    f = cfg.train.lr_final_fraction
-    return f + (1 - f) * 0.5 * (1 + math.cos(math.pi * min(step / max(total, 1), 1.0)))
+    if t.lr_schedule == "step":
+        return t.lr_step_gamma ** sum(step >= f * total for f in t.lr_step_at)
+    if t.lr_schedule != "cosine":
+        raise ValueError(f"train.lr_schedule must be constant, cosine or step, got {t.lr_schedule!r}")
+    f = t.lr_final_fraction
+    x = min((step - warm) / max(total - warm, 1), 1.0)
+    return f + (1 - f) * 0.5 * (1 + math.cos(math.pi * x))
+
+
+def schedule(cfg: Config, step: int, total: int) -> dict[str, float]:
+    """What the schedule sets for ``step`` (0-based) of ``total``: lr factor and normal-loss weight."""
+    return {"lr_factor": lr_factor(cfg, step, total), "w_nml": normal_weight(cfg.loss, step / max(total, 1))}
+
+
+def resolve_device(name: str | None, local_rank: int = 0) -> torch.device:
+    """``cpu``, ``cuda`` (this process's GPU under torchrun) or None (cuda when available)."""
+    name = name or ("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise SystemExit("drape train: --device cuda, but torch sees no CUDA device "
+                             f"(torch {torch.__version__}; the CPU wheel has no CUDA)")
+        return torch.device(name if ":" in name else f"cuda:{local_rank}")
+    if name != "cpu":
+        raise SystemExit(f"drape train: --device must be cpu or cuda, got {name!r}")
+    return torch.device("cpu")
+
+
+def autocast(cfg: Config, device: torch.device):
+    """The forward pass's mixed-precision context (``train.autocast``: off or bf16)."""
+    if cfg.train.autocast == "off":
+        return contextlib.nullcontext()
+    if cfg.train.autocast != "bf16":
+        raise ValueError(f"train.autocast must be off or bf16, got {cfg.train.autocast!r}")
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def cpu_threads(cfg: Config, requested: int | None = None) -> int:
+    """Torch threads per process: ``--threads``, else ``train.threads``, else the CPUs this
+    process may run on divided among the processes of this machine (torchrun's LOCAL_WORLD_SIZE)."""
+    if requested:
+        return requested
+    if cfg.train.threads:
+        return cfg.train.threads
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", os.environ.get("WORLD_SIZE", "1")))
+    return max(1, cpus // max(local, 1))
+
+
+def _one_thread_worker(_: int) -> None:
+    torch.set_num_threads(1)  # loader workers: numpy work, never a second pool of torch threads
 
 
 # --------------------------------------------------------------------------------------- cli
@@ -121,7 +216,7 @@ def lr_factor(cfg: Config, step: int, total: int) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="cpu", help="paper | cpu | smoke (default cpu)")
-    p.add_argument("--data", required=True, help="dataset folder (template.npz + <garment>/...)")
+    p.add_argument("--data", help="dataset folder (template.npz + <garment>/...); required unless --plot")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--variant", default="hybrid", choices=VARIANTS)
     p.add_argument("--garments", nargs="+", help="garment names (default: all of the dataset)")
@@ -133,9 +228,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop (with a checkpoint) after N steps of this invocation; continue with --resume")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. train.batch_size=2 (repeatable)")
-    p.add_argument("--threads", type=int, help="torch CPU threads per process")
+    p.add_argument("--threads", type=int,
+                   help="torch CPU threads per process (default: train.threads, else the available CPUs / processes)")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--autocast", choices=["off", "bf16"], help="mixed precision (default: the preset's train.autocast)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--plot", action="store_true",
+                   help="do not train: draw RUN/log.jsonl (loss and held-out CD against steps) as a PNG")
+    p.add_argument("--png", help="with --plot: the PNG to write (default RUN/training.png)")
 
 
 def resolve_config(args: argparse.Namespace) -> Config:
@@ -153,10 +253,20 @@ def resolve_config(args: argparse.Namespace) -> Config:
             cfg.train.steps = 0
     if args.seed is not None:
         cfg.train.seed = args.seed
+    if getattr(args, "autocast", None):
+        cfg.train.autocast = args.autocast
     return cfg
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        from .train_plot import plot_run
+
+        png = plot_run(args.out, args.png)
+        print(f"drape train --plot: {png}")
+        return 0
+    if not args.data:
+        raise SystemExit("drape train: --data is required (unless --plot)")
     return train(args)
 
 
@@ -175,34 +285,85 @@ def _dist() -> tuple[int, int, int]:
     return 0, 1, 0
 
 
+def heldout_frames(data: str | Path, tpl: BodyTemplate, garment_names: list[str], n: int) -> tuple:
+    """(test dataset, ``n`` item indices evenly spaced over it), or (None, []) without a test split."""
+    if n <= 0:
+        return None, []
+    try:
+        ds = FrameDataset(data, "test", tpl, garment_names)
+    except FileNotFoundError:
+        return None, []
+    return ds, sorted({int(i) for i in np.linspace(0, len(ds) - 1, min(n, len(ds)))})
+
+
+def heldout_metrics(model: DrapeModel, ds: FrameDataset, indices: list[int], cfg: Config,
+                    device: torch.device) -> dict:
+    """``drape eval``'s metrics (:func:`models.evaluate.predict`, the same point selection,
+    :func:`drape.metrics.frame_metrics`) on a few test frames, fp32, in reported units
+    (cd x1e-4 m^2, nml x1e-1).  Leaves the model in train mode."""
+    from drape.metrics import frame_metrics, summarise
+
+    from .evaluate import FAIR_POINTS, predict, select_points
+
+    was_training = model.training
+    model.eval()
+    rows = []
+    try:
+        for i in indices:
+            s = ds[i]
+            gi = s["garment"]
+            pred = select_points(predict(model, s, gi, cfg.eval.generated_points or None, device),
+                                 min(cfg.eval.num_points, FAIR_POINTS))
+            rows.append(frame_metrics(pred, s["scan_pc"], s["scan_n"], ds.tpl.points_on(s["posed_verts"]),
+                                      model.cut_labels[gi].cpu().numpy()))
+    finally:
+        model.train(was_training)
+    out = summarise(rows)
+    return {k: out[k] for k in ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "frames") if k in out}
+
+
+def _open_jsonl(path: Path, resume_step: int | None):
+    """log.jsonl for appending; on resume the lines past the checkpoint's step are dropped (they
+    were logged by the interrupted run after its last checkpoint and are trained again)."""
+    if resume_step is None or not path.exists():
+        return open(path, "w")
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if int(json.loads(line)["step"]) <= resume_step:
+                keep.append(line)
+        except (ValueError, KeyError):
+            continue  # a line cut short by the interruption
+    path.write_text("".join(x + "\n" for x in keep))
+    return open(path, "a")
+
+
 def train(args: argparse.Namespace) -> int:
     rank, world, local_rank = _dist()
     out = Path(args.out)
     ckpt_path = out / "checkpoint.pt"
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    elif world > 1 and not torch.cuda.is_available():
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
-    dev_name = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(f"cuda:{local_rank}" if dev_name == "cuda" else dev_name)
+    device = resolve_device(args.device, local_rank)
 
     resume = None
-    if ckpt_path.exists():
+    if ckpt_path.exists() or (out / WEIGHTS).exists():
         if not args.resume:
-            print(f"drape train: {ckpt_path} exists; pass --resume to continue it or choose another --out",
+            print(f"drape train: {out} holds a checkpoint; pass --resume to continue it or choose another --out",
                   file=sys.stderr)
             return 2
-        resume = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        resume = read_checkpoint(out)
     if resume is not None:
         cfg = from_dict(resume["config"])
         if args.steps is not None:
             cfg.train.steps = args.steps
+        if getattr(args, "autocast", None):
+            cfg.train.autocast = args.autocast
         variant = resume["variant"]
         garment_names = [g["name"] for g in resume["garments"]]
     else:
         cfg = resolve_config(args)
         variant = args.variant
         garment_names = args.garments or list_garments(args.data)
+    torch.set_num_threads(cpu_threads(cfg, args.threads))
 
     tpl = load_template(args.data)
     if resume is not None and template_digest(tpl) != resume["template_digest"]:
@@ -219,8 +380,12 @@ def train(args: argparse.Namespace) -> int:
     optimizer = make_optimizer(model, cfg)
     step, epoch = 0, 0
     if resume is not None:
-        model.load_state_dict(resume["model"])
-        optimizer.load_state_dict(resume["optimizer"])
+        load_weights(model, resume["model"])
+        if "optimizer" in resume:
+            optimizer.load_state_dict(resume["optimizer"])
+        elif rank == 0:
+            print(f"drape train: resuming from {out / WEIGHTS} (weights only): Adam's moments start afresh",
+                  file=sys.stderr)
         step, epoch = int(resume["step"]), int(resume["epoch"])
         skip = int(resume.get("batch_in_epoch", 0))
     else:
@@ -238,12 +403,18 @@ def train(args: argparse.Namespace) -> int:
                   f"using 2 (the part encoder normalises over the batch)", file=sys.stderr)
     sampler = torch.utils.data.DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=t.seed,
                                                   drop_last=len(ds) >= per_proc * world)
+    # workers are made afresh each epoch (not persistent) so they see ds.set_epoch; an item is a
+    # function of (seed, epoch, index) only, so the batches do not depend on the worker count
     loader = torch.utils.data.DataLoader(ds, batch_size=per_proc, sampler=sampler, collate_fn=collate,
-                                         num_workers=t.num_workers, drop_last=len(ds) >= per_proc * world)
+                                         num_workers=t.num_workers, drop_last=len(ds) >= per_proc * world,
+                                         worker_init_fn=_one_thread_worker if t.num_workers else None,
+                                         pin_memory=device.type == "cuda")
     if len(loader) == 0:
         raise SystemExit(f"drape train: no training batches ({len(ds)} frames, {world} process(es))")
     total = t.steps or t.epochs * len(loader)
     grid = unit_grid(max(1, t.generated_points // cfg.model.generator.num_patches), device=device)
+    test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames) if t.eval_every and rank == 0 \
+        else (None, [])
 
     net = model
     if world > 1:
@@ -253,9 +424,11 @@ def train(args: argparse.Namespace) -> int:
         n_params = count_parameters(model) - count_parameters(model.codes)
         print(f"drape train: {variant}, preset {cfg.preset}, {len(garments)} garments, {len(ds)} frames, "
               f"{n_params / 1e6:.2f} M parameters (+{count_parameters(model.codes) / 1e6:.2f} M codes), "
-              f"{world} process(es) x batch {per_proc}, steps {step} -> {total}", flush=True)
+              f"{world} process(es) x batch {per_proc}, steps {step} -> {total}, {device.type}"
+              f"{'' if device.type != 'cpu' else f' x {torch.get_num_threads()} threads'}, "
+              f"autocast {t.autocast}, {t.num_workers} loader worker(s)", flush=True)
 
-    log_file = None
+    log_file = jsonl = None
     writer = None
     if rank == 0:
         new_log = not (out / "log.csv").exists() or resume is None
@@ -263,16 +436,26 @@ def train(args: argparse.Namespace) -> int:
         writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS, extrasaction="ignore")
         if new_log:
             writer.writeheader()
+        jsonl = _open_jsonl(out / "log.jsonl", None if resume is None else step)
     bar = None
     if rank == 0 and not args.quiet:
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=step, desc=f"train {variant}", dynamic_ncols=True)
 
+    def held_out() -> None:
+        if test_ds is None:
+            return
+        t_eval = time.time()
+        m = heldout_metrics(model, test_ds, test_idx, cfg, device)
+        jsonl.write(json.dumps({"kind": "eval", "step": step, "epoch": epoch, **m,
+                                "sec": round(time.time() - t_eval, 3)}) + "\n")
+        jsonl.flush()
+
     model.train()
     acc: dict[str, float] = {}
     n_acc = 0
-    t0 = time.time()
+    t0 = t_step = time.time()
     done = skip  # batches of the current epoch already trained
     stop = min(total, step + args.stop_after) if getattr(args, "stop_after", 0) else total
     while step < stop:
@@ -283,12 +466,14 @@ def train(args: argparse.Namespace) -> int:
                 continue
             if step >= stop:
                 break
-            f = lr_factor(cfg, step, total)
+            sch = schedule(cfg, step, total)
             for g in optimizer.param_groups:
-                g["lr"] = g["initial_lr"] * f
-            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
-                       batch["point_idx"], grid if model.generator is not None else None)
+                g["lr"] = g["initial_lr"] * sch["lr_factor"]
+            batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+            with autocast(cfg, device):
+                out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
+                           batch["point_idx"], grid if model.generator is not None else None)
+            out_ = {k: v.float() for k, v in out_.items()}  # losses (nearest neighbours, sums) in fp32
             loss, logs = total_loss(out_, batch, cfg.loss, step / total)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -299,6 +484,12 @@ def train(args: argparse.Namespace) -> int:
             for k, v in logs.items():
                 acc[k] = acc.get(k, 0.0) + v
             n_acc += 1
+            if rank == 0:
+                now = time.time()
+                jsonl.write(json.dumps({"kind": "train", "step": step, "epoch": epoch, **logs,
+                                        "lr": optimizer.param_groups[0]["lr"], "w_nml": sch["w_nml"],
+                                        "sec": round(now - t_step, 4)}) + "\n")
+                t_step = now
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{logs['loss']:.3g}", cd=f"{logs['cd'] * 1e4:.2f}")
@@ -308,8 +499,13 @@ def train(args: argparse.Namespace) -> int:
                            sec_per_step=(time.time() - t0) / n_acc)
                 writer.writerow(row)
                 log_file.flush()
+                jsonl.flush()
                 acc, n_acc, t0 = {}, 0, time.time()
+            if rank == 0 and t.eval_every and (step % t.eval_every == 0 or step == total):
+                held_out()
+                t_step = time.time()
             if rank == 0 and step % t.checkpoint_every == 0 and step < stop:
+                jsonl.flush()
                 save_checkpoint(ckpt_path, model, optimizer, step, epoch, cfg, garments, tpl, done)
         else:  # the epoch ran to its end
             epoch, done = epoch + 1, 0
@@ -318,6 +514,7 @@ def train(args: argparse.Namespace) -> int:
     if rank == 0:
         save_checkpoint(ckpt_path, model, optimizer, step, epoch, cfg, garments, tpl, done)
         log_file.close()
+        jsonl.close()
         if bar is not None:
             bar.close()
         print(f"drape train: {'done' if step >= total else 'stopped'}, {step} of {total} steps -> {ckpt_path}",

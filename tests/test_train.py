@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
+import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -146,3 +149,157 @@ def test_train_cli_variants_and_garment_subset(data, tmp_path):
     model, meta = train_mod.load_run(run)
     assert meta["variant"] == "no-cutmap" and model.num_garments == 1
     np.testing.assert_array_equal(model.cut_labels[0].numpy(), load_garment(data, "skirt", meta["template"]).labels)
+
+
+# ------------------------------------------------------------------- cheaper steps, schedule, logs
+
+
+def test_subsampled_points_and_full_generator_output(data):
+    cfg = preset("smoke")
+    ds = FrameDataset(data, "train", variant="hybrid", gt_points=300, body_points=200)
+    s = ds[0]
+    assert s["scan_pc"].shape == s["scan_n"].shape == (300, 3)
+    assert s["point_idx"].shape == (200,) and len(np.unique(s["point_idx"])) == 200  # without replacement
+    assert (ds.garments[s["garment"]].labels[s["point_idx"]] != 2).all()  # hybrid: never region 2
+    assert not np.array_equal(s["point_idx"], ds[1]["point_idx"])  # a fresh subset per item
+    batch = collate([ds[0], ds[4]])
+    assert batch["scan_pc"].shape == (2, 300, 3) and batch["point_idx"].shape == (2, 200)
+    model = train_mod.build_model(cfg, ds.tpl, ds.garments, "hybrid")
+    out = model(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
+                batch["point_idx"], unit_grid(16))
+    assert out["body_points"].shape == out["body_normals"].shape == (2, 200, 3)
+    assert out["gen_points"].shape == (2, 8 * 16, 3)  # every generated point reaches the loss
+
+
+def test_bf16_autocast_step_is_finite(data):
+    cfg = preset("smoke")
+    cfg.train.autocast = "bf16"
+    ds = FrameDataset(data, "train", variant="hybrid", gt_points=512, body_points=256)
+    torch.manual_seed(0)
+    model = train_mod.build_model(cfg, ds.tpl, ds.garments, "hybrid")
+    opt = train_mod.make_optimizer(model, cfg)
+    batch = collate([ds[0], ds[4]])
+    dev = train_mod.resolve_device("cpu")
+    with train_mod.autocast(cfg, dev):
+        code = model.pose_encoder(batch["cano_verts"], batch["posed_verts"])
+        out = model(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
+                    batch["point_idx"], unit_grid(16))
+    assert code.dtype == torch.bfloat16  # autocast is on: the MLPs ran in bf16
+    assert out["gen_points"].dtype == torch.float32  # the generator's xyz layer stays fp32
+    out = {k: v.float() for k, v in out.items()}
+    loss, logs = total_loss(out, batch, cfg.loss, progress=0.5)
+    opt.zero_grad()
+    loss.backward()
+    assert torch.isfinite(loss) and all(np.isfinite(v) for v in logs.values()), logs
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    opt.step()
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    cfg.train.autocast = "off"
+    assert not isinstance(train_mod.autocast(cfg, dev), torch.autocast)
+
+
+def test_schedule_is_step_based():
+    cfg = preset("cpu")
+    total = cfg.train.steps
+    start = cfg.loss.nml_start
+    assert 0 < start < 1 and cfg.loss.nml_pre_factor == 0.0
+    w = [train_mod.schedule(cfg, s, total)["w_nml"] for s in range(total)]
+    first_on = next(i for i, x in enumerate(w) if x > 0)
+    assert first_on == int(np.ceil(start * total)) and all(x == 0 for x in w[:first_on])
+    assert all(x == cfg.loss.w_nml for x in w[first_on:])
+    lr = np.array([train_mod.schedule(cfg, s, total)["lr_factor"] for s in range(total)])
+    warm = int(round(cfg.train.lr_warmup * total))
+    assert warm > 0 and lr[0] < 0.05 and np.all(np.diff(lr[:warm + 1]) > 0) and lr[warm] == pytest.approx(1.0)
+    assert np.all(np.diff(lr[warm:]) <= 1e-12) and lr[-1] == pytest.approx(cfg.train.lr_final_fraction, abs=1e-4)
+    cfg.train.lr_schedule, cfg.train.lr_warmup = "step", 0.0
+    cfg.train.lr_step_at, cfg.train.lr_step_gamma = (0.5, 0.75), 0.1
+    got = [train_mod.lr_factor(cfg, s, 100) for s in (0, 49, 50, 74, 75, 99)]
+    assert got == pytest.approx([1, 1, 0.1, 0.1, 0.01, 0.01])
+    # the paper preset keeps the reference: normals from 40 % on, x1e-6 before
+    p = preset("paper")
+    assert train_mod.schedule(p, 39, 100)["w_nml"] == pytest.approx(1e-6)
+    assert train_mod.schedule(p, 40, 100)["w_nml"] == 1.0
+
+
+def test_loss_log_held_out_cd_and_plot(data, tmp_path):
+    run = tmp_path / "log"
+    assert train_cli(data, run, "--steps", "4", "--set", "train.eval_every=2", "--set", "train.eval_frames=2") == 0
+    rows = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    tr = [r for r in rows if r["kind"] == "train"]
+    ev = [r for r in rows if r["kind"] == "eval"]
+    assert [r["step"] for r in tr] == [1, 2, 3, 4]
+    for r in tr:
+        assert {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "lr", "w_nml", "sec"} <= set(r)
+        assert np.isfinite(r["loss"]) and r["sec"] > 0
+    assert [r["step"] for r in ev] == [2, 4]
+    assert all(r["frames"] == 2 and np.isfinite(r["cd"]) and r["cd"] > 0 for r in ev)
+    png = tmp_path / "curves.png"
+    p = argparse.ArgumentParser()
+    train_mod.add_arguments(p)
+    assert train_mod.run(p.parse_args(["--plot", "--out", str(run), "--png", str(png)])) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_resume_continues_the_step_count_and_the_log(data, tmp_path):
+    run = tmp_path / "r"
+    assert train_cli(data, run, "--steps", "6", "--stop-after", "2") == 0
+    # an interrupted run logged past its last checkpoint: those lines are dropped on resume
+    with open(run / "log.jsonl", "a") as f:
+        f.write(json.dumps({"kind": "train", "step": 3, "loss": 1.0}) + "\n" + '{"kind": "tra')
+    assert train_cli(data, run, "--resume", "--stop-after", "2") == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+    assert train_cli(data, run, "--resume") == 0
+    steps = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    full, small = run / "checkpoint.pt", run / "weights.pt"
+    assert small.stat().st_size < 0.6 * full.stat().st_size
+    w = torch.load(small, weights_only=True)
+    assert "optimizer" not in w and w["step"] == 6
+    assert all(v.dtype == torch.float32 for v in w["model"].values() if v.is_floating_point())
+    # the weights alone (what gets committed) rebuild the same model and resume the count
+    copy = tmp_path / "from_weights"
+    copy.mkdir()
+    for f in ("weights.pt", "template.npz"):
+        shutil.copy(run / f, copy / f)
+    a, _ = train_mod.load_run(run)
+    b, meta = train_mod.load_run(copy)
+    for k, v in a.state_dict().items():
+        assert torch.equal(b.state_dict()[k], v), k
+    assert train_cli(data, copy, "--resume", "--steps", "8") == 0
+    assert torch.load(copy / "checkpoint.pt", weights_only=True)["step"] == 8
+
+
+def test_loader_workers_do_not_change_the_batches(data, tmp_path):
+    a, b = tmp_path / "w0", tmp_path / "w1"
+    assert train_cli(data, a, "--steps", "3") == 0
+    assert train_cli(data, b, "--steps", "3", "--set", "train.num_workers=1") == 0
+    wa = torch.load(a / "weights.pt", weights_only=True)["model"]
+    wb = torch.load(b / "weights.pt", weights_only=True)["model"]
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_device_and_threads_plumbing(monkeypatch):
+    assert train_mod.resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        assert train_mod.resolve_device(None) == torch.device("cpu")
+        with pytest.raises(SystemExit, match="no CUDA"):
+            train_mod.resolve_device("cuda")
+    else:
+        assert train_mod.resolve_device("cuda", local_rank=0) == torch.device("cuda:0")
+    with pytest.raises(SystemExit):
+        train_mod.resolve_device("tpu")
+    cfg = preset("cpu")
+    assert cfg.train.num_workers == 1
+    cfg.train.autocast = "bf16"
+    ctx = train_mod.autocast(cfg, torch.device("cpu"))
+    assert isinstance(ctx, torch.autocast) and ctx.fast_dtype == torch.bfloat16 and ctx.device == "cpu"
+    cpus = len(os.sched_getaffinity(0))
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    assert train_mod.cpu_threads(cfg) == cpus
+    assert train_mod.cpu_threads(cfg, requested=3) == 3
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", str(2 * cpus))
+    assert train_mod.cpu_threads(cfg) == 1
+    cfg.train.threads = 5
+    assert train_mod.cpu_threads(cfg) == 5
