@@ -43,6 +43,11 @@ SELECTIONS = ("stable", "fps")
 
 #: above this many source points, "fps" uses the bucket QuickFPS instead of exact FPS
 EXACT_FPS_MAX_POINTS = 2048
+#: exact FPS ("fps" selection and stable subsets below EXACT_FPS_MAX_POINTS) treats distances
+#: within this many metres of the farthest as a tie (about 10 float32 ulps of a 1 m coordinate),
+#: so a backend's last-bit differences cannot break an exact tie the other way
+#: (:func:`farthest_point_sample_tolerant`)
+FPS_TIE_TOL = 1e-6
 
 
 @dataclass
@@ -241,12 +246,14 @@ def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndar
     return np.asarray(fpsample.fps_sampling(points, n, start_idx=start), dtype=np.int64)
 
 
-def farthest_point_sample_reference(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+def farthest_point_sample_reference(points: np.ndarray, n: int, start: int = 0, tol: float = 0.0) -> np.ndarray:
     """Readable exact FPS: repeatedly take the point farthest from the chosen set.
 
-    Distances are squared and computed in float32 like ``fpsample``'s, so both pick the same
-    points (ties, which random float data do not have, go to the lowest index).  Same Args/Returns
-    as :func:`farthest_point_sample`.
+    Distances are squared and computed in float32 like ``fpsample``'s, so with ``tol=0`` both pick
+    the same points (ties, which random float data do not have, go to the lowest index).  With
+    ``tol > 0`` every point whose distance to the chosen set is within ``tol`` (units of the points)
+    of the largest counts as tied, and the lowest index of them is taken.  Same Args/Returns as
+    :func:`farthest_point_sample`.
     """
     p = np.asarray(points, np.float32)
     _check_count(n, len(p), "farthest_point_sample_reference")
@@ -257,7 +264,44 @@ def farthest_point_sample_reference(points: np.ndarray, n: int, start: int = 0) 
         out[i] = cur
         d = p - p[cur]
         dist = np.minimum(dist, (d * d).sum(1))
-        cur = int(np.argmax(dist))
+        if tol > 0:  # tied: distance within tol of the farthest (compared squared, in float32)
+            far = float(np.sqrt(np.float64(dist.max())))
+            tied = np.flatnonzero(dist >= np.float32(max(far - tol, 0.0) ** 2))
+            cur = int(tied[0])
+        else:
+            cur = int(np.argmax(dist))
+    return out
+
+
+def farthest_point_sample_tolerant(points: np.ndarray, n: int, start: int = 0,
+                                   tol: float = FPS_TIE_TOL) -> np.ndarray:
+    """Exact FPS in which distances within ``tol`` of the farthest are a tie (lowest index wins).
+
+    Why: plain FPS is chaotic at ties.  Clouds with symmetric parts (copies of one patch grid, a
+    mirrored garment) have many distances that are equal in exact arithmetic but differ in their
+    last bit from one backend (or CPU) to the next; one tie broken the other way changes every
+    later pick.  A tolerance of a few coordinate ulps (1e-6 m; ONNX Runtime and OpenVINO differ by
+    ~3e-8 m on the fake test bundle) catches those ties: a wider one (1e-5 m was tried) moves the
+    decision boundary to where random clouds have many near-ties and made ``fps`` selection less
+    stable under a rigid motion of the body; a relative one (1e-6 of the squared distance) was too
+    narrow for the late, short distances.  Same result as
+    :func:`farthest_point_sample_reference` with the same ``rtol`` (tested); numpy, in place.
+    """
+    p = np.ascontiguousarray(points, dtype=np.float32)
+    _check_count(n, len(p), "farthest_point_sample_tolerant")
+    out = np.empty(n, np.int64)
+    dist = np.full(len(p), np.inf, np.float32)
+    d = np.empty_like(p)
+    sq = np.empty(len(p), np.float32)
+    cur = int(start)
+    tol = float(tol)
+    for i in range(n):
+        out[i] = cur
+        np.subtract(p, p[cur], out=d)
+        np.einsum("ij,ij->i", d, d, out=sq)
+        np.minimum(dist, sq, out=dist)
+        far = float(np.sqrt(np.float64(dist.max())))
+        cur = int(np.argmax(dist >= np.float32(max(far - tol, 0.0) ** 2)))  # the first tied point
     return out
 
 
@@ -281,13 +325,14 @@ def farthest_point_sample_fast(points: np.ndarray, n: int, height: int = 7) -> n
 def select_fps(points: np.ndarray, n: int | None) -> np.ndarray:
     """Indices of ``n`` well-spread points, ascending (all points if ``n`` is None or >= N).
 
-    Exact FPS below :data:`EXACT_FPS_MAX_POINTS` source points, bucket QuickFPS above.
+    Exact FPS (tie-tolerant: :func:`farthest_point_sample_tolerant`) below
+    :data:`EXACT_FPS_MAX_POINTS` source points, bucket QuickFPS above.
     """
     N = len(points)
     if n is None or n >= N:
         return np.arange(N, dtype=np.int64)
     if N <= EXACT_FPS_MAX_POINTS:
-        return np.sort(farthest_point_sample(points, n))
+        return np.sort(farthest_point_sample_tolerant(points, n))
     return farthest_point_sample_fast(points, n)
 
 

@@ -8,8 +8,9 @@
 * ``cuda`` / ``tensorrt`` -- ONNX Runtime's CUDA / TensorRT execution providers (the
   ``onnxruntime-gpu`` build), with the CPU provider as the fallback for unsupported nodes.
 * ``auto`` -- TensorRT is never picked implicitly (engine builds take minutes); CUDA when the
-  installed ONNX Runtime offers it, else OpenVINO when it is installed on an x86 CPU (the fast
-  path there: docs/PERFORMANCE.md), else ONNX Runtime CPU (the portable default).
+  installed ONNX Runtime offers it, else OpenVINO when it is installed on an x86 CPU and the
+  precision is fp32 or bf16 (the fast path there: docs/PERFORMANCE.md; ``DRAPE_AUTO_OPENVINO=0``
+  opts out), else ONNX Runtime CPU (the portable default).
 
 A backend turns a graph (its verified bytes, or a file) into a :class:`Session` with
 ``input_names``, ``output_names`` and ``run(feeds) -> {output name: array}``; every session is created once per process (the app's
@@ -303,15 +304,25 @@ class OpenVinoBackend(Backend):
                 "cpu_pinning": self.pin, "softplus_fused": dict(self.fused)}
 
 
+def auto_openvino(precision: str = "fp32") -> bool:
+    """Whether ``auto`` picks OpenVINO: installed, an x86 CPU, fp32/bf16 (the int8 graph set is
+    ONNX Runtime's and measured there), and not opted out with ``DRAPE_AUTO_OPENVINO=0``.
+
+    Every graph output matches ONNX Runtime's to ~2e-7 on the fake test bundle and 1 um on the
+    default bundle (docs/PERFORMANCE.md); the 0.3 m golden difference seen earlier was the stable
+    subset's FPS breaking exact ties the other way (now tie-tolerant: drape.merge.FPS_TIE_TOL).
+    """
+    return (openvino_installed() and platform.machine().lower() in ("x86_64", "amd64")
+            and precision in ("fp32", "bf16") and os.environ.get("DRAPE_AUTO_OPENVINO", "1") != "0")
+
+
 def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32") -> Backend:
     """The backend for a setting (``DRAPE_BACKEND``).  Raises :class:`BackendUnavailable`."""
     prov = ort_providers()
     if kind == "auto":
         if "CUDAExecutionProvider" in prov:
             kind = "cuda"
-        elif (openvino_installed() and platform.machine().lower() in ("x86_64", "amd64")
-              and os.environ.get("DRAPE_AUTO_OPENVINO", "0") == "1"):
-            # opt-in until the fake test bundle's golden output matches on OpenVINO (it differs by 0.3 m)
+        elif auto_openvino(precision):
             kind = "openvino"
         else:
             kind = "cpu"

@@ -9,6 +9,7 @@ import pytest
 
 from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, LABEL_UNCLOTHED, StableSelector, body_point_mask,
                          farthest_point_sample, farthest_point_sample_fast, farthest_point_sample_reference,
+                         farthest_point_sample_tolerant,
                          frame_jitter, merge, merged_count, select_fps)
 
 
@@ -49,6 +50,42 @@ def test_fpsample_equals_reference(N, n, start):
     b = farthest_point_sample_reference(p, n, start)
     np.testing.assert_array_equal(a, b)
     assert a[0] == start and len(set(a.tolist())) == n
+
+
+def _symmetric_patches(k: int = 8, m: int = 6, jitter: float = 0.0, seed: int = 0) -> np.ndarray:
+    """k copies of one m x m grid around a circle: FPS distances tie exactly (as in the fake bundle's
+    generator); ``jitter`` adds a last-bit-sized perturbation like another backend's rounding."""
+    g = np.stack(np.meshgrid(np.linspace(0, 0.08, m), np.linspace(0, 0.15, m)), -1).reshape(-1, 2)
+    a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    c = np.stack([0.25 * np.cos(a), 0.25 * np.sin(a), np.full(k, -0.2)], 1)
+    p = (c[:, None] + np.concatenate([g, np.zeros((len(g), 1))], 1)[None]).reshape(-1, 3).astype(np.float32)
+    if jitter:
+        p = p + np.random.default_rng(seed).normal(0, jitter, p.shape).astype(np.float32)
+    return p
+
+
+@pytest.mark.parametrize("N,n,start,tol", [(400, 100, 0, 1e-6), (900, 300, 3, 1e-6), (300, 299, 5, 0.05),
+                                           (50, 50, 0, 1e-6), (200, 60, 0, 0.0)])
+def test_tolerant_fps_equals_reference(N, n, start, tol):
+    for p in (_cloud(N, N), _symmetric_patches()[:N]):
+        n1 = min(n, len(p))
+        np.testing.assert_array_equal(farthest_point_sample_tolerant(p, n1, start, tol),
+                                      farthest_point_sample_reference(p, n1, start, tol))
+
+
+def test_tolerant_fps_is_exact_fps_on_random_points():
+    p = _cloud(1500, 11)
+    np.testing.assert_array_equal(farthest_point_sample_tolerant(p, 500), farthest_point_sample(p, 500))
+
+
+def test_tolerant_fps_ignores_last_bit_differences_at_ties():
+    """The OpenVINO golden discrepancy: exact ties broken the other way by a 1e-8 m difference change
+    plain FPS's subset; the tolerant one (what select_fps runs) picks the same points."""
+    a, b = _symmetric_patches(), _symmetric_patches(jitter=3e-8, seed=1)  # ~1 ulp at 0.3 m
+    exact = [farthest_point_sample_reference(x, 120) for x in (a, b)]
+    assert (exact[0] != exact[1]).any()  # the failure being fixed
+    np.testing.assert_array_equal(farthest_point_sample_tolerant(a, 120), farthest_point_sample_tolerant(b, 120))
+    np.testing.assert_array_equal(select_fps(a, 120), select_fps(b, 120))
 
 
 def test_fps_is_farthest_point_sampling():

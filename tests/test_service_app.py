@@ -65,7 +65,12 @@ def test_probes_and_info(client, bundle):
     assert (t["num_verts"], t["num_points"], t["up_axis"], t["units"]) == (
         bundle.template.num_verts, bundle.template.num_points, "+z", "m")
     m = client.get("/v1/model").json()
-    assert m["backend"]["name"] == "onnxruntime-cpu" and m["backend"]["providers"] == ["CPUExecutionProvider"]
+    from service.backends import auto_openvino
+
+    if auto_openvino("fp32"):  # DRAPE_BACKEND=auto: OpenVINO when installed on x86
+        assert m["backend"]["name"] == "openvino" and m["backend"]["providers"] == ["openvino:CPU"]
+    else:
+        assert m["backend"]["name"] == "onnxruntime-cpu" and m["backend"]["providers"] == ["CPUExecutionProvider"]
     assert m["name"] == bundle.name and m["ready"] is True and "api_key" not in m["settings"]
     assert set(m["engine"]["graphs"]) == set(bundle.graphs)
 

@@ -145,7 +145,7 @@ def test_settings(tmp_path, monkeypatch):
 
 
 def test_backends():
-    from service.backends import BackendUnavailable, available, create_backend
+    from service.backends import BackendUnavailable, auto_openvino, available, create_backend
 
     av = available()
     assert av["cpu"] is True
@@ -157,4 +157,20 @@ def test_backends():
                 create_backend(kind)
     with pytest.raises(BackendUnavailable, match="unknown backend"):
         create_backend("abacus")
-    assert create_backend("auto").describe()["name"] in ("onnxruntime-cpu", "onnxruntime-cuda")
+    auto = create_backend("auto").describe()["name"]
+    if av["cuda"]:
+        assert auto == "onnxruntime-cuda"
+    elif auto_openvino("fp32"):
+        assert auto in ("openvino", "onnxruntime-openvino")
+        assert create_backend("auto", precision="int8").describe()["name"] == "onnxruntime-cpu"
+    else:
+        assert auto == "onnxruntime-cpu"
+
+
+def test_auto_openvino_opt_out(monkeypatch):
+    from service.backends import auto_openvino
+
+    monkeypatch.setenv("DRAPE_AUTO_OPENVINO", "0")
+    assert not auto_openvino("fp32")
+    monkeypatch.delenv("DRAPE_AUTO_OPENVINO")
+    assert not auto_openvino("int8")
