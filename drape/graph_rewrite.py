@@ -219,3 +219,299 @@ def fuse_softplus(model) -> tuple[object, int]:
     drop_unused_initializers(model)
     onnx.checker.check_model(model)
     return model, fused
+
+
+# ------------------------------------------------------------------------------------ generator
+def _uses(g) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for n in g.node:
+        for x in n.input:
+            out.setdefault(x, []).append(n)
+    return out
+
+
+def _reduce_axes(n, consts) -> list[int] | None:
+    """A ReduceMean's axes (attribute before opset 18, input after), or None when not constant."""
+    for a in n.attribute:
+        if a.name == "axes":
+            return list(a.ints)
+    if len(n.input) > 1 and n.input[1]:
+        a = consts.get(n.input[1])
+        return None if a is None else [int(v) for v in np.asarray(a).reshape(-1)]
+    return None
+
+
+def _keepdims(n) -> int:
+    return next((a.i for a in n.attribute if a.name == "keepdims"), 1)
+
+
+def _instance_norms(g):
+    """Instance norms ``D = X - ReduceMean(X, ax); V = ReduceMean(D * D, ax)`` of the graph.
+
+    Yields (mean node, sub node D, var node V, axes); keepdims=1 reductions only.
+    """
+    consts = _const_arrays(g)
+    prod = _producer(g)
+    for sub in g.node:
+        if sub.op_type != "Sub":
+            continue
+        mean = prod.get(sub.input[1])
+        if mean is None or mean.op_type != "ReduceMean" or mean.input[0] != sub.input[0] or not _keepdims(mean):
+            continue
+        axes = _reduce_axes(mean, consts)
+        if axes is None:
+            continue
+        for sq in g.node:
+            if sq.op_type == "Mul" and list(sq.input) == [sub.output[0]] * 2:
+                for var in g.node:
+                    if (var.op_type == "ReduceMean" and var.input[0] == sq.output[0] and _keepdims(var)
+                            and _reduce_axes(var, consts) == axes):
+                        yield mean, sub, var, axes
+
+
+def _normalised_by(g, sub, var) -> str | None:
+    """The output of ``D * 1/sqrt(V + eps)`` (the exported instance norm), or None."""
+    uses = _uses(g)
+    prod = _producer(g)
+    for n in uses.get(sub.output[0], []):
+        if n.op_type != "Mul" or list(n.input) == [sub.output[0]] * 2:
+            continue
+        other = n.input[1] if n.input[0] == sub.output[0] else n.input[0]
+        rec = prod.get(other)
+        sqrt = prod.get(rec.input[0]) if rec is not None and rec.op_type == "Reciprocal" else None
+        add = prod.get(sqrt.input[0]) if sqrt is not None and sqrt.op_type == "Sqrt" else None
+        if add is not None and add.op_type == "Add" and var.output[0] in add.input:
+            return n.output[0]
+    return None
+
+
+def _static_shapes(model) -> dict[str, list]:
+    """Inferred shapes {tensor: [dim_value or dim_param or None]} (onnx shape inference)."""
+    from onnx import shape_inference
+
+    m = shape_inference.infer_shapes(model, data_prop=True)
+    out = {}
+    for v in list(m.graph.value_info) + list(m.graph.input) + list(m.graph.output):
+        t = v.type.tensor_type
+        if t.HasField("shape"):
+            out[v.name] = [d.dim_value if d.HasField("dim_value") else (d.dim_param or None) for d in t.shape.dim]
+    return out
+
+
+def drop_se_means(model):
+    """Replace squeeze-excite means of AdaIN outputs by the AdaIN shift (in place); returns (model, n).
+
+    The generator's layers are ``A = N * S + T`` with ``N`` instance-normalised over the grid axis
+    and the AdaIN scale ``S`` / shift ``T`` constant along it, followed by a squeeze-excite gate
+    on ``ReduceMean(A, grid axis)``.  Since ``mean(N) = 0``, that mean is ``T`` (to rounding:
+    about 1e-7 of ``S``), so one full pass over the (B, K, M, C) activations per layer goes.
+    Only rewritten where shape inference shows ``S`` and ``T`` with size 1 on the reduced axis
+    and ``T`` with the mean's shape.
+    """
+    import onnx
+
+    g = model.graph
+    shapes = _static_shapes(model)
+    prod = _producer(g)
+    consts = _const_arrays(g)
+    uses = _uses(g)
+    n_done = 0
+    for mean, sub, var, axes in list(_instance_norms(g)):
+        nrm = _normalised_by(g, sub, var)
+        if nrm is None:
+            continue
+        for mul in uses.get(nrm, []):
+            if mul.op_type != "Mul":
+                continue
+            s = mul.input[1] if mul.input[0] == nrm else mul.input[0]
+            for add in uses.get(mul.output[0], []):
+                if add.op_type != "Add":
+                    continue
+                t = add.input[1] if add.input[0] == mul.output[0] else add.input[0]
+                for se in uses.get(add.output[0], []):
+                    if se.op_type != "ReduceMean" or not _keepdims(se) or _reduce_axes(se, consts) != axes:
+                        continue
+                    a_shape, s_shape, t_shape = shapes.get(add.output[0]), shapes.get(s), shapes.get(t)
+                    m_shape = shapes.get(se.output[0])
+                    if None in (a_shape, s_shape, t_shape, m_shape) or not (len(a_shape) == len(s_shape) == len(t_shape)):
+                        continue
+                    r = len(a_shape)
+                    ax = [a % r for a in axes]
+                    if any(s_shape[a] != 1 or t_shape[a] != 1 for a in ax) or t_shape != m_shape:
+                        continue
+                    for n in g.node:  # the mean's readers read the shift instead
+                        for i, x in enumerate(n.input):
+                            if x == se.output[0]:
+                                n.input[i] = t
+                    n_done += 1
+    if n_done:
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    del prod
+    return model, n_done
+
+
+def affine_instance_norm(model):
+    """Instance norms of an affine map of a small input, from the input's covariance (in place).
+
+    ``X = G @ W + b`` (``G`` (M, c) with c <= 4, e.g. the generator's (M, 2) grid; ``W`` a constant
+    (..., c, C); ``b`` constant along M) normalised over M: ``X - mean(X) = (G - mean(G)) @ W``
+    and ``var(X) = sum_ij W_i Cov(G)_ij W_j`` with the (c, c) covariance of ``G``, so the two
+    reductions over the (K, M, C) tensor and its square become reductions over (M, c).
+    Returns (model, number rewritten).
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    prod = _producer(g)
+    shapes = _static_shapes(model)
+    done = 0
+    for mean, sub, var, axes in list(_instance_norms(g)):
+        x = sub.input[0]
+        add = prod.get(x)
+        if add is None or add.op_type != "Add":
+            continue
+        mm = next((prod[i] for i in add.input if i in prod and prod[i].op_type == "MatMul"), None)
+        if mm is None:
+            continue
+        b = add.input[1] if add.input[0] == mm.output[0] else add.input[0]
+        G, W = mm.input
+        if W not in consts or consts.get(b) is None:
+            continue
+        gs, ws, xs = shapes.get(G), np.asarray(consts[W]).shape, shapes.get(x)
+        bs = np.asarray(consts[b]).shape
+        if gs is None or xs is None or len(gs) != 2 or not isinstance(gs[1], int) or gs[1] > 4 or len(ws) < 2:
+            continue
+        r = len(xs)
+        if [a % r for a in axes] != [r - 2]:  # normalised over the M axis
+            continue
+        if len(bs) >= 2 and bs[-2] != 1:  # b must be constant along M
+            continue
+        p = f"{sub.name or sub.output[0]}_cov"
+        nodes = [
+            helper.make_node("ReduceMean", [G, f"{p}_ax0"], [f"{p}_gmean"], keepdims=1, name=f"{p}_gmean"),
+            helper.make_node("Sub", [G, f"{p}_gmean"], [f"{p}_gc"], name=f"{p}_gc"),
+            helper.make_node("MatMul", [f"{p}_gc", W], [f"{p}_d"], name=f"{p}_d"),               # X - mean(X)
+            helper.make_node("Unsqueeze", [f"{p}_gc", f"{p}_axm1"], [f"{p}_gcol"], name=f"{p}_gcol"),
+            helper.make_node("Unsqueeze", [f"{p}_gc", f"{p}_axm2"], [f"{p}_grow"], name=f"{p}_grow"),
+            helper.make_node("Mul", [f"{p}_gcol", f"{p}_grow"], [f"{p}_outer"], name=f"{p}_outer"),  # (M, c, c)
+            helper.make_node("ReduceMean", [f"{p}_outer", f"{p}_ax0"], [f"{p}_cov"], keepdims=0, name=f"{p}_covm"),
+            helper.make_node("MatMul", [f"{p}_cov", W], [f"{p}_cw"], name=f"{p}_cw"),            # (..., c, C)
+            helper.make_node("Mul", [f"{p}_cw", W], [f"{p}_wcw"], name=f"{p}_wcw"),
+            helper.make_node("ReduceSum", [f"{p}_wcw", f"{p}_axm2"], [f"{p}_var"], keepdims=1, name=f"{p}_var"),
+        ]
+        g.initializer.extend([numpy_helper.from_array(np.array([0], np.int64), f"{p}_ax0"),
+                              numpy_helper.from_array(np.array([-1], np.int64), f"{p}_axm1"),
+                              numpy_helper.from_array(np.array([-2], np.int64), f"{p}_axm2")])
+        repl = {sub.output[0]: f"{p}_d", var.output[0]: f"{p}_var"}
+        for n in g.node:
+            for i, v in enumerate(n.input):
+                if v in repl:
+                    n.input[i] = repl[v]
+        # insert right after the MatMul's inputs exist: before the first reader of the replacements
+        first = min(i for i, n in enumerate(g.node) if any(v in repl.values() for v in n.input))
+        old = list(g.node)
+        del g.node[:]
+        g.node.extend(old[:first] + nodes + old[first:])
+        done += 1
+    if done:
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    return model, done
+
+
+def drop_dead_nodes(model) -> int:
+    """Remove nodes whose outputs nothing reads (and then unused initializers); returns how many."""
+    g = model.graph
+    need = {o.name for o in g.output}
+    keep = []
+    for n in reversed(list(g.node)):
+        if any(o in need for o in n.output):
+            keep.append(n)
+            need.update(x for x in n.input if x)
+    dropped = len(g.node) - len(keep)
+    del g.node[:]
+    g.node.extend(reversed(keep))
+    drop_unused_initializers(model)
+    return dropped
+
+
+def rewrite_generator(model):
+    """The generator rewrites in order; returns (model, {rewrite: count})."""
+    model, s = drop_se_means(model)  # first: it matches the exported instance norms
+    model, a = affine_instance_norm(model)
+    return model, {"affine_instance_norm": a, "drop_se_means": s}
+
+
+# ------------------------------------------------------------------------------------ shape decoder
+def split_corner_sums(model):
+    """Barycentric corner sums as three gathers and a weighted sum (in place); returns (model, n).
+
+    The exported interpolation at the body points is ``ReduceSum(Reshape(Gather(X, I, axis=1),
+    (B, Q, 3, ...)) * Wt, axis=2)`` with ``I`` the flattened (Q, 3) corner indices and ``Wt`` the
+    barycentric weights (size 3 on axis 2): it writes the (B, 3Q, C) gathered corners, multiplies
+    them and reduces over a middle axis (OpenVINO's slowest reduction here).  The same sum is
+    ``sum_j Gather(X, I[:, j]) * Wt[:, :, j]``, which the backends fuse into one pass.  Same
+    arithmetic up to the order of the three-term sum (about 1 ulp).
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    prod = _producer(g)
+    shapes = _static_shapes(model)
+    new_consts = False
+    done = 0
+    for red in list(g.node):
+        if red.op_type != "ReduceSum" or _keepdims(red) or _reduce_axes(red, consts) != [2]:
+            continue
+        mul = prod.get(red.input[0])
+        if mul is None or mul.op_type != "Mul":
+            continue
+        for a, w in ((mul.input[0], mul.input[1]), (mul.input[1], mul.input[0])):
+            rs = prod.get(a)
+            if rs is None or rs.op_type != "Reshape":
+                continue
+            ga = prod.get(rs.input[0])
+            if ga is None or ga.op_type != "Gather" or next((x.i for x in ga.attribute if x.name == "axis"), 0) != 1:
+                continue
+            gs, rs_s, ws = shapes.get(ga.output[0]), shapes.get(rs.output[0]), shapes.get(w)
+            if gs is None or rs_s is None or ws is None or len(rs_s) != len(gs) + 1 or len(ws) != len(rs_s):
+                continue
+            if rs_s[2] != 3 or ws[2] != 3 or rs_s[3:] != gs[2:] or any(d is None for d in gs[2:]):
+                continue
+            if any(d != 1 for d in ws[3:]) or ws[0] not in (1, rs_s[0]):
+                continue
+            X, I = ga.input
+            p = f"{red.output[0]}_corners"
+            if not new_consts:
+                g.initializer.extend([numpy_helper.from_array(np.array([-1, 3], np.int64), "rw_corner_rows"),
+                                      numpy_helper.from_array(np.array([2], np.int64), "rw_corner_ax2")]
+                                     + [numpy_helper.from_array(np.array(j, np.int64), f"rw_corner_{j}") for j in range(3)])
+                new_consts = True
+            nodes = [helper.make_node("Reshape", [I, "rw_corner_rows"], [f"{p}_tri"], name=f"{p}_tri")]
+            terms = []
+            for j in range(3):
+                nodes += [
+                    helper.make_node("Gather", [f"{p}_tri", f"rw_corner_{j}"], [f"{p}_i{j}"], axis=1, name=f"{p}_i{j}"),
+                    helper.make_node("Gather", [X, f"{p}_i{j}"], [f"{p}_x{j}"], axis=1, name=f"{p}_x{j}"),
+                    helper.make_node("Gather", [w, f"rw_corner_{j}"], [f"{p}_w{j}"], axis=2, name=f"{p}_w{j}"),
+                    helper.make_node("Mul", [f"{p}_x{j}", f"{p}_w{j}"], [f"{p}_t{j}"], name=f"{p}_t{j}"),
+                ]
+                terms.append(f"{p}_t{j}")
+            nodes += [helper.make_node("Add", [terms[0], terms[1]], [f"{p}_s01"], name=f"{p}_s01"),
+                      helper.make_node("Add", [f"{p}_s01", terms[2]], [red.output[0]], name=f"{p}_sum")]
+            idx = list(g.node).index(red)
+            old = list(g.node)
+            del g.node[:]
+            g.node.extend(old[:idx] + nodes + old[idx + 1:])
+            prod = _producer(g)
+            done += 1
+            break
+    if done:
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    return model, done

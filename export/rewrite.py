@@ -1,7 +1,14 @@
-"""``python -m export.rewrite BUNDLE``: rewrite a bundle's shape decoder (fp32 and its variants)
-to decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`) and update
-the manifest's specs and checksums.  Used on the committed default bundle, whose checkpoint is not
-committed (a fresh ``drape export`` can do the same after exporting).
+"""``python -m export.rewrite BUNDLE``: rewrite a bundle's graphs (fp32 and its variants) in place,
+keeping the weights, and update the manifest's specs and checksums:
+
+* shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
+  barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`);
+* generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
+  grid's covariance (:func:`drape.graph_rewrite.rewrite_generator`).
+
+Each is checked against the graph it starts from in ``tests/test_rewrite.py``; running it again
+changes nothing.  Used on the committed default bundle, whose checkpoint is not committed (a fresh
+``drape export`` can do the same after exporting).
 """
 
 from __future__ import annotations
@@ -10,15 +17,16 @@ import argparse
 import json
 from pathlib import Path
 
-from drape.graph_rewrite import POINT_IDX, fuse_softplus, gather_points  # noqa: F401
+from drape.graph_rewrite import (POINT_IDX, fuse_softplus, gather_points, rewrite_generator,  # noqa: F401
+                                 split_corner_sums)
 
 
 # ------------------------------------------------------------------------------------ the bundle
 def rewrite_bundle(bundle: str | Path, log=print) -> dict:
-    """Apply :func:`gather_points` to a bundle's shape decoder(s) and update the manifest.
+    """Apply the rewrites to a bundle's shape decoder(s) and generator(s) and update the manifest.
 
-    Returns {file: {"before_sha256", "after_sha256"}}.  A decoder that already takes
-    ``point_idx`` is left alone.
+    Returns {file: {"before_sha256", "after_sha256", "rewrites"}} for the files that changed.  A
+    graph that already has a rewrite is left as it is (each rewrite finds nothing to do twice).
     """
     import onnx
 
@@ -28,32 +36,62 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
     mpath = bundle / "manifest.json"
     man = json.loads(mpath.read_text())
     done = {}
-    entries = [man["graphs"]["shape_decoder"]]
-    for v in man.get("variants", {}).values():
-        if "shape_decoder" in v.get("graphs", {}):
-            entries.append(v["graphs"]["shape_decoder"])
-    for e in entries:
-        path = bundle / e["file"]
-        m = onnx.load(str(path))
-        if any(i.name == POINT_IDX for i in m.graph.input):
-            log(f"{e['file']}: already takes point_idx")
-            continue
-        before = e["sha256"]
-        gather_points(m, int(man["template"]["num_points"]))
-        onnx.save(m, str(path))
-        e["sha256"] = sha256_file(path)
-        e["bytes"] = path.stat().st_size
-        done[e["file"]] = {"before_sha256": before, "after_sha256": e["sha256"]}
-        log(f"{e['file']}: decodes point_idx rows only ({before[:12]} -> {e['sha256'][:12]})")
+    P = int(man["template"]["num_points"])
+
+    def entries(name):
+        out = [man["graphs"][name]] if name in man["graphs"] else []
+        for v in man.get("variants", {}).values():
+            if name in v.get("graphs", {}):
+                out.append(v["graphs"][name])
+        return out
+
+    def decoder(m):
+        steps = {}
+        if not any(i.name == POINT_IDX for i in m.graph.input):
+            gather_points(m, P)
+            steps["gather_points"] = 1
+        _, n = split_corner_sums(m)
+        if n:
+            steps["split_corner_sums"] = n
+        return steps
+
+    def generator(m):
+        _, counts = rewrite_generator(m)
+        return {k: v for k, v in counts.items() if v}
+
+    for name, fn in (("shape_decoder", decoder), ("generator", generator)):
+        for e in entries(name):
+            path = bundle / e["file"]
+            m = onnx.load(str(path))
+            steps = fn(m)
+            if not steps:
+                log(f"{e['file']}: nothing to rewrite")
+                continue
+            before = e["sha256"]
+            onnx.save(m, str(path))
+            e["sha256"] = sha256_file(path)
+            e["bytes"] = path.stat().st_size
+            done[e["file"]] = {"before_sha256": before, "after_sha256": e["sha256"], "rewrites": steps}
+            log(f"{e['file']}: {steps} ({before[:12]} -> {e['sha256'][:12]})")
     dec = man["graphs"]["shape_decoder"]
     if not any(t["name"] == POINT_IDX for t in dec["inputs"]):
         dec["inputs"].append({"name": POINT_IDX, "shape": ["Q"], "dtype": "int64"})
     for t in dec["outputs"]:
-        t["shape"] = [d if not (isinstance(d, int) and d == man["template"]["num_points"]) else "Q" for d in t["shape"]]
-    man.setdefault("rewrites", {})["shape_decoder"] = {
-        "function": "export.rewrite.gather_points",
-        "what": "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3)",
-        "files": done or man.get("rewrites", {}).get("shape_decoder", {}).get("files", {})}
+        t["shape"] = [d if not (isinstance(d, int) and d == P) else "Q" for d in t["shape"]]
+    rw = man.setdefault("rewrites", {})
+    whats = {"shape_decoder": ("export.rewrite.gather_points, drape.graph_rewrite.split_corner_sums",
+                               "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3); "
+                               "barycentric corner sums as three gathers"),
+             "generator": ("drape.graph_rewrite.rewrite_generator",
+                           "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
+                           "grid's covariance")}
+    for name, (fn_name, what) in whats.items():
+        files = {f: d for f, d in done.items() if any(f == e["file"] for e in entries(name))}
+        if not files and name not in rw:
+            continue
+        old = rw.get(name, {}).get("files", {})
+        merged = {f: {**old.get(f, {}), **d, "before_sha256": old.get(f, d)["before_sha256"]} for f, d in files.items()}
+        rw[name] = {"function": fn_name, "what": what, "files": {**old, **merged}}
     mpath.write_text(json.dumps(man, indent=1) + "\n")
     return done
 

@@ -13,7 +13,8 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from drape.merge import merge, merge_served, served_set  # noqa: E402
-from drape.graph_rewrite import POINT_IDX, fuse_softplus, gather_points  # noqa: E402
+from drape.graph_rewrite import (POINT_IDX, affine_instance_norm, drop_se_means, fuse_softplus,  # noqa: E402
+                                 gather_points, rewrite_generator, split_corner_sums)
 from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
@@ -92,7 +93,10 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
     dst = tmp_path / "gathered"
     shutil.copytree(smoke, dst)
     done = rewrite_bundle(dst, log=lambda m: None)
-    assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx"}
+    assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx", "generator.onnx"}
+    assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
+    assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
+    assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
     engines = {k: Engine(Bundle.load(p), create_backend("cpu", 1)) for k, p in (("old", smoke), ("new", dst))}
     assert not engines["old"].gathers and engines["new"].gathers
     body = engines["old"]._canon_default * np.float32(1.01)
@@ -107,6 +111,83 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
             np.testing.assert_allclose(a.normals, b.normals, atol=1e-4)
             np.testing.assert_array_equal(a.labels, b.labels)
             assert a.merged == b.merged
+
+
+def _generator_feeds(sess, rng, B, M):
+    from drape.bundle_format import unit_grid
+
+    feeds = {}
+    for i in sess.get_inputs():
+        if i.name == "grid":
+            feeds[i.name] = unit_grid(M)
+        else:
+            shape = [B if isinstance(d, str) or d is None else d for d in i.shape]
+            feeds[i.name] = rng.normal(0, 0.3 if "verts" in i.name else 1.0, shape).astype(np.float32)
+    return feeds
+
+
+def test_generator_rewrites_match_the_exported_graph(smoke):
+    """rewrite_generator against the exported generator (the reference twin): the SE means read the
+    AdaIN shift, the first instance norm comes from the grid's covariance; within ~2x the graph's own
+    float32 noise (its output moves by ~6e-7 / 6e-6 when the grid moves by 1e-7)."""
+    src = onnx.load(str(smoke / "generator.onnx"))
+    ref = _session(src)
+    new, counts = rewrite_generator(onnx.load(str(smoke / "generator.onnx")))
+    assert counts == {"affine_instance_norm": 1, "drop_se_means": 2}  # the smoke model has 2 AdaIN layers
+    ops = [n.op_type for n in new.graph.node]
+    # 2 SE means and the first norm's mean and variance go; 2 means over the (M, 2) grid come in
+    assert ops.count("ReduceMean") == [n.op_type for n in src.graph.node].count("ReduceMean") - 2
+    s = _session(new)
+    rng = np.random.default_rng(3)
+    for B, M in ((1, 64), (2, 333), (1, 4096)):
+        feeds = _generator_feeds(ref, rng, B, M)
+        for name, a, b in zip(("points", "normals"), ref.run(None, feeds), s.run(None, feeds)):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, atol=5e-6 if name == "points" else 1e-4, err_msg=name)
+    assert rewrite_generator(new)[1] == {"affine_instance_norm": 0, "drop_se_means": 0}
+
+
+def test_generator_rewrites_leave_other_graphs_alone(smoke):
+    for name in ("pose_encoder", "shape_decoder"):
+        m = onnx.load(str(smoke / f"{name}.onnx"))
+        assert drop_se_means(m)[1] == 0 and affine_instance_norm(m)[1] == 0
+
+
+@pytest.mark.parametrize("variant", ["", "int8/"])
+def test_split_corner_sums_equals_the_gathered_decoder(smoke, variant):
+    src = gather_points(onnx.load(str(smoke / f"{variant}shape_decoder.onnx")))
+    ref = _session(src)
+    new, n = split_corner_sums(gather_points(onnx.load(str(smoke / f"{variant}shape_decoder.onnx"))))
+    assert n == 5  # pose code, cano and posed points, vtransf, local code
+    assert [x.op_type for x in new.graph.node].count("ReduceSum") < [x.op_type for x in src.graph.node].count("ReduceSum")
+    s = _session(new)
+    rng = np.random.default_rng(4)
+    feeds = _decoder_feeds(ref, rng)
+    for idx in (np.arange(50), np.array([7, 3, 3, 0])):
+        f = {**feeds, POINT_IDX: idx.astype(np.int64)}
+        for a, b in zip(ref.run(None, f), s.run(None, f)):
+            # int8: the corner sums feed a dynamically quantised MatMul, whose scale can move by an ulp
+            np.testing.assert_allclose(a, b, atol=1e-5 if not variant else 1e-2)
+    assert split_corner_sums(new)[1] == 0
+
+
+def test_split_corner_sums_on_the_default_decoder_is_exact_on_ort():
+    m = onnx.load(str(DEFAULT / "shape_decoder.onnx"))
+    if not any(i.name == POINT_IDX for i in m.graph.input):
+        pytest.skip("the default bundle's decoder is not gathered")
+    new, n = split_corner_sums(onnx.load(str(DEFAULT / "shape_decoder.onnx")))
+    if n == 0:  # already rewritten (python -m export.rewrite): the manifest says so
+        import json
+
+        man = json.loads((DEFAULT / "manifest.json").read_text())
+        assert man["rewrites"]["shape_decoder"]["files"]["shape_decoder.onnx"]["rewrites"]["split_corner_sums"] == 5
+        return
+    ref, s = _session(m), _session(new)
+    rng = np.random.default_rng(5)
+    feeds = _decoder_feeds(ref, rng, B=1)
+    feeds[POINT_IDX] = np.sort(rng.choice(47911, 3000, replace=False)).astype(np.int64)
+    for a, b in zip(ref.run(None, feeds), s.run(None, feeds)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
 
 
 @pytest.mark.parametrize("variant", ["hybrid", "no-cutmap", "deform-only"])
