@@ -35,15 +35,48 @@ def polar_rotation(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def polar_rotation_newton(m: np.ndarray, iterations: int = 5) -> np.ndarray:
-    """Fast polar rotation for matrices near SO(3) (blends of rotations), by Newton's iteration
-    R <- (R + R^-T) / 2 with the inverse-transpose written as cofactor / determinant.
+def polar_rotation_newton(m: np.ndarray, iterations: int = 12, tol: float = 1e-10) -> np.ndarray:
+    """Fast polar rotation for matrices near SO(3) (blends of rotations), by the scaled Newton
+    iteration R <- (g R + R^-T / g) / 2, g = |det R|^(-1/3), the inverse-transpose written as
+    cofactor / determinant, stopping when no entry moves by more than ``tol``.
+
+    Structure of arrays: the nine entries are (N,) float64 rows, so every step is a handful of
+    flat element-wise operations (no (N, 3, 3) temporaries, no np.cross); the determinant scaling
+    takes blends of rotations to 1e-10 in 3-4 steps instead of 5 unscaled ones.
 
     Args:
         m: (..., 3, 3) float with positive determinant.
+        iterations: at most this many steps.
     Returns:
-        (..., 3, 3) rotations; equals :func:`polar_rotation` (the SVD reference) to ~1e-7.
+        (..., 3, 3) float64 rotations; equals :func:`polar_rotation` (the SVD reference) to ~1e-9.
     """
+    shape = m.shape
+    r = np.ascontiguousarray(np.asarray(m, np.float64).reshape(-1, 9).T)  # (9, N)
+    c = np.empty_like(r)
+    for _ in range(iterations):
+        a, b, cc, d, e, f, g, h, i = r
+        np.subtract(e * i, f * h, out=c[0])
+        np.subtract(f * g, d * i, out=c[1])
+        np.subtract(d * h, e * g, out=c[2])
+        np.subtract(cc * h, b * i, out=c[3])
+        np.subtract(a * i, cc * g, out=c[4])
+        np.subtract(b * g, a * h, out=c[5])
+        np.subtract(b * f, cc * e, out=c[6])
+        np.subtract(cc * d, a * f, out=c[7])
+        np.subtract(a * e, b * d, out=c[8])
+        det = a * c[0] + b * c[1] + cc * c[2]
+        gam = np.cbrt(np.abs(det)) ** -1.0
+        new = 0.5 * (gam * r + c * (1.0 / (gam * det)))
+        moved = float(np.abs(new - r).max()) if r.size else 0.0
+        r = new
+        if moved <= tol:
+            break
+    return r.T.reshape(shape)
+
+
+def polar_rotation_newton_reference(m: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """The unscaled Newton iteration R <- (R + R^-T) / 2 on (..., 3, 3) arrays (the readable form of
+    :func:`polar_rotation_newton`, the estimator's version before issue 10's second round)."""
     r = m.astype(np.float64, copy=True)
     for _ in range(iterations):
         a, b, c = r[..., 0, :], r[..., 1, :], r[..., 2, :]
@@ -162,9 +195,19 @@ def bone_rotations_reference(posed, canonical, skin_idx, skin_w, parents, min_we
 
 
 def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
-                    fast: bool = True) -> np.ndarray:
-    """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk} (Newton iteration, or SVD if not fast)."""
-    m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
+                    fast: bool = True, blend_matrix=None) -> np.ndarray:
+    """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk}.
+
+    ``fast``: the polar part by :func:`polar_rotation_newton`, and with ``blend_matrix`` (the
+    transposed :func:`_weight_matrix` of ``skin_w``, (V, J) sparse, cached per template by
+    :func:`estimate_vtransf`) the blend as one sparse (V, J) @ (J, 9) product; otherwise the
+    reference: a gather + einsum and the SVD.
+    """
+    if fast and blend_matrix is not None:
+        J = len(bone_rot)
+        m = np.asarray(blend_matrix @ np.asarray(bone_rot, np.float64).reshape(J, 9)).reshape(-1, 3, 3)
+    else:
+        m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
     return (polar_rotation_newton(m) if fast else polar_rotation(m)).astype(np.float32)
 
 
@@ -188,12 +231,15 @@ FIT_POWER = 3
 
 
 def _fit_weights(template: BodyTemplate):
-    """w**FIT_POWER (V, K) and its (J, V) sparse matrix, built once per template (they depend on
-    nothing else) and kept on the template object, so per-frame estimates do not rebuild them."""
+    """w**FIT_POWER (V, K), its (J, V) sparse matrix and the (V, J) blend matrix of the plain
+    weights, built once per template (they depend on nothing else) and kept on the template
+    object, so per-frame estimates do not rebuild them."""
     cached = template.__dict__.get("_fit_weights")
     if cached is None:
         w = template.skin_w ** FIT_POWER
-        cached = (w, _weight_matrix(template.skin_idx, w, len(template.bone_names)))
+        J = len(template.bone_names)
+        cached = (w, _weight_matrix(template.skin_idx, w, J),
+                  _weight_matrix(template.skin_idx, template.skin_w, J).T.tocsr())
         template.__dict__["_fit_weights"] = cached
     return cached
 
@@ -209,10 +255,10 @@ def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTem
         (V, 3, 3) float32 rotations.
     """
     if template.has_skinning:
-        w, wm = _fit_weights(template)
+        w, wm, bm = _fit_weights(template)
         rot = bone_rotations(posed, canonical, template.skin_idx, w, template.bone_parents, min_weight=0.1,
                              weight_matrix=wm)
-        return blend_rotations(rot, template.skin_idx, template.skin_w)
+        return blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=bm)
     return one_ring_vtransf(posed, canonical, template.faces)
 
 

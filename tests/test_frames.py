@@ -7,7 +7,8 @@ import time
 import numpy as np
 
 from drape.frames import (bone_rotations, bone_rotations_reference, estimate_vtransf, kabsch, one_ring_vtransf,
-                          polar_rotation, polar_rotation_newton, rotation_angle_deg, skinning_vtransf)
+                          polar_rotation, polar_rotation_newton, polar_rotation_newton_reference, rotation_angle_deg,
+                          skinning_vtransf)
 from drape.normalise import axis_angle_matrix, body_frame
 
 
@@ -25,7 +26,38 @@ def test_polar_newton_matches_svd_reference():
     r = _random_rotations(200, rng)
     m = 0.6 * r + 0.4 * (r @ _random_rotations(200, rng) * 0.3 + r * 0.7)  # blends near SO(3)
     np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation(m), atol=1e-7)
+    np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation_newton_reference(m), atol=1e-9)
     assert np.allclose(np.linalg.det(polar_rotation(m)), 1)
+
+
+def test_scaled_newton_on_harder_blends_and_any_leading_shape():
+    """Blends far from SO(3) (singular values down to ~0.2: opposite rotations mixed) converge to the
+    SVD's answer too, and the leading axes are kept."""
+    rng = np.random.default_rng(5)
+    r1, r2 = _random_rotations(300, rng), _random_rotations(300, rng)
+    t = rng.uniform(0, 1, (300, 1, 1))
+    m = t * r1 + (1 - t) * r2
+    keep = np.linalg.det(m) > 0.05  # the iteration needs det > 0 (blends of skinning weights have it)
+    m = m[keep]
+    np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation(m), atol=1e-8)
+    m4 = m[:12].reshape(3, 4, 3, 3)
+    assert polar_rotation_newton(m4).shape == (3, 4, 3, 3)
+    np.testing.assert_allclose(polar_rotation_newton(m4), polar_rotation(m4), atol=1e-8)
+    assert polar_rotation_newton(np.zeros((0, 3, 3))).shape == (0, 3, 3)
+
+
+def test_sparse_blend_equals_the_reference_blend(anny_template):
+    from drape.frames import _weight_matrix, blend_rotations
+
+    tpl = anny_template
+    rng = np.random.default_rng(6)
+    rot = _random_rotations(len(tpl.bone_names), rng)
+    rot = polar_rotation(np.eye(3) + 0.3 * (rot - np.eye(3)))  # moderate bone rotations
+    bm = _weight_matrix(tpl.skin_idx, tpl.skin_w, len(tpl.bone_names)).T.tocsr()
+    fast = blend_rotations(rot, tpl.skin_idx, tpl.skin_w, blend_matrix=bm)
+    ref = blend_rotations(rot, tpl.skin_idx, tpl.skin_w, fast=False)  # gather + einsum + SVD
+    np.testing.assert_allclose(fast, ref, atol=2e-6)
+    np.testing.assert_allclose(blend_rotations(rot, tpl.skin_idx, tpl.skin_w), ref, atol=2e-6)
 
 
 def test_kabsch_recovers_a_rotation():
