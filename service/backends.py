@@ -206,8 +206,12 @@ class OpenVinoBackend(Backend):
     """The ``openvino`` runtime compiling the ONNX graphs for the CPU.
 
     * precision ``bf16``: the bf16 inference hint where the CPU has AMX-BF16 or AVX512-BF16
-      (:func:`cpu_has_bf16`), f32 otherwise (``describe()`` says which ran); every other precision
-      runs f32 (the int8 graph set is ONNX Runtime's contrib ops and is not used here).
+      (:func:`cpu_has_bf16`), f32 otherwise (``describe()`` says which ran), except for the graphs
+      in ``f32_graphs`` (default: the generator), which keep f32: in bf16 the generator's
+      instance norms over the patch grid moved its points by 5 mm on average (21 mm max) on the
+      default bundle's examples, the pose encoder + shape decoder by 0.1 mm (about what ONNX
+      Runtime int8 moves them), and bf16 made the generator no faster; every other precision runs
+      f32 (the int8 graph set is ONNX Runtime's contrib ops and is not used here).
     * the softplus chains of the exported decoder are fused into ``Softplus`` nodes before
       compiling (:func:`drape.graph_rewrite.fuse_softplus`, when ``onnx`` is installed: the
       ``openvino`` extra brings it), which OpenVINO fuses into the MatMuls;
@@ -225,7 +229,7 @@ class OpenVinoBackend(Backend):
     name = "openvino"
 
     def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU", fuse: bool = True,
-                 pin: bool = False):
+                 pin: bool = False, f32_graphs: tuple[str, ...] = ("generator",)):
         try:
             import openvino as ov
         except ImportError as e:  # pragma: no cover - depends on the install
@@ -238,6 +242,8 @@ class OpenVinoBackend(Backend):
         self.fuse = fuse
         self.pin = bool(pin)
         self.hint = "bf16" if precision == "bf16" and cpu_has_bf16() else "f32"
+        self.f32_graphs = tuple(f32_graphs)
+        self.hints: dict[str, str] = {}
         self.fused: dict[str, int] = {}
 
     def _read(self, model):
@@ -269,7 +275,9 @@ class OpenVinoBackend(Backend):
         self.fused[sname] = fused
         ins = [i.get_any_name() for i in model.inputs]
         outs = [o.get_any_name() for o in model.outputs]
-        config = {"INFERENCE_NUM_THREADS": self.threads, "INFERENCE_PRECISION_HINT": self.hint,
+        hint = "f32" if sname in self.f32_graphs else self.hint
+        self.hints[sname] = hint
+        config = {"INFERENCE_NUM_THREADS": self.threads, "INFERENCE_PRECISION_HINT": hint,
                   "ENABLE_CPU_PINNING": self.pin, "PERFORMANCE_HINT": "LATENCY"}
         compiled: dict = {}
         lock = threading.Lock()
@@ -300,7 +308,8 @@ class OpenVinoBackend(Backend):
 
     def describe(self) -> dict:
         return {"name": self.name, "runtime": f"openvino {self._ov.__version__}", "providers": [f"openvino:{self.device}"],
-                "precision": self.precision, "inference_precision": self.hint, "intra_op_threads": self.threads,
+                "precision": self.precision, "inference_precision": self.hint,
+                "graph_inference_precision": dict(self.hints), "intra_op_threads": self.threads,
                 "cpu_pinning": self.pin, "softplus_fused": dict(self.fused)}
 
 

@@ -636,12 +636,17 @@ def test_openvino_backend(bundle_dir, example):  # noqa: F811
     """DRAPE_BACKEND=openvino runs the same graphs (fp32: same points as ONNX Runtime; bf16 close)."""
     pytest.importorskip("openvino")
     body = {**example, "num_points": None}
-    with make_client(bundle_dir) as c:
+    with make_client(bundle_dir, backend="cpu") as c:  # ONNX Runtime (auto may pick OpenVINO)
         ref = np.asarray(c.post("/v1/clothe", json=body).json()["points"])
     for precision, tol in (("fp32", 1e-5), ("bf16", 2e-2)):
         with make_client(bundle_dir, backend="openvino", precision=precision) as c:
             m = c.get("/v1/model").json()
             assert m["backend"]["name"] == "openvino" and m["backend"]["precision"] == precision
+            per_graph = m["backend"]["graph_inference_precision"]
+            if m["backend"]["inference_precision"] == "bf16":  # the generator keeps f32 (backends.py)
+                assert per_graph.get("generator", "f32") == "f32" and per_graph["shape_decoder"] == "bf16"
+            else:
+                assert set(per_graph.values()) == {"f32"}
             pts = np.asarray(c.post("/v1/clothe", json=body).json()["points"])
             assert np.abs(pts - ref).max() < tol
             two = c.post("/v1/clothe/batch", json={"frames": [body, body]}).json()["frames"]  # another batch shape
