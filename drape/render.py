@@ -43,11 +43,13 @@ class Cloud:
 
 
 # ------------------------------------------------------------------------------------ views and splatting
-def view_basis(up: str = "+z", front: str = "-y", back: bool = False) -> np.ndarray:
-    """(3, 3) rows: screen right, screen up, towards the viewer (a rotation: det +1)."""
+def view_basis(up: str = "+z", front: str = "-y", back: bool = False, side: bool = False) -> np.ndarray:
+    """(3, 3) rows: screen right, screen up, towards the viewer (a rotation: det +1).
+
+    The viewer stands in front of the body, behind it (``back``) or at its left (``side``)."""
     u = np.asarray(AXES[up], np.float64)
     f = np.asarray(AXES[front], np.float64)
-    toward = -f if back else f  # the viewer stands in front (or behind)
+    toward = np.cross(u, f) if side else -f if back else f
     right = np.cross(u, toward)
     return np.stack([right, u, toward])
 
@@ -156,7 +158,7 @@ def render_panels(clouds: Sequence[Cloud | tuple], size: int = 512, radius: int 
     if not cl:
         raise ValueError("nothing to render")
     allp = np.concatenate([np.asarray(c.points, np.float64).reshape(-1, 3) for c in cl])
-    bases = {v: view_basis(up, front, back=(v == "back")) for v in views}
+    bases = {v: view_basis(up, front, back=(v == "back"), side=(v == "side")) for v in views}
     windows = {v: fit_extent(allp, b) for v, b in bases.items()}
     cap = CAPTION_PX if captions else 0
     top = TITLE_PX if title else 0

@@ -37,7 +37,7 @@ from .archive import (ARCHIVE_VERSION, QUALITY_KEYS, cloth_anchors, decode_cloth
                       sequences, write_archive)
 from .garments import GARMENTS, ClothMesh, Garment, build_cloth, get_garment, tight_top_offsets
 from .motion import FPS, HARD_MOTIONS, MOTIONS, SEATED_MOTIONS, SEGMENT_SECONDS, Segment, chain_motion
-from .scene import FLOOR_Z, Scene, ground_offsets, seat_under
+from .scene import FLOOR_Z, Scene, Seat, ground_offsets, seat_under
 from .sim import SimParams
 
 SETTLE = 0.5  # s simulated before frames are kept (cloth settled from its rest shape)
@@ -172,12 +172,13 @@ def archive_path(archive: Path, garment: str, name: str) -> Path:
 
 
 def simulate_sequence(spec: SequenceSpec, archive: Path, template: BodyTemplate, settle: float = SETTLE,
-                      stride: int = STRIDE, sim_params: SimParams | None = None, retries: int = 2,
+                      stride: int = STRIDE, sim_params: SimParams | None = None, retries: int = 1,
                       log=print) -> Path:
     """Simulate one sequence and write its archive record (:mod:`models.archive`); returns its path.
 
     A sequence that loses more than :data:`MAX_REJECTED_SHARE` of its frames to the quality gate
-    is simulated again with 50% more substeps and a 4 mm larger collider, up to ``retries`` times;
+    is simulated again with 50% more substeps and a 4 mm larger collider, up to ``retries`` times
+    (once by default: a second retry never helped in the trials and triples the cost);
     the attempt with the fewest rejected frames is kept and every attempt is recorded.
     Resumable: an existing record is returned untouched.
     """
@@ -261,7 +262,7 @@ def _simulate_once(spec: SequenceSpec, template: BodyTemplate, settle: float, st
         pos = sim.step_frame(sim.kinematic_targets(body.verts[t], vtransf[t], proxy_verts[t]), frame=t)
         if t < first_kept or (t - first_kept) % stride:
             continue
-        q = frame_quality(pos, cloth, body.verts[t], template.faces, scene, t, sim.cloth_speed())
+        q = frame_quality(pos, cloth, body.verts[t], template.faces, scene, t, sim.cloth_speed(), pinned=cloth.waist_ring)
         bad = [k for k in ("body_penetration", "floor_penetration", "seat_penetration") if q[k] > MAX_PENETRATION]
         if not q["finite"] or q["max_speed"] > params.max_speed:
             bad.append("unstable")
@@ -306,13 +307,15 @@ def build_sim_cloth(garment: Garment, rest: np.ndarray, template: BodyTemplate, 
 
 
 def frame_quality(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray, scene: Scene, frame: int,
-                  max_speed: float) -> dict:
+                  max_speed: float, pinned: np.ndarray | None = None) -> dict:
     """The quality gate's figures of one frame.
 
     ``penetration`` is the share of cloth samples that are inside the closed full-resolution body
     at any depth (particles and triangle midpoints), below the floor or inside the seat (particles,
     1 mm tolerance).  Midpoints are not held against the seat: a 3-4 cm cloth triangle draped over
-    the box's sharp edge cuts its corner by up to 2.5 cm with every particle outside.
+    the box's sharp edge cuts its corner by up to 2.5 cm with every particle outside.  ``pinned``
+    particles (the waistband, moved with the body, not simulated) are not held against the body:
+    at a 90 degree hip flex the skinned body folds over its own hip crease and over them.
     """
     from .meshquery import inside_mesh
 
@@ -322,6 +325,8 @@ def frame_quality(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: n
                 "seat_penetration": 1.0, "max_speed": float("inf")}
     samples = np.concatenate([pos, pos[cloth.faces].mean(1)])
     body = inside_mesh(samples, verts, faces)
+    if pinned is not None:
+        body[pinned] = False
     floor = samples[:, 2] < FLOOR_Z - 0.001
     seat = np.zeros(len(samples), bool)
     if scene.seat is not None and scene.seat_active is not None and scene.seat_active[frame]:
@@ -396,6 +401,8 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
     tmp = out / g.name / f".tmp-{name}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    if not (out / g.name / "garment.json").exists():  # the garment's spec travels in the archive
+        (out / g.name / "garment.json").write_text(json.dumps(g.to_json(), indent=2))
     frames = rec["frames"]
     phen = m["phenotype"]
     shape = np.array([phen[k] for k in sorted(phen)], np.float32)
@@ -482,25 +489,73 @@ def dataset_report(root: Path) -> dict:
     return report
 
 
-def render_examples(root: Path, garments, out_dir: Path, per_garment: int = 3) -> list[Path]:
-    """One PNG per garment: front/back normal-coloured renders of a few frames (normalised frame)."""
-    from drape.normalise import body_frame
+def scene_points(seat: np.ndarray | None, centre: np.ndarray, half: float = 0.55, step: float = 0.015):
+    """Points + normals of the floor around ``centre`` (3,) and of an active seat box, for pictures."""
+    g = np.arange(-half, half + 1e-9, step)
+    gx, gy = np.meshgrid(g + centre[0], g + centre[1])
+    pts = [np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, FLOOR_Z)], 1)]
+    nrm = [np.tile([0.0, 0.0, 1.0], (gx.size, 1))]
+    if seat is not None:
+        box = Seat.from_array(seat)
+        rng = np.random.default_rng(0)
+        for axis in range(3):
+            for sgn in (-1.0, 1.0):
+                if axis == 2 and sgn < 0:
+                    continue  # the bottom lies on the floor
+                n_pts = 4000
+                loc = rng.uniform(-1, 1, (n_pts, 3)) * box.half
+                loc[:, axis] = sgn * box.half[axis]
+                nl = np.zeros((n_pts, 3))
+                nl[:, axis] = sgn
+                pts.append(box.to_world_dirs(loc) + box.center)
+                nrm.append(box.to_world_dirs(nl))
+    return np.concatenate(pts).astype(np.float32), np.concatenate(nrm).astype(np.float32)
 
-    from .render import render_clouds
+
+def contact_sheet(root: Path, garment: str, out: Path, per_sheet: int = 8, size: int = 300) -> Path | None:
+    """One PNG per garment: training and test frames across motion classes, front and side views,
+    with the floor and (while sitting) the seat drawn in.  Each frame is moved so its hips are over
+    the origin (the floor stays at z = 0)."""
+    from drape.render import render_png
 
     template = BodyTemplate.load(root / "template.npz")
-    paths = []
-    for g in garments:
-        files = sorted((root / g / "train").glob("*.npz"))
-        if not files:
-            continue
-        clouds = []
-        for f in files[:: max(1, len(files) // per_garment)][:per_garment]:
+    by_motion: dict[tuple[str, str], list[Path]] = {}
+    for split in ("train", "test"):
+        for f in sorted((root / garment / split).glob("*.npz")):
             with np.load(f, allow_pickle=False) as z:
-                fr = body_frame(z["body_verts"], template)
-                clouds.append((f.stem, fr.to_local(z["scan_pc"]), fr.dirs_to_local(z["scan_n"])))
-        paths.append(render_clouds(clouds, out_dir / f"data_{g}.png", title=f"{g}: simulated scans"))
-    return paths
+                key = (split, str(z["motion"]) if "motion" in z.files else "?")
+            by_motion.setdefault(key, []).append(f)
+    if not by_motion:
+        return None
+    # seated / deepest frames are the interesting ones: take each class's frame with the lowest hips
+    picks = []
+    for (split, motion), files in sorted(by_motion.items(), key=lambda kv: (kv[0][0] != "test", kv[0][1])):
+        best, best_h = None, np.inf
+        for f in files[:: max(1, len(files) // 6)]:
+            with np.load(f, allow_pickle=False) as z:
+                h = float(z["body_verts"][template.root_vertices, 2].mean())
+            if h < best_h:
+                best, best_h = f, h
+        picks.append((split, motion, best))
+    picks = picks[:per_sheet]
+    clouds = []
+    for split, motion, f in picks:
+        with np.load(f, allow_pickle=False) as z:
+            c = z["body_verts"][template.root_vertices].mean(0)
+            c[2] = 0.0
+            seat = z["seat"] if bool(z["seat_active"]) else None
+            sp, sn = scene_points(seat, c)
+            pts = np.concatenate([z["scan_pc"], sp]) - c
+            nrm = np.concatenate([z["scan_n"], sn])
+        clouds.append((f"{split} {motion}", pts, nrm))
+    return render_png(clouds, out, size=size, radius=1, views=("front", "side"),
+                      title=f"{garment}: simulated scans (front and left side), floor and seat drawn in")
+
+
+def render_examples(root: Path, garments, out_dir: Path) -> list[Path]:
+    """:func:`contact_sheet` of every garment into ``out_dir/data_<garment>.png``."""
+    paths = [contact_sheet(root, g, out_dir / f"data_{g}.png") for g in garments]
+    return [p for p in paths if p is not None]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -551,16 +606,12 @@ def run(args: argparse.Namespace) -> int:
     tpl_path = args.template or default_template_path()
     shutil.copyfile(tpl_path, out / "template.npz")
     cfg = {"template": str(out / "template.npz"), "out": str(out), "stride": args.stride,
-           "scan_points": args.scan_points, "quiet": True}
+           "scan_points": args.scan_points, "quiet": False}
     if args.rebuild:
         paths = sequences(args.rebuild)
         if not paths:
             raise SystemExit(f"drape synth --rebuild: {args.rebuild} holds no archived sequences (<garment>/<name>.npz)")
         garments = sorted({p.parent.name for p in paths})
-        for p in paths:  # the garment spec travels in the archive
-            gj = read_archive_meta(p)["garment"]
-            (out / gj["name"]).mkdir(parents=True, exist_ok=True)
-            (out / gj["name"] / "garment.json").write_text(json.dumps(gj, indent=2))
         records = list(_pool_map(_rebuild_worker, [(str(p), cfg) for p in paths], args.jobs, "rebuild"))
     else:
         garments = sorted(GARMENTS) if args.all else (args.garment or [])
@@ -586,7 +637,3 @@ def run(args: argparse.Namespace) -> int:
             print("wrote", p)
     return 0
 
-
-def read_archive_meta(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return json.loads(str(z["meta"]))
