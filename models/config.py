@@ -152,6 +152,9 @@ class TrainConfig:
     """body points decoded per sample per step (random subset); 0 = all allowed points"""
     gt_points: int = 0
     """GT scan points per sample per step (random subset); 0 = 40000 (padded by repetition)"""
+    coverage_points: int = 0
+    """hybrid: region-2 body points decoded per sample per step for the per-frame coverage rule
+    (drape/coverage.py): those the generated garment leaves uncovered join the loss, as served; 0 = off"""
     generated_points: int = 16384
     """generator points per sample in training (grid size x K)"""
     seed: int = 42
@@ -241,6 +244,7 @@ def cpu() -> Config:
             lr_warmup=0.02,
             lr_final_fraction=0.05,
             body_points=6000,
+            coverage_points=1500,
             gt_points=8000,
             generated_points=4096,
             log_every=10,

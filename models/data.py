@@ -162,12 +162,14 @@ class FrameDataset(torch.utils.data.Dataset):
             training batches need a fixed number.
         body_points: body points per item (random subset of the allowed ones); 0 = all allowed,
             padded to P by repetition so a batch stacks.
+        coverage_points: hybrid only: region-2 candidates per item (``cand_idx`` (C,) int64) for
+            the per-frame coverage rule in the loss (:func:`models.losses.apply_coverage`).
         seed: items are a deterministic function of (seed, epoch, index).
     """
 
     def __init__(self, root: str | Path, split: str, tpl: BodyTemplate | None = None,
                  garments: list[str] | None = None, variant: str = "hybrid", flip_prob: float = 0.0,
-                 gt_points: int = 0, body_points: int = 0, seed: int = 0):
+                 gt_points: int = 0, body_points: int = 0, seed: int = 0, coverage_points: int = 0):
         self.root = Path(root)
         self.tpl = tpl if tpl is not None else load_template(root)
         self.garment_names = list(garments) if garments else list_garments(root)
@@ -176,6 +178,7 @@ class FrameDataset(torch.utils.data.Dataset):
         self.flip_prob = flip_prob
         self.gt_points = gt_points
         self.body_points = body_points
+        self.coverage_points = coverage_points if variant == "hybrid" else 0
         self.seed = seed
         self.epoch = 0
         self.items: list[tuple[int, Path]] = []
@@ -208,6 +211,11 @@ class FrameDataset(torch.utils.data.Dataset):
         allowed = np.flatnonzero(labels != 2) if self.variant == "hybrid" else np.arange(len(labels))
         k = self.body_points or self.tpl.num_points
         s["point_idx"] = allowed[_choose(rng, len(allowed), k)] if k != len(allowed) else allowed
+        if self.coverage_points:
+            loose = np.flatnonzero(labels == 2)
+            if not len(loose):  # nothing loose: candidates repeat decoded points, always covered by them
+                loose = s["point_idx"]
+            s["cand_idx"] = loose[_choose(rng, len(loose), self.coverage_points)]
         s["garment"] = gi
         s["flipped"] = flipped
         s["scan_name"] = path.stem

@@ -68,6 +68,49 @@ def normal_weight(cfg: LossConfig, progress: float) -> float:
     return cfg.w_nml * (1.0 if progress >= cfg.nml_start else cfg.nml_pre_factor)
 
 
+def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tensor]:
+    """The per-frame coverage rule in the loss: the loss sees what the service serves.
+
+    ``out``'s body rows ``q:`` are region-2 candidates.  Those the generated garment leaves
+    uncovered (:func:`drape.coverage.uncovered`, decided without gradient) stay as deformed body
+    points; a covered one is replaced by its nearest generated point, so the prediction keeps a
+    fixed size per batch (the duplicate counts twice in the prediction-to-scan term, once in the
+    other).
+
+    Args:
+        out: model output with body_points/body_normals/body_offsets (B, q + C, 3) and
+            gen_points/gen_normals (B, G, 3).
+    Returns:
+        a new dict with the same keys and shapes.
+    """
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from drape.coverage import uncovered
+
+    if "gen_points" not in out or out["body_points"].shape[1] == q:
+        return out
+    bp, bn, gp, gn = (out[k] for k in ("body_points", "body_normals", "gen_points", "gen_normals"))
+    cand = bp[:, q:].detach().cpu().numpy()
+    g = gp.detach().cpu().numpy()
+    g_n = gn.detach().cpu().numpy()
+    keep = np.zeros(cand.shape[:2], bool)
+    near = np.zeros(cand.shape[:2], np.int64)
+    for b in range(len(cand)):
+        keep[b] = uncovered(cand[b], g[b], g_n[b])
+        near[b] = cKDTree(g[b]).query(cand[b])[1]
+    keep_t = torch.as_tensor(keep, device=bp.device)[..., None]
+    near_t = torch.as_tensor(near, device=bp.device)[..., None].expand(-1, -1, 3)
+    res = dict(out)
+    res["body_points"] = torch.cat([bp[:, :q], torch.where(keep_t, bp[:, q:], gp.gather(1, near_t))], 1)
+    res["body_normals"] = torch.cat([bn[:, :q], torch.where(keep_t, bn[:, q:], gn.gather(1, near_t))], 1)
+    res["body_offsets"] = torch.cat([out["body_offsets"][:, :q],
+                                     torch.where(keep_t, out["body_offsets"][:, q:], torch.zeros_like(
+                                         out["body_offsets"][:, q:]))], 1)
+    res["coverage_kept"] = torch.as_tensor(float(keep.mean()))
+    return res
+
+
 def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: LossConfig,
                progress: float) -> tuple[torch.Tensor, dict[str, float]]:
     """All terms of one batch.
@@ -97,4 +140,6 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
     logs = {k: float(v.detach()) for k, v in terms.items()}
     logs["loss"] = float(loss.detach())
+    if "coverage_kept" in out:
+        logs["coverage_kept"] = float(out["coverage_kept"])
     return loss, logs

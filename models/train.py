@@ -38,7 +38,7 @@ from drape.template import BodyTemplate
 
 from .config import VARIANTS, Config, from_dict, override, preset, to_dict
 from .data import FrameDataset, Garment, collate, list_garments, load_garment, load_template
-from .losses import normal_weight, total_loss
+from .losses import apply_coverage, normal_weight, total_loss
 from .networks import DrapeModel, count_parameters, table_buffer_keys, unit_grid
 from .precompute import load_or_compute, template_digest
 
@@ -393,7 +393,8 @@ def train(args: argparse.Namespace) -> int:
 
     t = cfg.train
     ds = FrameDataset(args.data, "train", tpl, garment_names, variant=variant, flip_prob=t.flip_prob,
-                      gt_points=t.gt_points or 40000, body_points=t.body_points, seed=t.seed)
+                      gt_points=t.gt_points or 40000, body_points=t.body_points, seed=t.seed,
+                      coverage_points=t.coverage_points)
     per_proc = max(1, t.batch_size // world)
     if per_proc < 2 and variant != "deform-only":
         # the part encoder's global feature is BatchNorm'ed over the batch (reference layout)
@@ -470,10 +471,15 @@ def train(args: argparse.Namespace) -> int:
             for g in optimizer.param_groups:
                 g["lr"] = g["initial_lr"] * sch["lr_factor"]
             batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+            idx = batch["point_idx"]
+            if "cand_idx" in batch:  # the coverage candidates are decoded with the other body points
+                idx = torch.cat([idx, batch["cand_idx"]], 1)
             with autocast(cfg, device):
                 out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
-                           batch["point_idx"], grid if model.generator is not None else None)
+                           idx, grid if model.generator is not None else None)
             out_ = {k: v.float() for k, v in out_.items()}  # losses (nearest neighbours, sums) in fp32
+            if "cand_idx" in batch:
+                out_ = apply_coverage(out_, batch["point_idx"].shape[1])
             loss, logs = total_loss(out_, batch, cfg.loss, step / total)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

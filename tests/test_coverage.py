@@ -56,3 +56,27 @@ def test_engine_applies_the_rule(fake_bundle_dir):  # noqa: F811
     assert (a.labels == 1).sum() < (c.labels == 1).sum()
     assert (c.labels == 2).sum() <= (a.labels == 2).sum()
     assert len(c.points) == len(c.normals) == len(c.labels)
+
+
+def test_training_loss_sees_the_served_candidates():
+    torch = __import__("pytest").importorskip("torch")
+    from models.losses import apply_coverage
+
+    rng = np.random.default_rng(3)
+    gen, gn = _sphere(500, 0.3, rng)
+    inner, _ = _sphere(4, 0.2, rng)  # covered: replaced by generated points
+    outer, on = _sphere(4, 0.5, rng)  # uncovered: kept as deformed body points
+    body = np.concatenate([rng.normal(size=(6, 3)), inner, outer])
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))[None]  # noqa: E731
+    out = {"body_points": t(body).requires_grad_(), "body_normals": t(np.tile([0, 0, 1.0], (14, 1))),
+           "body_offsets": t(np.ones((14, 3))), "gen_points": t(gen).requires_grad_(), "gen_normals": t(gn)}
+    res = apply_coverage(out, 6)
+    bp = res["body_points"][0].detach().numpy()
+    assert res["body_points"].shape == (1, 14, 3) and float(res["coverage_kept"]) == 0.5
+    np.testing.assert_allclose(bp[:6], body[:6], atol=1e-6)
+    np.testing.assert_allclose(bp[10:], outer, atol=1e-6)
+    d = np.linalg.norm(gen[None] - bp[6:10, None], axis=-1).min(1)
+    assert d.max() < 1e-6, "covered candidates become their nearest generated points"
+    assert (res["body_offsets"][0, 6:10] == 0).all()
+    res["body_points"].sum().backward()  # gradients reach both the kept body rows and the generator
+    assert out["gen_points"].grad.abs().sum() > 0 and out["body_points"].grad[0, 10:].abs().sum() > 0
