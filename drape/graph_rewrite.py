@@ -14,6 +14,15 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   fuses into the preceding MatMul (one pass instead of five over a (Q, 128) tensor).  ONNX
   Runtime's CPU Softplus kernel is slower than the five-op chain (docs/PERFORMANCE.md), so only the
   OpenVINO backend applies it, at load time.  Max difference: about 1e-7 per value.
+* :func:`split_corner_sums` -- the decoder's barycentric interpolations (gather the 3Q corners,
+  reshape, multiply, ReduceSum over the middle axis) as three gathers and a weighted sum; same
+  values (bit-identical on ONNX Runtime for the default bundle).
+* :func:`rewrite_generator` = :func:`drop_se_means` (a squeeze-excite mean of an AdaIN output
+  ``N * S + T`` is ``T``: the instance-normalised ``N`` has mean 0) + :func:`affine_instance_norm`
+  (the first layer is affine in the (M, 2) grid, so its instance norm comes from the grid's 2 x 2
+  covariance); about 1e-6 of the generator's points, its own float32 noise level.
+
+``export.rewrite`` applies gather_points, split_corner_sums and rewrite_generator to a bundle.
 """
 
 from __future__ import annotations

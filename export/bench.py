@@ -382,7 +382,7 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
 
     import onnx
 
-    from drape.graph_rewrite import gather_points
+    from drape.graph_rewrite import gather_points, rewrite_generator, split_corner_sums
     from drape.bundle_format import sha256_file
     from export.graphs import export_modules, graph_specs
     from export.onnx_export import to_onnx
@@ -418,9 +418,13 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
     for g in mods:
         log(f"paper: exporting {g}")
         to_onnx(mods[g], args[g], specs[g], dst / f"{g}.onnx", "dynamo", 18, g)
-        if g == "shape_decoder":
+        if g in ("shape_decoder", "generator"):  # the rewrites export.rewrite gives the default bundle
             m = onnx.load(str(dst / f"{g}.onnx"))
-            gather_points(m, bundle.template.num_points)
+            if g == "shape_decoder":
+                gather_points(m, bundle.template.num_points)
+                split_corner_sums(m)
+            else:
+                rewrite_generator(m)
             onnx.save(m, str(dst / f"{g}.onnx"))
         e = man["graphs"][g]
         e["sha256"], e["bytes"] = sha256_file(dst / f"{g}.onnx"), (dst / f"{g}.onnx").stat().st_size
