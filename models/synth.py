@@ -50,10 +50,27 @@ SEAT_APPEARS_BELOW = 0.08  # m: the seat exists while the hips are this close to
 TRAIN_CYCLE = ("walk", "kick_front", "turn", "squat", "run", "sit", "side_step", "kneel", "arm_swing",
                "wide_stance", "random", "step_over", "lunge", "kick_side", "run_long", "walk_turn", "sit_stand")
 assert set(TRAIN_CYCLE) == set(MOTIONS)
+#: motions a garment cannot follow: the simulated cloth ends up inside the legs (the gate rejects
+#: 60-100% of the frames, more substeps do not help), measured by simulating each class alone
+#: (docs/DATA.md).  A floor-length dress and a tight pencil skirt do not allow long strides, high
+#: kicks or deep squats in reality either.
+GARMENT_EXCLUDED_MOTIONS = {
+    "floor_dress": ("run", "run_long", "kick_front", "kick_side", "squat", "step_over"),
+    "pencil_skirt": ("run", "run_long", "kick_front", "kick_side", "squat", "step_over", "wide_stance", "lunge"),
+}
+
+
+def garment_motions(garment: str) -> tuple[str, ...]:
+    """The motion classes simulated for a garment, in :data:`TRAIN_CYCLE` order."""
+    bad = GARMENT_EXCLUDED_MOTIONS.get(garment, ())
+    return tuple(m for m in TRAIN_CYCLE if m not in bad)
+
+
 #: test sequences (chains), each with a hard class; bodies and motion parameters are new
 TEST_CHAINS = (("walk", "kick_front"), ("squat", "turn"), ("sit",), ("random", "wide_stance"),
                ("kneel", "walk_turn"), ("run_long", "kick_side"))
 DEFAULT_ARCHIVE = Path(__file__).parent / "archive" / "default"
+BUILD_ORDER = ("knee_skirt", "short_flared_skirt", "floor_dress", "pencil_skirt")
 DEFAULT_TRAIN_SEQUENCES, DEFAULT_TEST_SEQUENCES = 12, 4
 
 
@@ -340,31 +357,36 @@ def plan(garments, train_sequences: int, test_sequences: int, seed: int = 0,
          segments_per_sequence: int = 3) -> list[SequenceSpec]:
     """Every sequence of the dataset: chained motions, a new body (seed) for each.
 
-    Training sequences walk through :data:`TRAIN_CYCLE` (every class is seen by every garment
-    when ``train_sequences * segments_per_sequence`` covers it); each test sequence comes from
-    :data:`TEST_CHAINS` (a hard class in each), with its own seeds, so neither bodies nor motion
-    parameters are shared with training.
+    Training sequences walk through the garment's classes (:func:`garment_motions`: every one is
+    seen when ``train_sequences * segments_per_sequence`` covers them); each test sequence comes
+    from the :data:`TEST_CHAINS` the garment allows (a hard class in each), with its own seeds, so
+    neither bodies nor motion parameters are shared with training.  Garments are simulated one
+    after the other (knee skirt first), so a partial build holds whole garments.
     """
     specs = []
     for gi, gname in enumerate(garments):
         g = gname if isinstance(gname, Garment) else get_garment(gname)
-        n = len(TRAIN_CYCLE)
+        cycle = garment_motions(g.name)
+        n = len(cycle)
+        chains = [c for c in TEST_CHAINS if all(m in cycle for m in c)]
         for i in range(train_sequences):
             s = seq_seed(seed, g.name, i)
             rng = np.random.default_rng(s)
-            names = [TRAIN_CYCLE[(segments_per_sequence * i + 5 * gi + k) % n] for k in range(segments_per_sequence)]
+            names = [cycle[(segments_per_sequence * i + 5 * gi + k) % n] for k in range(segments_per_sequence)]
             segs = [Segment(m, SEGMENT_SECONDS.get(m, 1.4), int(rng.integers(2**31)), bool(rng.random() < 0.5))
                     for m in names]
             specs.append(SequenceSpec(g, i, "train", segs, s))
         for k in range(test_sequences):
             s = seq_seed(seed, g.name, 100 + k)
             rng = np.random.default_rng(s)
-            names = TEST_CHAINS[(k + gi) % len(TEST_CHAINS)]
+            names = chains[(k + gi) % len(chains)]
             segs = [Segment(m, SEGMENT_SECONDS.get(m, 1.4), int(rng.integers(2**31)), bool(rng.random() < 0.5))
                     for m in names]
             specs.append(SequenceSpec(g, 100 + k, "test", segs, s))
-    # longest simulations first so the two workers finish together
-    return sorted(specs, key=lambda sp: -(sp.garment.rings * sum(x.duration for x in sp.segments)))
+    # garment by garment (a partial build is useful), longest simulations first within each
+    order = {g: i for i, g in enumerate(BUILD_ORDER)}
+    return sorted(specs, key=lambda sp: (order.get(sp.garment.name, len(order)),
+                                         -sum(x.duration for x in sp.segments)))
 
 
 def _worker(job):

@@ -87,13 +87,14 @@ def test_chained_motion_is_smooth_and_starts_at_rest():
 
 
 def test_default_plan_covers_every_motion_and_body():
-    from models.synth import DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES, SETTLE, plan
+    from models.synth import DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES, SETTLE, garment_motions, plan
 
     specs = plan(["knee_skirt", "floor_dress"], DEFAULT_TRAIN_SEQUENCES, DEFAULT_TEST_SEQUENCES)
     for g in ("knee_skirt", "floor_dress"):
         train = [s for s in specs if s.garment.name == g and s.split == "train"]
         test = [s for s in specs if s.garment.name == g and s.split == "test"]
-        assert {seg.name for s in train for seg in s.segments} == set(MOTIONS)
+        assert {seg.name for s in train for seg in s.segments} == set(garment_motions(g))
+        assert set(garment_motions("knee_skirt")) == set(MOTIONS) and len(garment_motions(g)) >= 11
         assert len({s.seed for s in train + test}) == len(train) + len(test), "a new body for every sequence"
         # kept motion: the chain (segments overlap by their 0.4 s blends) after the settle
         seconds = sum(sum(x.duration for x in s.segments) - 0.4 * (len(s.segments) - 1) - SETTLE for s in train)
