@@ -431,7 +431,7 @@ class PatchDecoder(nn.Module):
             mean, std = params[:, off:off + w], params[:, off + w:off + 2 * w]
             off += 2 * w
             x = torch.relu(se(bn(adain(lin(x), mean, std))))
-        if torch.is_autocast_enabled(x.device.type):
+        if x.device.type in ("cpu", "cuda") and torch.is_autocast_enabled(x.device.type):  # not on "meta"
             # mixed-precision training: the absolute xyz come out of this layer, and bf16 would
             # round them to ~4 mm at 1 m, so the output layer runs in fp32
             with torch.autocast(x.device.type, enabled=False):

@@ -303,7 +303,7 @@ def heldout_metrics(model: DrapeModel, ds: FrameDataset, indices: list[int], cfg
     (cd x1e-4 m^2, nml x1e-1).  Leaves the model in train mode."""
     from drape.metrics import frame_metrics, summarise
 
-    from .evaluate import FAIR_POINTS, predict, select_points
+    from .predict import FAIR_POINTS, predict, select_points
 
     was_training = model.training
     model.eval()
@@ -409,7 +409,11 @@ def train(args: argparse.Namespace) -> int:
     loader = torch.utils.data.DataLoader(ds, batch_size=per_proc, sampler=sampler, collate_fn=collate,
                                          num_workers=t.num_workers, drop_last=len(ds) >= per_proc * world,
                                          worker_init_fn=_one_thread_worker if t.num_workers else None,
-                                         pin_memory=device.type == "cuda")
+                                         pin_memory=device.type == "cuda",
+                                         # workers fork from a clean server process, not from this one: a
+                                         # process with other libraries' threads alive (OpenVINO's, Warp's)
+                                         # can crash when forked (the whole suite segfaulted here)
+                                         multiprocessing_context="forkserver" if t.num_workers else None)
     if len(loader) == 0:
         raise SystemExit(f"drape train: no training batches ({len(ds)} frames, {world} process(es))")
     total = t.steps or t.epochs * len(loader)
