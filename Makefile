@@ -16,9 +16,17 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 env: $(VENV)/.installed
 
 ## Create the full environment if missing and run the whole test suite.
+## Two pytest processes: the serving side (ONNX Runtime, OpenVINO, uvicorn, nginx, Chromium) and the
+## training side (torch, Anny, Warp, Newton).  In one long process with all of them loaded the suite
+## died of a segmentation fault near its end, at a different test each time.
+SERVING_TESTS = $(wildcard tests/test_service_*.py) tests/test_deploy.py tests/test_docker.py tests/test_viewer.py \
+	tests/test_bundle.py tests/test_bundle_manifest.py tests/test_merge.py tests/test_conftest_skips.py \
+	tests/test_eval_bundle.py tests/test_coverage.py tests/test_render.py tests/test_rewrite.py tests/test_bench.py \
+	tests/test_triton.py
 test: $(VENV)/.installed
 	scripts/install-system-deps.sh
-	$(VENV)/bin/python -m pytest -q tests
+	$(VENV)/bin/python -m pytest -q $(SERVING_TESTS)
+	$(VENV)/bin/python -m pytest -q tests $(addprefix --ignore=,$(SERVING_TESTS))
 
 $(SERVE_VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(SERVE_VENV)/bin/python || $(PY) -m venv $(SERVE_VENV)
