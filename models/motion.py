@@ -206,8 +206,11 @@ def _raw_motion(name: str, T: int, rng: np.random.Generator):
     if name in ("squat", "sit", "kneel"):
         s = _hold(t, 0.8 * dur / 2.2, 0.8 * dur / 2.2, dur)
         if name == "squat":
-            depth = rng.uniform(0.8, 1.0)
-            hip, knee, ank = -105 * depth, 125 * depth, -25 * depth
+            # thighs near horizontal; a deeper knee bend (125 deg) folds the calf onto the thigh,
+            # the skinned body self-intersects there and the cloth caught in the fold ends up inside
+            # it (the gate rejected 96% of such frames of a knee skirt, re-simulated or not)
+            depth = rng.uniform(0.85, 1.0)
+            hip, knee, ank = -90 * depth, 100 * depth, -22 * depth
             ang = {}
             for side, sgn in ((".L", 1.0), (".R", -1.0)):
                 ang["upperleg01" + side] = _x(hip * s, -sgn * 12 * s)
