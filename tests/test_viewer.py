@@ -14,10 +14,6 @@ import io
 import os
 import re
 import shutil
-import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -25,6 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.live import LiveServer
 from tests.service_fixtures import fake_bundle_dir  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,42 +32,13 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-back
                   "--enable-unsafe-swiftshader", "--window-size=1100,760"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def server(fake_bundle_dir, tmp_path_factory):  # noqa: F811
-    port = _free_port()
-    log = tmp_path_factory.mktemp("viewer") / "server.log"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_LOG_FORMAT": "json"}
-    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(fake_bundle_dir), "--host", "127.0.0.1",
-           "--port", str(port), "--warmup", "blocking", "--log-level", "warning"]
-    with open(log, "wb") as f:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    while time.time() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"server exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    else:
-        proc.kill()
-        pytest.fail(f"server not ready after 90 s:\n{log.read_text()[-3000:]}")
-    yield {"url": url, "proc": proc, "log": log}
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(10)
+def server(fake_bundle_dir):  # noqa: F811
+    """A real ``drape serve`` of the fake bundle on loopback (:class:`tests.live.LiveServer`)."""
+    with LiveServer(fake_bundle_dir, timeout=90, warmup="blocking", threads=0) as srv:
+        if srv.proc.poll() is not None:
+            pytest.fail(f"server exited with {srv.proc.returncode}:\n{srv.log()[-3000:]}")
+        yield {"url": srv.url, "proc": srv.proc}
 
 
 # ------------------------------------------------------------------------------------ the served files
