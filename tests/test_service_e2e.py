@@ -8,7 +8,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,44 +17,20 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.live import LiveServer
 from tests.service_fixtures import bundle_dir  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def server(bundle_dir, tmp_path_factory):  # noqa: F811
-    port = _free_port()
-    log = tmp_path_factory.mktemp("e2e") / "server.log"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_LOG_FORMAT": "json"}
-    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle_dir), "--host", "127.0.0.1", "--port",
-           str(port), "--warmup", "blocking", "--log-level", "info", "--drain-s", "1.5"]
-    with open(log, "wb") as f:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    while time.time() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"server exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    else:
-        proc.kill()
-        pytest.fail(f"server not ready after 90 s:\n{log.read_text()[-3000:]}")
-    yield {"url": url, "proc": proc, "log": log}
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(10)
+def server(bundle_dir):  # noqa: F811
+    """A real ``drape serve`` on loopback (:class:`tests.live.LiveServer`), JSON logs, 1.5 s drain."""
+    with LiveServer(bundle_dir, timeout=90, warmup="blocking", threads=0, log_format="json", log_level="info",
+                    drain_s=1.5) as srv:
+        if srv.proc.poll() is not None:
+            pytest.fail(f"server exited with {srv.proc.returncode}:\n{srv.log()[-3000:]}")
+        yield {"url": srv.url, "proc": srv.proc, "srv": srv}
 
 
 def test_e2e_client_all_transports(server):
@@ -121,7 +96,7 @@ def test_e2e_logs_are_structured(server):
     httpx.post(server["url"] + "/v1/clothe", content=b"xx", headers={"content-type": "application/octet-stream",
                                                                       "x-request-id": "e2e-req-1"})
     time.sleep(0.3)
-    lines = [json.loads(ln) for ln in server["log"].read_text().splitlines() if ln.startswith("{")]
+    lines = [json.loads(ln) for ln in server["srv"].log().splitlines() if ln.startswith("{")]
     mine = [ln for ln in lines if ln.get("request_id") == "e2e-req-1"]
     assert mine and mine[-1]["status"] == 422 and mine[-1]["route"] == "/v1/clothe"
 
@@ -136,7 +111,7 @@ def test_e2e_sigterm_drains_then_exits(server):
     assert httpx.get(server["url"] + "/healthz", timeout=2).status_code == 200
     # uvicorn re-raises the captured SIGTERM after its graceful shutdown
     assert proc.wait(30) in (0, -signal.SIGTERM)
-    assert "shutting down" in server["log"].read_text()
+    assert "shutting down" in server["srv"].log()
 
 
 def test_serving_does_not_import_torch(bundle_dir):  # noqa: F811
