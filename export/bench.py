@@ -52,6 +52,19 @@ ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
 STAGES = ("pose_encoder", "shape_decoder", "generator")
 
 
+def _clients(worker, conc: int, lat: list[float]) -> dict:
+    """Run ``worker`` in ``conc`` threads at once (each appends latencies, ms, to ``lat``): p50, p95, FPS, count."""
+    ts = [threading.Thread(target=worker) for _ in range(conc)]
+    t0 = time.perf_counter()
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    wall = time.perf_counter() - t0
+    s = _stats(lat)
+    return {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2), "n": len(lat)}
+
+
 def _stats(xs: list[float]) -> dict:
     xs = sorted(xs)
     q = lambda p: xs[min(len(xs) - 1, int(round(p * (len(xs) - 1))))]  # noqa: E731
@@ -497,15 +510,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                         fn(c)
                         with lock:
                             lat.append((time.perf_counter() - t) * 1e3)
-            ts = [threading.Thread(target=worker) for _ in range(conc)]
-            t0 = time.perf_counter()
-            for t in ts:
-                t.start()
-            for t in ts:
-                t.join()
-            wall = time.perf_counter() - t0
-            s = _stats(lat)
-            return {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2), "n": len(lat)}
+            return _clients(worker, conc, lat)
 
         for name, fn in (("binary", binary), ("json", js)):
             for conc in concurrency:
@@ -534,15 +539,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                             if i:
                                 with lock:
                                     lat.append((time.perf_counter() - t) * 1e3)
-                ts = [threading.Thread(target=worker) for _ in range(conc)]
-                t0 = time.perf_counter()
-                for t in ts:
-                    t.start()
-                for t in ts:
-                    t.join()
-                wall = time.perf_counter() - t0
-                s = _stats(lat)
-                ws_res[str(conc)] = {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2)}
+                res = _clients(worker, conc, lat)
+                del res["n"]
+                ws_res[str(conc)] = res
             out["websocket"] = ws_res
         except ImportError:
             out["websocket"] = "websockets not installed"
