@@ -79,14 +79,6 @@ def seq_seed(seed: int, garment: str, index: int) -> int:
     return int.from_bytes(h[:4], "little")
 
 
-def inside_body(points: np.ndarray, verts: np.ndarray, normals: np.ndarray, tree: cKDTree,
-                depth: float = 0.0) -> np.ndarray:
-    """(N,) bool: points behind the surface of a closed body (nearest vertex + its normal)."""
-    dist, idx = tree.query(points, k=1)
-    signed = np.einsum("ij,ij->i", points - verts[idx], normals[idx])
-    return (signed < -depth) & (dist < 0.05)
-
-
 class Coverage:
     """Which body points lie under the garment, from the cloth's oriented particles.
 
