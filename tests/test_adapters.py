@@ -7,10 +7,7 @@ in the official file's layout; and the service clothes a SOMA body end to end ov
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -170,64 +167,44 @@ def test_smplx_model_file_reader_on_a_stand_in(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ the service
-def test_service_clothes_a_soma_body_over_http(soma_adapter, bodies, tmp_path):
+def test_service_clothes_a_soma_body_over_http(soma_adapter, bodies):
     """A real uvicorn with DRAPE_ADAPTERS: GET /v1/templates, a SOMA body clothed (matched by vertex
     count and by name), its answer near the directly clothed Anny body, and the 4xx naming counts."""
     import httpx
 
-    from tests.test_service_e2e import _free_port
+    from tests.live import LiveServer
 
-    port = _free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_ADAPTERS": str(soma_adapter.parent),
-           "DRAPE_LOG_FORMAT": "json"}
-    log = tmp_path / "server.log"
-    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(BUNDLE), "--host", "127.0.0.1", "--port", str(port),
-           "--warmup", "off"]
-    with open(log, "wb") as fh:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline:
-            assert proc.poll() is None, log.read_text()[-3000:]
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        with httpx.Client(base_url=url, timeout=120) as c:
-            t = c.get("/v1/templates").json()
-            assert t["default"] == "anny-default"
-            by = {e["name"]: e for e in t["templates"]}
-            assert by["anny-default"]["num_verts"] == 13718 and by["soma"]["num_verts"] == 18056
-            assert by["soma"]["up"] == "z" and by["soma"]["adapter"] is True
-            anny, soma = bodies
-            shift = np.array([0.4, -1.0, 0.2], np.float32)  # anywhere in the world
-            opts = {"garment": "knee_skirt", "num_points": None, "selection": "fps"}
-            direct = c.post("/v1/clothe", json={"vertices": (anny[2] + shift).tolist(), **opts})
-            via = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), **opts})
-            named = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), "template": "soma",
-                                               "num_points": 500})
-            assert direct.status_code == via.status_code == named.status_code == 200, via.text
-            d, v = direct.json(), via.json()
-            pd, pv = np.asarray(d["points"]), np.asarray(v["points"])
-            from scipy.spatial import cKDTree
+    with LiveServer(BUNDLE, api_key="", adapters=soma_adapter.parent, log_format="json", warmup="off") as srv, \
+            httpx.Client(base_url=srv.url, timeout=120) as c:
+        assert srv.proc.poll() is None, srv.log()[-3000:]
+        t = c.get("/v1/templates").json()
+        assert t["default"] == "anny-default"
+        by = {e["name"]: e for e in t["templates"]}
+        assert by["anny-default"]["num_verts"] == 13718 and by["soma"]["num_verts"] == 18056
+        assert by["soma"]["up"] == "z" and by["soma"]["adapter"] is True
+        anny, soma = bodies
+        shift = np.array([0.4, -1.0, 0.2], np.float32)  # anywhere in the world
+        opts = {"garment": "knee_skirt", "num_points": None, "selection": "fps"}
+        direct = c.post("/v1/clothe", json={"vertices": (anny[2] + shift).tolist(), **opts})
+        via = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), **opts})
+        named = c.post("/v1/clothe", json={"vertices": (soma[2] + shift).tolist(), "template": "soma",
+                                           "num_points": 500})
+        assert direct.status_code == via.status_code == named.status_code == 200, via.text
+        d, v = direct.json(), via.json()
+        pd, pv = np.asarray(d["points"]), np.asarray(v["points"])
+        from scipy.spatial import cKDTree
 
-            dist, _ = cKDTree(pd).query(pv)
-            assert np.median(dist) < 0.004 and np.percentile(dist, 95) < 0.015  # the same clothed body
-            assert len(named.json()["points"]) == 500
-            wrong = c.post("/v1/clothe", json={"vertices": np.zeros((100, 3)).tolist()})
-            assert wrong.status_code == 422
-            assert "(13718, 3)" in wrong.json()["detail"] and "(18056, 3)" in wrong.json()["detail"]
-            unknown = c.post("/v1/clothe", json={"vertices": soma[2].tolist(), "template": "smplx"})
-            assert unknown.status_code == 422 and "soma" in unknown.json()["detail"]
-            batch = c.post("/v1/clothe/batch", json={"frames": [{"vertices": soma[0].tolist()},
-                                                                {"vertices": anny[0].tolist()}], "num_points": 300})
-            assert batch.status_code == 200 and len(batch.json()["frames"]) == 2
-    finally:
-        proc.terminate()
-        proc.wait(20)
+        dist, _ = cKDTree(pd).query(pv)
+        assert np.median(dist) < 0.004 and np.percentile(dist, 95) < 0.015  # the same clothed body
+        assert len(named.json()["points"]) == 500
+        wrong = c.post("/v1/clothe", json={"vertices": np.zeros((100, 3)).tolist()})
+        assert wrong.status_code == 422
+        assert "(13718, 3)" in wrong.json()["detail"] and "(18056, 3)" in wrong.json()["detail"]
+        unknown = c.post("/v1/clothe", json={"vertices": soma[2].tolist(), "template": "smplx"})
+        assert unknown.status_code == 422 and "soma" in unknown.json()["detail"]
+        batch = c.post("/v1/clothe/batch", json={"frames": [{"vertices": soma[0].tolist()},
+                                                            {"vertices": anny[0].tolist()}], "num_points": 300})
+        assert batch.status_code == 200 and len(batch.json()["frames"]) == 2
 
 
 def test_answer_comes_back_in_the_source_frame(soma_adapter, bodies):

@@ -23,7 +23,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ import pytest
 import yaml
 
 from service.settings import Settings
+from tests.live import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -55,12 +55,6 @@ def _tool(name: str) -> str:
     if not path:
         pytest.fail(f"{name} is not installed; {INSTALL_HINT}")
     return path
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _openapi_paths() -> set[str]:
@@ -399,8 +393,8 @@ def lb():
     nginx = _tool("nginx")
     work = Path(tempfile.mkdtemp(prefix="drape-lb-"))
     work.chmod(0o755)  # nginx's workers (nobody) traverse it to their temp folders
-    replicas = [Replica(_free_port(), work / f"replica{i}.log") for i in range(2)]
-    lb_port = _free_port()
+    replicas = [Replica(free_port(), work / f"replica{i}.log") for i in range(2)]
+    lb_port = free_port()
     conf = work / "nginx.conf"
     access = work / "access.log"
     conf.write_text(render((DOCKER / "nginx.conf").read_text(), f"127.0.0.1:{lb_port}",
@@ -489,7 +483,7 @@ def test_lb_healthcheck_script(lb):
     a = lb["replicas"][0]
     hc = [sys.executable, str(DOCKER / "healthcheck.py")]
     assert subprocess.run(hc + [a.url + "/readyz"], capture_output=True, timeout=10).returncode == 0
-    dead = subprocess.run(hc + [f"http://127.0.0.1:{_free_port()}/readyz"], capture_output=True, timeout=10)
+    dead = subprocess.run(hc + [f"http://127.0.0.1:{free_port()}/readyz"], capture_output=True, timeout=10)
     assert dead.returncode == 1 and b"not ready" in dead.stderr
 
 

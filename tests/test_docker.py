@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import threading
 import time
@@ -21,6 +20,7 @@ import numpy as np
 import pytest
 
 from tests.deploy_checks import golden_over_binary_http
+from tests.live import free_port
 
 pytestmark = pytest.mark.skipif(os.environ.get("DRAPE_DOCKER_TEST") != "1",
                                 reason="needs the private Docker daemon of make docker-test")
@@ -47,12 +47,6 @@ def docker(*args, check=True, timeout=600, **kw) -> subprocess.CompletedProcess:
     if check and r.returncode != 0:
         raise AssertionError(f"docker {' '.join(args[:3])} ... failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
     return r
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_ready(url: str, timeout: float = 180, container: str | None = None) -> float:
@@ -118,7 +112,7 @@ def test_image_config(image):
 
 
 def test_container_healthy_and_golden_over_binary_http(image):
-    port = _free_port()
+    port = free_port()
     name = _run("drape-t-run", port)
     try:
         t0 = time.time()
@@ -135,7 +129,7 @@ def test_container_healthy_and_golden_over_binary_http(image):
 
 def test_sigterm_during_request_completes_and_bundle_volume_replaces_default(image):
     """A bundle mounted as a volume + DRAPE_BUNDLE; SIGTERM while a batch runs: it completes."""
-    port = _free_port()
+    port = free_port()
     bundle = ROOT / "models" / "bundles" / "default"
     name = _run("drape-t-term", port, "-v", f"{bundle}:/bundle:ro", env={"DRAPE_BUNDLE": "/bundle", "DRAPE_DRAIN_S": "2"})
     url = f"http://127.0.0.1:{port}"
@@ -196,7 +190,7 @@ def test_compose_two_replicas_behind_nginx(image):
     sys.path.insert(0, str(ROOT / "docker"))
     from render_nginx import render
 
-    pa, pb, plb = _free_port(), _free_port(), _free_port()
+    pa, pb, plb = free_port(), free_port(), free_port()
     conf = WORK / "nginx-compose.conf"
     conf.write_text(render((ROOT / "docker" / "nginx.conf").read_text(), f"127.0.0.1:{plb}",
                            [f"127.0.0.1:{pa}", f"127.0.0.1:{pb}"], prefix="/tmp"))
