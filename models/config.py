@@ -171,6 +171,12 @@ class TrainConfig:
     """torch CPU threads per process; 0 = the CPUs this process may use, divided among the local processes"""
     autocast: Literal["off", "bf16"] = "off"
     """mixed precision of the forward pass (``torch.autocast``, CPU with AMX or CUDA); losses in fp32"""
+    variant: Variant = "hybrid"
+    """the model variant trained: ``hybrid`` (decoder + generator + cut map), ``deform-only``, ``no-cutmap``"""
+    garments: tuple[str, ...] = ()
+    """garment names trained together (one code set each); empty = every garment of the dataset"""
+    device: str = ""
+    """``cpu`` | ``cuda`` | ``cuda:N``; empty = CUDA when torch sees it, else the CPU"""
 
 
 @dataclass

@@ -218,8 +218,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="cpu", help="paper | cpu | smoke (default cpu)")
     p.add_argument("--data", help="dataset folder (template.npz + <garment>/...); required unless --plot")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--variant", default="hybrid", choices=VARIANTS)
-    p.add_argument("--garments", nargs="+", help="garment names (default: all of the dataset)")
+    p.add_argument("--variant", choices=VARIANTS, help="train.variant (default: the preset's, hybrid)")
+    p.add_argument("--garments", nargs="+", help="train.garments (default: all of the dataset)")
     p.add_argument("--steps", type=int, help="total optimiser steps (overrides the preset)")
     p.add_argument("--epochs", type=int, help="epochs (used when no step count is set)")
     p.add_argument("--seed", type=int, help="random seed (default: the preset's)")
@@ -230,7 +230,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a config field, e.g. train.batch_size=2 (repeatable)")
     p.add_argument("--threads", type=int,
                    help="torch CPU threads per process (default: train.threads, else the available CPUs / processes)")
-    p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--device", help="train.device: cpu | cuda (default: cuda when available)")
     p.add_argument("--autocast", choices=["off", "bf16"], help="mixed precision (default: the preset's train.autocast)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plot", action="store_true",
@@ -255,6 +255,14 @@ def resolve_config(args: argparse.Namespace) -> Config:
         cfg.train.seed = args.seed
     if getattr(args, "autocast", None):
         cfg.train.autocast = args.autocast
+    if getattr(args, "variant", None):
+        cfg.train.variant = args.variant
+    if getattr(args, "garments", None):
+        cfg.train.garments = tuple(args.garments)
+    if getattr(args, "device", None):
+        cfg.train.device = args.device
+    if cfg.train.variant not in VARIANTS:
+        raise SystemExit(f"drape train: train.variant must be one of {', '.join(VARIANTS)}, got {cfg.train.variant!r}")
     return cfg
 
 
@@ -342,7 +350,6 @@ def train(args: argparse.Namespace) -> int:
     rank, world, local_rank = _dist()
     out = Path(args.out)
     ckpt_path = out / "checkpoint.pt"
-    device = resolve_device(args.device, local_rank)
 
     resume = None
     if ckpt_path.exists() or (out / WEIGHTS).exists():
@@ -357,12 +364,18 @@ def train(args: argparse.Namespace) -> int:
             cfg.train.steps = args.steps
         if getattr(args, "autocast", None):
             cfg.train.autocast = args.autocast
-        variant = resume["variant"]
-        garment_names = [g["name"] for g in resume["garments"]]
+        if getattr(args, "device", None):
+            cfg.train.device = args.device
+        # a run's variant and garments are fixed (checkpoints from before they lived in the config
+        # carry them beside it)
+        cfg.train.variant = resume["variant"]
+        cfg.train.garments = tuple(g["name"] for g in resume["garments"])
     else:
         cfg = resolve_config(args)
-        variant = args.variant
-        garment_names = args.garments or list_garments(args.data)
+        if not cfg.train.garments:
+            cfg.train.garments = tuple(list_garments(args.data))
+    variant, garment_names = cfg.train.variant, list(cfg.train.garments)
+    device = resolve_device(cfg.train.device or None, local_rank)
     torch.set_num_threads(cpu_threads(cfg, args.threads))
 
     tpl = load_template(args.data)

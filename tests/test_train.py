@@ -149,6 +149,16 @@ def test_train_cli_variants_and_garment_subset(data, tmp_path):
     model, meta = train_mod.load_run(run)
     assert meta["variant"] == "no-cutmap" and model.num_garments == 1
     np.testing.assert_array_equal(model.cut_labels[0].numpy(), load_garment(data, "skirt", meta["template"]).labels)
+    cfg = json.loads((run / "config.json").read_text())["config"]["train"]
+    assert cfg["variant"] == "no-cutmap" and cfg["garments"] == ["skirt"]  # the run's config says what it trained
+    # the same choice through the one config mechanism (--set), and a wrong one named
+    run2 = tmp_path / "do"
+    assert train_cli(data, run2, "--steps", "1", "--set", "train.variant=deform-only",
+                     "--set", "train.garments=('skirt',)") == 0
+    _, meta2 = train_mod.load_run(run2)
+    assert meta2["variant"] == "deform-only" and [g["name"] for g in meta2["garments"]] == ["skirt"]
+    with pytest.raises(SystemExit, match="train.variant must be one of"):
+        train_cli(data, tmp_path / "bad", "--steps", "1", "--set", "train.variant=tight")
 
 
 # ------------------------------------------------------------------- cheaper steps, schedule, logs
