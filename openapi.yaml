@@ -1926,6 +1926,7 @@ components:
           title: Tightness
         num_generated:
           type: integer
+          minimum: 0.0
           title: Num Generated
         merged_points:
           type: integer
@@ -1935,6 +1936,7 @@ components:
             type: integer
           type: object
           title: Cut Map
+      additionalProperties: false
       type: object
       required:
       - name
@@ -1947,6 +1949,9 @@ components:
       - merged_points
       - cut_map
       title: GarmentItem
+      description: 'A garment as the manifest declares it (:class:`drape.bundle_format.GarmentSpec`), plus what
+
+        the service makes of it.'
     Garments:
       properties:
         default:

@@ -33,14 +33,15 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drape.bundle_format import (BASE_VARIANT, CONTROL_FLOW, FORMAT_VERSION, GRAPH_NAMES, LABEL_GENERATED,  # noqa: F401
-                                  MANIFEST, VARIANT_DOMAINS, GraphSpec, ManifestError, TensorInfo, TensorSpec,
+                                  MANIFEST, VARIANT_DOMAINS, GarmentSpec, GraphSpec, ManifestError, TensorInfo,
+                                  TensorSpec,
                                   expected_graph_specs, grid_shape, parse_manifest, sha256_bytes, sha256_file,
                                   unit_grid)
 from drape.template import BodyTemplate
@@ -83,20 +84,6 @@ class GraphInfo:
     @property
     def output_names(self) -> list[str]:
         return [t.name for t in self.outputs]
-
-
-@dataclass(frozen=True)
-class GarmentInfo:
-    """A garment of the bundle; ``index`` is its row in the code and cut-map arrays."""
-
-    name: str
-    index: int
-    description: str
-    length: float | None
-    flare: float | None
-    tightness: float | None
-    num_generated: int
-    meta: dict = field(default_factory=dict, compare=False)
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -234,7 +221,7 @@ class Bundle:
         manifest: the parsed manifest.json (dict).
         name, format_version, opset: from the manifest.
         template: the :class:`drape.template.BodyTemplate` the model was trained on.
-        garments: list of :class:`GarmentInfo` in index order; ``garment_names`` their names.
+        garments: the manifest's :class:`GarmentSpec` entries in index order; ``garment_names`` their names.
         code_global: (G, Cg) float32; code_local: (G, V, Cl) float32; cut_maps: (G, P) uint8
             (0 unclothed, 1 deformed, 2 generated) -- row ``garment.index``.
         examples: dict of the examples.npz arrays: vertices (E, V, 3) float32 (world frame),
@@ -320,8 +307,7 @@ class Bundle:
         V, P = tpl.num_verts, tpl.num_points
 
         # garments and codes
-        infos = [GarmentInfo(g.name, g.index, g.description, g.length, g.flare, g.tightness, g.num_generated,
-                             dict(self.manifest["garments"][i])) for i, g in enumerate(spec.garments)]
+        infos = list(spec.garments)
         G = len(infos)
         if sorted(g.index for g in infos) != list(range(G)):
             raise BundleError(MANIFEST, f"garment indices must be 0..{G - 1} once each, got {[g.index for g in infos]}")
@@ -489,7 +475,7 @@ class Bundle:
             return self.garment_names.index(garment)
         raise KeyError(f"unknown garment {garment!r}; this bundle has {', '.join(self.garment_names)}")
 
-    def garment(self, garment: str | int) -> GarmentInfo:
+    def garment(self, garment: str | int) -> GarmentSpec:
         return self.garments[self.garment_index(garment)]
 
     def codes(self, garment: str | int) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from drape.bundle_format import GarmentSpec
+
 MIX_RULE = ("weights are normalised to sum 1 and the codes interpolated; a body point is generated (region 2) if "
             "it is region 2 for any garment with weight > 0, deformed if region 1 for any of them, else "
             "unclothed (the element-wise maximum of the cut maps); generator points: the largest num_generated "
@@ -171,14 +173,11 @@ class Ready(BaseModel):
     model_config = ConfigDict(json_schema_extra={"example": {"status": "ready", "bundle": "default", "warmup_s": 2.1}})
 
 
-class GarmentItem(BaseModel):
-    name: str
-    index: int
-    description: str
-    length: float | None
-    flare: float | None
-    tightness: float | None
-    num_generated: int
+class GarmentItem(GarmentSpec):
+    """A garment as the manifest declares it (:class:`drape.bundle_format.GarmentSpec`), plus what
+    the service makes of it."""
+
+    model_config = ConfigDict(extra="forbid", strict=False)
     merged_points: int
     cut_map: dict[str, int]
 

@@ -21,8 +21,8 @@ async def garments(state: ServiceState = Depends(get_state)):
     out = []
     for i, g in enumerate(state.bundle.garments):
         cut = np.bincount(state.bundle.cut_maps[i], minlength=3)
-        out.append({"name": g.name, "index": g.index, "description": g.description, "length": g.length,
-                    "flare": g.flare, "tightness": g.tightness, "num_generated": eng.garment(i).num_generated,
+        fields = {k: getattr(g, k) for k in schemas.GarmentSpec.model_fields}
+        out.append({**fields, "num_generated": eng.garment(i).num_generated,
                     "merged_points": eng.merged_count(eng.garment(i)),
                     "cut_map": {"unclothed": int(cut[0]), "deformed": int(cut[1]), "generated": int(cut[2])}})
     return {"default": eng.default_garment, "garments": out,
