@@ -208,7 +208,9 @@ def _raw_motion(name: str, T: int, rng: np.random.Generator):
         if name == "squat":
             # thighs near horizontal; a deeper knee bend (125 deg) folds the calf onto the thigh,
             # the skinned body self-intersects there and the cloth caught in the fold ends up inside
-            # it (the gate rejected 96% of such frames of a knee skirt, re-simulated or not)
+            # it (the gate rejected 96% of such frames of a knee skirt, re-simulated or not). The trunk
+            # leans 12 deg, not 30: a 30 deg lean pinched the skirt's front between belly and thighs
+            # (the knee skirt's squat sequence lost 91% of its frames at 30 deg)
             depth = rng.uniform(0.85, 1.0)
             hip, knee, ank = -90 * depth, 100 * depth, -22 * depth
             ang = {}
@@ -216,7 +218,7 @@ def _raw_motion(name: str, T: int, rng: np.random.Generator):
                 ang["upperleg01" + side] = _x(hip * s, -sgn * 12 * s)
                 ang["lowerleg01" + side] = _x(knee * s)
                 ang["foot" + side] = _x(ank * s)
-            ang["spine04"] = _x(30 * depth * s)
+            ang["spine04"] = _x(12 * depth * s)
             ang["upperarm01.L"] = _x(-55 * s)
             ang["upperarm01.R"] = _x(-55 * s)
         elif name == "sit":
