@@ -652,7 +652,7 @@ paths:
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/ClotheRequest'
+              $ref: '#/components/schemas/FrameInput'
             example:
               vertices:
               - - 0.01
@@ -878,7 +878,7 @@ paths:
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/BatchRequest'
+              $ref: '#/components/schemas/BatchInput'
             example:
               frames:
               - vertices:
@@ -1469,7 +1469,10 @@ paths:
               order'
 components:
   schemas:
-    BatchRequest:
+    BatchInput:
+      description: 'Several bodies in one request (``frames``), with defaults for the frames that name no garment,
+
+        num_points or selection of their own.'
       example:
         frames:
         - vertices:
@@ -1487,12 +1490,6 @@ components:
             floor_dress: 0.5
             knee_skirt: 0.5
       properties:
-        frames:
-          description: 1..DRAPE_MAX_BATCH frames
-          items:
-            $ref: '#/components/schemas/Frame'
-          title: Frames
-          type: array
         garment:
           anyOf:
           - type: string
@@ -1500,14 +1497,16 @@ components:
           - $ref: '#/components/schemas/CodeGarment'
           - type: 'null'
           default: null
-          description: default for frames without one
+          description: 'a garment name, {"mix": {...}} or {"code": [...]}; default: the batch''s, else the bundle''s
+            first garment'
           title: Garment
         num_points:
           anyOf:
           - type: integer
           - type: 'null'
           default: -1
-          description: default for frames without one
+          description: 'points returned after selection; absent: the batch''s, else the bundle''s default N; null:
+            all merged points'
           title: Num Points
         selection:
           anyOf:
@@ -1517,10 +1516,19 @@ components:
             type: string
           - type: 'null'
           default: null
+          description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
+            point sampling per frame'
           title: Selection
+        frames:
+          description: 1..DRAPE_MAX_BATCH frames; garment, num_points and selection here are the defaults of the
+            frames without
+          items:
+            $ref: '#/components/schemas/FrameInput'
+          title: Frames
+          type: array
       required:
       - frames
-      title: BatchRequest
+      title: BatchInput
       type: object
     BatchResponse:
       properties:
@@ -1538,99 +1546,6 @@ components:
       - frames
       - timings_ms
       title: BatchResponse
-      type: object
-    ClotheRequest:
-      example:
-        garment: knee_skirt
-        num_points: 20000
-        selection: stable
-        vertices:
-        - - 0.01
-          - -0.02
-          - 0.95
-        - - 0.02
-          - -0.03
-          - 0.96
-        - '... V rows in all'
-      properties:
-        vertices:
-          anyOf:
-          - items:
-              items:
-                type: number
-              type: array
-            type: array
-          - type: 'null'
-          default: null
-          description: (V, 3) posed vertices, metres, template order
-          title: Vertices
-        pose:
-          anyOf:
-          - $ref: '#/components/schemas/Pose'
-          - type: 'null'
-          default: null
-          description: 'instead of vertices: Anny rig parameters'
-        canonical_vertices:
-          anyOf:
-          - items:
-              items:
-                type: number
-              type: array
-            type: array
-          - type: 'null'
-          default: null
-          description: '(V, 3) the same body in its rest pose (default: the bundle''s default body)'
-          title: Canonical Vertices
-        vtransf:
-          anyOf:
-          - items:
-              items:
-                items:
-                  type: number
-                type: array
-              type: array
-            type: array
-          - type: 'null'
-          default: null
-          description: (V, 3, 3) local-to-world rotation per vertex; estimated from posed vs canonical when absent
-          title: Vtransf
-        garment:
-          anyOf:
-          - type: string
-          - $ref: '#/components/schemas/MixGarment'
-          - $ref: '#/components/schemas/CodeGarment'
-          - type: 'null'
-          default: null
-          description: 'a garment name, {"mix": {...}} or {"code": [...]}; default: the bundle''s first garment'
-          title: Garment
-        num_points:
-          anyOf:
-          - type: integer
-          - type: 'null'
-          default: -1
-          description: 'points returned after selection; absent: the bundle''s default N; null: all merged points'
-          title: Num Points
-        selection:
-          anyOf:
-          - enum:
-            - stable
-            - fps
-            type: string
-          - type: 'null'
-          default: null
-          description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
-            point sampling per frame'
-          title: Selection
-        template:
-          anyOf:
-          - type: string
-          - type: 'null'
-          default: null
-          description: 'the body''s template: an adapter''s name from GET /v1/templates (vertices, canonical_vertices
-            and vtransf in its order, axes and units; the answer comes back in them); absent: the template whose
-            vertex count matches'
-          title: Template
-      title: ClotheRequest
       type: object
     Clothed:
       properties:
@@ -1799,9 +1714,67 @@ components:
         examples:
         - walk_000
         - sit_000
-    Frame:
-      description: One body to clothe.
+    FrameInfo:
       properties:
+        root:
+          description: world position of the body root (removed before inference, restored after)
+          items:
+            type: number
+          title: Root
+          type: array
+        yaw_deg:
+          description: yaw of the body about the up axis (undone before inference)
+          title: Yaw Deg
+          type: number
+      required:
+      - root
+      - yaw_deg
+      title: FrameInfo
+      type: object
+    FrameInput:
+      description: One body to clothe (world frame).
+      example:
+        garment: knee_skirt
+        num_points: 20000
+        selection: stable
+        vertices:
+        - - 0.01
+          - -0.02
+          - 0.95
+        - - 0.02
+          - -0.03
+          - 0.96
+        - '... V rows in all'
+      properties:
+        garment:
+          anyOf:
+          - type: string
+          - $ref: '#/components/schemas/MixGarment'
+          - $ref: '#/components/schemas/CodeGarment'
+          - type: 'null'
+          default: null
+          description: 'a garment name, {"mix": {...}} or {"code": [...]}; default: the batch''s, else the bundle''s
+            first garment'
+          title: Garment
+        num_points:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          default: -1
+          description: 'points returned after selection; absent: the batch''s, else the bundle''s default N; null:
+            all merged points'
+          title: Num Points
+        selection:
+          anyOf:
+          - enum:
+            - stable
+            - fps
+            type: string
+          - type: 'null'
+          default: null
+          description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
+            point sampling per frame'
+          title: Selection
         vertices:
           anyOf:
           - items:
@@ -1819,6 +1792,7 @@ components:
           - type: 'null'
           default: null
           description: 'instead of vertices: Anny rig parameters'
+          title: Pose
         canonical_vertices:
           anyOf:
           - items:
@@ -1843,33 +1817,6 @@ components:
           default: null
           description: (V, 3, 3) local-to-world rotation per vertex; estimated from posed vs canonical when absent
           title: Vtransf
-        garment:
-          anyOf:
-          - type: string
-          - $ref: '#/components/schemas/MixGarment'
-          - $ref: '#/components/schemas/CodeGarment'
-          - type: 'null'
-          default: null
-          description: 'a garment name, {"mix": {...}} or {"code": [...]}; default: the bundle''s first garment'
-          title: Garment
-        num_points:
-          anyOf:
-          - type: integer
-          - type: 'null'
-          default: -1
-          description: 'points returned after selection; absent: the bundle''s default N; null: all merged points'
-          title: Num Points
-        selection:
-          anyOf:
-          - enum:
-            - stable
-            - fps
-            type: string
-          - type: 'null'
-          default: null
-          description: 'stable (default): the same subset every frame, index i = the same surface point; fps: farthest
-            point sampling per frame'
-          title: Selection
         template:
           anyOf:
           - type: string
@@ -1879,24 +1826,7 @@ components:
             and vtransf in its order, axes and units; the answer comes back in them); absent: the template whose
             vertex count matches'
           title: Template
-      title: Frame
-      type: object
-    FrameInfo:
-      properties:
-        root:
-          description: world position of the body root (removed before inference, restored after)
-          items:
-            type: number
-          title: Root
-          type: array
-        yaw_deg:
-          description: yaw of the body about the up axis (undone before inference)
-          title: Yaw Deg
-          type: number
-      required:
-      - root
-      - yaw_deg
-      title: FrameInfo
+      title: FrameInput
       type: object
     GarmentItem:
       properties:

@@ -19,17 +19,18 @@ The rules, the same everywhere:
 * a batch has 1..``DRAPE_MAX_BATCH`` frames (:func:`check_batch`).
 
 Every refusal is an :class:`service.errors.ApiError` (422) that names what was expected; the
-validators raise it directly, so the messages are ours, not pydantic's.  The OpenAPI document
-describes the JSON body with :class:`service.schemas.Frame`, whose fields are these
-(``tests/test_service_requests.py`` holds them equal).
+validators raise it directly, so the messages are ours, not pydantic's.  The same models document
+the JSON bodies in the OpenAPI document: each field is annotated with its JSON type
+(:func:`as_sent`) but taken as sent, so that arrays may arrive as nested lists or as numpy arrays
+(binary bodies) and our validators, not pydantic's, check them.
 """
 
 from __future__ import annotations
 
 import re
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, ValidationError, field_validator, model_validator
 
 from drape.merge import SELECTIONS
 
@@ -38,6 +39,51 @@ from .errors import ApiError, bad
 from .inference import PreparedFrame
 
 ALL_POINTS = ("all", "none", "null")
+
+
+def _as_sent(v):
+    return v
+
+
+def as_sent(json_type):
+    """A field documented (OpenAPI, JSON schema) as ``json_type`` but kept as sent: the model's own
+    validators check it and name what was expected."""
+    return Annotated[Any, PlainValidator(_as_sent, json_schema_input_type=json_type)]
+
+
+# ------------------------------------------------------------------ the JSON shapes of the parts
+Vec3 = list[float]
+
+MIX_RULE = ("weights are normalised to sum 1 and the codes interpolated; a body point is generated (region 2) if "
+            "it is region 2 for any garment with weight > 0, deformed if region 1 for any of them, else "
+            "unclothed (the element-wise maximum of the cut maps); generator points: the largest num_generated "
+            "among them")
+
+class MixGarment(BaseModel):
+    mix: dict[str, float] = Field(description="garment name -> weight >= 0 (normalised). " + MIX_RULE)
+
+
+class CodeGarment(BaseModel):
+    code: list[float] = Field(description="raw global garment code (Cg numbers, GET /v1/garments gives Cg)")
+    local_code: list[list[float]] | None = Field(None, description="(V, Cl) local code; default zeros")
+    cut_map: str | list[int] | None = Field(None, description="a garment name or (P,) region ids 0..2; default: "
+                                                              "that of the garment with the nearest global code")
+    num_generated: int | None = Field(None, description="generator points (rounded down to a multiple of the "
+                                                        "patch count); default: that garment's")
+
+
+class Pose(BaseModel):
+    rotations: dict[str, list[float] | list[list[float]]] | list[list[float]] | list[list[list[float]]] = Field(
+        default_factory=dict, description="per bone of Anny's rig: a rotation vector [rx, ry, rz] (radians) or a "
+                                          "3x3 matrix, relative to the parent in world-aligned axes at the joint "
+                                          "(Anny's local-ref); {bone: rotation} or a list over all bones; the root's "
+                                          "is the global rotation")
+    translation: Vec3 = Field(default=[0.0, 0.0, 0.0], description="root translation, metres")
+
+
+Garment = str | MixGarment | CodeGarment
+
+
 
 
 def check_batch(n: int, max_batch: int) -> None:
@@ -98,9 +144,13 @@ class FrameOptions(BaseModel):
     #: keys a transport may carry besides the fields (not validated here)
     passthrough: ClassVar[frozenset] = frozenset()
 
-    garment: Any = None
-    num_points: Any = -1
-    selection: str | None = None
+    garment: as_sent(Garment | None) = Field(None, description="a garment name, {\"mix\": {...}} or {\"code\": "
+                                             "[...]}; default: the batch's, else the bundle's first garment")
+    num_points: as_sent(int | None) = Field(-1, description="points returned after selection; absent: the batch's, "
+                                            "else the bundle's default N; null: all merged points")
+    selection: as_sent(Literal["stable", "fps"] | None) = Field(
+        None, description="stable (default): the same subset every frame, index i = the same surface point; fps: "
+                          "farthest point sampling per frame")
 
     @model_validator(mode="before")
     @classmethod
@@ -169,16 +219,26 @@ class FrameOptions(BaseModel):
 
 
 class FrameInput(FrameOptions):
-    """One frame to clothe, as sent (world frame); arrays are checked against the bundle in
-    :meth:`prepare`."""
+    """One body to clothe (world frame)."""
+
+    # arrays are checked against the loaded bundle in prepare()
 
     what: ClassVar[str] = "body"
 
-    vertices: Any = None  # (V, 3) nested lists or float32 array
-    pose: Any = None  # Anny rig parameters {rotations, translation}
-    canonical_vertices: Any = None  # (V, 3) rest pose, template frame
-    vtransf: Any = None  # (V, 3, 3) local -> world rotations
-    template: Any = None  # an adapter's name (GET /v1/templates); None: by vertex count
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "vertices": [[0.01, -0.02, 0.95], [0.02, -0.03, 0.96], "... V rows in all"], "garment": "knee_skirt",
+        "num_points": 20000, "selection": "stable"}})
+
+    vertices: as_sent(list[Vec3] | None) = Field(None, description="(V, 3) posed vertices, metres, template order")
+    pose: as_sent(Pose | None) = Field(None, description="instead of vertices: Anny rig parameters")
+    canonical_vertices: as_sent(list[Vec3] | None) = Field(
+        None, description="(V, 3) the same body in its rest pose (default: the bundle's default body)")
+    vtransf: as_sent(list[list[Vec3]] | None) = Field(
+        None, description="(V, 3, 3) local-to-world rotation per vertex; estimated from posed vs canonical when absent")
+    template: as_sent(str | None) = Field(
+        None, description="the body's template: an adapter's name from GET /v1/templates (vertices, "
+                          "canonical_vertices and vtransf in its order, axes and units; the answer comes back in "
+                          "them); absent: the template whose vertex count matches")
 
     @field_validator("template", mode="before")
     @classmethod
@@ -264,11 +324,16 @@ def to_source_frame(frames: list, outs: list) -> list:
 
 
 class BatchInput(FrameOptions):
-    """``{"frames": [FrameInput, ...]}`` plus defaults for the frames without their own."""
+    """Several bodies in one request (``frames``), with defaults for the frames that name no garment,
+    num_points or selection of their own."""
 
     what: ClassVar[str] = "batch"
+    model_config = ConfigDict(json_schema_extra={"example": {
+        "frames": [{"vertices": [[0.01, -0.02, 0.95], "..."]}, {"vertices": [[0.05, 0.0, 0.95], "..."]}],
+        "garment": {"mix": {"knee_skirt": 0.5, "floor_dress": 0.5}}}})
 
-    frames: list[Any]
+    frames: as_sent(list[FrameInput]) = Field(description="1..DRAPE_MAX_BATCH frames; garment, num_points and "
+                                                          "selection here are the defaults of the frames without")
 
     @model_validator(mode="before")
     @classmethod
@@ -289,8 +354,8 @@ class StreamConfig(FrameOptions):
     what: ClassVar[str] = "config"
     passthrough: ClassVar[frozenset] = frozenset({"type"})
 
-    smoothing: Any = 0.0
-    canonical_vertices: Any = None
+    smoothing: as_sent(float) = Field(0.0, description="[0, 1): weight of the previous frame's generated points")
+    canonical_vertices: as_sent(list[Vec3] | None) = None
 
     @field_validator("smoothing", mode="before")
     @classmethod

@@ -1,10 +1,9 @@
 """OpenAPI description of the service: pydantic models of the JSON bodies, binary bodies,
 examples, tags.
 
-The bodies are parsed by :mod:`service.requests` (``FrameInput``, ``BatchInput``: one model for
-every transport, so that JSON, raw float32, .npy, OIP and the stream share its rules and every
-error names what was expected); :class:`Frame` and :class:`BatchRequest` here document those
-models' fields with JSON types (tests/test_service_requests.py holds the field sets equal).
+The request bodies are documented by the models that parse them, :class:`service.requests.FrameInput`
+and :class:`service.requests.BatchInput` (one model for every transport: JSON, raw float32, .npy,
+OIP and the stream share its rules); the response bodies are described here.
 """
 
 from __future__ import annotations
@@ -16,10 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drape.bundle_format import GarmentSpec
 
-MIX_RULE = ("weights are normalised to sum 1 and the codes interpolated; a body point is generated (region 2) if "
-            "it is region 2 for any garment with weight > 0, deformed if region 1 for any of them, else "
-            "unclothed (the element-wise maximum of the cut maps); generator points: the largest num_generated "
-            "among them")
+from .requests import MIX_RULE, BatchInput, CodeGarment, FrameInput, MixGarment, Pose, Vec3  # noqa: F401
 
 API_DESCRIPTION = """\
 drape dresses a posed human body in a garment and returns the clothed body as a point cloud:
@@ -54,7 +50,6 @@ TAGS = [
     {"name": "ops", "description": "Probes and metrics"},
 ]
 
-Vec3 = list[float]
 
 
 class Error(BaseModel):
@@ -66,67 +61,6 @@ class Error(BaseModel):
         "error": "invalid request", "detail": "vertices must be (13718, 3) float32, got (100, 3)"}})
 
 
-class MixGarment(BaseModel):
-    mix: dict[str, float] = Field(description="garment name -> weight >= 0 (normalised). " + MIX_RULE)
-
-
-class CodeGarment(BaseModel):
-    code: list[float] = Field(description="raw global garment code (Cg numbers, GET /v1/garments gives Cg)")
-    local_code: list[list[float]] | None = Field(None, description="(V, Cl) local code; default zeros")
-    cut_map: str | list[int] | None = Field(None, description="a garment name or (P,) region ids 0..2; default: "
-                                                              "that of the garment with the nearest global code")
-    num_generated: int | None = Field(None, description="generator points (rounded down to a multiple of the "
-                                                        "patch count); default: that garment's")
-
-
-class Pose(BaseModel):
-    rotations: dict[str, list[float] | list[list[float]]] | list[list[float]] | list[list[list[float]]] = Field(
-        default_factory=dict, description="per bone of Anny's rig: a rotation vector [rx, ry, rz] (radians) or a "
-                                          "3x3 matrix, relative to the parent in world-aligned axes at the joint "
-                                          "(Anny's local-ref); {bone: rotation} or a list over all bones; the root's "
-                                          "is the global rotation")
-    translation: Vec3 = Field(default=[0.0, 0.0, 0.0], description="root translation, metres")
-
-
-Garment = str | MixGarment | CodeGarment
-
-
-class Frame(BaseModel):
-    """One body to clothe."""
-
-    vertices: list[Vec3] | None = Field(None, description="(V, 3) posed vertices, metres, template order")
-    pose: Pose | None = Field(None, description="instead of vertices: Anny rig parameters")
-    canonical_vertices: list[Vec3] | None = Field(None, description="(V, 3) the same body in its rest pose "
-                                                                    "(default: the bundle's default body)")
-    vtransf: list[list[Vec3]] | None = Field(None, description="(V, 3, 3) local-to-world rotation per vertex; "
-                                                               "estimated from posed vs canonical when absent")
-    garment: Garment | None = Field(None, description="a garment name, {\"mix\": {...}} or {\"code\": [...]}; "
-                                                      "default: the bundle's first garment")
-    num_points: int | None = Field(-1, description="points returned after selection; absent: the bundle's "
-                                                   "default N; null: all merged points")
-    selection: Literal["stable", "fps"] | None = Field(None, description="stable (default): the same subset every "
-                                                       "frame, index i = the same surface point; fps: farthest "
-                                                       "point sampling per frame")
-    template: str | None = Field(None, description="the body's template: an adapter's name from GET /v1/templates "
-                                                   "(vertices, canonical_vertices and vtransf in its order, axes "
-                                                   "and units; the answer comes back in them); absent: the "
-                                                   "template whose vertex count matches")
-
-
-class ClotheRequest(Frame):
-    model_config = ConfigDict(json_schema_extra={"example": {
-        "vertices": [[0.01, -0.02, 0.95], [0.02, -0.03, 0.96], "... V rows in all"], "garment": "knee_skirt",
-        "num_points": 20000, "selection": "stable"}})
-
-
-class BatchRequest(BaseModel):
-    frames: list[Frame] = Field(description="1..DRAPE_MAX_BATCH frames")
-    garment: Garment | None = Field(None, description="default for frames without one")
-    num_points: int | None = Field(-1, description="default for frames without one")
-    selection: Literal["stable", "fps"] | None = None
-    model_config = ConfigDict(json_schema_extra={"example": {
-        "frames": [{"vertices": [[0.01, -0.02, 0.95], "..."]}, {"vertices": [[0.05, 0.0, 0.95], "..."]}],
-        "garment": {"mix": {"knee_skirt": 0.5, "floor_dress": 0.5}}}})
 
 
 class FrameInfo(BaseModel):
@@ -367,8 +301,8 @@ class OipModelReady(BaseModel):
     model_config = ConfigDict(json_schema_extra={"example": {"name": "drape", "ready": True}})
 
 
-DOC_MODELS = [Error, ClotheRequest, BatchRequest, Clothed, BatchResponse, OipRequest, OipResponse, Pose,
-              MixGarment, CodeGarment, Frame]
+DOC_MODELS = [Error, FrameInput, BatchInput, Clothed, BatchResponse, OipRequest, OipResponse, Pose,
+              MixGarment, CodeGarment]
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -460,7 +394,7 @@ QUERY_PARAMS = [
 
 
 def clothe_request_body(batch: bool) -> dict:
-    model = BatchRequest if batch else ClotheRequest
+    model = BatchInput if batch else FrameInput
     ex = model.model_config["json_schema_extra"]["example"]
     shape = "B x V x 3" if batch else "V x 3"
     return {"parameters": QUERY_PARAMS, "requestBody": {"required": True, "content": {

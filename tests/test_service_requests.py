@@ -83,8 +83,25 @@ def test_batch_defaults_and_limit():
 
 
 def test_documented_frame_is_the_parsed_frame():
-    assert set(schemas.Frame.model_fields) == set(FrameInput.model_fields)
-    assert set(schemas.BatchRequest.model_fields) == set(BatchInput.model_fields)
+    """The OpenAPI document describes the JSON bodies with the models that parse them (field for
+    field, with JSON types), and those types document without constraining what is parsed."""
+    from service.app import openapi_document
+
+    doc = openapi_document()
+    for path, model in (("/v1/clothe", FrameInput), ("/v1/clothe/batch", BatchInput)):
+        body = doc["paths"][path]["post"]["requestBody"]["content"]["application/json"]["schema"]
+        assert body == {"$ref": f"#/components/schemas/{model.__name__}"}
+        props = doc["components"]["schemas"][model.__name__]["properties"]
+        assert set(props) == set(model.model_fields)
+        assert all(p.get("description") for k, p in props.items() if k != "canonical_vertices" or model is FrameInput)
+    frame = doc["components"]["schemas"]["FrameInput"]["properties"]
+    assert frame["vertices"]["anyOf"][0] == {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}
+    assert frame["selection"]["anyOf"][0]["enum"] == ["stable", "fps"]
+    assert doc["components"]["schemas"]["BatchInput"]["properties"]["frames"]["items"] == {
+        "$ref": "#/components/schemas/FrameInput"}
+    v = np.zeros((4, 3), np.float32)  # a binary body's array passes through as sent, for prepare() to check
+    assert FrameInput.parse({"vertices": v}).vertices is v
+    assert schemas.MIX_RULE in doc["components"]["schemas"]["MixGarment"]["properties"]["mix"]["description"]
 
 
 def test_transports_agree_on_defaults(fake_bundle_dir):  # noqa: F811
