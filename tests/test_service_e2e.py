@@ -25,9 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def server(bundle_dir):  # noqa: F811
-    """A real ``drape serve`` on loopback (:class:`tests.live.LiveServer`), JSON logs, 1.5 s drain."""
+    """A real ``drape serve`` on loopback (:class:`tests.live.LiveServer`), JSON logs, 6 s drain."""
     with LiveServer(bundle_dir, timeout=90, warmup="blocking", threads=0, log_format="json", log_level="info",
-                    drain_s=1.5) as srv:
+                    drain_s=6) as srv:
         if srv.proc.poll() is not None:
             pytest.fail(f"server exited with {srv.proc.returncode}:\n{srv.log()[-3000:]}")
         yield {"url": srv.url, "proc": srv.proc, "srv": srv}
@@ -95,9 +95,11 @@ def test_e2e_server_never_loads_torch(server):
 def test_e2e_logs_are_structured(server):
     httpx.post(server["url"] + "/v1/clothe", content=b"xx", headers={"content-type": "application/octet-stream",
                                                                       "x-request-id": "e2e-req-1"})
-    time.sleep(0.3)
-    lines = [json.loads(ln) for ln in server["srv"].log().splitlines() if ln.startswith("{")]
-    mine = [ln for ln in lines if ln.get("request_id") == "e2e-req-1"]
+    deadline, mine = time.monotonic() + 15, []
+    while not mine and time.monotonic() < deadline:  # the access line is written after the answer
+        lines = [json.loads(ln) for ln in server["srv"].log().splitlines() if ln.startswith("{")]
+        mine = [ln for ln in lines if ln.get("request_id") == "e2e-req-1"]
+        time.sleep(0.05)
     assert mine and mine[-1]["status"] == 422 and mine[-1]["route"] == "/v1/clothe"
 
 
@@ -105,8 +107,9 @@ def test_e2e_sigterm_drains_then_exits(server):
     """Last in this module: SIGTERM -> /readyz 503 for --drain-s, then a clean exit."""
     proc = server["proc"]
     proc.send_signal(signal.SIGTERM)
-    time.sleep(0.3)
-    r = httpx.get(server["url"] + "/readyz", timeout=2)
+    deadline = time.monotonic() + 4  # well inside the 6 s drain, however loaded the machine
+    while (r := httpx.get(server["url"] + "/readyz", timeout=2)).status_code == 200 and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert r.status_code == 503 and "draining" in r.json()["detail"]
     assert httpx.get(server["url"] + "/healthz", timeout=2).status_code == 200
     # uvicorn re-raises the captured SIGTERM after its graceful shutdown
