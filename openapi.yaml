@@ -635,6 +635,14 @@ paths:
           - stable
           - fps
         description: binary bodies only
+      - name: template
+        in: query
+        required: false
+        schema:
+          type: string
+        description: 'binary bodies only: the body''s template (an adapter''s name, GET /v1/templates); default:
+          matched by the vertex count'
+        example: soma
       - name: format
         in: query
         required: false
@@ -861,6 +869,14 @@ paths:
           - stable
           - fps
         description: binary bodies only
+      - name: template
+        in: query
+        required: false
+        schema:
+          type: string
+        description: 'binary bodies only: the body''s template (an adapter''s name, GET /v1/templates); default:
+          matched by the vertex count'
+        example: soma
       - name: format
         in: query
         required: false

@@ -265,6 +265,16 @@ class AdapterSet:
         parts += [f"({a.num_verts}, 3) (template {n!r})" for n, a in self.adapters.items()]
         return " or ".join(parts)
 
+    def counts(self, name: str | None = None) -> list[int]:
+        """Vertex counts a body may have: of the named template (ValueError if unknown), else of any."""
+        if name is not None:
+            if name == self.template_id:
+                return [self.template_verts]
+            if name not in self.adapters:
+                self.resolve(name, 0)  # raises, naming what is accepted
+            return [self.adapters[name].num_verts]
+        return list(dict.fromkeys([self.template_verts, *(a.num_verts for a in self.adapters.values())]))
+
     def resolve(self, name: str | None, num_verts: int) -> Adapter | None:
         """The adapter for a frame (None: the bundle's own template).  ValueError naming what is accepted."""
         if name is not None:

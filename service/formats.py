@@ -125,24 +125,41 @@ def negotiate(accept: str | None, fmt: str | None = None, allowed=RESPONSE_TYPES
 
 
 # ------------------------------------------------------------------------------------ decoding
-def decode_raw(body: bytes, V: int, batch: bool = False) -> np.ndarray:
-    """Raw little-endian float32 vertices -> (V, 3) (or (B, V, 3)); ApiError 422 on a wrong length."""
-    frame = V * 12
+def _counts(V) -> list[int]:
+    return [int(V)] if np.isscalar(V) else [int(c) for c in V]
+
+
+def decode_raw(body: bytes, V, batch: bool = False) -> np.ndarray:
+    """Raw little-endian float32 vertices -> (V, 3) (or (B, V, 3)); ApiError 422 on a wrong length.
+
+    ``V``: the vertex count, or the accepted counts (the bundle's template and its adapters'): the
+    body's length picks one; a batch whose length several of them divide is refused as ambiguous."""
+    counts = _counts(V)
     n = len(body)
     if batch:
-        if n == 0 or n % frame:
-            raise ApiError(422, "invalid request", f"application/octet-stream batch body must be B x {V} x 3 "
-                           f"little-endian float32 (a multiple of {frame} bytes), got {n} bytes")
-        return np.frombuffer(body, "<f4").reshape(n // frame, V, 3).astype(np.float32)
-    if n != frame:
+        fit = [c for c in counts if n and n % (c * 12) == 0]
+        if len(fit) > 1:
+            raise ApiError(422, "invalid request", f"application/octet-stream batch body of {n} bytes fits "
+                           f"{' and '.join(f'B x {c} x 3' for c in fit)}; name the template (?template=)")
+        if not fit:
+            want = " or ".join(f"B x {c} x 3" for c in counts)
+            mult = " or ".join(str(c * 12) for c in counts)
+            raise ApiError(422, "invalid request", f"application/octet-stream batch body must be {want} "
+                           f"little-endian float32 (a multiple of {mult} bytes), got {n} bytes")
+        c = fit[0]
+        return np.frombuffer(body, "<f4").reshape(n // (c * 12), c, 3).astype(np.float32)
+    fit = [c for c in counts if n == c * 12]
+    if not fit:
         got = f"{n} bytes" + (f" ({n // 12} vertices)" if n % 12 == 0 else "")
-        raise ApiError(422, "invalid request", f"application/octet-stream body must be vertices ({V}, 3) "
-                       f"little-endian float32 = {frame} bytes, got {got}")
-    return np.frombuffer(body, "<f4").reshape(V, 3).astype(np.float32)
+        want = " or ".join(f"({c}, 3) little-endian float32 = {c * 12} bytes" for c in counts)
+        raise ApiError(422, "invalid request", f"application/octet-stream body must be vertices {want}, got {got}")
+    return np.frombuffer(body, "<f4").reshape(fit[0], 3).astype(np.float32)
 
 
-def decode_npy(body: bytes, V: int, batch: bool = False) -> np.ndarray:
-    """One .npy array (float32 (V, 3), or (B, V, 3) for a batch); ApiError 422 otherwise."""
+def decode_npy(body: bytes, V, batch: bool = False) -> np.ndarray:
+    """One .npy array (float32 (V, 3), or (B, V, 3) for a batch); ApiError 422 otherwise.
+    ``V``: the vertex count or the accepted counts (see :func:`decode_raw`)."""
+    counts = _counts(V)
     try:
         a = np.load(io.BytesIO(body), allow_pickle=False, max_header_size=NPY_MAX_HEADER)
     except Exception as e:  # noqa: BLE001 - any parse failure is the client's
@@ -150,11 +167,11 @@ def decode_npy(body: bytes, V: int, batch: bool = False) -> np.ndarray:
                        f"could not read it: {type(e).__name__}: {e}") from None
     if not isinstance(a, np.ndarray):
         raise ApiError(422, "invalid request", "application/x-npy body must be one .npy array, got an archive")
-    want = f"(B, {V}, 3)" if batch else f"({V}, 3)"
+    want = " or ".join(f"(B, {c}, 3)" if batch else f"({c}, 3)" for c in counts)
     if a.dtype != np.float32:
         raise ApiError(422, "invalid request", f"vertices must be {want} float32, got dtype {a.dtype} "
                        f"(np.save(f, v.astype(np.float32)))")
-    if (batch and (a.ndim != 3 or a.shape[1:] != (V, 3))) or (not batch and a.shape != (V, 3)):
+    if a.ndim != (3 if batch else 2) or a.shape[-1] != 3 or a.shape[-2] not in counts:
         raise ApiError(422, "invalid request", f"vertices must be {want} float32, got {a.shape}")
     return np.ascontiguousarray(a, np.float32)
 
@@ -305,16 +322,20 @@ def encode_glb(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, name
 
 
 # ------------------------------------------------------------------------------------ WebSocket
-def ws_decode_request(msg: bytes, V: int) -> tuple[int, np.ndarray]:
-    """A binary stream frame -> (frame id, (V, 3) float32).  ApiError 422 naming what is wrong."""
+def ws_decode_request(msg: bytes, V) -> tuple[int, np.ndarray]:
+    """A binary stream frame -> (frame id, (V, 3) float32).  ApiError 422 naming what is wrong.
+    ``V``: the vertex count, or the accepted counts (the header's count picks one)."""
     if len(msg) < WS_HEADER.size:
         raise ApiError(422, "invalid frame", f"a frame starts with a {WS_HEADER.size}-byte header "
                        f"(magic DRQ1, u32 frame id, u32 vertex count, u32 flags), got {len(msg)} bytes")
     magic, fid, count, _flags = WS_HEADER.unpack_from(msg)
     if magic != WS_REQUEST_MAGIC:
         raise ApiError(422, "invalid frame", f"frame magic must be {WS_REQUEST_MAGIC!r}, got {magic!r}")
-    if count != V:
-        raise ApiError(422, "invalid frame", f"frame {fid}: vertex count must be {V}, got {count}")
+    counts = _counts(V)
+    if count not in counts:
+        raise ApiError(422, "invalid frame", f"frame {fid}: vertex count must be {' or '.join(map(str, counts))}, "
+                       f"got {count}")
+    V = count
     want = WS_HEADER.size + 12 * V
     if len(msg) != want:
         raise ApiError(422, "invalid frame", f"frame {fid}: must be {want} bytes (16-byte header + {V} x 3 float32), "

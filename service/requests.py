@@ -356,6 +356,12 @@ class StreamConfig(FrameOptions):
 
     smoothing: as_sent(float) = Field(0.0, description="[0, 1): weight of the previous frame's generated points")
     canonical_vertices: as_sent(list[Vec3] | None) = None
+    template: as_sent(str | None) = None
+
+    @field_validator("template", mode="before")
+    @classmethod
+    def _template(cls, v):
+        return FrameInput._template(v)
 
     @field_validator("smoothing", mode="before")
     @classmethod

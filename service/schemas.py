@@ -387,6 +387,9 @@ QUERY_PARAMS = [
      "description": "binary bodies only: an integer, or 'all'; default: the bundle's N", "example": "20000"},
     {"name": "selection", "in": "query", "required": False, "schema": {"type": "string", "enum": ["stable", "fps"]},
      "description": "binary bodies only"},
+    {"name": "template", "in": "query", "required": False, "schema": {"type": "string"},
+     "description": "binary bodies only: the body's template (an adapter's name, GET /v1/templates); default: "
+                    "matched by the vertex count", "example": "soma"},
     {"name": "format", "in": "query", "required": False,
      "schema": {"type": "string", "enum": ["json", "bin", "npy", "ply", "glb"]},
      "description": "response format, overrides Accept"},

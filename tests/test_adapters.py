@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from json import dumps as json_dumps
+from json import loads as json_loads
 from pathlib import Path
 
 import numpy as np
@@ -231,3 +233,75 @@ def test_answer_comes_back_in_the_source_frame(soma_adapter, bodies):
         assert abs(np.median(pts[:, 0]) - np.median(src[:, 0])) < 10  # cm, where the body is
         assert 100 < np.ptp(pts[:, 1]) < 250  # a body's height in cm along y
         assert c.get("/v1/templates").json()["templates"][1]["units"] == "cm"
+
+
+def test_every_transport_takes_an_adapter_body(soma_adapter, bodies):
+    """Raw float32, .npy, OIP and the WebSocket stream clothe a SOMA body as JSON does: by vertex
+    count or by name (``?template=``, ``parameters.template``, the stream's config), and each
+    refusal names the accepted counts."""
+    import io
+
+    from fastapi.testclient import TestClient
+
+    from service import formats as fm
+    from service.app import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=soma_adapter.parent, warmup="off",
+                              api_key=None))
+    soma = bodies[1][2] + np.array([0.3, -0.5, 0.0], np.float32)
+    opts = {"num_points": 400, "selection": "stable"}
+    with TestClient(app) as c:
+        want = np.asarray(c.post("/v1/clothe", json={"vertices": soma.tolist(), **opts}).json()["points"], np.float32)
+        ref = c.post("/v1/clothe", json={"vertices": bodies[0][2].tolist(), **opts})
+        assert not np.allclose(np.asarray(ref.json()["points"]), want, atol=1e-3)  # a different body indeed
+
+        def raw(body, ctype, params=""):
+            r = c.post(f"/v1/clothe?num_points=400&selection=stable&format=bin{params}", content=body,
+                       headers={"content-type": ctype})
+            assert r.status_code == 200, r.text
+            return np.frombuffer(r.content[: 400 * 12], "<f4").reshape(400, 3)
+
+        buf = io.BytesIO()
+        np.save(buf, soma)
+        for got in (raw(soma.tobytes(), fm.OCTET), raw(soma.tobytes(), fm.OCTET, "&template=soma"),
+                    raw(buf.getvalue(), fm.NPY)):
+            np.testing.assert_allclose(got, want, atol=2e-5)
+        batch = c.post("/v1/clothe/batch?num_points=400&selection=stable", content=np.stack([soma, soma]).tobytes(),
+                       headers={"content-type": fm.OCTET})
+        assert batch.status_code == 200 and len(batch.json()["frames"]) == 2
+        np.testing.assert_allclose(np.asarray(batch.json()["frames"][1]["points"]), want, atol=2e-5)
+        bad = c.post("/v1/clothe", content=np.zeros((100, 3), np.float32).tobytes(), headers={"content-type": fm.OCTET})
+        assert bad.status_code == 422 and "(13718, 3)" in bad.text and "(18056, 3)" in bad.text
+        wrong = c.post("/v1/clothe?template=soma", content=bodies[0][2].tobytes(), headers={"content-type": fm.OCTET})
+        assert wrong.status_code == 422 and "(18056, 3)" in wrong.text
+        unknown = c.post("/v1/clothe?template=smplx", content=soma.tobytes(), headers={"content-type": fm.OCTET})
+        assert unknown.status_code == 422 and "soma" in unknown.json()["detail"]
+
+        # OIP (KServe v2), matched by count and by parameters.template
+        for params in ({"num_points": 400, "selection": "stable"}, {"num_points": 400, "template": "soma"}):
+            r = c.post("/v2/models/drape/infer", json={"inputs": [
+                {"name": "vertices", "datatype": "FP32", "shape": [1, len(soma), 3], "data": soma.ravel().tolist()}],
+                "parameters": params})
+            assert r.status_code == 200, r.text
+            out = {o["name"]: o for o in r.json()["outputs"]}
+            np.testing.assert_allclose(np.asarray(out["points"]["data"], np.float32).reshape(-1, 3), want, atol=2e-5)
+        meta = c.get("/v2/models/drape").json()["parameters"]
+        assert meta["templates"]["soma"] == 18056 and "template" in meta["request_parameters"]
+
+        # the stream: by count, then with the template named in the config
+        for query, cfg in (("", None), ("", {"type": "config", "template": "soma"}), ("&template=soma", None)):
+            with c.websocket_connect(f"/v1/stream?num_points=400&selection=stable{query}") as ws:
+                hello = json_loads(ws.receive_text())
+                if cfg is not None:
+                    ws.send_text(json_dumps(cfg))
+                    hello = json_loads(ws.receive_text())
+                ws.send_bytes(fm.ws_encode_request(7, soma))
+                fid, pts, _, _, _ = fm.ws_decode_response(ws.receive_bytes())
+                assert fid == 7
+                np.testing.assert_allclose(pts, want, atol=2e-5)
+                if query or cfg:
+                    assert hello["template"] == "soma" and hello["vertices"] == 18056
+                    ws.send_bytes(fm.ws_encode_request(8, bodies[0][2]))  # the other template: refused, named
+                    err = json_loads(ws.receive_text())
+                    assert err["type"] == "error" and "18056" in err["detail"]

@@ -33,12 +33,19 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
         b = BatchInput.parse(obj)
         return [f.prepare(eng, sel, b, state.rig, state.rig_error, f"frames[{i}]: ", adapters=state.adapters)
                 for i, f in enumerate(b.frame_inputs(s.max_batch))]
-    opts = FrameOptions.from_query(query)
-    arr = fm.decode_raw(body, eng.V, batch) if ctype == fm.OCTET else fm.decode_npy(body, eng.V, batch)
+    opts = FrameOptions.from_query(query, allowed_extra=("format", "token", "template"))
+    template = query.get("template")  # a body of another template (an adapter's name); else by vertex count
+    try:
+        counts = state.adapters.counts(template) if len(state.adapters) or template else [eng.V]
+    except ValueError as e:
+        raise bad(str(e), error="unknown template") from None
+    arr = fm.decode_raw(body, counts, batch) if ctype == fm.OCTET else fm.decode_npy(body, counts, batch)
     arrs = list(arr) if batch else [arr]
     if batch:
         check_batch(len(arrs), s.max_batch)
-    return [FrameInput(vertices=a).prepare(eng, sel, opts) for a in arrs]
+    return [FrameInput(vertices=a, template=template).prepare(eng, sel, opts, adapters=state.adapters,
+                                                              where=f"frames[{i}]: " if batch else "")
+            for i, a in enumerate(arrs)]
 
 
 # ------------------------------------------------------------------------------------ encoding

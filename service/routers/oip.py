@@ -26,12 +26,13 @@ from typing import Any, ClassVar
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import field_validator
 
 from .. import API_VERSION, schemas
 from .. import formats as fm
 from ..errors import ApiError, bad
 from ..inference import PreparedFrame, _has_bool
-from ..requests import FrameInput, FrameOptions, check_batch
+from ..requests import FrameInput, FrameOptions, check_batch, to_source_frame
 from ..state import ServiceState, get_state
 
 MODEL_NAME = "drape"
@@ -175,6 +176,12 @@ class OipParameters(FrameOptions):
     what: ClassVar[str] = "parameters"
 
     binary_data_output: Any = False  # read as bool(...) by respond()
+    template: Any = None  # an adapter's name (GET /v1/templates); None: matched by the vertex count
+
+    @field_validator("template", mode="before")
+    @classmethod
+    def _template(cls, v):
+        return FrameInput._template(v)
 
 
 def check_model(name: str, version: str | None = None) -> None:
@@ -198,7 +205,8 @@ def metadata(state: ServiceState) -> dict:
             "parameters": {"garments": eng.names, "default_garment": eng.default_garment,
                            "num_output_points": eng.data.num_output_points,
                            "optional_inputs": ["canonical_vertices", "vtransf", "garment"],
-                           "request_parameters": ["garment", "num_points", "selection", "binary_data_output"]}}
+                           "request_parameters": ["garment", "num_points", "selection", "binary_data_output", "template"],
+                           "templates": {eng.tpl.template_id: V, **{n: a.num_verts for n, a in state.adapters.adapters.items()}}}}
 
 
 def parse(state: ServiceState, req: dict, tail: bytes) -> list[PreparedFrame]:
@@ -213,18 +221,22 @@ def parse(state: ServiceState, req: dict, tail: bytes) -> list[PreparedFrame]:
     v = tensors["vertices"]
     if isinstance(v, list) or v.dtype != np.float32:
         raise bad("input 'vertices' must be FP32")
-    if v.shape == (eng.V, 3):
-        v = v[None]
-    if v.ndim != 3 or v.shape[1:] != (eng.V, 3):
-        raise bad(f"input 'vertices' must be FP32 [B, {eng.V}, 3], got {list(v.shape)}")
-    B = len(v)
-    check_batch(B, state.settings.max_batch)
-    cano = _float_input(tensors, "canonical_vertices", (eng.V, 3), B)
-    vt = _float_input(tensors, "vtransf", (eng.V, 3, 3), B)
     params = req.get("parameters") or {}
     if not isinstance(params, dict):
         raise bad("parameters must be an object")
     opts = OipParameters.parse(params, text=True)  # OIP parameters often carry numbers as strings
+    try:  # a body of another template (parameters.template, else matched by its vertex count)
+        counts = state.adapters.counts(opts.template) if len(state.adapters) or opts.template else [eng.V]
+    except ValueError as e:
+        raise bad(str(e), error="unknown template") from None
+    if v.ndim == 2 and v.shape[1] == 3 and v.shape[0] in counts:
+        v = v[None]
+    if v.ndim != 3 or v.shape[2] != 3 or v.shape[1] not in counts:
+        raise bad(f"input 'vertices' must be FP32 {' or '.join(f'[B, {c}, 3]' for c in counts)}, got {list(v.shape)}")
+    B, Vs = v.shape[:2]
+    check_batch(B, state.settings.max_batch)
+    cano = _float_input(tensors, "canonical_vertices", (Vs, 3), B)
+    vt = _float_input(tensors, "vtransf", (Vs, 3, 3), B)
     specs = [None] * B
     if "garment" in tensors:
         g = tensors["garment"]
@@ -234,12 +246,12 @@ def parse(state: ServiceState, req: dict, tail: bytes) -> list[PreparedFrame]:
     frames = []
     for i in range(B):
         fields = {"vertices": v[i], "canonical_vertices": None if cano is None else cano[i],
-                  "vtransf": None if vt is None else vt[i]}
+                  "vtransf": None if vt is None else vt[i], "template": opts.template}
         if specs[i] is not None:
             fields["garment"] = specs[i]
         where = f"frame {i}: " if B > 1 else ""
         frames.append(FrameInput.parse(fields, where).prepare(eng, state.settings.default_selection, opts,
-                                                              where=where))
+                                                              where=where, adapters=state.adapters))
     return frames
 
 
@@ -308,7 +320,7 @@ async def infer(request: Request, state: ServiceState, model_name: str, version:
                 if not isinstance(req, dict):
                     raise bad("request must be a JSON object {inputs: [...]}")
                 frames = parse(state, req, tail)
-                outs = state.engine.run(frames)
+                outs = to_source_frame(frames, state.engine.run(frames))
                 state.metrics.frames.inc(len(outs))
                 state.metrics.batch.observe(len(outs))
                 return respond(req, outs)

@@ -34,13 +34,15 @@ class StreamSettings:
     def __init__(self, state: ServiceState, query):
         self.state = state
         check_single(query)
-        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing") if query.get(k) is not None}
+        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing", "template")
+             if query.get(k) is not None}
         start = StreamConfig.parse(q, text=True)
         self.garment_spec = start.garment
         self.num_points = start.num_points
         self.selection = start.selection or state.settings.default_selection
         self.smoothing = start.smoothing if "smoothing" in start.model_fields_set else 0.0
         self.canonical = None
+        self.template, self.adapter = start.template, None
         self.version = 0
         self.apply(StreamConfig())
 
@@ -55,33 +57,55 @@ class StreamSettings:
         sm = cfg.smoothing if "smoothing" in given else self.smoothing
         if sm > 0 and sel != "stable":
             raise bad("smoothing needs selection 'stable' (same index = same point across frames)")
-        cano = self.canonical
+        tname = cfg.template if "template" in given else self.template
+        try:  # frames of another template: all of them (template named), else each matched by its count
+            ad = self.state.adapters.resolve(tname, -1) if tname is not None else None
+        except ValueError as e:
+            raise bad(str(e), error="unknown template") from None
+        cano = self.canonical if tname == self.template else None
         if "canonical_vertices" in given:
-            cano = None if cfg.canonical_vertices is None else as_array(cfg.canonical_vertices, (eng.V, 3),
+            Vs = ad.num_verts if ad is not None else eng.V
+            cano = None if cfg.canonical_vertices is None else as_array(cfg.canonical_vertices, (Vs, 3),
                                                                          "canonical_vertices")
+            cano = ad.to_anny(cano) if ad is not None and cano is not None else cano
         self.garment_spec, self.garment, self.num_points, self.selection = spec, garment, n, sel
-        self.smoothing, self.canonical = float(sm), cano
+        self.smoothing, self.canonical, self.template, self.adapter = float(sm), cano, tname, ad
         self.prev = None
         self.version += 1
 
     def describe(self) -> dict:
         return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
                 "selection": self.selection, "smoothing": self.smoothing,
-                "custom_body": self.canonical is not None, "vertices": self.state.engine.V}
+                "custom_body": self.canonical is not None, "template": self.template,
+                "vertices": self.adapter.num_verts if self.adapter is not None else self.state.engine.V}
 
     def snapshot(self) -> dict:
         return {"garment": self.garment, "canonical": self.canonical, "num_points": self.num_points,
-                "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version}
+                "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version,
+                "adapter": self.adapter, "template": self.template}
 
 
 def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
     """One binary stream message -> (encoded response, (points, normals) for smoothing)."""
-    eng = state.engine
-    _, verts = fm.ws_decode_request(msg, eng.V)
+    eng, adapters = state.engine, state.adapters
+    ad = snap["adapter"]
+    counts = [ad.num_verts] if ad is not None else (adapters.counts() if len(adapters) else [eng.V])
+    fid, verts = fm.ws_decode_request(msg, counts)
+    cano = snap["canonical"]
+    if ad is None and snap["template"] is None and len(verts) != eng.V:  # another template, by its count
+        try:
+            ad = adapters.resolve(None, len(verts))
+        except ValueError as e:
+            raise ApiError(422, "invalid frame", f"frame {fid}: {e}") from None
+        cano = None  # the connection's rest pose is in the bundle's template
+    if ad is not None:
+        verts, cano = ad.to_anny(verts), ad.canonical if cano is None else cano
     # the options were validated when the config arrived; only the body is new
-    f = PreparedFrame(verts, snap["garment"], snap["canonical"], None, snap["num_points"], snap["selection"])
+    f = PreparedFrame(verts, snap["garment"], cano, None, snap["num_points"], snap["selection"])
     o = eng.run([eng.validate_frame(f)])[0]
     pts, nml = o.points, o.normals
+    if ad is not None:  # the answer in the source's axes and units
+        pts, nml = ad.points_to_source(pts), ad.dirs_to_source(nml)
     a, prev = snap["smoothing"], snap["prev"]
     if a > 0 and prev is not None and prev[0].shape == pts.shape:
         g = o.labels == 2
