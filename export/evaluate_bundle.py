@@ -32,10 +32,13 @@ def _frames(data: Path, split: str, garments: list[str], every: int, max_frames:
 def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
                     num_points: int | None = -1, selection: str = "stable", coverage: bool = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, render_dir: str | Path | None = None) -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
+    ``render_dir``: also write ``<garment>.<motion>.png`` there for each hard motion class
+    (:data:`models.motion.HARD_MOTIONS`) in the split: its middle frame, the answer beside the GT
+    scan, front and side (:func:`render_picks` chooses the frames).
     """
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -54,6 +57,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     jobs = list(_frames(data, split, wanted, every, max_frames))
     if not jobs:
         raise SystemExit(f"drape eval --bundle: no {split} frames of {wanted} under {data}")
+    picks = render_picks(jobs) if render_dir is not None else {}
+    rendered = []
     if progress:
         from tqdm import tqdm
 
@@ -78,6 +83,14 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         row["motion"] = str(fr["motion"]) if "motion" in fr else None
         row["ms"] = float(sum(out.timings_ms.values()))
         per_garment[g].append(row)
+        if f in picks:
+            from drape.render import render_png
+
+            title = (f"{Path(bundle).name} - {fr['scan_name']} ({picks[f]}): CD {row['cd']:.2f}e-4 m^2, "
+                     f"leg holes {100 * (row.get('leg_holes') or 0):.1f}%")
+            rendered.append(str(render_png(
+                [("answer", out.points, out.normals), ("GT scan", fr["scan_pc"], fr["scan_n"])],
+                Path(render_dir) / f"{g}.{picks[f]}.png", views=("front", "side"), size=384, title=title)))
     rows = [r for rs in per_garment.values() for r in rs]
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
@@ -89,8 +102,22 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         "overall": summarise(rows),
         "motions": by_motion(rows),
         "frames": per_garment,
+        "renders": rendered,
         "seconds": time.time() - t0,
     }
+
+
+def render_picks(jobs: list[tuple[str, Path]]) -> dict[Path, str]:
+    """{frame file: motion}: the middle frame of each (garment, hard motion class) among ``jobs``."""
+    from models.motion import HARD_MOTIONS
+
+    by: dict[tuple[str, str], list[Path]] = {}
+    for g, f in jobs:
+        with np.load(f, allow_pickle=False) as z:
+            motion = str(z["motion"]) if "motion" in z.files else None
+        if motion in HARD_MOTIONS:
+            by.setdefault((g, motion), []).append(f)
+    return {fs[len(fs) // 2]: m for (g, m), fs in sorted(by.items())}
 
 
 def print_table(res: dict) -> None:

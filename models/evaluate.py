@@ -126,7 +126,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=1, help="keep every n-th test frame of each garment")
     p.add_argument("--generated-points", type=int,
                    help="generator points per frame (default: the run's eval.generated_points, else the garment's)")
-    p.add_argument("--render", help="folder for a front/back render of the first frame of each garment")
+    p.add_argument("--render", help="folder for renders: the first frame of each garment (a run), or with --bundle "
+                                    "the middle frame of each hard motion class, front and side, beside the GT")
     p.add_argument("--threads", type=int)
     p.add_argument("--device", default="cpu")
     p.add_argument("--quiet", action="store_true")
@@ -139,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         res = evaluate_bundle(args.bundle, args.data, args.split, args.garments,
                               -1 if args.num_points is None else args.num_points, args.selection,
                               coverage=not args.no_coverage, every=args.every, max_frames=args.max_frames,
-                              threads=args.threads or 0, progress=not args.quiet)
+                              threads=args.threads or 0, progress=not args.quiet, render_dir=args.render)
         print_table(res)
         if args.json:
             write_json(res, args.json)

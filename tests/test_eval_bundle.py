@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from pathlib import Path
+
 import numpy as np
 
 from tests.service_fixtures import fake_bundle_dir  # noqa: F401
@@ -41,7 +43,7 @@ def test_eval_bundle_scores_what_the_service_serves(fake_bundle_dir, tmp_path): 
     ev.add_arguments(p)
     out = tmp_path / "eval.json"
     assert ev.run(p.parse_args(["--bundle", str(fake_bundle_dir), "--data", str(tmp_path / "data"), "--json",
-                                str(out), "--quiet"])) == 0
+                                str(out), "--quiet", "--render", str(tmp_path / "img")])) == 0
     res = json.loads(out.read_text())
     m = res["garments"][g]
     # the scan IS the served answer: every point has its twin at distance 0
@@ -51,6 +53,11 @@ def test_eval_bundle_scores_what_the_service_serves(fake_bundle_dir, tmp_path): 
     assert m["leg_holes"] is not None and 0.0 <= m["leg_holes"] <= 1.0
     first = sorted((tmp_path / "data" / g / "test").glob("*.npz"))[0]
     assert res["coverage"] is True and res["frames"][g][0]["points"] == len(np.load(first)["scan_pc"])
+    # one render per hard motion class present (squat; walk is not hard), the answer beside the GT
+    assert [Path(r).name for r in res["renders"]] == [f"{g}.squat.png"]
+    from PIL import Image
+
+    assert Image.open(res["renders"][0]).size[0] == 2 * 384
 
 
 def test_eval_bundle_sees_a_shift(fake_bundle_dir, tmp_path):  # noqa: F811
