@@ -15,6 +15,11 @@ pickle).  Per frame, numpy only (this module is what the service runs):
 Axes and units: ``rotation`` (3, 3) takes source axes to Anny's (+z up, -y front, +x the body's
 left) and ``scale`` source units to metres: ``x_anny = scale * rotation @ x_source``.
 
+Size: ``body_scale`` is the global scale the fit found (the source body ~ ``body_scale`` x an Anny
+body; 1.0 for a source of Anny's size).  The mapping needs no per-frame step for it: the Anny
+vertices are embedded on the source's own surface, so they come out at the source's size, and
+``canonical`` (the fitted rest body) is stored already multiplied by it.
+
 Folder (``adapters/`` in a bundle, or ``DRAPE_ADAPTERS``): ``NAME.npz`` files and ``adapters.json``
 (``{"format_version": 1, "adapters": {NAME: {"file", "sha256", "template_id", "num_verts"}}}``);
 :func:`load_adapters` verifies every checksum and that each adapter was made for the bundle's
@@ -93,8 +98,9 @@ class Adapter:
     scale: float  # source units -> metres
     up: str  # source up axis (y | z)
     units: str  # source units (m | cm | mm)
-    canonical: np.ndarray  # (Va, 3) the fitted Anny rest body (Anny axes, metres)
+    canonical: np.ndarray  # (Va, 3) the fitted Anny rest body x body_scale (Anny axes, metres)
     meta: dict = field(default_factory=dict)  # fit report (phenotype, residuals, ...)
+    body_scale: float = 1.0  # the fitted global scale of the source body over an Anny body
 
     def __post_init__(self):
         self._fwd_corners = self.source_faces[self.fwd_face]
@@ -147,7 +153,7 @@ class Adapter:
         head = {"format_version": ADAPTER_FORMAT, "name": self.name, "template_id": self.template_id,
                 "template_faces_sha256": self.template_faces_sha256, "template_num_verts": int(self.template_num_verts),
                 "source_num_verts": int(self.source_num_verts), "scale": float(self.scale), "up": self.up,
-                "units": self.units, "meta": self.meta}
+                "units": self.units, "body_scale": float(self.body_scale), "meta": self.meta}
         with open(path, "wb") as f:
             np.savez_compressed(
                 f, header=np.array(json.dumps(head)), source_faces=self.source_faces.astype(np.int32),
@@ -179,7 +185,7 @@ class Adapter:
                  fwd_face=a["fwd_face"], fwd_bary=a["fwd_bary"], fwd_offset=a["fwd_offset"],
                  rev_face=a["rev_face"], rev_bary=a["rev_bary"], rev_offset=a["rev_offset"],
                  rotation=a["rotation"], scale=head["scale"], up=head["up"], units=head["units"],
-                 canonical=a["canonical"], meta=head.get("meta", {}))
+                 canonical=a["canonical"], meta=head.get("meta", {}), body_scale=head.get("body_scale", 1.0))
         ad.check_shapes(str(path))
         return ad
 
@@ -202,6 +208,8 @@ class Adapter:
             raise AdapterError(f"{where}: rotation must be a proper rotation (source axes -> Anny axes)")
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise AdapterError(f"{where}: scale must be > 0 (source units -> metres), got {self.scale}")
+        if not (np.isfinite(self.body_scale) and self.body_scale > 0):
+            raise AdapterError(f"{where}: body_scale must be > 0 (the fitted size over Anny's), got {self.body_scale}")
 
 
 # ------------------------------------------------------------------------------------ folders

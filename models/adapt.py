@@ -5,15 +5,16 @@ Steps (docs/ADAPTERS.md):
 1. read the source's rest mesh (.obj / .ply / .npz with vertices+faces, or a SMPL / SMPL-X model
    ``.npz`` the user owns: ``v_template`` + ``f`` [+ ``shapedirs`` x ``--betas``], read without pickle);
    put it into Anny's axes and metres (``--up``, ``--units``);
-2. fit Anny's phenotype (gender, age, muscle, weight, height, proportions) and pose (root
-   translation, every bone's rotation; arm abduction multi-started so a T-pose source is found) to
-   it by gradient descent on a two-sided surface distance through the differentiable Anny model;
+2. fit Anny's phenotype (gender, age, muscle, weight, height, proportions), pose (root
+   translation, every bone's rotation; arm abduction multi-started so a T-pose source is found) and
+   a global scale to it by gradient descent on a two-sided surface distance through the
+   differentiable Anny model, then polish by ICP rounds of L-BFGS on fixed exact correspondences;
    Anny's own ``AnnyInverter`` needs targets in Anny's vertex order, so it cannot serve here;
-3. refine non-rigidly: Laplacian-regularised closest-point steps move the fitted Anny vertices
-   onto the source surface (the displacement field stays smooth, so vertices do not slide);
+3. refine non-rigidly: Laplacian-regularised steps move the fitted Anny vertices along the
+   source's normals onto its surface (the displacement field stays smooth, so vertices do not slide);
 4. project both ways (closest point on triangles): each Anny vertex -> a source triangle
    (barycentric coordinates + normal offset), each source vertex -> an Anny triangle; store the
-   axes, units and the fitted Anny rest body (:class:`drape.adapter.Adapter`).
+   axes, units, the fitted scale and the fitted Anny rest body (:class:`drape.adapter.Adapter`).
 """
 
 from __future__ import annotations
@@ -194,15 +195,25 @@ FIT_BONES = ("root", "spine05", "spine04", "spine03", "spine02", "spine01", "nec
 
 
 def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: int = 20000, seed: int = 0,
-             log=print) -> dict:
-    """Fit Anny's phenotype + pose to a rest mesh already in Anny axes and metres.
+             polish: int = 4, fit_scale: bool = True, log=print) -> dict:
+    """Fit Anny's phenotype + pose (+ a global scale and translation) to a rest mesh already in Anny
+    axes and metres: ``source ~ scale * Anny(phenotype, pose) + translation``.
 
-    Both directions of the distance are point-to-plane (plus a hundredth of point-to-point), so
-    neither pulls Anny's vertices along the surface towards where the other mesh is denser.
+    1. multi-start (arm abduction), scale from the surface areas, translation by ICP;
+    2. ``steps`` Adam steps on a two-sided point-to-plane distance (plus a hundredth of
+       point-to-point), correspondences re-found every step, so neither side pulls Anny's vertices
+       along the surface towards where the other mesh is denser;
+    3. ``polish`` rounds of ICP: exact closest points on the source's triangles (and the source's
+       samples -> Anny's nearest vertex) held fixed while L-BFGS minimises the same distance with a
+       tightening inlier radius (2 cm -> 5 mm), which settles where Adam's noisy steps wander.
+
+    The scale is what no phenotype gives: a source scaled by 1.08 is no Anny body, and without it the
+    fit bends the phenotype and the vertices land shifted along the surface.
 
     Returns:
-        {"verts": (Va, 3) fitted posed Anny, "rest": (Va, 3) fitted phenotype at Anny's rest pose,
-         "phenotype": {label: value}, "rms_mm": two-sided RMS surface distance (inliers)}.
+        {"verts": (Va, 3) fitted posed Anny (scaled, translated), "rest": (Va, 3) fitted phenotype at
+         Anny's rest pose times the scale, "scale": float, "phenotype": {label: value},
+         "rms_mm": two-sided RMS surface distance (inliers)}.
     """
     import roma
     import torch
@@ -216,6 +227,7 @@ def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: in
     faces_t = m.faces.long()
     pts, nrm = surface_samples(src_v, src_f, samples, seed)
     tree = cKDTree(pts)
+    src_q = SurfaceQuery(src_v, src_f)
     pts_t, nrm_t = torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(nrm, dtype=torch.float32)
     free = torch.as_tensor([labels.index(b) for b in FIT_BONES if b in labels])
     arm = [int((free == labels.index(b)).nonzero()[0, 0]) for b in ("upperarm01.L", "upperarm01.R")]
@@ -225,11 +237,11 @@ def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: in
         rb = m(pose_parameters=torch.eye(4).repeat(1, J, 1, 1))["rest_bone_poses"]
         P_rest = m.get_pose_parameterization({"rest_bone_poses": rb, "bone_poses": rb}, "local-ref").float()
 
-    def forward(ph, rv, tr):
+    def forward(ph, rv, tr, ls):
         P = P_rest.clone()
         P[0, free, :3, :3] = roma.rotvec_to_rotmat(rv) @ P_rest[0, free, :3, :3]
         out = m(pose_parameters=P, phenotype_kwargs={k: torch.sigmoid(ph[i])[None] for i, k in enumerate(PHENOTYPES)})
-        return out["vertices"][0] + tr, out
+        return torch.exp(ls) * out["vertices"][0] + tr, out
 
     def normals(v):
         t = v[faces_t]
@@ -237,33 +249,47 @@ def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: in
         n = torch.zeros_like(v).index_add_(0, faces_t.reshape(-1), fn.repeat_interleave(3, 0))
         return n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
-    def losses(v):
-        vn = v.detach().numpy()
-        d1, i1 = tree.query(vn)  # Anny -> source
-        inl1 = torch.as_tensor(d1 < 0.03)
-        q = pts_t[i1]
-        pl1 = ((v - q) * nrm_t[i1]).sum(1) ** 2 + 0.01 * ((v - q) ** 2).sum(1)
-        d2, i2 = cKDTree(vn).query(pts)  # source -> Anny
-        inl2 = torch.as_tensor(d2 < 0.03)
-        n2 = normals(v)[i2].detach()
+    def pairs(vn, exact: bool, radius: float):
+        """Correspondences: Anny vertex -> source (point, normal), source sample -> Anny vertex."""
+        if exact:
+            f1, _, q1, d1 = src_q.closest(vn)
+            q1, n1 = torch.as_tensor(q1, dtype=torch.float32), torch.as_tensor(src_q.face_normals[f1], dtype=torch.float32)
+        else:
+            d1, i1 = tree.query(vn)
+            q1, n1 = pts_t[i1], nrm_t[i1]
+        d2, i2 = cKDTree(vn).query(pts)
+        return q1, n1, torch.as_tensor(d1 < radius), torch.as_tensor(i2), torch.as_tensor(d2 < radius)
+
+    def distance(v, c, n2=None):
+        q1, n1, inl1, i2, inl2 = c
+        pl1 = ((v - q1) * n1).sum(1) ** 2 + 0.01 * ((v - q1) ** 2).sum(1)
+        n2 = normals(v)[i2].detach() if n2 is None else n2
         pl2 = ((v[i2] - pts_t) * n2).sum(1) ** 2 + 0.01 * ((v[i2] - pts_t) ** 2).sum(1)
-        return pl1[inl1].mean() + pl2[inl2].mean(), pl1, pl2
+        return pl1[inl1].mean() + pl2[inl2].mean()
+
+    def prior(ph, rv, ls):
+        return 1e-5 * (rv[1:] ** 2).sum() + 1e-5 * (ph ** 2).sum() + 1e-4 * ls ** 2
+
+    h_src = float(np.ptp(np.asarray(src_v)[:, 2]))
 
     def init(abduct_deg):
         ph = torch.zeros(len(PHENOTYPES))
         rv = torch.zeros(len(free), 3)
         a = np.radians(abduct_deg)
         rv[arm[0], 1], rv[arm[1], 1] = -a, a
-        tr = torch.zeros(3)
+        tr, ls = torch.zeros(3), torch.zeros(())
         with torch.no_grad():
-            v, _ = forward(ph, rv, tr)
+            v, _ = forward(ph, rv, tr, ls)
+            if fit_scale:  # the ratio of heights (Anny's eyes and mouth would bias an area ratio)
+                ls = torch.tensor(float(np.log(h_src / np.ptp(v.numpy()[:, 2]))))
+                v, _ = forward(ph, rv, tr, ls)
             tr = torch.as_tensor(rigid_translation(v.numpy(), tree, pts, surface_mean(src_v, src_f)
                                                    - surface_mean(v.numpy(), faces)), dtype=torch.float32)
             v = v + tr
             _, i2 = cKDTree(v.numpy()).query(pts)
             d1, _ = tree.query(v.numpy())
             score = float(np.mean(np.minimum(d1, 0.1) ** 2) + np.mean(((v.numpy()[i2] - pts) ** 2).sum(1)))
-        return [ph, rv, tr], score
+        return [ph, rv, tr, ls], score
 
     t0 = time.perf_counter()
     # arm abduction from Anny's A-pose: a T-pose source (SMPL-X) is about 45 degrees up
@@ -271,32 +297,52 @@ def fit_anny(src_v: np.ndarray, src_f: np.ndarray, steps: int = 150, samples: in
     best = min(starts, key=lambda a: starts[a][1])
     params = starts[best][0]
     log(f"fit: arm start {best:+.0f} deg (scores " + ", ".join(f"{a:+.0f}: {s[1] * 1e4:.2f}" for a, s in starts.items())
-        + f"), translation {np.round(params[2].numpy() * 1e3, 1).tolist()} mm")
+        + f"), scale {float(torch.exp(params[3])):.4f}, translation {np.round(params[2].numpy() * 1e3, 1).tolist()} mm")
     for p in params:
         p.requires_grad_(True)
-    ph, rv, tr = params
-    opt = torch.optim.Adam([{"params": [ph], "lr": 0.01}, {"params": [rv], "lr": 0.003},
-                            {"params": [tr], "lr": 0.0005}])
+    ph, rv, tr, ls = params
+    groups = [{"params": [ph], "lr": 0.01}, {"params": [rv], "lr": 0.003}, {"params": [tr], "lr": 0.0005}]
+    if fit_scale:
+        groups.append({"params": [ls], "lr": 0.001})
+    opt = torch.optim.Adam(groups)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, steps))
-    for it in range(steps):
-        v, _ = forward(ph, rv, tr)
-        loss, _, _ = losses(v)
-        loss = loss + 1e-5 * (rv[1:] ** 2).sum() + 1e-5 * (ph ** 2).sum()
+    for _ in range(steps):
+        v, _ = forward(ph, rv, tr, ls)
+        loss = distance(v, pairs(v.detach().numpy(), False, 0.03)) + prior(ph, rv, ls)
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
+    free_params = [ph, rv, tr] + ([ls] if fit_scale else [])
+    for k in range(polish):
+        radius = max(0.005, 0.02 / 2 ** k)
+        with torch.no_grad():
+            v, _ = forward(ph, rv, tr, ls)
+            c = pairs(v.numpy(), True, radius)
+            n2 = normals(v)[c[3]]
+        lb = torch.optim.LBFGS(free_params, lr=1.0, max_iter=12, history_size=10, line_search_fn="strong_wolfe")
+
+        def closure():
+            lb.zero_grad()
+            vv, _ = forward(ph, rv, tr, ls)
+            loss = distance(vv, c, n2) + prior(ph, rv, ls)
+            loss.backward()
+            return loss
+
+        lb.step(closure)
     with torch.no_grad():
-        v, out = forward(ph, rv, tr)
-        _, pl1, pl2 = losses(v)
+        v, out = forward(ph, rv, tr, ls)
+        s = float(torch.exp(ls))
         verts = v.numpy().astype(np.float64)
-        rest = out["rest_vertices"][0].numpy().astype(np.float32)
+        rest = (s * out["rest_vertices"][0].numpy()).astype(np.float32)
         phen = {k: round(float(torch.sigmoid(ph[i])), 4) for i, k in enumerate(PHENOTYPES)}
-    d1, _ = tree.query(verts)
+    _, _, _, d1 = src_q.closest(verts)
     d2, _ = cKDTree(verts).query(pts)
     rms = float(np.sqrt(0.5 * (np.mean(d1[d1 < 0.03] ** 2) + np.mean(d2[d2 < 0.03] ** 2))) * 1e3)
-    log(f"fit: {steps} steps in {time.perf_counter() - t0:.1f} s, two-sided RMS {rms:.2f} mm (inliers)")
-    return {"verts": verts, "rest": rest, "faces": faces, "rms_mm": rms, "phenotype": phen}
+    log(f"fit: {steps} steps + {polish} polish rounds in {time.perf_counter() - t0:.1f} s, scale {s:.4f}, "
+        f"two-sided RMS {rms:.2f} mm (inliers)")
+    return {"verts": verts, "rest": rest, "faces": faces, "rms_mm": rms, "phenotype": phen, "scale": s,
+            "translation": tr.detach().numpy().astype(np.float64)}
 
 
 def rigid_translation(v: np.ndarray, tree: cKDTree, pts: np.ndarray, t0: np.ndarray, iters: int = 15) -> np.ndarray:
@@ -325,7 +371,9 @@ def surface_mean(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 def refine_nonrigid(verts: np.ndarray, faces: np.ndarray, target: SurfaceQuery, iters: int = 3,
                     lambdas=(300.0, 100.0, 100.0), max_dist: float = 0.01) -> tuple[np.ndarray, dict]:
     """Move ``verts`` onto the target surface: per step, closest points (kept when nearer than
-    ``max_dist`` and facing the same way) and a solve of (W + lam L^T L) d = W (c - v)."""
+    ``max_dist`` and facing the same way), each taken to the foot of the vertex on that point's
+    tangent plane (so the pull is along the normal and no vertex is dragged along the surface
+    towards the nearest triangle edge), and a solve of (W + lam L^T L) d = W (c - v)."""
     V = len(verts)
     L = uniform_laplacian(V, faces)
     LtL = (L.T @ L).tocsc()
@@ -336,12 +384,14 @@ def refine_nonrigid(verts: np.ndarray, faces: np.ndarray, target: SurfaceQuery, 
         lam = lambdas[min(k, len(lambdas) - 1)]
         f, _, c, d = target.closest(x)
         nv = vertex_normals(x, faces)
-        ok = (d < max_dist) & ((nv * target.face_normals[f]).sum(1) > 0.3)
+        nf = target.face_normals[f]
+        ok = (d < max_dist) & ((nv * nf).sum(1) > 0.3)
+        foot = x + nf * ((c - x) * nf).sum(1, keepdims=True)
         w = ok.astype(np.float64) + 1e-4
         A = (sparse.diags(w) + lam * LtL).tocsc()
         solve = splu(A)
         # displacement relative to the fitted body, so the field stays smooth around it
-        rhs = w[:, None] * (np.where(ok[:, None], c, x) - x0)
+        rhs = w[:, None] * (np.where(ok[:, None], foot, x) - x0)
         x = x0 + np.stack([solve.solve(rhs[:, j]) for j in range(3)], 1)
         kept = int(ok.sum())
     _, _, _, d = target.closest(x)
@@ -351,7 +401,7 @@ def refine_nonrigid(verts: np.ndarray, faces: np.ndarray, target: SurfaceQuery, 
 # ------------------------------------------------------------------------------------ the adapter
 def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z", units: str = "m",
                   template: BodyTemplate | None = None, steps: int = 150, samples: int = 20000,
-                  log=print) -> Adapter:
+                  polish: int = 4, fit_scale: bool = True, log=print) -> Adapter:
     """Register a rest mesh (source axes and units) onto the Anny template -> :class:`Adapter`."""
     if up not in UP_ROTATIONS:
         raise ValueError(f"up must be one of {', '.join(UP_ROTATIONS)}, got {up!r}")
@@ -362,7 +412,7 @@ def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z"
     src_f = np.asarray(src_f, np.int64)
     x = (np.asarray(src_v, np.float64) @ R.T) * s
     t0 = time.perf_counter()
-    fit = fit_anny(x, src_f, steps=steps, samples=samples, log=log)
+    fit = fit_anny(x, src_f, steps=steps, samples=samples, polish=polish, fit_scale=fit_scale, log=log)
     if not np.array_equal(fit["faces"], tpl.faces):
         raise ValueError("the Anny model's faces differ from the template's; rebuild the template (drape template)")
     src_q = SurfaceQuery(x, src_f)
@@ -374,12 +424,14 @@ def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z"
     rev_face, rev_bary, rev_off = anny_q.project(x)
     meta = {"phenotype": fit["phenotype"], "fit_rms_mm": round(fit["rms_mm"], 3),
             "refine_mean_mm": round(rep["mean_mm"], 3), "refine_p99_mm": round(rep["p99_mm"], 3),
-            "seconds": round(time.perf_counter() - t0, 1), "fit_steps": steps}
+            "seconds": round(time.perf_counter() - t0, 1), "fit_steps": steps, "polish_rounds": polish,
+            "body_scale": round(fit["scale"], 5),
+            "translation_mm": [round(float(t) * 1e3, 2) for t in fit["translation"]]}
     return Adapter(name=name, template_id=tpl.template_id, template_faces_sha256=faces_sha256(tpl.faces),
                    template_num_verts=tpl.num_verts, source_faces=src_f.astype(np.int32),
                    source_num_verts=len(src_v), fwd_face=fwd_face, fwd_bary=fwd_bary, fwd_offset=fwd_off,
                    rev_face=rev_face, rev_bary=rev_bary, rev_offset=rev_off, rotation=R.astype(np.float32),
-                   scale=s, up=up, units=units, canonical=fit["rest"], meta=meta)
+                   scale=s, up=up, units=units, canonical=fit["rest"], meta=meta, body_scale=fit["scale"])
 
 
 def add_arguments(p) -> None:
@@ -389,7 +441,10 @@ def add_arguments(p) -> None:
     p.add_argument("--up", choices=sorted(UP_ROTATIONS), default="z", help="the source's up axis (y: +z front)")
     p.add_argument("--units", choices=sorted(UNITS), default="m", help="the source's units")
     p.add_argument("--betas", default="", help="comma-separated shape coefficients for a SMPL-family model file")
-    p.add_argument("--steps", type=int, default=150, help="fit steps (after 3 x 25 multi-start steps)")
+    p.add_argument("--steps", type=int, default=150, help="Adam fit steps (after the arm multi-start)")
+    p.add_argument("--polish", type=int, default=4, help="ICP + L-BFGS rounds after the Adam steps")
+    p.add_argument("--fixed-scale", action="store_true",
+                   help="fit no global scale (the source is an Anny-sized body in --units)")
     p.add_argument("--samples", type=int, default=20000, help="surface samples of the source for the fit")
     p.add_argument("--template", default=str(DEFAULT_TEMPLATE), help="the Anny template (.npz) the bundle uses")
 
@@ -400,7 +455,7 @@ def run(args) -> int:
     out = Path(args.out)
     name = args.name or out.stem
     ad = build_adapter(name, v, f, up=args.up, units=args.units, template=BodyTemplate.load(args.template),
-                       steps=args.steps, samples=args.samples)
+                       steps=args.steps, samples=args.samples, polish=args.polish, fit_scale=not args.fixed_scale)
     ad.save(out)
     idx = write_index_entry(out.parent, out, ad)
     print(json.dumps({"adapter": str(out), "index": str(idx), **ad.describe(), **ad.meta}))

@@ -10,9 +10,13 @@ Y-up, and the SOMA body in centimetres.  For random bodies (``models.body.sample
   ``cd_between`` is the POP-protocol CD (x1e-4 m^2) between the two answers (all merged points)
   and ``cd_change_pct`` = 100 x cd_between / the bundle's own test CD for that garment (squared
   errors add, so a body that came through the adapter scores at most that much worse);
-* per-frame cost of the mapping (median of 50 calls, ms).
+* per-frame cost of the mapping (median of 50 calls, ms);
+* the floor of the mapping: the same recovery with the exact rest correspondence (Anny's own rest
+  vertices, x the true scale, projected onto the source rest mesh) instead of the fitted one -- what a
+  registration with no error at rest would give; the rest of the error is the two posed surfaces
+  parting (skinning), which no rest-pose correspondence can see.
 
-    .venv/bin/python scripts/adapter_figures.py [--bodies 32] [--cloth 8] [--steps 60]
+    .venv/bin/python scripts/adapter_figures.py [--bodies 32] [--cloth 8] [--steps 60] [--polish 4]
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drape.template import BodyTemplate  # noqa: E402
-from models.adapt import build_adapter  # noqa: E402
+from drape.adapter import embed  # noqa: E402
+from models.adapt import SurfaceQuery, build_adapter  # noqa: E402
 from models.adapt_bodies import pose_embedded, remesh_anny, soma_rest, to_frame  # noqa: E402
 
 
@@ -63,6 +68,7 @@ def main() -> int:
     ap.add_argument("--bodies", type=int, default=32)
     ap.add_argument("--cloth", type=int, default=8)
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--polish", type=int, default=4)
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "adapters.json"))
     ap.add_argument("--png", default=str(ROOT / "docs" / "img" / "adapter_soma.png"))
     a = ap.parse_args()
@@ -80,17 +86,17 @@ def main() -> int:
     rv, rf, r_face, r_bary = remesh_anny(tpl.verts, tpl.faces, seed=3)
     scale = 1.08
     cases = {
-        "soma": dict(rest=sv, faces=sf, up="z", units="m", posed=soma, truth=anny),
+        "soma": dict(rest=sv, faces=sf, up="z", units="m", posed=soma, truth=anny, size=1.0),
         "remeshed_yup_x1.08": dict(rest=to_frame(rv * scale, "y"), faces=rf, up="y", units="m",
                                    posed=to_frame(pose_embedded(anny, tpl.faces, r_face, r_bary) * scale, "y"),
-                                   truth=anny * scale),
+                                   truth=anny * scale, size=scale),
         "soma_cm": dict(rest=to_frame(sv, "z", "cm"), faces=sf, up="z", units="cm",
-                        posed=to_frame(soma, "z", "cm"), truth=anny),
+                        posed=to_frame(soma, "z", "cm"), truth=anny, size=1.0),
     }
     eng, bundle = engine()
     model_cd = {g: m["cd"] for g, m in bundle.manifest["training"]["metrics"]["garments"].items()}
     garments = list(eng.names)
-    results = {"bodies": a.bodies, "clothed_bodies": a.cloth, "fit_steps": a.steps,
+    results = {"bodies": a.bodies, "clothed_bodies": a.cloth, "fit_steps": a.steps, "polish_rounds": a.polish,
                "targets": {"recovery_mean_mm": 3.0, "recovery_max_mm": 15.0, "cd_change_pct": 5.0, "ms_per_frame": 5.0},
                "cd_rule": "cd_between: POP CD (x1e-4 m^2) between the adapted and the direct answer (all merged points); "
                           "cd_change_pct: 100 x cd_between / the bundle's test CD of that garment",
@@ -98,10 +104,17 @@ def main() -> int:
     pics = {}
     for name, c in cases.items():
         t0 = time.perf_counter()
-        ad = build_adapter(name, c["rest"], c["faces"], up=c["up"], units=c["units"], template=tpl, steps=a.steps)
+        ad = build_adapter(name, c["rest"], c["faces"], up=c["up"], units=c["units"], template=tpl, steps=a.steps,
+                           polish=a.polish)
         build_s = time.perf_counter() - t0
         rec = np.stack([ad.to_anny(x) for x in c["posed"]])
         err = np.linalg.norm(rec - c["truth"], axis=-1) * 1e3
+        # the floor: the exact rest correspondence on the same per-frame rule
+        src = np.stack([ad.source_to_anny_frame(x) for x in c["posed"]])
+        rest_src = ad.source_to_anny_frame(c["rest"])
+        q_face, q_bary, q_off = SurfaceQuery(rest_src, ad.source_faces).project(tpl.verts * c["size"])
+        corners = ad.source_faces[q_face]
+        floor = np.linalg.norm(np.stack([embed(x, corners, q_bary, q_off) for x in src]) - c["truth"], axis=-1) * 1e3
         x = c["posed"][0]
         for _ in range(5):
             ad.to_anny(x)
@@ -126,6 +139,10 @@ def main() -> int:
             "adapter_seconds": round(build_s, 1), "adapter_kb": None, "fit": ad.meta,
             "recovery_mean_mm": round(float(err.mean()), 3), "recovery_p99_mm": round(float(np.percentile(err, 99)), 3),
             "recovery_max_mm": round(float(err.max()), 3),
+            "floor_exact_rest_correspondence": {"recovery_mean_mm": round(float(floor.mean()), 3),
+                                                "recovery_p99_mm": round(float(np.percentile(floor, 99)), 3),
+                                                "recovery_max_mm": round(float(floor.max()), 3)},
+            "worst_vertices": [int(i) for i in np.argsort(err.max(0))[::-1][:6]],
             "recovery_max_mm_per_body": [round(float(e), 2) for e in err.max(1)],
             "ms_per_frame": round(float(np.median(ts)), 3),
             "cd_between_1e4": [round(v, 4) for v in cds], "cd_change_pct": [round(v, 3) for v in changes],

@@ -85,6 +85,28 @@ def test_soma_bodies_recover_anny_bodies(soma_adapter, bodies, tpl):
     assert np.linalg.norm(back - soma[0], axis=-1).mean() * 1e3 < 3.0
 
 
+def test_a_scaled_body_is_fitted_with_its_scale(bodies, tpl, tmp_path):
+    """A SOMA body 1.1x Anny's size and moved (no Anny phenotype is that body): the fit finds the
+    scale, and the scaled bodies are recovered within the unscaled tolerance (without the scale the
+    phenotype bends and vertices land shifted along the surface); the file keeps the scale."""
+    from models.adapt import build_adapter
+    from models.adapt_bodies import soma_rest
+
+    k, t = 1.1, np.array([0.03, -0.02, 0.05], np.float32)
+    v, f = soma_rest()
+    ad = build_adapter("soma-big", v * k + t, f, template=tpl, steps=8, samples=8000, log=lambda *_: None)
+    assert abs(ad.body_scale - k) < 0.01 * k, ad.body_scale
+    assert abs(np.ptp(ad.canonical[:, 2]) / np.ptp(tpl.verts[:, 2]) - k) < 0.015  # the canonical body at its size
+    ad = Adapter.load(ad.save(tmp_path / "soma-big.npz"))
+    assert abs(ad.body_scale - k) < 0.01 * k
+    anny, soma = bodies
+    rec = np.stack([ad.to_anny(s * k + t) for s in soma])
+    err = np.linalg.norm(rec - (anny * k + t), axis=-1) * 1e3
+    assert err.mean() < 3.0, err.mean()
+    assert np.percentile(err, 99) < 15.0
+    assert err.max() < 30.0
+
+
 def test_frames_and_units_go_both_ways(soma_adapter, bodies):
     """A Y-up body in centimetres maps onto the same Anny body; answers go back into its frame."""
     from drape.adapter import UNITS, UP_ROTATIONS
