@@ -209,8 +209,9 @@ def _raw_motion(name: str, T: int, rng: np.random.Generator):
             # thighs near horizontal; a deeper knee bend (125 deg) folds the calf onto the thigh,
             # the skinned body self-intersects there and the cloth caught in the fold ends up inside
             # it (the gate rejected 96% of such frames of a knee skirt, re-simulated or not). The trunk
-            # leans 12 deg, not 30: a 30 deg lean pinched the skirt's front between belly and thighs
-            # (the knee skirt's squat sequence lost 91% of its frames at 30 deg)
+            # leans 12 deg (30 before): the short flared skirt keeps every squat frame with it; the knee
+            # skirt still loses most of its squat frames either way (94% of knee_skirt.005 at 12 deg,
+            # 91% at 30): its front is pinched in the crease between belly and horizontal thighs
             depth = rng.uniform(0.85, 1.0)
             hip, knee, ank = -90 * depth, 100 * depth, -22 * depth
             ang = {}
