@@ -364,7 +364,10 @@ def plan(garments, train_sequences: int, test_sequences: int, seed: int = 0,
         for i in range(train_sequences):
             s = seq_seed(seed, g.name, i)
             rng = np.random.default_rng(s)
-            names = [cycle[(segments_per_sequence * i + 5 * gi + k) % n] for k in range(segments_per_sequence)]
+            # a garment with a multiple of segments_per_sequence classes (the pencil skirt: 9) would
+            # repeat the same few chains; each pass over its cycle then starts one class later
+            shift = (segments_per_sequence * i) // n if n % segments_per_sequence == 0 else 0
+            names = [cycle[(segments_per_sequence * i + 5 * gi + shift + k) % n] for k in range(segments_per_sequence)]
             segs = [Segment(m, SEGMENT_SECONDS.get(m, 1.4), int(rng.integers(2**31)), bool(rng.random() < 0.5))
                     for m in names]
             specs.append(SequenceSpec(g, i, "train", segs, s))

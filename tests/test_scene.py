@@ -103,3 +103,6 @@ def test_default_plan_covers_every_motion_and_body():
         seg_seeds = {seg.seed for s in train for seg in s.segments}
         assert not seg_seeds & {seg.seed for s in test for seg in s.segments}
     assert any(seg.mirrored for s in specs for seg in s.segments)
+    # a garment whose class count is a multiple of the chain length gets varied chains, not 3 repeated
+    pencil = [tuple(seg.name for seg in s.segments) for s in plan(["pencil_skirt"], DEFAULT_TRAIN_SEQUENCES, 0)]
+    assert len(garment_motions("pencil_skirt")) % 3 == 0 and len(set(pencil)) >= 9, pencil
