@@ -84,8 +84,6 @@ class Pose(BaseModel):
 Garment = str | MixGarment | CodeGarment
 
 
-
-
 def check_batch(n: int, max_batch: int) -> None:
     """ApiError unless 1 <= n <= max_batch (DRAPE_MAX_BATCH)."""
     if n < 1 or n > max_batch:
