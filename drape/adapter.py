@@ -37,6 +37,8 @@ import numpy as np
 
 ADAPTER_FORMAT = 1
 INDEX_FILE = "adapters.json"
+#: the skinning correction's arrays (optional; all present when the header's skin_iters > 0)
+SKIN_ARRAYS = ("skin_support", "skin_out", "skin_alpha", "skin_weights", "skin_rest", "skin_basis", "skin_prior")
 
 #: source up axis -> rotation taking it to Anny's axes (front: -y for z-up sources, +z for y-up ones)
 UP_ROTATIONS = {
@@ -67,6 +69,75 @@ def file_sha256(path: Path) -> str:
 def _unit_normals(tri: np.ndarray) -> np.ndarray:
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _polar(M: np.ndarray) -> np.ndarray:
+    """Nearest rotations to (B, 3, 3) matrices (polar factor, det +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
+def skin_fit(y: np.ndarray, w: np.ndarray, rest0: np.ndarray, basis: np.ndarray, prior: np.ndarray, iters: int):
+    """Anny's linear-blend skinning fitted to posed support vertices: rigid bone transforms and a rest
+    shape ``rest0 + sum_k c_k basis_k`` (a PCA of Anny's phenotypes, registered offline), alternating
+    (affine least squares -> nearest rotations -> translations -> shape coefficients).
+
+    y (Ns, 3) posed support vertices; w (N, B) skinning weights of the support rows then the output
+    rows (rows sum to 1); rest0 (N, 3), basis (K, N, 3) over the same rows; prior (K,) ridge.
+    Returns the posed output rows (N - Ns, 3) by Anny's skinning."""
+    Ns, nb = len(y), w.shape[1]
+    ws, r0, bs = w[:Ns], rest0[:Ns], basis[:, :Ns]
+    wtw = np.linalg.inv(ws.T @ ws + 1e-9 * np.eye(nb))
+    c = np.zeros(len(prior))
+    eye = 1e-9 * np.eye(4 * nb)
+    h = np.ones((Ns, 1))
+    for _ in range(iters):
+        r = r0 + np.tensordot(c, bs, 1)
+        D = (ws[:, :, None] * np.concatenate([r, h], 1)[:, None, :]).reshape(Ns, 4 * nb)
+        A = np.linalg.solve(D.T @ D + eye, D.T @ y).reshape(nb, 4, 3)
+        R = _polar(A[:, :3, :].transpose(0, 2, 1))
+        M = (ws @ R.reshape(nb, 9)).reshape(Ns, 3, 3)  # blended rotations per vertex
+        t = wtw @ (ws.T @ (y - (M * r[:, None, :]).sum(2)))
+        res = y - ws @ t - (M * r0[:, None, :]).sum(2)
+        J = (M[None] * bs[:, :, None, :]).sum(3).reshape(len(prior), 3 * Ns).T  # d res / d c
+        c = np.linalg.solve(J.T @ J + np.diag(prior), J.T @ res.reshape(-1))
+    wo = w[Ns:]
+    ro = rest0[Ns:] + np.tensordot(c, basis[:, Ns:], 1)
+    Mo = (wo @ R.reshape(nb, 9)).reshape(-1, 3, 3)
+    return (Mo * ro[:, None, :]).sum(2) + wo @ t
+
+
+def skin_fit_reference(y, w, rest0, basis, prior, iters):
+    """:func:`skin_fit` written plainly (loops over vertices and bones), for tests."""
+    Ns, nb, K = len(y), w.shape[1], len(prior)
+    c = np.zeros(K)
+    for _ in range(iters):
+        r = [rest0[i] + sum(c[k] * basis[k, i] for k in range(K)) for i in range(Ns)]
+        rows = [np.concatenate([w[i, b] * np.append(r[i], 1.0) for b in range(nb)]) for i in range(Ns)]
+        D = np.array(rows)
+        A = np.linalg.lstsq(D, y, rcond=None)[0].reshape(nb, 4, 3)
+        R = []
+        for b in range(nb):
+            U, _, Vt = np.linalg.svd(A[b, :3, :].T)
+            if np.linalg.det(U @ Vt) < 0:
+                U[:, 2] = -U[:, 2]
+            R.append(U @ Vt)
+        q = np.array([y[i] - sum(w[i, b] * R[b] @ r[i] for b in range(nb)) for i in range(Ns)])
+        t = np.linalg.lstsq(w[:Ns], q, rcond=None)[0]
+        Js, res = [], []
+        for i in range(Ns):
+            M = sum(w[i, b] * R[b] for b in range(nb))
+            res.append(y[i] - w[i, :] @ t - M @ rest0[i])
+            Js.append(np.stack([M @ basis[k, i] for k in range(K)], 1))
+        J, res = np.concatenate(Js), np.concatenate(res)
+        c = np.linalg.solve(J.T @ J + np.diag(prior), J.T @ res)
+    out = []
+    for i in range(Ns, len(w)):
+        M = sum(w[i, b] * R[b] for b in range(nb))
+        out.append(M @ (rest0[i] + sum(c[k] * basis[k, i] for k in range(K))) + w[i] @ t)
+    return np.array(out)
 
 
 def embed(verts: np.ndarray, corners: np.ndarray, bary: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -101,6 +172,16 @@ class Adapter:
     canonical: np.ndarray  # (Va, 3) the fitted Anny rest body x body_scale (Anny axes, metres)
     meta: dict = field(default_factory=dict)  # fit report (phenotype, residuals, ...)
     body_scale: float = 1.0  # the fitted global scale of the source body over an Anny body
+    # skinning correction (optional; older files have none): Anny vertices `skin_out` are re-posed by
+    # Anny's own skinning fitted per frame to the mapped vertices `skin_support` (see skin_fit)
+    skin_support: np.ndarray | None = None  # (Ns,) Anny vertices the fit reads
+    skin_out: np.ndarray | None = None  # (No,) Anny vertices it replaces
+    skin_alpha: np.ndarray | None = None  # (No,) blend: 1 = Anny's skinning, 0 = the surface map
+    skin_weights: np.ndarray | None = None  # (Ns + No, B) Anny's skinning weights over the B bones used
+    skin_rest: np.ndarray | None = None  # (Ns + No, 3) mean rest shape (canonical + phenotype mean)
+    skin_basis: np.ndarray | None = None  # (K, Ns + No, 3) phenotype PCA of the rest shape
+    skin_prior: np.ndarray | None = None  # (K,) ridge on the PCA coefficients
+    skin_iters: int = 0  # alternations per frame; 0 = no correction
 
     def __post_init__(self):
         self._fwd_corners = self.source_faces[self.fwd_face]
@@ -116,10 +197,28 @@ class Adapter:
         """Source points (axes, units) -> Anny axes and metres (no topology change)."""
         return np.asarray(x, np.float32) @ self._A
 
-    def to_anny(self, source_verts: np.ndarray) -> np.ndarray:
-        """(Vs, 3) source vertices (source frame) -> (Va, 3) float32 Anny vertices (Anny axes, metres)."""
+    def to_anny(self, source_verts: np.ndarray, skin: bool = True) -> np.ndarray:
+        """(Vs, 3) source vertices (source frame) -> (Va, 3) float32 Anny vertices (Anny axes, metres);
+        ``skin=False`` leaves out the skinning correction."""
         x = self.source_to_anny_frame(source_verts)
-        return embed(x, self._fwd_corners, self.fwd_bary, self.fwd_offset).astype(np.float32)
+        v = embed(x, self._fwd_corners, self.fwd_bary, self.fwd_offset).astype(np.float32)
+        return self.skin_correct(v) if skin and self.has_skin else v
+
+    @property
+    def has_skin(self) -> bool:
+        return self.skin_iters > 0 and self.skin_out is not None and len(self.skin_out) > 0
+
+    def skin_correct(self, v: np.ndarray, fit=None) -> np.ndarray:
+        """Mapped Anny vertices -> the same with ``skin_out`` re-posed by Anny's skinning (blended by
+        ``skin_alpha``); ``fit`` defaults to :func:`skin_fit`."""
+        fit = fit or skin_fit
+        p = fit(np.asarray(v, np.float64)[self.skin_support], self.skin_weights.astype(np.float64),
+                self.skin_rest.astype(np.float64), self.skin_basis.astype(np.float64),
+                self.skin_prior.astype(np.float64), int(self.skin_iters))
+        out = np.array(v, np.float32, copy=True)
+        a = self.skin_alpha[:, None]
+        out[self.skin_out] = (1 - a) * out[self.skin_out] + a * p
+        return out
 
     def to_source(self, anny_verts: np.ndarray, anny_faces: np.ndarray) -> np.ndarray:
         """(Va, 3) Anny-topology vertices (Anny frame) -> (Vs, 3) source vertices in the source frame."""
@@ -153,14 +252,17 @@ class Adapter:
         head = {"format_version": ADAPTER_FORMAT, "name": self.name, "template_id": self.template_id,
                 "template_faces_sha256": self.template_faces_sha256, "template_num_verts": int(self.template_num_verts),
                 "source_num_verts": int(self.source_num_verts), "scale": float(self.scale), "up": self.up,
-                "units": self.units, "body_scale": float(self.body_scale), "meta": self.meta}
+                "units": self.units, "body_scale": float(self.body_scale), "meta": self.meta,
+                "skin_iters": int(self.skin_iters if self.has_skin else 0)}
+        skin = {k: np.asarray(getattr(self, k), np.int32 if k in ("skin_support", "skin_out") else np.float32)
+                for k in SKIN_ARRAYS} if self.has_skin else {}
         with open(path, "wb") as f:
             np.savez_compressed(
                 f, header=np.array(json.dumps(head)), source_faces=self.source_faces.astype(np.int32),
                 fwd_face=self.fwd_face.astype(np.int32), fwd_bary=self.fwd_bary.astype(np.float32),
                 fwd_offset=self.fwd_offset.astype(np.float32), rev_face=self.rev_face.astype(np.int32),
                 rev_bary=self.rev_bary.astype(np.float32), rev_offset=self.rev_offset.astype(np.float32),
-                rotation=np.asarray(self.rotation, np.float32), canonical=self.canonical.astype(np.float32))
+                rotation=np.asarray(self.rotation, np.float32), canonical=self.canonical.astype(np.float32), **skin)
         return path
 
     @classmethod
@@ -186,6 +288,14 @@ class Adapter:
                  rev_face=a["rev_face"], rev_bary=a["rev_bary"], rev_offset=a["rev_offset"],
                  rotation=a["rotation"], scale=head["scale"], up=head["up"], units=head["units"],
                  canonical=a["canonical"], meta=head.get("meta", {}), body_scale=head.get("body_scale", 1.0))
+        iters = int(head.get("skin_iters", 0))
+        if iters > 0:
+            miss = [k for k in SKIN_ARRAYS if k not in a]
+            if miss:
+                raise AdapterError(f"{path}: skin_iters {iters} needs arrays {', '.join(SKIN_ARRAYS)}; missing {', '.join(miss)}")
+            for k in SKIN_ARRAYS:
+                setattr(ad, k, a[k])
+            ad.skin_iters = iters
         ad.check_shapes(str(path))
         return ad
 
@@ -199,6 +309,21 @@ class Adapter:
         for name, arr, shape in checks:
             if tuple(arr.shape) != shape:
                 raise AdapterError(f"{where}: {name} must be {shape}, got {tuple(arr.shape)}")
+        if self.has_skin:
+            Ns, No = len(self.skin_support), len(self.skin_out)
+            nb = self.skin_weights.shape[1] if self.skin_weights.ndim == 2 else -1
+            K = len(self.skin_prior)
+            for name, arr, shape in [("skin_support", self.skin_support, (Ns,)), ("skin_out", self.skin_out, (No,)),
+                                     ("skin_alpha", self.skin_alpha, (No,)), ("skin_weights", self.skin_weights, (Ns + No, nb)),
+                                     ("skin_rest", self.skin_rest, (Ns + No, 3)), ("skin_basis", self.skin_basis, (K, Ns + No, 3)),
+                                     ("skin_prior", self.skin_prior, (K,))]:
+                if tuple(arr.shape) != shape:
+                    raise AdapterError(f"{where}: {name} must be {shape}, got {tuple(arr.shape)}")
+            for name, arr in (("skin_support", self.skin_support), ("skin_out", self.skin_out)):
+                if arr.min(initial=0) < 0 or arr.max(initial=0) >= Va:
+                    raise AdapterError(f"{where}: {name} must index the {Va} Anny vertices")
+            if not np.allclose(self.skin_weights.sum(1), 1, atol=1e-3) or np.any(self.skin_alpha < 0) or np.any(self.skin_alpha > 1):
+                raise AdapterError(f"{where}: skin_weights rows must sum to 1 and skin_alpha lie in [0, 1]")
         if Fs and (self.source_faces.min() < 0 or self.source_faces.max() >= Vs):
             raise AdapterError(f"{where}: source_faces must index 0..{Vs - 1}")
         if self.fwd_face.min(initial=0) < 0 or self.fwd_face.max(initial=0) >= Fs:

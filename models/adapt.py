@@ -398,10 +398,76 @@ def refine_nonrigid(verts: np.ndarray, faces: np.ndarray, target: SurfaceQuery, 
     return x, {"kept": kept, "mean_mm": float(d.mean() * 1e3), "p99_mm": float(np.percentile(d, 99) * 1e3)}
 
 
+# ------------------------------------------------------------------------------------ skinning correction
+def _rings(adj: sparse.csr_matrix, seed: np.ndarray, k: int) -> list[np.ndarray]:
+    """Vertices 1..k edges away from ``seed`` (list of k arrays, nearest first)."""
+    m = np.zeros(adj.shape[0], bool)
+    m[seed] = True
+    out = []
+    for _ in range(k):
+        nxt = (adj @ m.astype(np.float64)) > 0
+        out.append(np.flatnonzero(nxt & ~m))
+        m |= nxt
+    return out
+
+
+def skin_correction(canonical: np.ndarray, tpl: BodyTemplate, body_scale: float = 1.0, samples: int = 300,
+                    support_rings: int = 8, taper_rings: int = 2, components: int = 8, iters: int = 6,
+                    ridge: float = 1e-6, seed: int = 101) -> dict:
+    """The arrays of the per-frame skinning correction (:func:`drape.adapter.skin_fit`), from Anny alone.
+
+    Corrected: the crease between the legs, where Anny's skinning blends the pelvis (spine05,
+    pelvis.L/R) with a thigh (upperleg01/02), both at >= 0.1, within 3 cm of the midline -- where a
+    surface correspondence slides under strong hip angles because another topology's weights move that
+    skin differently -- plus ``taper_rings`` rings around it blended down to the surface map.  Read:
+    ``support_rings`` rings around it.  The rest shape there is a PCA (``components``) of ``samples``
+    random adult phenotypes' rest bodies (x ``body_scale``, minus ``canonical``)."""
+    from models.body import identity_pose, load_anny, pose_bodies, sample_phenotypes
+
+    canon = np.asarray(canonical, np.float64)
+    V = len(canon)
+    names = [str(n) for n in tpl.bone_names]
+    W = np.zeros((V, len(names)))
+    np.add.at(W, (np.arange(V)[:, None], tpl.skin_idx), tpl.skin_w)
+    W /= W.sum(1, keepdims=True)
+    col = lambda *bs: W[:, [names.index(b) for b in bs]].sum(1)  # noqa: E731
+    thigh = col("upperleg01.L", "upperleg01.R", "upperleg02.L", "upperleg02.R")
+    pelvis = col("spine05", "pelvis.L", "pelvis.R")
+    x_mid = canon[:, 0] - np.median(canon[:, 0])
+    core = np.flatnonzero((thigh >= 0.1) & (pelvis >= 0.1) & (np.abs(x_mid) < 0.03 * body_scale))
+    L = uniform_laplacian(V, np.asarray(tpl.faces, np.int64))
+    adj = (abs(L) > 0).astype(np.float64).tocsr()
+    rings = _rings(adj, core, support_rings)
+    out = np.concatenate([core, *rings[:taper_rings]])
+    alpha = np.concatenate([np.ones(len(core))] + [np.full(len(r), 1 - (k + 1) / (taper_rings + 1))
+                                                   for k, r in enumerate(rings[:taper_rings])])
+    bones = np.flatnonzero(W[np.concatenate([out, *rings[:4]])].max(0) > 0)
+    support = np.concatenate(rings)
+    support = support[W[support][:, bones].sum(1) > 0.5]
+    rows = np.concatenate([support, out])
+    w = W[rows][:, bones]
+    w /= w.sum(1, keepdims=True)
+    m = load_anny()
+    ph = sample_phenotypes(samples, seed=seed)
+    rests = np.concatenate([pose_bodies(identity_pose(len(range(i, min(i + 50, samples))), m.bone_count),
+                                        {k: v[i:i + 50] for k, v in ph.items()}).rest[:, rows]
+                            for i in range(0, samples, 50)]).astype(np.float64) * body_scale
+    d = (rests - canon[rows]).reshape(samples, -1)
+    mu = d.mean(0)
+    _, sv, vt = np.linalg.svd(d - mu, full_matrices=False)
+    sig = sv[:components] / np.sqrt(samples)
+    return {"skin_support": support.astype(np.int32), "skin_out": out.astype(np.int32),
+            "skin_alpha": alpha.astype(np.float32), "skin_weights": w.astype(np.float32),
+            "skin_rest": (canon[rows] + mu.reshape(-1, 3)).astype(np.float32),
+            "skin_basis": vt[:components].reshape(components, -1, 3).astype(np.float32),
+            "skin_prior": (ridge / sig ** 2).astype(np.float32), "skin_iters": int(iters),
+            "bones": [names[b] for b in bones]}
+
+
 # ------------------------------------------------------------------------------------ the adapter
 def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z", units: str = "m",
                   template: BodyTemplate | None = None, steps: int = 150, samples: int = 20000,
-                  polish: int = 4, fit_scale: bool = True, log=print) -> Adapter:
+                  polish: int = 4, fit_scale: bool = True, skin: bool = False, log=print) -> Adapter:
     """Register a rest mesh (source axes and units) onto the Anny template -> :class:`Adapter`."""
     if up not in UP_ROTATIONS:
         raise ValueError(f"up must be one of {', '.join(UP_ROTATIONS)}, got {up!r}")
@@ -427,7 +493,14 @@ def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z"
             "seconds": round(time.perf_counter() - t0, 1), "fit_steps": steps, "polish_rounds": polish,
             "body_scale": round(fit["scale"], 5),
             "translation_mm": [round(float(t) * 1e3, 2) for t in fit["translation"]]}
-    return Adapter(name=name, template_id=tpl.template_id, template_faces_sha256=faces_sha256(tpl.faces),
+    sk = {}
+    if skin:
+        sk = skin_correction(fit["rest"], tpl, fit["scale"])
+        bones = sk.pop("bones")
+        meta["skin_correction"] = {"corrected": int(len(sk["skin_out"])), "support": int(len(sk["skin_support"])),
+                                   "bones": bones, "components": int(len(sk["skin_prior"])), "iters": sk["skin_iters"]}
+        log(f"skin: {len(sk['skin_out'])} crease vertices re-posed by Anny's skinning, fitted on {len(sk['skin_support'])}")
+    return Adapter(**sk, name=name, template_id=tpl.template_id, template_faces_sha256=faces_sha256(tpl.faces),
                    template_num_verts=tpl.num_verts, source_faces=src_f.astype(np.int32),
                    source_num_verts=len(src_v), fwd_face=fwd_face, fwd_bary=fwd_bary, fwd_offset=fwd_off,
                    rev_face=rev_face, rev_bary=rev_bary, rev_offset=rev_off, rotation=R.astype(np.float32),
@@ -445,6 +518,9 @@ def add_arguments(p) -> None:
     p.add_argument("--polish", type=int, default=4, help="ICP + L-BFGS rounds after the Adam steps")
     p.add_argument("--fixed-scale", action="store_true",
                    help="fit no global scale (the source is an Anny-sized body in --units)")
+    p.add_argument("--skin", action="store_true",
+                   help="store the skinning correction (the crease between the legs re-posed by Anny's skinning per "
+                        "frame; experimental: lowers the worst recovery error but costs more than the 5 ms budget here)")
     p.add_argument("--samples", type=int, default=20000, help="surface samples of the source for the fit")
     p.add_argument("--template", default=str(DEFAULT_TEMPLATE), help="the Anny template (.npz) the bundle uses")
 
@@ -455,7 +531,7 @@ def run(args) -> int:
     out = Path(args.out)
     name = args.name or out.stem
     ad = build_adapter(name, v, f, up=args.up, units=args.units, template=BodyTemplate.load(args.template),
-                       steps=args.steps, samples=args.samples, polish=args.polish, fit_scale=not args.fixed_scale)
+                       steps=args.steps, samples=args.samples, polish=args.polish, fit_scale=not args.fixed_scale, skin=args.skin)
     ad.save(out)
     idx = write_index_entry(out.parent, out, ad)
     print(json.dumps({"adapter": str(out), "index": str(idx), **ad.describe(), **ad.meta}))

@@ -327,3 +327,28 @@ def test_every_transport_takes_an_adapter_body(soma_adapter, bodies):
                     ws.send_bytes(fm.ws_encode_request(8, bodies[0][2]))  # the other template: refused, named
                     err = json_loads(ws.receive_text())
                     assert err["type"] == "error" and "18056" in err["detail"]
+
+
+def test_skin_correction_lowers_the_worst_recovery_error(soma_adapter, bodies, tpl, tmp_path):
+    """The optional per-frame skinning correction (Anny's skinning fitted to the mapped body around the
+    crease between the legs, re-posing it) lowers the worst recovery error on posed SOMA bodies, the
+    file keeps it, and the fast fit equals the plain reference."""
+    from drape.adapter import skin_fit, skin_fit_reference
+    from models.adapt import skin_correction
+
+    ad = Adapter.load(soma_adapter)
+    sk = skin_correction(ad.canonical, tpl, ad.body_scale, samples=120)
+    sk.pop("bones")
+    for k, v in sk.items():
+        setattr(ad, k, v)
+    ad = Adapter.load(ad.save(tmp_path / "soma-skin.npz"))
+    assert ad.has_skin and not Adapter.load(soma_adapter).has_skin  # old files load without it
+    anny, soma = bodies
+    off = np.linalg.norm(np.stack([ad.to_anny(s, skin=False) for s in soma]) - anny, axis=-1) * 1e3
+    on = np.linalg.norm(np.stack([ad.to_anny(s) for s in soma]) - anny, axis=-1) * 1e3
+    assert on.max() < off.max() - 1.0, (on.max(), off.max())
+    assert on.mean() < 3.0
+    v = ad.to_anny(soma[0], skin=False)
+    fast = ad.skin_correct(v, fit=lambda *a: skin_fit(*a[:5], 2))
+    ref = ad.skin_correct(v, fit=lambda *a: skin_fit_reference(*a[:5], 2))
+    assert np.abs(fast - ref).max() < 1e-4
