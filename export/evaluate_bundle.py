@@ -86,7 +86,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         if f in picks:
             from drape.render import render_png
 
-            title = (f"{Path(bundle).name} - {fr['scan_name']} ({picks[f]}): CD {row['cd']:.2f}e-4 m^2, "
+            title = (f"{Path(bundle).name} - {fr['scan_name']} ({picks[f]}): CD {row['cd'] / 1e-4:.2f}e-4 m^2, "
                      f"leg holes {100 * (row.get('leg_holes') or 0):.1f}%")
             rendered.append(str(render_png(
                 [("answer", out.points, out.normals), ("GT scan", fr["scan_pc"], fr["scan_n"])],
