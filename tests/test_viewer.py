@@ -225,8 +225,13 @@ def test_viewer_in_headless_chromium(server, browser):
     _wait(d, lambda: _frames(d) >= n + 10, 60, "ten streamed frames")
     b = _shot(d)
     assert (np.abs(a - b) > 12).any(axis=2).mean() > 0.001, "the streamed body does not move"
-    fps = d.execute_script("return document.getElementById('stat-fps').textContent")
-    assert re.fullmatch(r"\d+(\.\d)?", fps) and 0 < float(fps) <= 31, fps
+    def fps_text():
+        return d.execute_script("return document.getElementById('stat-fps').textContent")
+
+    # the rate appears once the viewer has timed a window of frames (a loaded machine takes longer)
+    _wait(d, lambda: re.fullmatch(r"\d+(\.\d)?", fps_text()) is not None, 60, "a frame-rate readout")
+    fps = fps_text()
+    assert 0 < float(fps) <= 31, fps
     assert "stream" in d.execute_script("return document.getElementById('status').textContent")
 
     errors = [e for e in d.get_log("browser") if e["level"] == "SEVERE"]
