@@ -90,6 +90,15 @@ def check_batch(n: int, max_batch: int) -> None:
         raise bad(f"a batch must have 1..{max_batch} frames (DRAPE_MAX_BATCH), got {n}", error="batch size out of range")
 
 
+def accepted_counts(adapters, template: str | None) -> list[int]:
+    """Vertex counts a body may have: the named template's, else every accepted template's
+    (:meth:`drape.adapter.AdapterSet.counts`); ApiError naming the templates for an unknown name."""
+    try:
+        return adapters.counts(template)
+    except ValueError as e:
+        raise bad(str(e), error="unknown template") from None
+
+
 def check_single(q) -> None:
     """ApiError if a query parameter is given twice (which one would win is a guess, so neither)."""
     if hasattr(q, "multi_items"):

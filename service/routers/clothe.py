@@ -12,7 +12,7 @@ from .. import formats as fm
 from .. import schemas
 from ..errors import bad
 from ..inference import FrameOutput, PreparedFrame
-from ..requests import BatchInput, FrameInput, FrameOptions, check_batch, to_source_frame
+from ..requests import BatchInput, FrameInput, FrameOptions, accepted_counts, check_batch, to_source_frame
 from ..state import ServiceState, get_state
 
 router = APIRouter(tags=["clothe"])
@@ -35,10 +35,7 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
                 for i, f in enumerate(b.frame_inputs(s.max_batch))]
     opts = FrameOptions.from_query(query, allowed_extra=("format", "token", "template"))
     template = query.get("template")  # a body of another template (an adapter's name); else by vertex count
-    try:
-        counts = state.adapters.counts(template) if len(state.adapters) or template else [eng.V]
-    except ValueError as e:
-        raise bad(str(e), error="unknown template") from None
+    counts = accepted_counts(state.adapters, template)
     arr = fm.decode_raw(body, counts, batch) if ctype == fm.OCTET else fm.decode_npy(body, counts, batch)
     arrs = list(arr) if batch else [arr]
     if batch:

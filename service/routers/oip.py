@@ -32,7 +32,7 @@ from .. import API_VERSION, schemas
 from .. import formats as fm
 from ..errors import ApiError, bad
 from ..inference import PreparedFrame, _has_bool
-from ..requests import FrameInput, FrameOptions, check_batch, to_source_frame
+from ..requests import FrameInput, FrameOptions, accepted_counts, check_batch, to_source_frame
 from ..state import ServiceState, get_state
 
 MODEL_NAME = "drape"
@@ -225,10 +225,7 @@ def parse(state: ServiceState, req: dict, tail: bytes) -> list[PreparedFrame]:
     if not isinstance(params, dict):
         raise bad("parameters must be an object")
     opts = OipParameters.parse(params, text=True)  # OIP parameters often carry numbers as strings
-    try:  # a body of another template (parameters.template, else matched by its vertex count)
-        counts = state.adapters.counts(opts.template) if len(state.adapters) or opts.template else [eng.V]
-    except ValueError as e:
-        raise bad(str(e), error="unknown template") from None
+    counts = accepted_counts(state.adapters, opts.template)  # parameters.template, else matched by the count
     if v.ndim == 2 and v.shape[1] == 3 and v.shape[0] in counts:
         v = v[None]
     if v.ndim != 3 or v.shape[2] != 3 or v.shape[1] not in counts:

@@ -89,7 +89,7 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
     """One binary stream message -> (encoded response, (points, normals) for smoothing)."""
     eng, adapters = state.engine, state.adapters
     ad = snap["adapter"]
-    counts = [ad.num_verts] if ad is not None else (adapters.counts() if len(adapters) else [eng.V])
+    counts = [ad.num_verts] if ad is not None else adapters.counts()
     fid, verts = fm.ws_decode_request(msg, counts)
     cano = snap["canonical"]
     if ad is None and snap["template"] is None and len(verts) != eng.V:  # another template, by its count
