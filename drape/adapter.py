@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .frames import polar_rotation
+
 ADAPTER_FORMAT = 1
 INDEX_FILE = "adapters.json"
 #: the skinning correction's arrays (optional; all present when the header's skin_iters > 0)
@@ -71,14 +73,6 @@ def _unit_normals(tri: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def _polar(M: np.ndarray) -> np.ndarray:
-    """Nearest rotations to (B, 3, 3) matrices (polar factor, det +1)."""
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[:, :, 2] *= d[:, None]
-    return U @ Vt
-
-
 def skin_fit(y: np.ndarray, w: np.ndarray, rest0: np.ndarray, basis: np.ndarray, prior: np.ndarray, iters: int):
     """Anny's linear-blend skinning fitted to posed support vertices: rigid bone transforms and a rest
     shape ``rest0 + sum_k c_k basis_k`` (a PCA of Anny's phenotypes, registered offline), alternating
@@ -97,7 +91,7 @@ def skin_fit(y: np.ndarray, w: np.ndarray, rest0: np.ndarray, basis: np.ndarray,
         r = r0 + np.tensordot(c, bs, 1)
         D = (ws[:, :, None] * np.concatenate([r, h], 1)[:, None, :]).reshape(Ns, 4 * nb)
         A = np.linalg.solve(D.T @ D + eye, D.T @ y).reshape(nb, 4, 3)
-        R = _polar(A[:, :3, :].transpose(0, 2, 1))
+        R = polar_rotation(A[:, :3, :].transpose(0, 2, 1))
         M = (ws @ R.reshape(nb, 9)).reshape(Ns, 3, 3)  # blended rotations per vertex
         t = wtw @ (ws.T @ (y - (M * r[:, None, :]).sum(2)))
         res = y - ws @ t - (M * r0[:, None, :]).sum(2)
