@@ -231,7 +231,9 @@ def test_viewer_in_headless_chromium(server, browser):
     # the rate appears once the viewer has timed a window of frames (a loaded machine takes longer)
     _wait(d, lambda: re.fullmatch(r"\d+(\.\d)?", fps_text()) is not None, 60, "a frame-rate readout")
     fps = fps_text()
-    assert 0 < float(fps) <= 31, fps
+    # the viewer paces its sends at MAX_FPS (30); the readout times arrivals, whose jitter over the
+    # first few paced frames can read a little above 30 on a fast machine (CI read 31.7 once)
+    assert 0 < float(fps) <= 30 * 1.25, fps
     assert "stream" in d.execute_script("return document.getElementById('status').textContent")
 
     errors = [e for e in d.get_log("browser") if e["level"] == "SEVERE"]
