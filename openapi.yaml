@@ -281,6 +281,8 @@ paths:
                   variant: hybrid
                   precision: fp32
                   graph_set: fp32
+                  concurrent: true
+                  coverage: false
                   patches: 8
                 backends_available:
                   cpu: true
@@ -2086,6 +2088,8 @@ components:
           tensorrt: false
         bundle: models/bundles/default
         engine:
+          concurrent: true
+          coverage: false
           graph_set: fp32
           patches: 8
           precision: fp32

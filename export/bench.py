@@ -332,6 +332,21 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         log(f"{label}: {name}")
         clouds(e, frames[:1], g)  # compile / warm every shape first
         per[name] = time_engine(e, frames, g, repeats)
+    # the service's default on 2+ threads (DRAPE_CONCURRENT=auto): the same graphs side by side,
+    # each on half the threads; only its whole frame is comparable (its per-graph times overlap)
+    fastest = "openvino_bf16" if "openvino_bf16" in engines else "ort_fp32"
+    if threads >= 2:
+        kind, prec = ENGINE_PATHS[fastest]
+        conc = make_engine(bundle, kind, prec, max(1, threads // 2), concurrent=True)
+        log(f"{label}: {fastest} concurrent")
+        clouds(conc, frames[:1], g)
+        c = time_engine(conc, frames, g, repeats)
+        out["concurrent"] = {"path": fastest, "threads_per_graph": max(1, threads // 2),
+                             "frame_ms": c["frame"]["median"], "frame_iqr_ms": c["frame"]["iqr"],
+                             "sequential_frame_ms": per[fastest]["frame"]["median"],
+                             "speedup": round(per[fastest]["frame"]["median"] / c["frame"]["median"], 2),
+                             "stages_ms": {k: v["median"] for k, v in c.items()}}
+        engines[f"{fastest}_concurrent"] = conc
     for name, r in per.items():
         out[f"{name}_ms"] = r["model"]["median"]
         if "frame" in r:
@@ -351,7 +366,7 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         ref = clouds(engines["ort_fp32"], acc_frames, g, None)
         out["accuracy_vs_ort_fp32"] = {
             name: accuracy(ref, clouds(e, acc_frames, g, None), model_cd * 1e-4 if model_cd else None)
-            for name, e in engines.items() if name != "ort_fp32"}
+            for name, e in engines.items() if name != "ort_fp32" and not name.endswith("_concurrent")}
     for e in engines.values():
         if e._pool is not None:
             e._pool.shutdown()

@@ -31,8 +31,10 @@ def _cache_root() -> Path:
 
 
 def make_smoke_run(folder: Path, *, train_steps: int = 2, garments=("skirt", "dress"), variant: str = "hybrid",
-                   seed: int = 0) -> tuple[Path, Path]:
-    """A toy dataset and a smoke-preset run trained for ``train_steps`` steps; returns (data, run)."""
+                   seed: int = 0, sets: tuple[str, ...] = ()) -> tuple[Path, Path]:
+    """A toy dataset and a smoke-preset run trained for ``train_steps`` steps; returns (data, run).
+
+    ``sets``: config overrides as ``drape train --set`` takes them (``model.decoder.width=16``)."""
     import torch
 
     from models import train as train_mod
@@ -48,7 +50,8 @@ def make_smoke_run(folder: Path, *, train_steps: int = 2, garments=("skirt", "dr
         with contextlib.redirect_stdout(io.StringIO()):
             rc = train_mod.run(p.parse_args(["--preset", "smoke", "--data", str(data), "--out", str(run), "--quiet",
                                              "--threads", "1", "--steps", str(max(1, train_steps)),
-                                             "--variant", variant, "--seed", str(seed)]))
+                                             "--variant", variant, "--seed", str(seed)]
+                                            + [a for kv in sets for a in ("--set", kv)]))
     finally:
         torch.set_num_threads(n)
     if rc != 0:
@@ -58,7 +61,7 @@ def make_smoke_run(folder: Path, *, train_steps: int = 2, garments=("skirt", "dr
 
 def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True, fp16: bool = False,
                       exporter: str = "torchscript", garments=("skirt", "dress"), variant: str = "hybrid",
-                      name: str = "smoke", cache: bool = True) -> Path:
+                      name: str = "smoke", cache: bool = True, sets: tuple[str, ...] = ()) -> Path:
     """Build (or copy from this process's cache) a smoke bundle at ``tmp_path / name``; returns it.
 
     Args:
@@ -70,6 +73,7 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
         garments: toy garments (models/toy.py GARMENTS).
         variant: the model variant (hybrid, deform-only, no-cutmap).
         cache: reuse a bundle built earlier in this process with the same arguments.
+        sets: config overrides of the smoke preset (:func:`make_smoke_run`).
     """
     import torch
 
@@ -77,10 +81,10 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
 
     tmp_path = Path(tmp_path)
     dest = tmp_path / name
-    key = (train_steps, int8, fp16, exporter, tuple(garments), variant)
+    key = (train_steps, int8, fp16, exporter, tuple(garments), variant, tuple(sets))
     if not (cache and key in _CACHE):
         work = Path(tempfile.mkdtemp(prefix="smoke-", dir=_cache_root()))
-        data, run = make_smoke_run(work, train_steps=train_steps, garments=garments, variant=variant)
+        data, run = make_smoke_run(work, train_steps=train_steps, garments=garments, variant=variant, sets=sets)
         n = torch.get_num_threads()
         torch.set_num_threads(1)
         try:

@@ -48,6 +48,13 @@ class DecoderConfig:
 
     width: int = 256
     """hidden width; 5 shared layers (skip into layer 5), then 3-layer offset and normal heads"""
+    trunk_layers: int = 4
+    """shared layers before the skip layer (POP: 4)"""
+    head_layers: int = 2
+    """hidden layers of each head before its output layer (POP: 2)"""
+    activation: Literal["softplus", "relu"] = "softplus"
+    """POP's softplus; ``relu`` fuses into the matrix products on every runtime (softplus is an
+    exp + log per value: most of the decoder's time on a CPU, docs/PERFORMANCE.md)"""
 
 
 @dataclass
@@ -265,6 +272,26 @@ def cpu() -> Config:
     )
 
 
+def realtime() -> Config:
+    """The ``cpu`` preset cut down for 30 frames a second on 2 CPU cores (issue 10).
+
+    Where a served frame's time goes on the ``cpu`` preset (OpenVINO, 1 thread per graph, the
+    generator beside the encoder + decoder): the shape decoder's 11 layers of width 128 over ~20k
+    body points and the generator's patch decoders (256/128/64) over 32,768 points.  Here: pose
+    code 32 wide, a decoder of width 64 with ReLU instead of softplus, 2 shared layers + the skip
+    layer and 1 hidden layer per head (7 layers), patch decoders 128/64/32 with AdaIN hidden 128.  Same data, schedule and
+    point subsets as ``cpu``.  What it costs in accuracy is measured in docs/RESULTS.md; its speed
+    in docs/PERFORMANCE.md.
+    """
+    cfg = cpu()
+    cfg.preset = "realtime"
+    m = cfg.model
+    m.pose.fp_mlps = ((128, 128), (128, 128), (128, 64), (64, 32))
+    m.decoder = DecoderConfig(width=64, trunk_layers=2, head_layers=1, activation="relu")
+    m.generator = GeneratorConfig(widths=(128, 64, 32), adain_hidden=128)
+    return cfg
+
+
 def smoke() -> Config:
     """Tiny: a few steps on the toy template (a few hundred vertices)."""
     return Config(
@@ -305,7 +332,7 @@ def smoke() -> Config:
     )
 
 
-PRESETS = {"paper": paper, "cpu": cpu, "smoke": smoke}
+PRESETS = {"paper": paper, "cpu": cpu, "realtime": realtime, "smoke": smoke}
 
 
 def preset(name: str) -> Config:

@@ -270,7 +270,8 @@ class ShapeDecoder(nn.Module):
     Input per point (reference order): interpolated pose code (C) | canonical xyz + canonical
     face normal (6) | interpolated local garment code (Dl) | global code (Dg) -- 262 in the paper.
     Five shared Dense+BN+Softplus layers (skip: layer 5 sees cat(input, layer 4)), then offset and
-    normal heads of three layers each.  The local-frame offset is rotated by the barycentrically
+    normal heads of three layers each (``decoder.trunk_layers`` = 4 before the skip layer and
+    ``decoder.head_layers`` = 2 before each head's output layer; fewer in the ``realtime`` preset).  The local-frame offset is rotated by the barycentrically
     interpolated ``vtransf``, scaled by ``offset_scale`` (0.01) and added to the posed point;
     points on unclothed parts (region 0, baked mask ``point_free``) keep zero offset but still get
     a predicted normal (as in the reference, "so the normal is smooth").
@@ -292,13 +293,16 @@ class ShapeDecoder(nn.Module):
         self.in_dim = c_in
         self.offset_scale = cfg.offset_scale
 
-        def d(a, b):
-            return Dense(a, b, bias=True, bn=True, act="softplus")
+        act = cfg.decoder.activation
 
-        self.trunk = nn.ModuleList([d(c_in, w), d(w, w), d(w, w), d(w, w)])
+        def d(a, b):
+            return Dense(a, b, bias=True, bn=True, act=act)
+
+        t, hd = cfg.decoder.trunk_layers, cfg.decoder.head_layers
+        self.trunk = nn.ModuleList([d(c_in, w)] + [d(w, w) for _ in range(t - 1)])
         self.skip = d(c_in + w, w)
-        self.offset_head = nn.Sequential(d(w, w), d(w, w), nn.Linear(w, 3))
-        self.normal_head = nn.Sequential(d(w, w), d(w, w), nn.Linear(w, 3))
+        self.offset_head = nn.Sequential(*[d(w, w) for _ in range(hd)], nn.Linear(w, 3))
+        self.normal_head = nn.Sequential(*[d(w, w) for _ in range(hd)], nn.Linear(w, 3))
 
     @property
     def num_points(self) -> int:
@@ -349,8 +353,10 @@ class ShapeDecoder(nn.Module):
         g = code_global[:, None, :].expand(-1, Q, -1)
         x = torch.cat([interp(pose_code), cano_pts, cano_nml, interp(code_local), g], -1)
         off_local, nml_local = self.mlp(x)
-        offsets = torch.matmul(transf, off_local[..., None])[..., 0] * (self.offset_scale * free[..., None])
-        normals = _unit(torch.matmul(transf, nml_local[..., None])[..., 0])
+        # R @ v as a broadcast multiply + sum over the last axis: the same sum as the matmul, which
+        # both runtimes ran as a slow batched (3 x 3) @ (3 x 1) product over ~20k points
+        offsets = (transf * off_local[..., None, :]).sum(-1) * (self.offset_scale * free[..., None])
+        normals = _unit((transf * nml_local[..., None, :]).sum(-1))
         return {"points": posed_pts + offsets, "normals": normals, "offsets": offsets}
 
     def forward(self, pose_code, cano_verts, posed_verts, vtransf, code_global, code_local):

@@ -1,26 +1,29 @@
 #!/usr/bin/env bash
 # The default bundle of issue 9, end to end and resumable (2-core CPU; DEVICE=cuda on a GPU):
 #
-#   scripts/default_bundle.sh [STEPS]            # default 4000 (the cpu preset's schedule)
+#   scripts/default_bundle.sh [STEPS]            # default 3200 (the realtime preset's bundle)
 #
 # 1. the scans from the committed archive (drape synth --rebuild; no simulator) and the cut maps,
 #    unless DATA already holds them;
-# 2. hybrid and deform-only trained side by side (cpu preset, one thread each), each resumable:
+# 2. hybrid and deform-only trained side by side (PRESET, one thread each), each resumable:
 #    run it again and it continues; a run folder that is missing starts from the committed weights
-#    in models/checkpoints/<variant>/ when they are there (Adam's moments start afresh);
+#    in models/checkpoints/<variant>/ when they are there and were trained with PRESET (Adam's
+#    moments start afresh);
 # 3. each run exported to RUNS/<variant>/bundle (+ the graph rewrites), scored by `drape eval --bundle`
 #    on the test split -- the service's engine, selection and point count -- and today's default
 #    bundle on the same frames, as the baseline;
 # 4. the table (docs/results/served.json, docs/results/table_served.md) and renders of the hard classes
 #    (docs/img/served/);
 # 5. with INSTALL=1: the hybrid's bundle (fp32 + int8) replaces models/bundles/default, its weights,
-#    config, log and curves go to models/checkpoints/hybrid/, the golden files are regenerated.
+#    config, log and curves (and deform-only's) go to models/checkpoints/<variant>/, the golden
+#    files are regenerated.
 #
-# Environment: DATA (data/synth), RUNS (runs), EVERY (every n-th test frame scored, default 3),
-# DEVICE (cpu), INSTALL (0).
+# Environment: PRESET (realtime), DATA (data/synth), RUNS (runs), EVERY (every n-th test frame
+# scored, default 3), DEVICE (cpu), INSTALL (0).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${1:-4000}
+STEPS=${1:-3200}
+PRESET=${PRESET:-realtime}
 DATA=${DATA:-data/synth}
 RUNS=${RUNS:-runs}
 EVERY=${EVERY:-3}
@@ -39,12 +42,13 @@ done
 
 mkdir -p "$RUNS"
 for v in "${VARIANTS[@]}"; do
-  if [ ! -e "$RUNS/$v" ] && [ -f "models/checkpoints/$v/weights.pt" ]; then
+  if [ ! -e "$RUNS/$v" ] && [ -f "models/checkpoints/$v/weights.pt" ] && \
+     $PY -c "import json, sys; sys.exit(json.load(open('models/checkpoints/$v/config.json'))['config']['preset'] != '$PRESET')"; then
     mkdir -p "$RUNS/$v" && cp models/checkpoints/"$v"/* "$RUNS/$v/"
   fi
   resume=()
   if [ -f "$RUNS/$v/checkpoint.pt" ] || [ -f "$RUNS/$v/weights.pt" ]; then resume=(--resume); fi
-  $DRAPE train --preset cpu --data "$DATA" --out "$RUNS/$v" --variant "$v" --threads 1 --device "$DEVICE" \
+  $DRAPE train --preset "$PRESET" --data "$DATA" --out "$RUNS/$v" --variant "$v" --threads 1 --device "$DEVICE" \
     --steps "$STEPS" --quiet "${resume[@]}" >> "$RUNS/$v.log" 2>&1 &
 done
 wait
@@ -66,8 +70,10 @@ $PY -m models.results "${evals[@]}" --eval "previous-bundle=$RUNS/previous.json"
 if [ "${INSTALL:-0}" = 1 ]; then
   rm -rf models/bundles/default
   cp -r "$RUNS/hybrid/bundle" models/bundles/default
-  mkdir -p models/checkpoints/hybrid
-  cp "$RUNS/hybrid"/{weights.pt,config.json,log.jsonl,training.png} models/checkpoints/hybrid/
+  for v in "${VARIANTS[@]}"; do
+    mkdir -p "models/checkpoints/$v"
+    cp "$RUNS/$v"/{weights.pt,config.json,log.jsonl,training.png} "models/checkpoints/$v/"
+  done
   DRAPE_REGEN_GOLDEN=1 $PY -m pytest -q tests/test_service_golden.py
 fi
 echo "scripts/default_bundle.sh: docs/results/table_served.md; bundles in $RUNS/*/bundle"

@@ -179,9 +179,11 @@ class Engine:
         observe: optional callback ``(stage, seconds)`` for metrics.
         max_generated: upper bound for a raw code's ``num_generated``.
         stable_cache: stable subsets kept.
-        concurrent: run the generator in a second thread while the pose encoder and the shape
-            decoder run (both release the GIL); pays when the backend's threads leave cores idle
-            (``drape bench`` measures it), off by default.
+        concurrent: run the generator in one pool thread and the pose encoder in another while
+            the calling thread estimates vtransf, then the shape decoder (every runtime releases
+            the GIL); pays when the backend's threads leave cores idle: on 2 idle cores with one
+            thread per graph, 33.6 vs 54.2 ms a frame for the realtime preset (docs/PERFORMANCE.md).
+            The service turns it on when it has 2 or more threads (``DRAPE_CONCURRENT=auto``).
         coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
             body points are decoded and appended (label deformed), generated points inside the
             posed body are dropped.  ``drape eval --bundle`` scores with it on.
@@ -221,7 +223,7 @@ class Engine:
         # decoders rewritten by export.rewrite.gather_points decode only the served points
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
         self.concurrent = bool(concurrent)
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="drape-generator") if self.concurrent else None
+        self._pool = ThreadPoolExecutor(2, thread_name_prefix="drape-graph") if self.concurrent else None
         self._served: dict = {}
 
     # -------------------------------------------------------------- garments
@@ -409,18 +411,31 @@ class Engine:
                     gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
         return gen_pts, gen_nml
 
-    def _forward(self, posed: np.ndarray, cano: np.ndarray, vt: np.ndarray, garments: list[Garment],
+    def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
                  served: list[ServedSet], timings: dict, coverage: bool = True) -> list[Merged]:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
 
-        ``coverage`` applies the per-frame coverage rule (when the engine has it on); the stable
-        subset is chosen on the rule-free merged order, so its rest cloud is made without it."""
+        ``vt`` is the (B, V, 3, 3) array or a zero-argument callable that makes it: it is called
+        after the generator and the pose encoder have been started (neither needs vtransf), so on
+        a concurrent engine the estimate overlaps them.  ``coverage`` applies the per-frame
+        coverage rule (when the engine has it on); the stable subset is chosen on the rule-free
+        merged order, so its rest cloud is made without it."""
         cg = np.stack([g.code_global for g in garments]).astype(np.float32)
         cl = np.stack([g.code_local for g in garments]).astype(np.float32)
         gen_timings: dict = {}
-        job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings) if self._pool else None
-        feeds = {"cano_verts": cano, "posed_verts": posed, "vtransf": vt, "code_global": cg, "code_local": cl}
-        feeds["pose_code"] = self._timed(timings, "pose_encoder", self.sessions["pose_encoder"].run, feeds)["pose_code"]
+        pose_timings: dict = {}
+        feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
+        pose = self.sessions["pose_encoder"]
+        job = pose_job = None
+        if self._pool is not None:
+            job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings)
+            pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", pose.run, dict(feeds))
+        feeds["vtransf"] = vt() if callable(vt) else vt
+        if pose_job is not None:
+            feeds["pose_code"] = pose_job.result()["pose_code"]
+        else:
+            feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", pose.run, feeds)["pose_code"]
+        timings.update(pose_timings)
         body: list = [None] * len(garments)
         if self.gathers:
             groups: dict = {}
@@ -526,21 +541,25 @@ class Engine:
         posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
         cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
         timings["normalise"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        vts = []
-        for i, (r, f) in enumerate(zip(fr, frames)):
-            if f.vtransf is not None:
-                vts.append(r.frames_to_local(f.vtransf))
-            else:
-                vts.append(estimate_vtransf(posed[i], cano[i], self.tpl))
-        vt = np.ascontiguousarray(np.stack(vts), np.float32)
-        dt = time.perf_counter() - t0
-        timings["vtransf"] = dt * 1e3
-        self.observe("vtransf", dt)
+
+        def vtransf() -> np.ndarray:  # called by _forward once the generator / pose encoder run
+            t0 = time.perf_counter()
+            vts = []
+            for i, (r, f) in enumerate(zip(fr, frames)):
+                if f.vtransf is not None:
+                    vts.append(r.frames_to_local(f.vtransf))
+                else:
+                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl))
+            vt = np.ascontiguousarray(np.stack(vts), np.float32)
+            dt = time.perf_counter() - t0
+            timings["vtransf"] = dt * 1e3
+            self.observe("vtransf", dt)
+            return vt
+
         t0 = time.perf_counter()
         served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
         t_sel = time.perf_counter() - t0
-        merged = self._forward(posed, cano, vt, [f.garment for f in frames], served, timings)
+        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings)
         outs = []
         t_rest = 0.0
         for r, f, m, s in zip(fr, frames, merged, served):
@@ -581,5 +600,5 @@ class Engine:
                                "load_ms": round(s.load_seconds * 1e3, 1)}
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
-                "undo_yaw": self.undo_yaw,
+                "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
                 "patches": self.K}

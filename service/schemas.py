@@ -201,7 +201,7 @@ class ModelInfo(BaseModel):
         "variants": {"fp32": {}, "int8": {"cd_change": 0.004, "speed_ratio": 2.1}},
         "backend": {"name": "onnxruntime-cpu", "runtime": "onnxruntime 1.32.0", "providers": ["CPUExecutionProvider"],
                     "precision": "fp32", "intra_op_threads": 2},
-        "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "patches": 8},
+        "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "concurrent": True, "coverage": False, "patches": 8},
         "backends_available": {"cpu": True, "openvino": False, "cuda": False, "tensorrt": False},
         "ready": True, "warmup_s": 2.1, "settings": {"max_in_flight": 4}, "service_version": "1.0.0"}})
 

@@ -18,6 +18,10 @@ DRAPE_THREADS               0                        intra-op threads per infere
                                                      this process may use // (workers x lanes)
 DRAPE_WORKERS               1                        uvicorn worker processes (each loads the bundle)
 DRAPE_LANES                 1                        inferences that run at the same time per process
+DRAPE_CONCURRENT            auto                     auto | on | off: within one inference, run the
+                                                     generator and the pose encoder beside the vtransf
+                                                     estimate and the shape decoder, each graph on half
+                                                     the lane's threads; auto: on with 2+ threads
 DRAPE_MAX_IN_FLIGHT         4                        requests admitted at once per process (running +
                                                      waiting for a lane); more get 503 + Retry-After
 DRAPE_RETRY_AFTER_S         1                        the Retry-After value of those 503s (seconds)
@@ -86,6 +90,7 @@ class Settings(BaseSettings):
     threads: int = Field(0, ge=0, le=1024)
     workers: int = Field(1, ge=1, le=256)
     lanes: int = Field(1, ge=1, le=64)
+    concurrent: Literal["auto", "on", "off"] = "auto"
     max_in_flight: int = Field(4, ge=1, le=10_000)
     retry_after_s: int = Field(1, ge=0, le=3600)
     max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024)
@@ -128,6 +133,19 @@ class Settings(BaseSettings):
         if self.threads:
             return self.threads
         return max(1, available_cpus() // (self.workers * self.lanes))
+
+    @property
+    def concurrent_graphs(self) -> bool:
+        """Whether one inference runs its graphs side by side (DRAPE_CONCURRENT)."""
+        if self.concurrent == "auto":
+            return self.intra_op_threads >= 2
+        return self.concurrent == "on"
+
+    @property
+    def graph_threads(self) -> int:
+        """Threads each graph runs on: the lane's, halved when the graphs run side by side."""
+        t = self.intra_op_threads
+        return max(1, t // 2) if self.concurrent_graphs else t
 
     def check(self) -> "Settings":
         """Refuse settings that cannot work; returns self.  Raises :class:`SettingsError`."""

@@ -104,14 +104,14 @@ def load(state: ServiceState) -> None:
     s = state.settings
     t0 = time.perf_counter()
     bundle = Bundle.load(s.bundle)
-    backend = create_backend(s.backend, s.intra_op_threads, s.precision)
+    backend = create_backend(s.backend, s.graph_threads, s.precision)
     m = state.metrics
 
     def observe(stage, sec):
         m.observe_stage(stage, sec)
 
     engine = Engine(bundle, backend, s.precision, observe=observe, max_generated=s.max_generated,
-                    stable_cache=s.stable_cache, coverage=s.coverage)
+                    stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs)
     for name, sess in engine.sessions.items():
         m.session_load.labels(name).set(sess.load_seconds)
     try:

@@ -212,3 +212,27 @@ def test_cli_arguments():
     onnx_export.add_arguments(p)
     a = p.parse_args(["RUN", "--out", "B", "--int8", "--fp16", "--data", "D"])
     assert (a.run, a.out, a.int8, a.fp16, a.data, a.exporter, a.opset) == ("RUN", "B", True, True, "D", "dynamo", 18)
+
+
+def test_realtime_decoder_shape_exports_with_parity(tmp_path):
+    """The realtime preset's decoder knobs (fewer layers, ReLU) export and pass the parity check,
+    and the graph has what they promise: no exp/log of a softplus, 2 + 1 + 2 x (1 + 1) matmuls,
+    and the rotation of the local offsets / normals as a multiply-sum (no batched 3x3 MatMul)."""
+    import onnx
+
+    from models.config import realtime
+
+    rt = realtime().model.decoder
+    assert (rt.trunk_layers, rt.head_layers, rt.activation) == (2, 1, "relu")
+    b = make_smoke_bundle(tmp_path, int8=False, name="rtsmoke",
+                          sets=("model.decoder.trunk_layers=2", "model.decoder.head_layers=1",
+                                "model.decoder.activation=relu"))
+    m = json.loads((b / "manifest.json").read_text())
+    assert m["parity"]["passed"] and m["training"]["preset"] == "smoke"
+    dec = onnx.load(str(Bundle.load(b).graphs["shape_decoder"].file))
+    ops = [n.op_type for n in dec.graph.node]
+    assert not {"Exp", "Log", "Softplus"} & set(ops), sorted(set(ops))
+    weights = {t.name: list(t.dims) for t in dec.graph.initializer}
+    dense = [n for n in dec.graph.node if n.op_type in ("MatMul", "Gemm") and len(weights.get(n.input[1], [])) == 2]
+    assert len(dense) == 2 + 1 + 2 * (1 + 1), len(dense)
+    assert all(len(weights.get(n.input[1], [0, 0])) == 2 for n in dec.graph.node if n.op_type == "MatMul")
