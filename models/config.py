@@ -1,10 +1,12 @@
 """Typed configuration of the hybrid model, its losses, training and evaluation.
 
-Three presets (:data:`PRESETS`):
+Four presets (:data:`PRESETS`):
 
 * ``paper`` -- the numbers of FreeCloth's released code (10.83 M parameters without codes when
   ``generator.condition_on_garment`` is off; see ``drape info --preset paper``);
 * ``cpu``   -- sized for a 2-core CPU: trains one variant in about 15 minutes, bundle < 30 MB;
+* ``realtime`` -- ``cpu`` cut down to serve 30 frames a second on 2 CPU cores (the default
+  bundle's; 0.69 M parameters, 3.2 GFLOPs at 38,500 + 4,096 training points);
 * ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``models/toy.py``).
 
 A :class:`Config` round-trips through a plain dict (:func:`to_dict` / :func:`from_dict`), which is

@@ -93,7 +93,7 @@ def describe(preset_name: str = "paper", template: str | Path = DEFAULT_TEMPLATE
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help="paper | cpu | smoke")
+    p.add_argument("--preset", default="paper", help="paper | cpu | realtime | smoke")
     p.add_argument("--template", default=str(DEFAULT_TEMPLATE), help="template .npz (default: the Anny body)")
     p.add_argument("--variant", default="hybrid", choices=VARIANTS)
     p.add_argument("--deformed-points", type=int, default=PAPER_DEFORMED_POINTS,

@@ -215,7 +215,7 @@ def _one_thread_worker(_: int) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="cpu", help="paper | cpu | smoke (default cpu)")
+    p.add_argument("--preset", default="cpu", help="paper | cpu | realtime | smoke (default cpu)")
     p.add_argument("--data", help="dataset folder (template.npz + <garment>/...); required unless --plot")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--variant", choices=VARIANTS, help="train.variant (default: the preset's, hybrid)")
