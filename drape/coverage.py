@@ -3,9 +3,11 @@
 The cut map says what is loose at rest.  When a leg leaves the skirt (a kick, a wide step) the
 static map would drop body points that nothing replaces, and the leg vanishes.  Per frame:
 
-* a region-2 body point stays (as a deformed point) when the generated garment does not cover it:
-  no generated point within ``margin`` and the point is not behind the garment surface (against
-  the outward normal of its nearest generated point, within ``behind_max``);
+* a region-2 body point stays when the generated garment does not cover it: no generated point
+  within ``margin`` and the point is not behind the garment surface (against the outward normal
+  of its nearest generated point, within ``behind_max``).  It stays as the naked posed body (zero
+  offset, label deformed): the shape decoder is not trained on region 2, and its offsets there
+  moved such points centimetres off the leg;
 * a generated point goes when it lies inside the body: behind the surface of its nearest body
   point by more than ``depth`` (the collision loss's 5 mm), within ``reach`` of it.
 
