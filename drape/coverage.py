@@ -3,13 +3,17 @@
 The cut map says what is loose at rest.  When a leg leaves the skirt (a kick, a wide step) the
 static map would drop body points that nothing replaces, and the leg vanishes.  Per frame:
 
-* a region-2 body point stays when the generated garment does not cover it: no generated point
-  within ``margin`` and the point is not behind the garment surface (against the outward normal
-  of its nearest generated point, within ``behind_max``).  It stays as the naked posed body (zero
-  offset, label deformed): the shape decoder is not trained on region 2, and its offsets there
-  moved such points centimetres off the leg;
+* a region-2 body point stays (as a deformed point) when the generated garment does not cover it:
+  no generated point within ``margin`` and the point is not behind the garment surface (against
+  the outward normal of its nearest generated point, within ``behind_max``);
 * a generated point goes when it lies inside the body: behind the surface of its nearest body
   point by more than ``depth`` (the collision loss's 5 mm), within ``reach`` of it.
+
+The kept points are decoded like region-1 points (the loss trains them so).  Serving them as the
+naked body instead was measured on the 800-step cpu bundle (276 held-out frames): leg holes 4.7%
+-> 0.006%, but CD 7.99 -> 10.43 and loose CD 17.5 -> 23.0: the decoded points are drawn to the
+garment where the generator leaves a gap (the leg under a sitting dress is under the dress), the
+naked ones show the leg through it.  So they stay decoded.
 
 Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
 (the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force

@@ -71,13 +71,11 @@ def normal_weight(cfg: LossConfig, progress: float) -> float:
 def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tensor]:
     """The per-frame coverage rule in the loss: the loss sees what the service serves.
 
-    ``out``'s body rows ``q:`` are region-2 candidates.  Each is tested on the naked posed body
-    (its decoded point minus its offset), as the service does; those the generated garment leaves
-    uncovered (:func:`drape.coverage.uncovered`, decided without gradient) stay as that naked
-    body point with zero offset (the service serves them so: a leg that left the skirt is bare);
-    their normals stay the decoder's (the service interpolates the body's vertex normals).  A
-    covered one is replaced by its nearest generated point, so the prediction keeps a fixed size
-    per batch (the duplicate counts twice in the prediction-to-scan term, once in the other).
+    ``out``'s body rows ``q:`` are region-2 candidates.  Those the generated garment leaves
+    uncovered (:func:`drape.coverage.uncovered`, decided without gradient) stay as deformed body
+    points; a covered one is replaced by its nearest generated point, so the prediction keeps a
+    fixed size per batch (the duplicate counts twice in the prediction-to-scan term, once in the
+    other).
 
     Args:
         out: model output with body_points/body_normals/body_offsets (B, q + C, 3) and
@@ -93,8 +91,7 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
     if "gen_points" not in out or out["body_points"].shape[1] == q:
         return out
     bp, bn, gp, gn = (out[k] for k in ("body_points", "body_normals", "gen_points", "gen_normals"))
-    naked = (bp[:, q:] - out["body_offsets"][:, q:]).detach()
-    cand = naked.cpu().numpy()
+    cand = bp[:, q:].detach().cpu().numpy()
     g = gp.detach().cpu().numpy()
     g_n = gn.detach().cpu().numpy()
     keep = np.zeros(cand.shape[:2], bool)
@@ -105,9 +102,11 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
     keep_t = torch.as_tensor(keep, device=bp.device)[..., None]
     near_t = torch.as_tensor(near, device=bp.device)[..., None].expand(-1, -1, 3)
     res = dict(out)
-    res["body_points"] = torch.cat([bp[:, :q], torch.where(keep_t, naked, gp.gather(1, near_t))], 1)
+    res["body_points"] = torch.cat([bp[:, :q], torch.where(keep_t, bp[:, q:], gp.gather(1, near_t))], 1)
     res["body_normals"] = torch.cat([bn[:, :q], torch.where(keep_t, bn[:, q:], gn.gather(1, near_t))], 1)
-    res["body_offsets"] = torch.cat([out["body_offsets"][:, :q], torch.zeros_like(out["body_offsets"][:, q:])], 1)
+    res["body_offsets"] = torch.cat([out["body_offsets"][:, :q],
+                                     torch.where(keep_t, out["body_offsets"][:, q:], torch.zeros_like(
+                                         out["body_offsets"][:, q:]))], 1)
     res["coverage_kept"] = torch.as_tensor(float(keep.mean()))
     return res
 

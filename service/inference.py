@@ -476,12 +476,8 @@ class Engine:
         """The per-frame coverage rule (:mod:`drape.coverage`) for frame ``i`` of the batch.
 
         Region-2 candidates (every ``stride``-th one when a stable subset is served, so their
-        density matches the subset's) are tested on the naked posed body; the uncovered ones are
-        served as that naked body (points on the posed mesh, its interpolated vertex normals):
-        a leg that left the skirt is bare.  They are not decoded: the shape decoder never learns
-        offsets for region 2 and moved such points 3-13 cm (10th-90th percentile) off the leg on
-        the default bundle's sitting frames, leaving the hole the rule is there to fill.
-        Returns (extra (points, normals) or None, (G',) bool generated rows kept).
+        density matches the subset's) are tested on the naked posed body; only the uncovered ones
+        are decoded.  Returns (extra (points, normals) or None, (G',) bool generated rows kept).
         """
         t0 = time.perf_counter()
         posed = feeds["posed_verts"][i]
@@ -491,12 +487,17 @@ class Engine:
         keep = ~inside_body(rows, posed, vn)
         cand = self._candidates(g, s)
         cand_pts = self.tpl.points_on(posed, ids=cand)
-        bare = uncovered(cand_pts, rows[keep], nrm[keep])
+        ids = cand[uncovered(cand_pts, rows[keep], nrm[keep])]
         extra = None
-        if bare.any():
-            n = self.tpl.points_on(vn, ids=cand[bare])
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-            extra = (cand_pts[bare].astype(np.float32), n.astype(np.float32))
+        if len(ids):
+            if self.gathers:
+                sub = {k: v[i:i + 1] for k, v in feeds.items()}
+                sub["point_idx"] = ids
+                dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, sub)
+                extra = (dec["points"][0], dec["normals"][0])
+            else:
+                dec = self.sessions["shape_decoder"].run({k: v[i:i + 1] for k, v in feeds.items()})
+                extra = (dec["points"][0][ids], dec["normals"][0][ids])
         dt = time.perf_counter() - t0
         timings["coverage"] = timings.get("coverage", 0.0) + dt * 1e3
         self.observe("coverage", dt)
