@@ -487,7 +487,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
     out: dict = {"backend": backend, "precision": precision}
     try:
         c0 = httpx.Client(base_url=url, timeout=300)
-        out["model"] = c0.get("/v1/model").json().get("backend")
+        info = c0.get("/v1/model").json()
+        out["model"] = info.get("backend")
+        out["concurrent"] = (info.get("engine") or {}).get("concurrent")
         v = frames[0]
         raw = np.ascontiguousarray(v, "<f4").tobytes()
         jbody = json.dumps({"vertices": v.tolist()}).encode()
