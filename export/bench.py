@@ -563,7 +563,13 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         except ImportError:
             out["websocket"] = "websockets not installed"
         st = out.get("binary_server_stages_ms", {})
-        model_ms = sum(st.get(s, 0.0) for s in STAGES)
+        if out.get("concurrent"):
+            # the graphs overlap each other and the vtransf estimate: the model's wall time is the
+            # server's total less the stages that run alone (normalise, merge, select, restore)
+            model_ms = st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore"))
+            out["model_ms_note"] = "concurrent: wall time of the graphs + the vtransf estimate they overlap"
+        else:
+            model_ms = sum(st.get(s, 0.0) for s in STAGES)
         wall = out["binary"]["1"]["p50_ms"]
         out["binary_fps"] = out["binary"]["1"]["fps"]
         out["json_fps"] = out["json"]["1"]["fps"]
