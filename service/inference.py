@@ -181,8 +181,9 @@ class Engine:
         stable_cache: stable subsets kept.
         concurrent: run the generator in one pool thread and the pose encoder in another while
             the calling thread estimates vtransf, then the shape decoder (every runtime releases
-            the GIL); pays when the backend's threads leave cores idle: on 2 idle cores with one
-            thread per graph, 33.6 vs 54.2 ms a frame for the realtime preset (docs/PERFORMANCE.md).
+            the GIL); pays when the backend's threads leave cores idle: on 2 idle cores, one
+            thread per graph, 46.0 vs 61.6 ms a frame for the default bundle against the sequential
+            engine on 2 threads per graph (docs/PERFORMANCE.md, round 3).
             The service turns it on when it has 2 or more threads (``DRAPE_CONCURRENT=auto``).
         coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
             body points are decoded and appended (label deformed), generated points inside the
