@@ -70,17 +70,23 @@ def test_gather_points_equals_the_rows_of_the_full_decoder(smoke, variant):
         gather_points(new)
 
 
-def test_fuse_softplus_matches_the_exported_form():
-    m = onnx.load(str(DEFAULT / "shape_decoder.onnx"))
+def test_fuse_softplus_matches_the_exported_form(smoke):
+    # the smoke preset's decoder keeps POP's softplus (the default bundle's realtime decoder is ReLU:
+    # nothing to fuse there)
+    assert fuse_softplus(onnx.load(str(DEFAULT / "shape_decoder.onnx")))[1] == 0
+    m = gather_points(onnx.load(str(smoke / "shape_decoder.onnx")))
     ref = _session(m)
-    fused, n = fuse_softplus(onnx.load(str(DEFAULT / "shape_decoder.onnx")))
+    fused, n = fuse_softplus(onnx.load_from_string(m.SerializeToString()))
     assert n == 9  # 4 trunk + skip + 2 x 2 head layers
     ops = [x.op_type for x in fused.graph.node]
     assert ops.count("Softplus") == 9 and "Log" not in ops
     s = _session(fused)
     rng = np.random.default_rng(1)
     feeds = _decoder_feeds(ref, rng, B=1)
-    feeds[POINT_IDX] = np.sort(rng.choice(ref.get_inputs()[0].shape[1] * 3, 2000, replace=False)).astype(np.int64)
+    from service.bundle import Bundle
+
+    P = Bundle.load(smoke).template.num_points
+    feeds[POINT_IDX] = np.sort(rng.choice(P, min(2000, P // 2), replace=False)).astype(np.int64)
     for a, b in zip(ref.run(None, feeds), s.run(None, feeds)):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
