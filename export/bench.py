@@ -346,7 +346,7 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
                              "sequential_frame_ms": per[fastest]["frame"]["median"],
                              "speedup": round(per[fastest]["frame"]["median"] / c["frame"]["median"], 2),
                              "stages_ms": {k: v["median"] for k, v in c.items()}}
-        engines[f"{fastest}_concurrent"] = conc
+        conc._pool.shutdown()
     for name, r in per.items():
         out[f"{name}_ms"] = r["model"]["median"]
         if "frame" in r:
@@ -366,7 +366,7 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         ref = clouds(engines["ort_fp32"], acc_frames, g, None)
         out["accuracy_vs_ort_fp32"] = {
             name: accuracy(ref, clouds(e, acc_frames, g, None), model_cd * 1e-4 if model_cd else None)
-            for name, e in engines.items() if name != "ort_fp32" and not name.endswith("_concurrent")}
+            for name, e in engines.items() if name != "ort_fp32"}
     for e in engines.values():
         if e._pool is not None:
             e._pool.shutdown()

@@ -270,10 +270,11 @@ class ShapeDecoder(nn.Module):
     Input per point (reference order): interpolated pose code (C) | canonical xyz + canonical
     face normal (6) | interpolated local garment code (Dl) | global code (Dg) -- 262 in the paper.
     Five shared Dense+BN+Softplus layers (skip: layer 5 sees cat(input, layer 4)), then offset and
-    normal heads of three layers each (``decoder.trunk_layers`` = 4 before the skip layer and
-    ``decoder.head_layers`` = 2 before each head's output layer; fewer in the ``realtime`` preset).  The local-frame offset is rotated by the barycentrically
-    interpolated ``vtransf``, scaled by ``offset_scale`` (0.01) and added to the posed point;
-    points on unclothed parts (region 0, baked mask ``point_free``) keep zero offset but still get
+    normal heads of three layers each (``decoder.trunk_layers`` = 4 before the skip layer,
+    ``decoder.head_layers`` = 2 before each head's output layer, ``decoder.activation`` softplus;
+    the ``realtime`` preset has 2, 1 and ReLU).  The local-frame offset is rotated by the
+    barycentrically interpolated ``vtransf``, scaled by ``offset_scale`` (0.01) and added to the
+    posed point; points on unclothed parts (region 0, baked mask ``point_free``) keep zero offset but still get
     a predicted normal (as in the reference, "so the normal is smooth").
 
     forward(pose_code, cano_verts, posed_verts, vtransf, code_global, code_local):

@@ -235,4 +235,5 @@ def test_realtime_decoder_shape_exports_with_parity(tmp_path):
     weights = {t.name: list(t.dims) for t in dec.graph.initializer}
     dense = [n for n in dec.graph.node if n.op_type in ("MatMul", "Gemm") and len(weights.get(n.input[1], [])) == 2]
     assert len(dense) == 2 + 1 + 2 * (1 + 1), len(dense)
-    assert all(len(weights.get(n.input[1], [0, 0])) == 2 for n in dec.graph.node if n.op_type == "MatMul")
+    # every MatMul is a dense layer (a 2-D weight); the rotation is no (3 x 3) @ (3 x 1) MatMul
+    assert all(len(weights.get(n.input[1], ())) == 2 for n in dec.graph.node if n.op_type == "MatMul")
