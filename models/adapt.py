@@ -14,11 +14,15 @@ Steps (docs/ADAPTERS.md):
    source's normals onto its surface (the displacement field stays smooth, so vertices do not slide);
 4. project both ways (closest point on triangles): each Anny vertex -> a source triangle
    (barycentric coordinates + normal offset), each source vertex -> an Anny triangle; store the
-   axes, units, the fitted scale and the fitted Anny rest body (:class:`drape.adapter.Adapter`).
+   axes, units, the fitted scale and the fitted Anny rest body (:class:`drape.adapter.Adapter`);
+5. the skinning correction (default on, ``--no-skin`` leaves it out): the arrays with which the
+   service re-poses the crease between the legs by Anny's own skinning, fitted per frame to the
+   mapped body (:func:`skin_correction`, :func:`drape.adapter.skin_fit`).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from pathlib import Path
@@ -412,16 +416,19 @@ def _rings(adj: sparse.csr_matrix, seed: np.ndarray, k: int) -> list[np.ndarray]
 
 
 def skin_correction(canonical: np.ndarray, tpl: BodyTemplate, body_scale: float = 1.0, samples: int = 300,
-                    support_rings: int = 8, taper_rings: int = 2, components: int = 8, iters: int = 6,
-                    ridge: float = 1e-6, seed: int = 101) -> dict:
+                    support_rings: int = 8, taper_rings: int = 2, components: int = 8, iters: int = 8,
+                    support_points: int = 192, ridge: float = 1e-6, seed: int = 101) -> dict:
     """The arrays of the per-frame skinning correction (:func:`drape.adapter.skin_fit`), from Anny alone.
 
     Corrected: the crease between the legs, where Anny's skinning blends the pelvis (spine05,
     pelvis.L/R) with a thigh (upperleg01/02), both at >= 0.1, within 3 cm of the midline -- where a
     surface correspondence slides under strong hip angles because another topology's weights move that
     skin differently -- plus ``taper_rings`` rings around it blended down to the surface map.  Read:
-    ``support_rings`` rings around it.  The rest shape there is a PCA (``components``) of ``samples``
-    random adult phenotypes' rest bodies (x ``body_scale``, minus ``canonical``)."""
+    ``support_rings`` rings around it, thinned to ``support_points`` by farthest point sampling at rest
+    (the per-frame cost scales with it: on 32 SOMA bodies 760 -> 192 support vertices kept the worst
+    recovery error at 11-12 mm and cut the fit from ~4.6 to ~1.5 ms).  The rest shape there is a PCA
+    (``components``) of ``samples`` random adult phenotypes' rest bodies (x ``body_scale``, minus
+    ``canonical``)."""
     from models.body import identity_pose, load_anny, pose_bodies, sample_phenotypes
 
     canon = np.asarray(canonical, np.float64)
@@ -444,6 +451,10 @@ def skin_correction(canonical: np.ndarray, tpl: BodyTemplate, body_scale: float 
     bones = np.flatnonzero(W[np.concatenate([out, *rings[:4]])].max(0) > 0)
     support = np.concatenate(rings)
     support = support[W[support][:, bones].sum(1) > 0.5]
+    if 0 < support_points < len(support):
+        from drape.merge import farthest_point_sample
+
+        support = support[np.sort(farthest_point_sample(canon[support].astype(np.float32), support_points))]
     rows = np.concatenate([support, out])
     w = W[rows][:, bones]
     w /= w.sum(1, keepdims=True)
@@ -467,7 +478,7 @@ def skin_correction(canonical: np.ndarray, tpl: BodyTemplate, body_scale: float 
 # ------------------------------------------------------------------------------------ the adapter
 def build_adapter(name: str, src_v: np.ndarray, src_f: np.ndarray, up: str = "z", units: str = "m",
                   template: BodyTemplate | None = None, steps: int = 150, samples: int = 20000,
-                  polish: int = 4, fit_scale: bool = True, skin: bool = False, log=print) -> Adapter:
+                  polish: int = 4, fit_scale: bool = True, skin: bool = True, log=print) -> Adapter:
     """Register a rest mesh (source axes and units) onto the Anny template -> :class:`Adapter`."""
     if up not in UP_ROTATIONS:
         raise ValueError(f"up must be one of {', '.join(UP_ROTATIONS)}, got {up!r}")
@@ -518,9 +529,10 @@ def add_arguments(p) -> None:
     p.add_argument("--polish", type=int, default=4, help="ICP + L-BFGS rounds after the Adam steps")
     p.add_argument("--fixed-scale", action="store_true",
                    help="fit no global scale (the source is an Anny-sized body in --units)")
-    p.add_argument("--skin", action="store_true",
-                   help="store the skinning correction (the crease between the legs re-posed by Anny's skinning per "
-                        "frame; experimental: lowers the worst recovery error but costs more than the 5 ms budget here)")
+    p.add_argument("--skin", action=argparse.BooleanOptionalAction, default=True,
+                   help="store the skinning correction (the crease between the legs re-posed per frame by Anny's "
+                        "skinning fitted to the mapped body; ~2 ms a frame; on SOMA it takes the worst recovery "
+                        "error from 26 to 11 mm); --no-skin leaves it out")
     p.add_argument("--samples", type=int, default=20000, help="surface samples of the source for the fit")
     p.add_argument("--template", default=str(DEFAULT_TEMPLATE), help="the Anny template (.npz) the bundle uses")
 

@@ -10,7 +10,10 @@ Y-up, and the SOMA body in centimetres.  For random bodies (``models.body.sample
   ``cd_between`` is the POP-protocol CD (x1e-4 m^2) between the two answers (all merged points)
   and ``cd_change_pct`` = 100 x cd_between / the bundle's own test CD for that garment (squared
   errors add, so a body that came through the adapter scores at most that much worse);
-* per-frame cost of the mapping (median of 50 calls, ms);
+* leg holes and points below the floor (``drape.metrics``; the floor is the posed body's lowest
+  vertex) of both answers, so the adapter's effect on them is visible;
+* per-frame cost of the mapping with the skinning correction (median of 50 calls, ms, numpy's BLAS
+  on one thread as in the service), and the recovery without the correction beside it;
 * the floor of the mapping: the same recovery with the exact rest correspondence (Anny's own rest
   vertices, x the true scale, projected onto the source rest mesh) instead of the fitted one -- what a
   registration with no error at rest would give; the rest of the error is the two posed surfaces
@@ -35,6 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 from drape.template import BodyTemplate  # noqa: E402
 from drape.adapter import embed  # noqa: E402
+from drape.bundle_format import LABEL_GENERATED  # noqa: E402
+from drape.metrics import below_floor, leg_holes, leg_vertex_mask  # noqa: E402
 from models.adapt import SurfaceQuery, build_adapter  # noqa: E402
 from models.adapt_bodies import pose_embedded, remesh_anny, soma_rest, to_frame  # noqa: E402
 
@@ -71,7 +76,14 @@ def main() -> int:
     ap.add_argument("--polish", type=int, default=4)
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "adapters.json"))
     ap.add_argument("--png", default=str(ROOT / "docs" / "img" / "adapter_soma.png"))
+    ap.add_argument("--reference", default=str(ROOT / "docs" / "results" / "served.json"),
+                    help="drape eval --bundle results; the row named by --reference-key gives each garment's CD")
+    ap.add_argument("--reference-key", default="(DRAPE_COVERAGE default)",
+                    help="a substring of the row's name (the service's default configuration)")
     a = ap.parse_args()
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")  # as the service runs numpy (service/app.py)
 
     from models.body import load_anny, pose_bodies, sample_phenotypes
     from models.motion import random_poses
@@ -94,12 +106,19 @@ def main() -> int:
                         posed=to_frame(soma, "z", "cm"), truth=anny, size=1.0),
     }
     eng, bundle = engine()
-    model_cd = {g: m["cd"] for g, m in bundle.manifest["training"]["metrics"]["garments"].items()}
+    ref = json.loads(Path(a.reference).read_text())
+    rows = [k for k in ref if a.reference_key in k]
+    if len(rows) != 1:
+        raise SystemExit(f"{a.reference}: need exactly one row whose name contains {a.reference_key!r}, found {rows}")
     garments = list(eng.names)
+    model_cd = {g: float(ref[rows[0]][g]["cd"]) for g in garments}
+    legs = leg_vertex_mask(tpl.vert_parts)
     results = {"bodies": a.bodies, "clothed_bodies": a.cloth, "fit_steps": a.steps, "polish_rounds": a.polish,
                "targets": {"recovery_mean_mm": 3.0, "recovery_max_mm": 15.0, "cd_change_pct": 5.0, "ms_per_frame": 5.0},
                "cd_rule": "cd_between: POP CD (x1e-4 m^2) between the adapted and the direct answer (all merged points); "
-                          "cd_change_pct: 100 x cd_between / the bundle's test CD of that garment",
+                          "cd_change_pct: 100 x cd_between / the bundle's served test CD of that garment",
+               "reference": {"file": str(Path(a.reference).resolve().relative_to(ROOT)) if Path(a.reference).resolve().is_relative_to(ROOT) else a.reference,
+                             "row": rows[0], "cd": {g: round(v, 4) for g, v in model_cd.items()}},
                "cases": {}}
     pics = {}
     for name, c in cases.items():
@@ -109,6 +128,7 @@ def main() -> int:
         build_s = time.perf_counter() - t0
         rec = np.stack([ad.to_anny(x) for x in c["posed"]])
         err = np.linalg.norm(rec - c["truth"], axis=-1) * 1e3
+        err_off = np.linalg.norm(np.stack([ad.to_anny(x, skin=False) for x in c["posed"]]) - c["truth"], axis=-1) * 1e3
         # the floor: the exact rest correspondence on the same per-frame rule
         src = np.stack([ad.source_to_anny_frame(x) for x in c["posed"]])
         rest_src = ad.source_to_anny_frame(c["rest"])
@@ -123,7 +143,7 @@ def main() -> int:
             t1 = time.perf_counter()
             ad.to_anny(x)
             ts.append((time.perf_counter() - t1) * 1e3)
-        cds, changes = [], []
+        cds, changes, holes, floors = [], [], {"direct": [], "via": []}, {"direct": [], "via": []}
         for i in range(min(a.cloth, a.bodies)):
             g = garments[i % len(garments)]
             direct = clothe(eng, c["truth"][i].astype(np.float32), None, g)
@@ -131,6 +151,10 @@ def main() -> int:
             cd = pop_cd(via.points, via.normals, direct.points, direct.normals)
             cds.append(cd)
             changes.append(100 * cd / model_cd[g])
+            for k, o in (("direct", direct), ("via", via)):
+                gen = o.labels == LABEL_GENERATED
+                holes[k].append(leg_holes(c["truth"][i][legs], o.points, o.points[gen], o.normals[gen]))
+                floors[k].append(below_floor(o.points, float(c["truth"][i][:, 2].min())))
             if name == "soma" and i == 0:
                 pics = {"direct": direct, "via": via, "garment": g,
                         "via_src": (ad.points_to_source(via.points), ad.dirs_to_source(via.normals), via.labels)}
@@ -145,6 +169,15 @@ def main() -> int:
             "worst_vertices": [int(i) for i in np.argsort(err.max(0))[::-1][:6]],
             "recovery_max_mm_per_body": [round(float(e), 2) for e in err.max(1)],
             "ms_per_frame": round(float(np.median(ts)), 3),
+            "skin_correction": ad.meta.get("skin_correction"),
+            "without_skin_correction": {"recovery_mean_mm": round(float(err_off.mean()), 3),
+                                        "recovery_p99_mm": round(float(np.percentile(err_off, 99)), 3),
+                                        "recovery_max_mm": round(float(err_off.max()), 3),
+                                        "bodies_over_15mm": int((err_off.max(1) > 15).sum())},
+            "bodies_over_15mm": int((err.max(1) > 15).sum()),
+            "leg_holes_pct": {k: round(100 * float(np.mean(v)), 3) for k, v in holes.items()},
+            "leg_holes_max_pct": {k: round(100 * float(np.max(v)), 3) for k, v in holes.items()},
+            "below_floor_pct": {k: round(100 * float(np.mean(v)), 4) for k, v in floors.items()},
             "cd_between_1e4": [round(v, 4) for v in cds], "cd_change_pct": [round(v, 3) for v in changes],
             "cd_change_pct_max": round(float(max(changes)), 3), "cd_change_pct_mean": round(float(np.mean(changes)), 3)}
         p = Path("/tmp") / f"adapter_{name}.npz"

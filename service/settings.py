@@ -91,6 +91,10 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=256)
     lanes: int = Field(1, ge=1, le=64)
     concurrent: Literal["auto", "on", "off"] = "auto"
+    #: threads of numpy's BLAS (threadpoolctl, set once at load): the service's numpy work is small
+    #: matrices (the adapters' skinning fit, the frame estimates), where a second BLAS thread only
+    #: contends with the graphs' threads (the SOMA mapping: 3.4 ms on one thread, 5.0 ms on two, idle)
+    numpy_threads: int = Field(1, ge=1, le=1024)
     max_in_flight: int = Field(4, ge=1, le=10_000)
     retry_after_s: int = Field(1, ge=0, le=3600)
     max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024)

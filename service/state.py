@@ -98,11 +98,14 @@ class ServiceState:
 
 def load(state: ServiceState) -> None:
     """Bundle -> backend -> engine (blocking; the lifespan calls it)."""
+    from threadpoolctl import threadpool_limits
+
     from .backends import create_backend
     from .posing import PoseError, Rig
 
     s = state.settings
     t0 = time.perf_counter()
+    threadpool_limits(s.numpy_threads, user_api="blas")  # process-wide from here on
     bundle = Bundle.load(s.bundle)
     backend = create_backend(s.backend, s.graph_threads, s.precision)
     m = state.metrics

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from json import dumps as json_dumps
 from json import loads as json_loads
 from pathlib import Path
@@ -126,16 +125,16 @@ def test_frames_and_units_go_both_ways(soma_adapter, bodies):
     assert yc.dirs_to_source(np.array([[0, 0, 1.0]], np.float32))[0] @ [0, 1, 0] > 0.999  # Anny up -> source y
 
 
-def test_to_anny_under_5_ms(soma_adapter):
+def test_to_anny_takes_any_finite_body(soma_adapter):
+    """Garbage in (no body at all) still maps to finite vertices: the skinning fit is ridged and never
+    divides by a degenerate spread.  The mapping's cost is a figure of scripts/adapter_figures.py
+    (docs/results/adapters.json), not an assertion here."""
     ad = Adapter.load(soma_adapter)
-    x = np.random.default_rng(0).normal(size=(ad.num_verts, 3)).astype(np.float32)
-    ad.to_anny(x)
-    ts = []
-    for _ in range(20):
-        t0 = time.perf_counter()
-        ad.to_anny(x)
-        ts.append(time.perf_counter() - t0)
-    assert np.median(ts) * 1e3 < 5.0 * 3  # 5 ms target; x3 slack for this shared, loaded 2-core machine
+    assert ad.has_skin
+    for seed in range(3):
+        x = np.random.default_rng(seed).normal(size=(ad.num_verts, 3)).astype(np.float32)
+        out = ad.to_anny(x)
+        assert out.shape == (13718, 3) and out.dtype == np.float32 and np.isfinite(out).all()
 
 
 def test_verification_refuses_a_changed_file_or_another_template(soma_adapter, tpl, tmp_path):
@@ -329,22 +328,25 @@ def test_every_transport_takes_an_adapter_body(soma_adapter, bodies):
                     assert err["type"] == "error" and "18056" in err["detail"]
 
 
-def test_skin_correction_lowers_the_worst_recovery_error(soma_adapter, bodies, tpl, tmp_path):
-    """The optional per-frame skinning correction (Anny's skinning fitted to the mapped body around the
-    crease between the legs, re-posing it) lowers the worst recovery error on posed SOMA bodies, the
-    file keeps it, and the fast fit equals the plain reference."""
-    from drape.adapter import skin_fit, skin_fit_reference
-    from models.adapt import skin_correction
+def test_skin_correction_lowers_the_worst_recovery_error(soma_adapter, bodies, tmp_path):
+    """``drape adapt`` stores the per-frame skinning correction by default (Anny's skinning fitted to the
+    mapped body around the crease between the legs, re-posing it): it lowers the worst recovery error
+    on posed SOMA bodies, a file without it (older adapters, ``--no-skin``) still loads and maps, and
+    the fast fit equals the plain reference."""
+    from drape.adapter import SKIN_ARRAYS, skin_fit, skin_fit_reference
 
     ad = Adapter.load(soma_adapter)
-    sk = skin_correction(ad.canonical, tpl, ad.body_scale, samples=120)
-    sk.pop("bones")
-    for k, v in sk.items():
-        setattr(ad, k, v)
-    ad = Adapter.load(ad.save(tmp_path / "soma-skin.npz"))
-    assert ad.has_skin and not Adapter.load(soma_adapter).has_skin  # old files load without it
+    assert ad.has_skin and ad.meta["skin_correction"]["support"] == len(ad.skin_support) <= 192
+    plain = Adapter.load(soma_adapter)
+    for k in SKIN_ARRAYS:
+        setattr(plain, k, None)
+    plain.skin_iters = 0
+    plain = Adapter.load(plain.save(tmp_path / "soma-plain.npz"))
+    assert not plain.has_skin
     anny, soma = bodies
-    off = np.linalg.norm(np.stack([ad.to_anny(s, skin=False) for s in soma]) - anny, axis=-1) * 1e3
+    off = np.linalg.norm(np.stack([plain.to_anny(s) for s in soma]) - anny, axis=-1) * 1e3
+    np.testing.assert_allclose(np.stack([ad.to_anny(s, skin=False) for s in soma]),
+                               np.stack([plain.to_anny(s) for s in soma]), atol=1e-6)
     on = np.linalg.norm(np.stack([ad.to_anny(s) for s in soma]) - anny, axis=-1) * 1e3
     assert on.max() < off.max() - 1.0, (on.max(), off.max())
     assert on.mean() < 3.0

@@ -73,6 +73,10 @@ def test_probes_and_info(client, bundle):
         assert m["backend"]["name"] == "onnxruntime-cpu" and m["backend"]["providers"] == ["CPUExecutionProvider"]
     assert m["name"] == bundle.name and m["ready"] is True and "api_key" not in m["settings"]
     assert set(m["engine"]["graphs"]) == set(bundle.graphs)
+    from threadpoolctl import threadpool_info
+
+    blas = [i for i in threadpool_info() if i["user_api"] == "blas"]  # DRAPE_NUMPY_THREADS, default 1
+    assert blas and all(i["num_threads"] == 1 for i in blas) and m["settings"]["numpy_threads"] == 1
 
 
 def test_template_ply(client, bundle):
