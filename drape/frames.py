@@ -35,7 +35,7 @@ def polar_rotation(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def polar_rotation_newton(m: np.ndarray, iterations: int = 12, tol: float = 1e-10) -> np.ndarray:
+def polar_rotation_newton(m: np.ndarray, iterations: int = 12, tol: float | None = None, dtype=np.float64) -> np.ndarray:
     """Fast polar rotation for matrices near SO(3) (blends of rotations), by the scaled Newton
     iteration R <- (g R + R^-T / g) / 2, g = |det R|^(-1/3), the inverse-transpose written as
     cofactor / determinant, stopping when no entry moves by more than ``tol``.
@@ -44,14 +44,25 @@ def polar_rotation_newton(m: np.ndarray, iterations: int = 12, tol: float = 1e-1
     flat element-wise operations (no (N, 3, 3) temporaries, no np.cross); the determinant scaling
     takes blends of rotations to 1e-10 in 3-4 steps instead of 5 unscaled ones.
 
+    ``dtype=np.float32`` runs the same steps in single precision (half the memory traffic; what the
+    service's float32 vtransf needs): it stops once a step moves no entry by more than 2e-4, since
+    the iteration converges quadratically the next error is ~(2e-4)^2, under float32's own rounding
+    (equals the SVD to ~1e-6; 3 steps on Anny's skinning blends instead of 4).
+
     Args:
         m: (..., 3, 3) float with positive determinant.
         iterations: at most this many steps.
+        tol: stop when no entry moves by more than this (default 1e-10, float32: 2e-4).
+        dtype: np.float64 or np.float32, the arithmetic and the result.
     Returns:
-        (..., 3, 3) float64 rotations; equals :func:`polar_rotation` (the SVD reference) to ~1e-9.
+        (..., 3, 3) rotations in ``dtype``; float64 equals :func:`polar_rotation` (the SVD reference) to
+        ~1e-9, float32 to ~1e-6.
     """
+    dtype = np.dtype(dtype)
+    if tol is None:
+        tol = 2e-4 if dtype == np.float32 else 1e-10
     shape = m.shape
-    r = np.ascontiguousarray(np.asarray(m, np.float64).reshape(-1, 9).T)  # (9, N)
+    r = np.ascontiguousarray(np.asarray(m, dtype).reshape(-1, 9).T)  # (9, N)
     c = np.empty_like(r)
     for _ in range(iterations):
         a, b, cc, d, e, f, g, h, i = r
@@ -198,7 +209,7 @@ def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarr
                     fast: bool = True, blend_matrix=None) -> np.ndarray:
     """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk}.
 
-    ``fast``: the polar part by :func:`polar_rotation_newton`, and with ``blend_matrix`` (the
+    ``fast``: the polar part by :func:`polar_rotation_newton` in float32, and with ``blend_matrix`` (the
     transposed :func:`_weight_matrix` of ``skin_w``, (V, J) sparse, cached per template by
     :func:`estimate_vtransf`) the blend as one sparse (V, J) @ (J, 9) product; otherwise the
     reference: a gather + einsum and the SVD.
@@ -208,7 +219,9 @@ def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarr
         m = np.asarray(blend_matrix @ np.asarray(bone_rot, np.float64).reshape(J, 9)).reshape(-1, 3, 3)
     else:
         m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
-    return (polar_rotation_newton(m) if fast else polar_rotation(m)).astype(np.float32)
+    if fast:  # float32 steps: the result is float32 anyway (tests/test_frames.py: within 1e-6 of the SVD)
+        return polar_rotation_newton(m, dtype=np.float32)
+    return polar_rotation(m).astype(np.float32)
 
 
 def one_ring_vtransf(posed: np.ndarray, canonical: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -20,7 +20,11 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
 * :func:`rewrite_generator` = :func:`drop_se_means` (a squeeze-excite mean of an AdaIN output
   ``N * S + T`` is ``T``: the instance-normalised ``N`` has mean 0) + :func:`affine_instance_norm`
   (the first layer is affine in the (M, 2) grid, so its instance norm comes from the grid's 2 x 2
-  covariance); about 1e-6 of the generator's points, its own float32 noise level.
+  covariance) + :func:`moment_variance` (the other norms' variances as ``mean(X^2) - mean(X)^2``, the
+  bias before them dropped) + :func:`collapse_affine_chains` (``((X - mu) * r * s + t) * g`` as
+  ``X * A + C`` with ``A``, ``C`` per channel); about 1e-6 of the generator's points, its own
+  float32 noise level.  The last two take the default generator from ~31-39 to ~24-25 ms on ONNX
+  Runtime, one thread; OpenVINO already fuses those chains (no change there).
 
 ``export.rewrite`` applies gather_points, split_corner_sums and rewrite_generator to a bundle.
 """
@@ -431,6 +435,164 @@ def affine_instance_norm(model):
     return model, done
 
 
+def moment_variance(model):
+    """Instance-norm variances as ``mean(X * X) - mean(X)^2`` (in place); returns (model, n).
+
+    ``V = ReduceMean((X - mu)^2)`` reads the centred ``D = X - mu`` a second time; ``mean(X^2) - mu^2``
+    (clamped at 0) reads ``X`` once, so :func:`collapse_affine_chains` can fold ``D``'s Sub into the
+    per-channel affine that follows.  Where ``X = MatMul(..) + b`` with ``b`` constant along the
+    normalised axis and nothing else reads ``X``, the bias Add goes too (an instance norm removes any
+    constant along its axis).  float32 cancellation: relative variance error ~1e-7 x mu^2 / var
+    (the generator's layers: ~1e-6 of its points, tests/test_rewrite.py).
+    """
+    import onnx
+    from onnx import helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    prod = _producer(g)
+    shapes = _static_shapes(model)
+    outputs = {o.name for o in g.output}
+    insert: dict[int, list] = {}  # id(old variance node) -> the nodes that replace it
+    rewire: dict[str, str] = {}  # old variance output -> new
+    for mean, sub, var, axes in list(_instance_norms(g)):
+        x = sub.input[0]
+        # the bias before the norm: X = MatMul + b, b constant along the normalised axis, X read by
+        # the norm alone -> the norm reads the MatMul's output
+        add, src = prod.get(x), x
+        if add is not None and add.op_type == "Add" and x not in outputs:
+            mm = next((i for i in add.input if i in prod and prod[i].op_type == "MatMul"), None)
+            b = None if mm is None else (add.input[1] if add.input[0] == mm else add.input[0])
+            bs, xs = (list(np.shape(consts[b])) if b in consts else None), shapes.get(x)
+            readers = [n for n in g.node if x in n.input]
+            if (mm is not None and b in consts and bs is not None and xs is not None
+                    and not (len(bs) == len(xs) and any(bs[a % len(xs)] != 1 for a in axes))
+                    and all(n is mean or n is sub for n in readers)):
+                src = mm
+                for n in (mean, sub):
+                    n.input[0] = mm
+        p = f"{var.name or var.output[0]}_mom"
+        ex2 = helper.make_node("ReduceMean", [f"{p}_xx"] + list(var.input[1:]), [f"{p}_ex2"], name=f"{p}_ex2")
+        ex2.attribute.extend(var.attribute)  # keepdims (and axes on older opsets), as the old variance
+        insert[id(var)] = [helper.make_node("Mul", [src, src], [f"{p}_xx"], name=f"{p}_xx"), ex2,
+                           helper.make_node("Mul", [mean.output[0], mean.output[0]], [f"{p}_mu2"], name=f"{p}_mu2"),
+                           helper.make_node("Sub", [f"{p}_ex2", f"{p}_mu2"], [f"{p}_d"], name=f"{p}_d"),
+                           helper.make_node("Relu", [f"{p}_d"], [f"{p}_var"], name=f"{p}_var")]
+        rewire[var.output[0]] = f"{p}_var"
+    if insert:
+        for n in g.node:
+            for i, v in enumerate(n.input):
+                if v in rewire:
+                    n.input[i] = rewire[v]
+        new = []
+        for n in g.node:
+            new.extend(insert.get(id(n), [n]))
+        del g.node[:]
+        g.node.extend(new)
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    return model, len(insert)
+
+
+def collapse_affine_chains(model, axis: int = -2):
+    """Chains of element-wise Mul / Add / Sub of a big tensor by small ones as one ``X * A + C``
+    (in place); returns (model, number of chains).
+
+    "Small": a tensor of size 1 on ``axis`` (the generator's grid axis: per-channel scales, shifts,
+    gates of shape (B, K, 1, C)) or of lower rank.  ``((X - mu) * r * s + t) * g`` becomes
+    ``X * A + C`` with ``A = r s g`` and ``C = (t - mu r s) g`` computed on the small tensors: two
+    passes over X instead of five.  Only single-reader links are followed, so no intermediate that
+    anything else reads is lost.  Same arithmetic up to reassociation (~1e-7 relative).
+    """
+    import onnx
+    from onnx import helper
+
+    g = model.graph
+    shapes = _static_shapes(model)
+    outputs = {o.name for o in g.output}
+    uses = _uses(g)
+
+    def small(t, big):
+        st, sb = shapes.get(t), shapes.get(big)
+        if st is None or sb is None or len(sb) < 2 or sb[axis] == 1:
+            return False
+        return len(st) < -axis or st[axis] == 1  # broadcast: no dimension there, or size 1
+
+    def link(n):  # (big input, small input) of a chain op X (*|+|-) s or s (*|+) X, or None
+        if n.op_type not in ("Mul", "Add", "Sub") or len(n.input) != 2:
+            return None
+        a, b = n.input
+        if small(b, a):
+            return a, b
+        if n.op_type != "Sub" and small(a, b):
+            return b, a
+        return None
+
+    consumed: set[int] = set()
+    plans = []
+    for n in g.node:
+        if id(n) in consumed or link(n) is None:
+            continue
+        chain = [n]
+        while True:
+            out = chain[-1].output[0]
+            rd = uses.get(out, [])
+            if out in outputs or len(rd) != 1 or id(rd[0]) in consumed:
+                break
+            nx = link(rd[0])
+            if nx is None or nx[0] != out:
+                break
+            chain.append(rd[0])
+        if len(chain) < 2 or [c.op_type for c in chain] == ["Mul", "Add"]:  # already X * A + C (a rerun)
+            continue
+        consumed.update(id(c) for c in chain)
+        plans.append(chain)
+    replace: dict[int, list] = {}  # id(chain node) -> what replaces it (the last one: the new nodes)
+    for k, chain in enumerate(plans):
+        p = f"affine_chain{k}"
+        big = link(chain[0])[0]
+        A = C = None  # running X * A + C (None: A = 1, C = 0)
+        nodes = []
+
+        def op(kind, a, b, tag):
+            name = f"{p}_{tag}{len(nodes)}"
+            nodes.append(helper.make_node(kind, [a, b], [name], name=name))
+            return name
+
+        for c in chain:
+            _, sm = link(c)
+            if c.op_type == "Mul":
+                A = sm if A is None else op("Mul", A, sm, "a")
+                C = None if C is None else op("Mul", C, sm, "c")
+            elif c.op_type == "Add":
+                C = sm if C is None else op("Add", C, sm, "c")
+            else:  # X - s
+                if C is None:
+                    C = f"{p}_neg{len(nodes)}"
+                    nodes.append(helper.make_node("Neg", [sm], [C], name=C))
+                else:
+                    C = op("Sub", C, sm, "c")
+        last = chain[-1].output[0]
+        if A is not None and C is not None:
+            nodes += [helper.make_node("Mul", [big, A], [f"{p}_xa"], name=f"{p}_xa"),
+                      helper.make_node("Add", [f"{p}_xa", C], [last], name=f"{p}_out")]
+        elif A is not None:
+            nodes.append(helper.make_node("Mul", [big, A], [last], name=f"{p}_out"))
+        else:
+            nodes.append(helper.make_node("Add", [big, C], [last], name=f"{p}_out"))
+        replace[id(chain[-1])] = nodes
+        replace.update({id(c): [] for c in chain[:-1]})
+    if plans:
+        new = []
+        for n in g.node:
+            new.extend(replace.get(id(n), [n]))
+        del g.node[:]
+        g.node.extend(new)
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    return model, len(plans)
+
+
 def drop_dead_nodes(model) -> int:
     """Remove nodes whose outputs nothing reads (and then unused initializers); returns how many."""
     g = model.graph
@@ -451,7 +613,9 @@ def rewrite_generator(model):
     """The generator rewrites in order; returns (model, {rewrite: count})."""
     model, s = drop_se_means(model)  # first: it matches the exported instance norms
     model, a = affine_instance_norm(model)
-    return model, {"affine_instance_norm": a, "drop_se_means": s}
+    model, v = moment_variance(model)  # the remaining norms
+    model, c = collapse_affine_chains(model)  # last: it folds what the others leave
+    return model, {"affine_instance_norm": a, "drop_se_means": s, "moment_variance": v, "collapse_affine_chains": c}
 
 
 # ------------------------------------------------------------------------------------ shape decoder

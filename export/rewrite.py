@@ -4,7 +4,8 @@ keeping the weights, and update the manifest's specs and checksums:
 * shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
   barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`);
 * generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
-  grid's covariance (:func:`drape.graph_rewrite.rewrite_generator`).
+  grid's covariance, the other norms' variances from the second moment, per-channel affine chains
+  as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`).
 
 Each is checked against the graph it starts from in ``tests/test_rewrite.py``; running it again
 changes nothing.  Used on the committed default bundle, whose checkpoint is not committed (a fresh
@@ -84,13 +85,16 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
                                "barycentric corner sums as three gathers"),
              "generator": ("drape.graph_rewrite.rewrite_generator",
                            "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
-                           "grid's covariance")}
+                           "grid's covariance; the other norms' variances as mean(X^2) - mean(X)^2 (their bias "
+                           "dropped); per-channel affine chains as X * A + C")}
     for name, (fn_name, what) in whats.items():
         files = {f: d for f, d in done.items() if any(f == e["file"] for e in entries(name))}
         if not files and name not in rw:
             continue
         old = rw.get(name, {}).get("files", {})
-        merged = {f: {**old.get(f, {}), **d, "before_sha256": old.get(f, d)["before_sha256"]} for f, d in files.items()}
+        # a second round on a rewritten file: keep its first before_sha256 and add up the counts
+        merged = {f: {**old.get(f, {}), **d, "before_sha256": old.get(f, d)["before_sha256"],
+                      "rewrites": {**old.get(f, {}).get("rewrites", {}), **d["rewrites"]}} for f, d in files.items()}
         rw[name] = {"function": fn_name, "what": what, "files": {**old, **merged}}
     mpath.write_text(json.dumps(man, indent=1) + "\n")
     return done

@@ -180,10 +180,12 @@ class Engine:
         max_generated: upper bound for a raw code's ``num_generated``.
         stable_cache: stable subsets kept.
         concurrent: run the generator in one pool thread and the pose encoder in another while
-            the calling thread estimates vtransf, then the shape decoder (every runtime releases
-            the GIL); pays when the backend's threads leave cores idle: on 2 idle cores, one
-            thread per graph, 46.0 vs 61.6 ms a frame for the default bundle against the sequential
-            engine on 2 threads per graph (docs/PERFORMANCE.md, round 3).
+            the calling thread estimates vtransf, then the shape decoder in two halves (the calling
+            thread and the freed pool thread; every runtime releases the GIL); pays when the
+            backend's threads leave cores idle: on 2 idle cores, one thread per graph, 46.0 vs 61.6
+            ms a frame for the default bundle against the sequential engine on 2 threads per graph
+            (docs/PERFORMANCE.md, round 3); the split decoder took ONNX Runtime's concurrent frame
+            from 91 to 71 ms (round 4).
             The service turns it on when it has 2 or more threads (``DRAPE_CONCURRENT=auto``).
         coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
             body points are decoded and appended (label deformed), generated points inside the
@@ -225,6 +227,9 @@ class Engine:
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
         self.concurrent = bool(concurrent)
         self._pool = ThreadPoolExecutor(2, thread_name_prefix="drape-graph") if self.concurrent else None
+        #: concurrent engines decode the body points in two halves, one in a pool thread (_decode)
+        self.split_decoder = True
+        self.min_split = 1024
         self._served: dict = {}
 
     # -------------------------------------------------------------- garments
@@ -444,8 +449,7 @@ class Engine:
                 groups.setdefault(s.key, []).append(i)
             for rows in groups.values():
                 sub = {k: v[rows] for k, v in feeds.items()}
-                sub["point_idx"] = served[rows[0]].body_idx
-                dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, sub)
+                dec = self._decode(sub, served[rows[0]].body_idx, timings)
                 for j, i in enumerate(rows):
                     body[i] = (dec["points"][j], dec["normals"][j])
         else:  # a decoder of all P points (older bundles): keep the served rows
@@ -471,6 +475,26 @@ class Engine:
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def _decode(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
+        """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
+
+        On a concurrent engine the points are split in two halves, one decoded in a pool thread
+        (free by now: the pose encoder has finished), so the decoder -- the longest graph on the
+        calling thread's path -- uses both cores while the generator is done or waiting for one;
+        each row is the same arithmetic either way (the MLP is per point)."""
+        run = self.sessions["shape_decoder"].run
+        if self._pool is None or not self.split_decoder or len(idx) < 2 * self.min_split:
+            return self._timed(timings, "shape_decoder", run, {**feeds, "point_idx": idx})
+        h = len(idx) // 2
+        t0 = time.perf_counter()
+        job = self._pool.submit(run, {**feeds, "point_idx": idx[h:]})
+        a = run({**feeds, "point_idx": idx[:h]})
+        b = job.result()
+        dt = time.perf_counter() - t0  # the stage's wall time: both halves
+        timings["shape_decoder"] = timings.get("shape_decoder", 0.0) + dt * 1e3
+        self.observe("shape_decoder", dt)
+        return {k: np.concatenate([a[k], b[k]], axis=1) for k in ("points", "normals")}
 
     def _coverage(self, feeds: dict, i: int, g: Garment, s: ServedSet, gen_pts: np.ndarray, gen_nml: np.ndarray,
                   timings: dict):

@@ -28,6 +28,9 @@ def test_polar_newton_matches_svd_reference():
     np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation(m), atol=1e-7)
     np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation_newton_reference(m), atol=1e-9)
     assert np.allclose(np.linalg.det(polar_rotation(m)), 1)
+    r32 = polar_rotation_newton(m, dtype=np.float32)  # the service's vtransf path
+    assert r32.dtype == np.float32
+    np.testing.assert_allclose(r32, polar_rotation(m), atol=2e-6)
 
 
 def test_scaled_newton_on_harder_blends_and_any_leading_shape():
@@ -40,6 +43,7 @@ def test_scaled_newton_on_harder_blends_and_any_leading_shape():
     keep = np.linalg.det(m) > 0.05  # the iteration needs det > 0 (blends of skinning weights have it)
     m = m[keep]
     np.testing.assert_allclose(polar_rotation_newton(m), polar_rotation(m), atol=1e-8)
+    np.testing.assert_allclose(polar_rotation_newton(m, dtype=np.float32), polar_rotation(m), atol=2e-6)
     m4 = m[:12].reshape(3, 4, 3, 3)
     assert polar_rotation_newton(m4).shape == (3, 4, 3, 3)
     np.testing.assert_allclose(polar_rotation_newton(m4), polar_rotation(m4), atol=1e-8)

@@ -14,7 +14,7 @@ ort = pytest.importorskip("onnxruntime")
 
 from drape.merge import merge, merge_served, served_set  # noqa: E402
 from drape.graph_rewrite import (POINT_IDX, affine_instance_norm, drop_se_means, fuse_softplus,  # noqa: E402
-                                 gather_points, rewrite_generator, split_corner_sums)
+                                 _static_shapes, gather_points, rewrite_generator, split_corner_sums)
 from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
@@ -139,10 +139,20 @@ def test_generator_rewrites_match_the_exported_graph(smoke):
     src = onnx.load(str(smoke / "generator.onnx"))
     ref = _session(src)
     new, counts = rewrite_generator(onnx.load(str(smoke / "generator.onnx")))
-    assert counts == {"affine_instance_norm": 1, "drop_se_means": 2}  # the smoke model has 2 AdaIN layers
+    # the smoke model has 2 AdaIN layers: the first from the grid's covariance, the second by moments;
+    # both layers' scale / shift / gate chains collapse
+    assert counts == {"affine_instance_norm": 1, "drop_se_means": 2, "moment_variance": 1, "collapse_affine_chains": 2}
     ops = [n.op_type for n in new.graph.node]
     # 2 SE means and the first norm's mean and variance go; 2 means over the (M, 2) grid come in
     assert ops.count("ReduceMean") == [n.op_type for n in src.graph.node].count("ReduceMean") - 2
+    # and fewer passes over the (B, K, M, C) activations: the second layer's bias Add, its centring Sub
+    # and, per layer, the scale / gate Muls fold into one Mul + Add
+    big = {t for t, d in _static_shapes(new).items() if len(d) == 4 and d[2] not in (1, None) and d[3] not in (1, 3, 6)}
+    big_src = {t for t, d in _static_shapes(src).items() if len(d) == 4 and d[2] not in (1, None) and d[3] not in (1, 3, 6)}
+    elementwise = ("Mul", "Add", "Sub")
+    n_new = sum(n.op_type in elementwise and n.output[0] in big for n in new.graph.node)
+    n_src = sum(n.op_type in elementwise and n.output[0] in big_src for n in src.graph.node)
+    assert n_new <= n_src - 4, (n_new, n_src)
     s = _session(new)
     rng = np.random.default_rng(3)
     for B, M in ((1, 64), (2, 333), (1, 4096)):
@@ -150,7 +160,7 @@ def test_generator_rewrites_match_the_exported_graph(smoke):
         for name, a, b in zip(("points", "normals"), ref.run(None, feeds), s.run(None, feeds)):
             assert a.shape == b.shape
             np.testing.assert_allclose(a, b, atol=5e-6 if name == "points" else 1e-4, err_msg=name)
-    assert rewrite_generator(new)[1] == {"affine_instance_norm": 0, "drop_se_means": 0}
+    assert not any(rewrite_generator(new)[1].values())  # nothing left the second time
 
 
 def test_generator_rewrites_leave_other_graphs_alone(smoke):

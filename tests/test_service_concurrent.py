@@ -1,5 +1,6 @@
-"""The concurrent engine (generator and pose encoder beside the vtransf estimate and the decoder)
-returns what the sequential one does, and DRAPE_CONCURRENT decides it as documented."""
+"""The concurrent engine (generator and pose encoder beside the vtransf estimate, the decoder in
+two halves on two threads) returns what the sequential one does, and DRAPE_CONCURRENT decides it as
+documented."""
 
 from __future__ import annotations
 
@@ -34,6 +35,44 @@ def test_concurrent_engine_matches_the_sequential_one(fake_bundle_dir, coverage)
             np.testing.assert_array_equal(y.labels, x.labels)
             for stage in ("vtransf", "pose_encoder", "shape_decoder", "generator", "merge", "total"):
                 assert stage in y.timings_ms, (stage, y.timings_ms)
+    con._pool.shutdown()
+
+
+def test_split_decoder_matches_the_whole_decode():
+    """The default bundle (a gathering decoder): the concurrent engine decodes the served body points
+    in two halves, one in a pool thread; the clouds equal one whole decode."""
+    from pathlib import Path
+
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
+    con = Engine(b, create_backend("cpu", 1), concurrent=True)
+    assert con.gathers and con.split_decoder
+    sizes = []
+    dec = con.sessions["shape_decoder"]
+    run = dec.run
+
+    def counted(feeds):
+        sizes.append(len(feeds["point_idx"]))
+        return run(feeds)
+
+    dec.run = counted
+    v = b.examples["vertices"][0].astype(np.float32)
+    con.run([con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))])  # builds the stable subset first
+    out = {}
+    for split in (False, True, False, True):
+        con.split_decoder = split
+        sizes.clear()
+        out[split] = con.run([con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))])[0]
+        if split:  # two halves, sizes differing by at most one
+            assert len(sizes) == 2 and abs(sizes[0] - sizes[1]) <= 1 and sum(sizes) >= 2 * con.min_split, sizes
+        else:
+            assert len(sizes) == 1, sizes
+    np.testing.assert_allclose(out[True].points, out[False].points, atol=1e-6)
+    np.testing.assert_allclose(out[True].normals, out[False].normals, atol=1e-5)
+    np.testing.assert_array_equal(out[True].labels, out[False].labels)
     con._pool.shutdown()
 
 
