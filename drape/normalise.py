@@ -54,15 +54,19 @@ class Frame:
         return ((x.astype(np.float64) - self.root) @ self.rotation).astype(np.float32)
 
     def to_world(self, x: np.ndarray) -> np.ndarray:
-        """(..., 3) normalised points -> (..., 3) float32 world points."""
-        return (x.astype(np.float64) @ self.rotation.T + self.root).astype(np.float32)
+        """(..., 3) normalised points -> (..., 3) float32 world points (float32 arithmetic: the answer's
+        ~48k points are float32 anyway; ~1e-7 relative, a quarter of the float64 version's time)."""
+        x = np.asarray(x, np.float32) @ self.rotation.T.astype(np.float32)
+        x += self.root.astype(np.float32)
+        return x
 
     def dirs_to_local(self, n: np.ndarray) -> np.ndarray:
         """(..., 3) world directions (normals) -> normalised frame."""
         return (n.astype(np.float64) @ self.rotation).astype(np.float32)
 
     def dirs_to_world(self, n: np.ndarray) -> np.ndarray:
-        return (n.astype(np.float64) @ self.rotation.T).astype(np.float32)
+        """(..., 3) normalised directions -> world (float32, as :meth:`to_world`)."""
+        return np.asarray(n, np.float32) @ self.rotation.T.astype(np.float32)
 
     def frames_to_local(self, vtransf: np.ndarray) -> np.ndarray:
         """(V, 3, 3) world local->global rotations -> rotations in the normalised frame."""

@@ -301,8 +301,10 @@ class OpenVinoBackend(Backend):
             r = reqs.get(shapes)
             if r is None:  # one request per thread and shape: thread-safe, no per-call allocation
                 r = reqs[shapes] = c.create_infer_request()
-            res = r.infer({n: feeds[n] for n in ins})
-            return {o.get_any_name(): np.array(res[o]) for o in c.outputs}
+            # zero-copy inputs (C-contiguous float32 arrays that live through this synchronous call);
+            # the outputs come back as fresh numpy copies (share_outputs=False), not copied again
+            res = r.infer({n: np.ascontiguousarray(feeds[n]) for n in ins}, share_inputs=True)
+            return {o.get_any_name(): np.asarray(res[o]) for o in c.outputs}
 
         return Session(sname, ins, outs, run, [f"openvino:{self.device}"], time.perf_counter() - t0)
 

@@ -447,8 +447,8 @@ class Engine:
             groups: dict = {}
             for i, s in enumerate(served):  # one decoder call per distinct point set
                 groups.setdefault(s.key, []).append(i)
-            for rows in groups.values():
-                sub = {k: v[rows] for k, v in feeds.items()}
+            for rows in groups.values():  # the whole batch in order: the feeds as they are (no copies)
+                sub = feeds if rows == list(range(len(served))) else {k: v[rows] for k, v in feeds.items()}
                 dec = self._decode(sub, served[rows[0]].body_idx, timings)
                 for j, i in enumerate(rows):
                     body[i] = (dec["points"][j], dec["normals"][j])
