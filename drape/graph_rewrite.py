@@ -26,6 +26,9 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   float32 noise level.  The last two take the default generator from ~31-39 to ~24-25 ms on ONNX
   Runtime, one thread; OpenVINO already fuses those chains (no change there).
 
+* :func:`bf16_matmuls` -- the generator's per-patch MLP MatMuls cast to bfloat16 around the op
+  (the norms stay float32); the OpenVINO backend applies it at load time under ``bf16``.
+
 ``export.rewrite`` applies gather_points, split_corner_sums and rewrite_generator to a bundle.
 """
 
@@ -591,6 +594,43 @@ def collapse_affine_chains(model, axis: int = -2):
         drop_dead_nodes(model)
         onnx.checker.check_model(model)
     return model, len(plans)
+
+
+def bf16_matmuls(model, min_channels: int = 32):
+    """The per-patch MLP MatMuls of the generator in bfloat16, everything else float32 (in place);
+    returns (model, number rewritten).  OpenVINO only (ONNX Runtime's CPU provider has no bf16 MatMul).
+
+    ``Y = X @ W`` with a constant 3-D weight (K, Cin, Cout), both channel counts >= ``min_channels``
+    (the generator's (K, M, 128) -> 64 and 64 -> 32 layers over every grid point; not the output
+    layer (32 -> 6), the squeeze-excite gates or the encoder) becomes
+    ``Cast(Cast(X, bf16) @ Cast(W, bf16), float32)``: OpenVINO runs those on AMX with f32 accumulation
+    while the instance norms stay f32 (a bf16 hint on the whole generator moved its points by 5 mm on
+    average).  Measured on the default generator, one thread: 18.6 -> 13.2 ms, its points moved by
+    0.65 mm mean / 5.1 mm max against f32 (docs/PERFORMANCE.md).
+    """
+    import onnx
+    from onnx import TensorProto, helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    new, done = [], 0
+    for n in g.node:
+        w = consts.get(n.input[1]) if n.op_type == "MatMul" and len(n.input) == 2 else None
+        if w is not None and w.ndim == 3 and min(w.shape[1:]) >= min_channels and w.dtype == np.float32:
+            a, b = n.input
+            p = f"{n.name or n.output[0]}_bf16"
+            new += [helper.make_node("Cast", [a], [f"{p}_x"], to=TensorProto.BFLOAT16, name=f"{p}_x"),
+                    helper.make_node("Cast", [b], [f"{p}_w"], to=TensorProto.BFLOAT16, name=f"{p}_w"),
+                    helper.make_node("MatMul", [f"{p}_x", f"{p}_w"], [f"{p}_y"], name=f"{p}_mm"),
+                    helper.make_node("Cast", [f"{p}_y"], list(n.output), to=TensorProto.FLOAT, name=f"{p}_out")]
+            done += 1
+        else:
+            new.append(n)
+    if done:
+        del g.node[:]
+        g.node.extend(new)
+        onnx.checker.check_model(model)
+    return model, done
 
 
 def drop_dead_nodes(model) -> int:

@@ -210,8 +210,10 @@ class OpenVinoBackend(Backend):
       in ``f32_graphs`` (default: the generator), which keep f32: in bf16 the generator's
       instance norms over the patch grid moved its points by 5 mm on average (21 mm max) on the
       default bundle's examples, the pose encoder + shape decoder by 0.1 mm (about what ONNX
-      Runtime int8 moves them), and bf16 made the generator no faster; every other precision runs
-      f32 (the int8 graph set is ONNX Runtime's contrib ops and is not used here).
+      Runtime int8 moves them), and bf16 made the generator no faster; only its per-patch MLP
+      MatMuls run bf16 (``bf16_mlp``, :func:`drape.graph_rewrite.bf16_matmuls`: casts around those
+      ops, the norms f32; 0.65 mm mean, 5 ms faster); every other precision runs f32 (the int8
+      graph set is ONNX Runtime's contrib ops and is not used here).
     * the softplus chains of the exported decoder are fused into ``Softplus`` nodes before
       compiling (:func:`drape.graph_rewrite.fuse_softplus`, when ``onnx`` is installed: the
       ``openvino`` extra brings it), which OpenVINO fuses into the MatMuls;
@@ -229,7 +231,7 @@ class OpenVinoBackend(Backend):
     name = "openvino"
 
     def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU", fuse: bool = True,
-                 pin: bool = False, f32_graphs: tuple[str, ...] = ("generator",)):
+                 pin: bool = False, f32_graphs: tuple[str, ...] = ("generator",), bf16_mlp: bool = True):
         try:
             import openvino as ov
         except ImportError as e:  # pragma: no cover - depends on the install
@@ -243,40 +245,46 @@ class OpenVinoBackend(Backend):
         self.pin = bool(pin)
         self.hint = "bf16" if precision == "bf16" and cpu_has_bf16() else "f32"
         self.f32_graphs = tuple(f32_graphs)
+        self.bf16_mlp = bool(bf16_mlp)
         self.hints: dict[str, str] = {}
         self.fused: dict[str, int] = {}
 
-    def _read(self, model):
+    def _read(self, model, bf16_mlp: bool = False):
         data = bytes(model) if isinstance(model, (bytes, bytearray, memoryview)) else Path(model).read_bytes()
-        fused = 0
-        if self.fuse:
+        fused = cast = 0
+        if self.fuse or bf16_mlp:
             try:
                 import onnx
 
-                from drape.graph_rewrite import fuse_softplus
+                from drape.graph_rewrite import bf16_matmuls, fuse_softplus
             except ImportError:
                 onnx = None
             if onnx is not None:
-                proto, fused = fuse_softplus(onnx.load_from_string(data))
-                if fused:
+                proto = onnx.load_from_string(data)
+                if self.fuse:
+                    proto, fused = fuse_softplus(proto)
+                if bf16_mlp:
+                    proto, cast = bf16_matmuls(proto)
+                if fused or cast:
                     data = proto.SerializeToString()
         with tempfile.TemporaryDirectory(prefix="drape-ov-") as d:  # the ONNX frontend reads files
             p = Path(d) / "graph.onnx"
             p.write_bytes(data)
-            return self.core.read_model(str(p)), fused
+            return self.core.read_model(str(p)), fused, cast
 
     def load(self, model: bytes | Path, name: str | None = None) -> Session:
         import threading
 
         t0 = time.perf_counter()
         src = model
-        model, fused = self._read(src)
         sname = _session_name(src, name)
+        keep_f32 = sname in self.f32_graphs
+        model, fused, cast = self._read(src, bf16_mlp=keep_f32 and self.hint == "bf16" and self.bf16_mlp)
         self.fused[sname] = fused
         ins = [i.get_any_name() for i in model.inputs]
         outs = [o.get_any_name() for o in model.outputs]
-        hint = "f32" if sname in self.f32_graphs else self.hint
-        self.hints[sname] = hint
+        hint = "f32" if keep_f32 else self.hint
+        self.hints[sname] = f"f32, {cast} MLP MatMuls bf16" if cast else hint
         config = {"INFERENCE_NUM_THREADS": self.threads, "INFERENCE_PRECISION_HINT": hint,
                   "ENABLE_CPU_PINNING": self.pin, "PERFORMANCE_HINT": "LATENCY"}
         compiled: dict = {}

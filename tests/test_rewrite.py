@@ -238,3 +238,36 @@ def test_io_binding_path_equals_plain_run():
     for B in (1, 2):
         feeds = {"cano_verts": ex["rest_verts"][:B].astype(np.float32), "posed_verts": ex["vertices"][:B].astype(np.float32)}
         np.testing.assert_array_equal(plain.run(feeds)["pose_code"], bound.run(feeds)["pose_code"])
+
+
+def test_bf16_matmuls_cast_only_the_per_patch_mlp():
+    """bf16_matmuls on the default generator: the two wide per-patch MLP MatMuls (128 -> 64, 64 -> 32)
+    and nothing else run bfloat16; OpenVINO (f32 hint) gives points within a few mm of ONNX Runtime's
+    f32 graph (the reference twin)."""
+    ov = pytest.importorskip("openvino")
+    import tempfile
+
+    from drape.bundle_format import unit_grid
+    from drape.graph_rewrite import bf16_matmuls
+
+    src = onnx.load(str(DEFAULT / "generator.onnx"))
+    new, n = bf16_matmuls(onnx.load(str(DEFAULT / "generator.onnx")))
+    assert n == 2
+    casts = [x for x in new.graph.node if x.op_type == "Cast"]
+    assert len(casts) == 6 and [x.op_type for x in src.graph.node].count("Cast") == 0
+    ex = np.load(DEFAULT / "examples.npz")
+    cg = np.load(DEFAULT / "garments.npz")["code_global"]
+    feeds = {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
+             "code_global": cg[:1].astype(np.float32), "grid": unit_grid(1024)}
+    ref = _session(src).run(None, feeds)[0]
+    core = ov.Core()
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "g.onnx"
+        onnx.save(new, str(p))
+        m = core.read_model(str(p))
+        m.reshape({k: list(v.shape) for k, v in feeds.items()})
+        out = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": 1}
+                                 ).create_infer_request().infer(feeds)
+    pts = np.asarray(out[next(o for o in out.keys() if o.get_any_name() == "points")])
+    d = np.linalg.norm(pts - ref, axis=-1)
+    assert d.mean() < 2e-3 and d.max() < 2e-2, (d.mean(), d.max())

@@ -648,7 +648,8 @@ def test_openvino_backend(bundle_dir, example):  # noqa: F811
             assert m["backend"]["name"] == "openvino" and m["backend"]["precision"] == precision
             per_graph = m["backend"]["graph_inference_precision"]
             if m["backend"]["inference_precision"] == "bf16":  # the generator keeps f32 (backends.py)
-                assert per_graph.get("generator", "f32") == "f32" and per_graph["shape_decoder"] == "bf16"
+                # its norms stay f32; only wide per-patch MLP MatMuls may run bf16 (graph_rewrite.bf16_matmuls)
+                assert per_graph.get("generator", "f32").startswith("f32") and per_graph["shape_decoder"] == "bf16"
             else:
                 assert set(per_graph.values()) == {"f32"}
             pts = np.asarray(c.post("/v1/clothe", json=body).json()["points"])
