@@ -14,9 +14,9 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   fuses into the preceding MatMul (one pass instead of five over a (Q, 128) tensor).  ONNX
   Runtime's CPU Softplus kernel is slower than the five-op chain (docs/PERFORMANCE.md), so only the
   OpenVINO backend applies it, at load time.  Max difference: about 1e-7 per value.
-* :func:`split_corner_sums` -- the decoder's barycentric interpolations (gather the 3Q corners,
-  reshape, multiply, ReduceSum over the middle axis) as three gathers and a weighted sum; same
-  values (bit-identical on ONNX Runtime for the default bundle).
+* :func:`split_corner_sums` -- the decoder's barycentric interpolations and the pose encoder's
+  3-nearest-neighbour feature propagations (gather the 3Q corners, reshape, multiply, ReduceSum over
+  the middle axis) as three gathers and a weighted sum; same values up to the order of the sum.
 * :func:`rewrite_generator` = :func:`drop_se_means` (a squeeze-excite mean of an AdaIN output
   ``N * S + T`` is ``T``: the instance-normalised ``N`` has mean 0) + :func:`affine_instance_norm`
   (the first layer is affine in the (M, 2) grid, so its instance norm comes from the grid's 2 x 2
@@ -658,6 +658,21 @@ def rewrite_generator(model):
     return model, {"affine_instance_norm": a, "drop_se_means": s, "moment_variance": v, "collapse_affine_chains": c}
 
 
+def _reshape_target(rs, consts, prod, rank: int) -> list:
+    """The target shape of a Reshape as far as constants give it: [int or None] * rank (the exporter
+    writes ``Reshape(x, Concat(batch, c1, c2, ...))`` with a dynamic batch and constant rest)."""
+    t = consts.get(rs.input[1])
+    if t is not None:
+        return [int(d) if d > 0 else None for d in np.asarray(t).reshape(-1)][:rank] + [None] * (rank - np.size(t))
+    cat = prod.get(rs.input[1])
+    out: list = []
+    if cat is not None and cat.op_type == "Concat":
+        for i in cat.input:
+            c = consts.get(i)
+            out += [int(d) if d > 0 else None for d in np.asarray(c).reshape(-1)] if c is not None else [None]
+    return (out + [None] * rank)[:rank] if len(out) == rank else [None] * rank
+
+
 # ------------------------------------------------------------------------------------ shape decoder
 def split_corner_sums(model):
     """Barycentric corner sums as three gathers and a weighted sum (in place); returns (model, n).
@@ -692,11 +707,16 @@ def split_corner_sums(model):
             if ga is None or ga.op_type != "Gather" or next((x.i for x in ga.attribute if x.name == "axis"), 0) != 1:
                 continue
             gs, rs_s, ws = shapes.get(ga.output[0]), shapes.get(rs.output[0]), shapes.get(w)
-            if gs is None or rs_s is None or ws is None or len(rs_s) != len(gs) + 1 or len(ws) != len(rs_s):
+            if ws is None and w in consts:
+                ws = list(np.shape(consts[w]))
+            if rs_s is not None:  # dims shape inference left symbolic, read from a Concat of constants
+                rs_s = [a if isinstance(a, int) else b for a, b in zip(rs_s, _reshape_target(rs, consts, prod, len(rs_s)))]
+            if gs is None or rs_s is None or ws is None or len(rs_s) != len(gs) + 1 or len(ws) not in (len(rs_s), len(rs_s) - 1):
                 continue
-            if rs_s[2] != 3 or ws[2] != 3 or rs_s[3:] != gs[2:] or any(d is None for d in gs[2:]):
+            wax = 2 - (len(rs_s) - len(ws))  # the corner axis of the weights (they may lack the batch axis)
+            if rs_s[2] != 3 or ws[wax] != 3 or rs_s[3:] != gs[2:] or any(not isinstance(d, int) for d in gs[2:]):
                 continue
-            if any(d != 1 for d in ws[3:]) or ws[0] not in (1, rs_s[0]):
+            if any(d != 1 for d in ws[wax + 1:]) or (wax == 2 and ws[0] not in (1, rs_s[0])):
                 continue
             X, I = ga.input
             p = f"{red.output[0]}_corners"
@@ -711,7 +731,7 @@ def split_corner_sums(model):
                 nodes += [
                     helper.make_node("Gather", [f"{p}_tri", f"rw_corner_{j}"], [f"{p}_i{j}"], axis=1, name=f"{p}_i{j}"),
                     helper.make_node("Gather", [X, f"{p}_i{j}"], [f"{p}_x{j}"], axis=1, name=f"{p}_x{j}"),
-                    helper.make_node("Gather", [w, f"rw_corner_{j}"], [f"{p}_w{j}"], axis=2, name=f"{p}_w{j}"),
+                    helper.make_node("Gather", [w, f"rw_corner_{j}"], [f"{p}_w{j}"], axis=wax, name=f"{p}_w{j}"),
                     helper.make_node("Mul", [f"{p}_x{j}", f"{p}_w{j}"], [f"{p}_t{j}"], name=f"{p}_t{j}"),
                 ]
                 terms.append(f"{p}_t{j}")

@@ -3,6 +3,8 @@ keeping the weights, and update the manifest's specs and checksums:
 
 * shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
   barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`);
+* pose encoder: its 3-nearest-neighbour feature propagations as three gathers
+  (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums);
 * generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
   grid's covariance, the other norms' variances from the second moment, per-channel affine chains
   as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`).
@@ -60,7 +62,11 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         _, counts = rewrite_generator(m)
         return {k: v for k, v in counts.items() if v}
 
-    for name, fn in (("shape_decoder", decoder), ("generator", generator)):
+    def pose_encoder(m):
+        _, n = split_corner_sums(m)
+        return {"split_corner_sums": n} if n else {}
+
+    for name, fn in (("shape_decoder", decoder), ("generator", generator), ("pose_encoder", pose_encoder)):
         for e in entries(name):
             path = bundle / e["file"]
             m = onnx.load(str(path))
@@ -83,6 +89,8 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
     whats = {"shape_decoder": ("export.rewrite.gather_points, drape.graph_rewrite.split_corner_sums",
                                "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3); "
                                "barycentric corner sums as three gathers"),
+             "pose_encoder": ("drape.graph_rewrite.split_corner_sums",
+                              "the 3-nearest-neighbour feature propagations as three gathers and a weighted sum"),
              "generator": ("drape.graph_rewrite.rewrite_generator",
                            "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
                            "grid's covariance; the other norms' variances as mean(X^2) - mean(X)^2 (their bias "

@@ -99,7 +99,9 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
     dst = tmp_path / "gathered"
     shutil.copytree(smoke, dst)
     done = rewrite_bundle(dst, log=lambda m: None)
-    assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx", "generator.onnx"}
+    assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx", "generator.onnx", "pose_encoder.onnx",
+                         "int8/pose_encoder.onnx"}
+    assert done["pose_encoder.onnx"]["rewrites"]["split_corner_sums"] >= 1  # its feature propagations
     assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
     assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
     assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
@@ -271,3 +273,17 @@ def test_bf16_matmuls_cast_only_the_per_patch_mlp():
     pts = np.asarray(out[next(o for o in out.keys() if o.get_any_name() == "points")])
     d = np.linalg.norm(pts - ref, axis=-1)
     assert d.mean() < 2e-3 and d.max() < 2e-2, (d.mean(), d.max())
+
+
+@pytest.mark.parametrize("variant", ["", "int8/"])
+def test_split_corner_sums_equals_the_pose_encoder(smoke, variant):
+    """The pose encoder's 3-nearest-neighbour feature propagations (weights without a batch axis, a
+    reshape target from a Concat) split into three gathers: the same pose codes."""
+    src = onnx.load(str(smoke / f"{variant}pose_encoder.onnx"))
+    new, n = split_corner_sums(onnx.load(str(smoke / f"{variant}pose_encoder.onnx")))
+    assert n >= 1 and [x.op_type for x in new.graph.node].count("ReduceSum") == \
+        [x.op_type for x in src.graph.node].count("ReduceSum") - n
+    feeds = _decoder_feeds(_session(src), np.random.default_rng(8))
+    a, b = _session(src).run(None, feeds)[0], _session(new).run(None, feeds)[0]
+    np.testing.assert_allclose(b, a, atol=1e-5 * max(1.0, np.abs(a).max()))
+    assert split_corner_sums(new)[1] == 0
