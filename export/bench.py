@@ -53,11 +53,30 @@ STAGES = ("pose_encoder", "shape_decoder", "generator")
 
 
 def _clients(worker, conc: int, lat: list[float]) -> dict:
-    """Run ``worker`` in ``conc`` threads at once (each appends latencies, ms, to ``lat``): p50, p95, FPS, count."""
-    ts = [threading.Thread(target=worker) for _ in range(conc)]
-    t0 = time.perf_counter()
+    """Run ``worker(ready)`` in ``conc`` threads at once: p50, p95, FPS, count.
+
+    Each worker connects and warms its connection, calls ``ready()`` (a barrier), then appends the
+    latencies (ms) of its timed frames to ``lat``.  FPS counts those frames over the time from the
+    barrier to the last worker's end: steady state, without connecting or the warm-up frame."""
+    gate = threading.Barrier(conc + 1, timeout=600)
+
+    def run():
+        try:
+            worker(gate.wait)
+        except BaseException:
+            gate.abort()  # a worker that fails before the barrier must not leave the others waiting
+            raise
+
+    ts = [threading.Thread(target=run) for _ in range(conc)]
     for t in ts:
         t.start()
+    try:
+        gate.wait()
+    except threading.BrokenBarrierError:
+        for t in ts:
+            t.join()
+        raise RuntimeError("a benchmark client failed before its timed frames (see its traceback above)") from None
+    t0 = time.perf_counter()
     for t in ts:
         t.join()
     wall = time.perf_counter() - t0
@@ -519,9 +538,10 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             lat: list[float] = []
             lock = threading.Lock()
 
-            def worker():
+            def worker(ready):
                 with httpx.Client(base_url=url, timeout=300) as c:
                     fn(c)  # warm the connection
+                    ready()
                     for _ in range(n):
                         t = time.perf_counter()
                         fn(c)
@@ -545,9 +565,11 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 lat: list[float] = []
                 lock = threading.Lock()
 
-                def worker():
+                def worker(ready):
                     with connect(url.replace("http", "ws") + "/v1/stream", max_size=None) as ws:
                         for i in range(repeats + 1):
+                            if i == 1:
+                                ready()  # the first frame warms the stream, untimed
                             t = time.perf_counter()
                             ws.send(ws_encode_request(i, v))
                             while not isinstance(msg := ws.recv(), bytes):
