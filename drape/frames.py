@@ -206,10 +206,12 @@ def bone_rotations_reference(posed, canonical, skin_idx, skin_w, parents, min_we
 
 
 def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarray,
-                    fast: bool = True, blend_matrix=None) -> np.ndarray:
+                    fast: bool = True, blend_matrix=None, dtype=np.float64) -> np.ndarray:
     """(V, 3, 3) float32: polar part of sum_k w_vk R_{b_vk}.
 
-    ``fast``: the polar part by :func:`polar_rotation_newton` in float32, and with ``blend_matrix`` (the
+    ``fast``: the polar part by :func:`polar_rotation_newton` (its steps in ``dtype``: float64 for the
+    dataset's ground-truth frames, whose cloth simulation amplifies any change; float32 for the
+    service's per-frame estimate), and with ``blend_matrix`` (the
     transposed :func:`_weight_matrix` of ``skin_w``, (V, J) sparse, cached per template by
     :func:`estimate_vtransf`) the blend as one sparse (V, J) @ (J, 9) product; otherwise the
     reference: a gather + einsum and the SVD.
@@ -219,8 +221,8 @@ def blend_rotations(bone_rot: np.ndarray, skin_idx: np.ndarray, skin_w: np.ndarr
         m = np.asarray(blend_matrix @ np.asarray(bone_rot, np.float64).reshape(J, 9)).reshape(-1, 3, 3)
     else:
         m = np.einsum("vk,vkij->vij", skin_w.astype(np.float64), bone_rot[skin_idx])
-    if fast:  # float32 steps: the result is float32 anyway (tests/test_frames.py: within 1e-6 of the SVD)
-        return polar_rotation_newton(m, dtype=np.float32)
+    if fast:  # dtype float32: the service's estimate (within 2e-6 of the SVD, tests/test_frames.py)
+        return polar_rotation_newton(m, dtype=dtype).astype(np.float32, copy=False)
     return polar_rotation(m).astype(np.float32)
 
 
@@ -271,7 +273,7 @@ def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTem
         w, wm, bm = _fit_weights(template)
         rot = bone_rotations(posed, canonical, template.skin_idx, w, template.bone_parents, min_weight=0.1,
                              weight_matrix=wm)
-        return blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=bm)
+        return blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=bm, dtype=np.float32)
     return one_ring_vtransf(posed, canonical, template.faces)
 
 

@@ -25,7 +25,6 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   ``X * A + C`` with ``A``, ``C`` per channel); about 1e-6 of the generator's points, its own
   float32 noise level.  The last two take the default generator from ~31-39 to ~24-25 ms on ONNX
   Runtime, one thread; OpenVINO already fuses those chains (no change there).
-
 * :func:`bf16_matmuls` -- the generator's per-patch MLP MatMuls cast to bfloat16 around the op
   (the norms stay float32); the OpenVINO backend applies it at load time under ``bf16``.
 
@@ -438,6 +437,22 @@ def affine_instance_norm(model):
     return model, done
 
 
+def _replace_nodes(model, replace: dict[int, list]) -> None:
+    """Rebuild the node list in one pass: each node whose ``id`` is in ``replace`` becomes that list of
+    nodes (empty: removed), in its place; then drop what nothing reads and check the model.  One pass,
+    because re-filling ``graph.node`` copies the messages and leaves earlier references stale."""
+    import onnx
+
+    g = model.graph
+    new = []
+    for n in g.node:
+        new.extend(replace.get(id(n), [n]))
+    del g.node[:]
+    g.node.extend(new)
+    drop_dead_nodes(model)
+    onnx.checker.check_model(model)
+
+
 def moment_variance(model):
     """Instance-norm variances as ``mean(X * X) - mean(X)^2`` (in place); returns (model, n).
 
@@ -448,7 +463,6 @@ def moment_variance(model):
     constant along its axis).  float32 cancellation: relative variance error ~1e-7 x mu^2 / var
     (the generator's layers: ~1e-6 of its points, tests/test_rewrite.py).
     """
-    import onnx
     from onnx import helper
 
     g = model.graph
@@ -487,13 +501,7 @@ def moment_variance(model):
             for i, v in enumerate(n.input):
                 if v in rewire:
                     n.input[i] = rewire[v]
-        new = []
-        for n in g.node:
-            new.extend(insert.get(id(n), [n]))
-        del g.node[:]
-        g.node.extend(new)
-        drop_dead_nodes(model)
-        onnx.checker.check_model(model)
+        _replace_nodes(model, insert)
     return model, len(insert)
 
 
@@ -507,7 +515,6 @@ def collapse_affine_chains(model, axis: int = -2):
     passes over X instead of five.  Only single-reader links are followed, so no intermediate that
     anything else reads is lost.  Same arithmetic up to reassociation (~1e-7 relative).
     """
-    import onnx
     from onnx import helper
 
     g = model.graph
@@ -586,13 +593,7 @@ def collapse_affine_chains(model, axis: int = -2):
         replace[id(chain[-1])] = nodes
         replace.update({id(c): [] for c in chain[:-1]})
     if plans:
-        new = []
-        for n in g.node:
-            new.extend(replace.get(id(n), [n]))
-        del g.node[:]
-        g.node.extend(new)
-        drop_dead_nodes(model)
-        onnx.checker.check_model(model)
+        _replace_nodes(model, replace)
     return model, len(plans)
 
 
