@@ -13,7 +13,15 @@ The kept points are decoded like region-1 points (the loss trains them so).  Ser
 naked body instead was measured on the 800-step cpu bundle (276 held-out frames): leg holes 4.7%
 -> 0.006%, but CD 7.99 -> 10.43 and loose CD 17.5 -> 23.0: the decoded points are drawn to the
 garment where the generator leaves a gap (the leg under a sitting dress is under the dress), the
-naked ones show the leg through it.  So they stay decoded.
+naked ones show the leg through it.  So they stay decoded.  Measured again on the realtime 5,600-step
+bundle (70 held-out frames, every 12th): almost every remaining hole (3,501 of 3,536 leg vertices)
+is a loose-region vertex next to the garment (73% have a generated point within 6 cm) where the leg
+pokes out of the generated skirt and its decoded points were pulled 3-13 cm towards the garment.
+Serving the naked point only there (a generated point within 4.5 / 6 cm) took leg holes from 4.48% to
+1.09 / 0.67% (worst class 6.5 -> 2.1 / 1.6%), CD 6.36 -> 6.83 / 7.30, loose CD 15.3 -> 16.4 / 17.4
+(all naked: 0.04%, CD 7.98): holes for CD at a rate that would cost the hybrid its loose-CD lead
+over deform-only, and training would have to see the same rule; not shipped.  Counting the deformed
+garment points as a surface a leg may be behind (not only generated ones) changed nothing (4.63%).
 
 Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
 (the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force
