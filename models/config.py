@@ -133,6 +133,11 @@ class LossConfig:
     """the supplement's 2e-2 (the code uses 0.025); the issue asks for 2e-2"""
     collision_margin: float = 0.005
     """only penetration deeper than this (metres) is penalised"""
+    w_expansion: float = 0.0
+    """generator: MSN's expansion penalty (lattice edges of a patch longer than ``expansion_factor`` x
+    the patch's mean edge, their excess in metres, averaged over the edges); 0 = off (the reference
+    has none; its generated points stretch over gaps, a spacing CV ~1.8x the scan's here)"""
+    expansion_factor: float = 1.5
     nn_chunk: int = 4096
 
 

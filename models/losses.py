@@ -62,6 +62,47 @@ def collision_loss(points: torch.Tensor, body_verts: torch.Tensor, body_normals:
     return pen.sum(1).mean()
 
 
+def expansion_loss(gen_points: torch.Tensor, patches: int, rows: int, cols: int, factor: float = 1.5) -> torch.Tensor:
+    """MSN's expansion penalty on the generator's patch lattices: edges between grid neighbours longer
+    than ``factor`` x their patch's mean edge (the mean without gradient) count their excess.
+
+    A patch is a (rows, cols) lattice (:func:`models.networks.unit_grid`, rows vary the first
+    coordinate: point ``r * cols + c``); a patch stretched over a gap leaves sparse, uneven points
+    that the chamfer terms do not see.
+
+    Args:
+        gen_points: (B, patches * rows * cols, 3).
+    Returns:
+        () mean excess over every edge of every patch (metres).
+    """
+    B = gen_points.shape[0]
+    p = gen_points.reshape(B, patches, rows, cols, 3)
+    e = torch.cat([(p[:, :, 1:] - p[:, :, :-1]).norm(dim=-1).reshape(B, patches, -1),
+                   (p[:, :, :, 1:] - p[:, :, :, :-1]).norm(dim=-1).reshape(B, patches, -1)], -1)
+    mean = e.mean(-1, keepdim=True).detach()
+    return torch.relu(e - factor * mean).mean()
+
+
+def expansion_loss_reference(gen_points, patches, rows, cols, factor=1.5):
+    """:func:`expansion_loss` one edge at a time (tests)."""
+    B = gen_points.shape[0]
+    total, n = 0.0, 0
+    for b in range(B):
+        for k in range(patches):
+            edges = []
+            for r in range(rows):
+                for c in range(cols):
+                    i = k * rows * cols + r * cols + c
+                    if r + 1 < rows:
+                        edges.append(float((gen_points[b, i + cols] - gen_points[b, i]).norm()))
+                    if c + 1 < cols:
+                        edges.append(float((gen_points[b, i + 1] - gen_points[b, i]).norm()))
+            m = sum(edges) / len(edges)
+            total += sum(max(0.0, x - factor * m) for x in edges)
+            n += len(edges)
+    return total / n
+
+
 def normal_weight(cfg: LossConfig, progress: float) -> float:
     """Weight of the normal term at ``progress`` (fraction of the total steps done): ``w_nml`` from
     ``nml_start`` on, ``w_nml * nml_pre_factor`` before (the reference switches it on late)."""
@@ -112,13 +153,14 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
 
 
 def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: LossConfig,
-               progress: float) -> tuple[torch.Tensor, dict[str, float]]:
+               progress: float, lattice: tuple[int, int, int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """All terms of one batch.
 
     Args:
         out: :meth:`models.networks.DrapeModel.forward` output.
         batch: needs scan_pc, scan_n (B, M, 3), posed_verts, body_normals (B, V, 3).
         progress: fraction of training done, in [0, 1] (switches the normal loss on).
+        lattice: (patches, rows, cols) of the generator's grid, for the expansion term.
     Returns:
         the weighted total and a dict of the unweighted terms (floats) plus ``loss``.
     """
@@ -135,9 +177,13 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
                                             cfg.collision_margin, cfg.nn_chunk)
     else:
         terms["collision"] = torch.zeros((), device=pred.device)
+    if "gen_points" in out and cfg.w_expansion > 0 and lattice is not None:
+        terms["expansion"] = expansion_loss(out["gen_points"], *lattice, factor=cfg.expansion_factor)
     nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
+    if "expansion" in terms:
+        loss = loss + cfg.w_expansion * terms["expansion"]
     logs = {k: float(v.detach()) for k, v in terms.items()}
     logs["loss"] = float(loss.detach())
     if "coverage_kept" in out:

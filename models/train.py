@@ -360,6 +360,11 @@ def train(args: argparse.Namespace) -> int:
         resume = read_checkpoint(out)
     if resume is not None:
         cfg = from_dict(resume["config"])
+        for kv in args.set:  # on a resumed run: a fine-tune's changed weights (e.g. loss.w_expansion)
+            if "=" not in kv:
+                raise SystemExit(f"--set expects KEY=VALUE, got {kv!r}")
+            k, v = kv.split("=", 1)
+            override(cfg, k.strip(), v.strip())
         if args.steps is not None:
             cfg.train.steps = args.steps
         if getattr(args, "autocast", None):
@@ -431,6 +436,12 @@ def train(args: argparse.Namespace) -> int:
         raise SystemExit(f"drape train: no training batches ({len(ds)} frames, {world} process(es))")
     total = t.steps or t.epochs * len(loader)
     grid = unit_grid(max(1, t.generated_points // cfg.model.generator.num_patches), device=device)
+    lattice = None
+    if model.generator is not None:
+        from drape.bundle_format import grid_shape
+
+        rows, cols = grid_shape(len(grid))
+        lattice = (cfg.model.generator.num_patches, rows, cols) if rows * cols == len(grid) else None
     test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames) if t.eval_every and rank == 0 \
         else (None, [])
 
@@ -497,7 +508,7 @@ def train(args: argparse.Namespace) -> int:
             out_ = {k: v.float() for k, v in out_.items()}  # losses (nearest neighbours, sums) in fp32
             if "cand_idx" in batch:
                 out_ = apply_coverage(out_, batch["point_idx"].shape[1])
-            loss, logs = total_loss(out_, batch, cfg.loss, step / total)
+            loss, logs = total_loss(out_, batch, cfg.loss, step / total, lattice)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)

@@ -9,7 +9,7 @@ import torch
 from drape.template import LEG_PARTS, PART, UNCLOTHED_PARTS, mirror_part_ids
 from models.config import from_dict, preset, to_dict
 from models.data import FrameDataset, collate, flip_sample, normalise, read_frame
-from models.losses import chamfer_terms, collision_loss, total_loss
+from models.losses import chamfer_terms, collision_loss, expansion_loss, expansion_loss_reference, total_loss
 from models.networks import (
     DrapeModel,
     adain,
@@ -214,15 +214,36 @@ def test_collision_loss_penalises_deep_points_only():
     torch.testing.assert_close(collision_loss(pts, verts, normals, margin=0.005), torch.tensor(0.02))
 
 
+def test_expansion_loss_matches_the_edge_loop_and_pulls_stretched_edges():
+    """The lattice expansion penalty equals its plain loop twin; only edges longer than factor x the
+    patch mean count, and their gradient shortens them."""
+    g = torch.randn(2, 3 * 4 * 5, 3, dtype=torch.float64)
+    torch.testing.assert_close(expansion_loss(g, 3, 4, 5), torch.tensor(expansion_loss_reference(g, 3, 4, 5),
+                                                                         dtype=torch.float64))
+    r, c = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
+    flat = torch.stack([r, c, torch.zeros_like(r)], -1).reshape(1, 20, 3) * 0.01  # an even 1 cm lattice
+    assert float(expansion_loss(flat, 1, 4, 5)) == 0.0
+    stretched = flat.clone()
+    stretched[0, 19, 0] += 0.05  # one corner point pulled 5 cm away
+    stretched.requires_grad_(True)
+    loss = expansion_loss(stretched, 1, 4, 5)
+    assert float(loss) > 0
+    loss.backward()
+    assert stretched.grad[0, 19, 0] > 0  # descending moves it back
+
+
 def test_total_loss_terms(tpl, tables, data):
     model = make_model(tpl, tables)
     ds = FrameDataset(data, "train", gt_points=256, body_points=128)
     batch = collate([ds[0], ds[1]])
     out = model(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
                 batch["point_idx"], unit_grid(16))
-    loss, logs = total_loss(out, batch, preset("smoke").loss, progress=0.0)
+    cfg = preset("smoke").loss
+    cfg.w_expansion = 10.0
+    loss, logs = total_loss(out, batch, cfg, progress=0.0, lattice=(model.generator.num_patches if hasattr(
+        model.generator, "num_patches") else len(model.generator.patches), 4, 4))
     assert torch.isfinite(loss)
-    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision"}
+    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion"}
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
