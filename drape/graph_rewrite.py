@@ -606,18 +606,27 @@ def bf16_matmuls(model, min_channels: int = 32):
     layer (32 -> 6), the squeeze-excite gates or the encoder) becomes
     ``Cast(Cast(X, bf16) @ Cast(W, bf16), float32)``: OpenVINO runs those on AMX with f32 accumulation
     while the instance norms stay f32 (a bf16 hint on the whole generator moved its points by 5 mm on
-    average).  Measured on the default generator, one thread: 18.6 -> 13.2 ms, its points moved by
-    0.65 mm mean / 5.1 mm max against f32 (docs/PERFORMANCE.md).
+    average).  Only even input widths (AMX packs bf16 pairs along K).  Measured on the default
+    generator, one thread: 18.6 -> 13.2 ms, its points moved by 0.65 mm mean / 5.1 mm max against f32;
+    the paper preset's (1026 -> 513 cast, 513 -> 256 not): 246 -> ~140 ms on two threads
+    (docs/PERFORMANCE.md).
     """
     import onnx
     from onnx import TensorProto, helper
 
     g = model.graph
     consts = _const_arrays(g)
+    shapes = _static_shapes(model)
     new, done = [], 0
     for n in g.node:
         w = consts.get(n.input[1]) if n.op_type == "MatMul" and len(n.input) == 2 else None
-        if w is not None and w.ndim == 3 and min(w.shape[1:]) >= min_channels and w.dtype == np.float32:
+        xs = shapes.get(n.input[0]) if w is not None else None
+        if xs is not None and len(xs) >= 2 and xs[-2] == 1:  # a squeeze-excite gate's single row
+            w = None
+        # AMX packs bf16 in pairs along K: an odd input width (the paper preset's 513) ran its bf16
+        # MatMul on AVX512 without AMX at 1.5x the f32 time, so odd widths stay f32
+        if (w is not None and w.ndim == 3 and min(w.shape[1:]) >= min_channels and w.shape[1] % 2 == 0
+                and w.dtype == np.float32):
             a, b = n.input
             p = f"{n.name or n.output[0]}_bf16"
             new += [helper.make_node("Cast", [a], [f"{p}_x"], to=TensorProto.BFLOAT16, name=f"{p}_x"),
