@@ -257,6 +257,10 @@ def test_bf16_matmuls_cast_only_the_per_patch_mlp():
     assert n == 2
     casts = [x for x in new.graph.node if x.op_type == "Cast"]
     assert len(casts) == 6 and [x.op_type for x in src.graph.node].count("Cast") == 0
+    from service.backends import cpu_has_bf16
+
+    if not cpu_has_bf16():  # the backend applies it only where the CPU has bf16 (AMX / AVX512-BF16)
+        pytest.skip("no bf16 on this CPU: the rewrite's structure is checked, its numbers are not")
     ex = np.load(DEFAULT / "examples.npz")
     cg = np.load(DEFAULT / "garments.npz")["code_global"]
     feeds = {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
