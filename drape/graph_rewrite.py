@@ -437,15 +437,18 @@ def affine_instance_norm(model):
     return model, done
 
 
-def _replace_nodes(model, replace: dict[int, list]) -> None:
-    """Rebuild the node list in one pass: each node whose ``id`` is in ``replace`` becomes that list of
-    nodes (empty: removed), in its place; then drop what nothing reads and check the model.  One pass,
-    because re-filling ``graph.node`` copies the messages and leaves earlier references stale."""
+def _replace_nodes(model, held: list, replace: dict[int, list]) -> None:
+    """Rebuild the node list in one pass: each node of ``held`` (``list(graph.node)``, taken before
+    the ``id`` keys were) whose ``id`` is in ``replace`` becomes that list of nodes (empty: removed),
+    in its place; then drop what nothing reads and check the model.  ``held`` must be the list the
+    caller held while it took the ids: a protobuf node's Python wrapper (and so its ``id``) lives only
+    while something references it.  One pass, because re-filling ``graph.node`` copies the messages
+    and leaves earlier references stale."""
     import onnx
 
     g = model.graph
     new = []
-    for n in g.node:
+    for n in held:
         new.extend(replace.get(id(n), [n]))
     del g.node[:]
     g.node.extend(new)
@@ -470,6 +473,8 @@ def moment_variance(model):
     prod = _producer(g)
     shapes = _static_shapes(model)
     outputs = {o.name for o in g.output}
+    held = list(g.node)  # the ids below stay those of these wrappers while this list lives
+    uses = _uses(g)
     insert: dict[int, list] = {}  # id(old variance node) -> the nodes that replace it
     rewire: dict[str, str] = {}  # old variance output -> new
     for mean, sub, var, axes in list(_instance_norms(g)):
@@ -481,7 +486,7 @@ def moment_variance(model):
             mm = next((i for i in add.input if i in prod and prod[i].op_type == "MatMul"), None)
             b = None if mm is None else (add.input[1] if add.input[0] == mm else add.input[0])
             bs, xs = (list(np.shape(consts[b])) if b in consts else None), shapes.get(x)
-            readers = [n for n in g.node if x in n.input]
+            readers = uses.get(x, [])
             if (mm is not None and b in consts and bs is not None and xs is not None
                     and not (len(bs) == len(xs) and any(bs[a % len(xs)] != 1 for a in axes))
                     and all(n is mean or n is sub for n in readers)):
@@ -501,7 +506,7 @@ def moment_variance(model):
             for i, v in enumerate(n.input):
                 if v in rewire:
                     n.input[i] = rewire[v]
-        _replace_nodes(model, insert)
+        _replace_nodes(model, held, insert)
     return model, len(insert)
 
 
@@ -520,6 +525,7 @@ def collapse_affine_chains(model, axis: int = -2):
     g = model.graph
     shapes = _static_shapes(model)
     outputs = {o.name for o in g.output}
+    held = list(g.node)  # the ids below stay those of these wrappers while this list lives
     uses = _uses(g)
 
     def small(t, big):
@@ -540,7 +546,7 @@ def collapse_affine_chains(model, axis: int = -2):
 
     consumed: set[int] = set()
     plans = []
-    for n in g.node:
+    for n in held:
         if id(n) in consumed or link(n) is None:
             continue
         chain = [n]
@@ -593,7 +599,7 @@ def collapse_affine_chains(model, axis: int = -2):
         replace[id(chain[-1])] = nodes
         replace.update({id(c): [] for c in chain[:-1]})
     if plans:
-        _replace_nodes(model, replace)
+        _replace_nodes(model, held, replace)
     return model, len(plans)
 
 
@@ -611,14 +617,14 @@ def bf16_matmuls(model, min_channels: int = 32):
     the paper preset's (1026 -> 513 cast, 513 -> 256 not): 246 -> ~140 ms on two threads
     (docs/PERFORMANCE.md).
     """
-    import onnx
     from onnx import TensorProto, helper
 
     g = model.graph
     consts = _const_arrays(g)
     shapes = _static_shapes(model)
-    new, done = [], 0
-    for n in g.node:
+    held = list(g.node)  # the ids below stay those of these wrappers while this list lives
+    replace: dict[int, list] = {}
+    for n in held:
         w = consts.get(n.input[1]) if n.op_type == "MatMul" and len(n.input) == 2 else None
         xs = shapes.get(n.input[0]) if w is not None else None
         if xs is not None and len(xs) >= 2 and xs[-2] == 1:  # a squeeze-excite gate's single row
@@ -629,18 +635,14 @@ def bf16_matmuls(model, min_channels: int = 32):
                 and w.dtype == np.float32):
             a, b = n.input
             p = f"{n.name or n.output[0]}_bf16"
-            new += [helper.make_node("Cast", [a], [f"{p}_x"], to=TensorProto.BFLOAT16, name=f"{p}_x"),
-                    helper.make_node("Cast", [b], [f"{p}_w"], to=TensorProto.BFLOAT16, name=f"{p}_w"),
-                    helper.make_node("MatMul", [f"{p}_x", f"{p}_w"], [f"{p}_y"], name=f"{p}_mm"),
-                    helper.make_node("Cast", [f"{p}_y"], list(n.output), to=TensorProto.FLOAT, name=f"{p}_out")]
-            done += 1
-        else:
-            new.append(n)
-    if done:
-        del g.node[:]
-        g.node.extend(new)
-        onnx.checker.check_model(model)
-    return model, done
+            replace[id(n)] = [
+                helper.make_node("Cast", [a], [f"{p}_x"], to=TensorProto.BFLOAT16, name=f"{p}_x"),
+                helper.make_node("Cast", [b], [f"{p}_w"], to=TensorProto.BFLOAT16, name=f"{p}_w"),
+                helper.make_node("MatMul", [f"{p}_x", f"{p}_w"], [f"{p}_y"], name=f"{p}_mm"),
+                helper.make_node("Cast", [f"{p}_y"], list(n.output), to=TensorProto.FLOAT, name=f"{p}_out")]
+    if replace:
+        _replace_nodes(model, held, replace)
+    return model, len(replace)
 
 
 def drop_dead_nodes(model) -> int:
