@@ -487,14 +487,14 @@ class Engine:
         if self._pool is None or not self.split_decoder or len(idx) < 2 * self.min_split:
             return self._timed(timings, "shape_decoder", run, {**feeds, "point_idx": idx})
         h = len(idx) // 2
-        t0 = time.perf_counter()
-        job = self._pool.submit(run, {**feeds, "point_idx": idx[h:]})
-        a = run({**feeds, "point_idx": idx[:h]})
-        b = job.result()
-        dt = time.perf_counter() - t0  # the stage's wall time: both halves
-        timings["shape_decoder"] = timings.get("shape_decoder", 0.0) + dt * 1e3
-        self.observe("shape_decoder", dt)
-        return {k: np.concatenate([a[k], b[k]], axis=1) for k in ("points", "normals")}
+
+        def halves() -> dict:  # timed as one stage: the wall time of both halves
+            job = self._pool.submit(run, {**feeds, "point_idx": idx[h:]})
+            a = run({**feeds, "point_idx": idx[:h]})
+            b = job.result()
+            return {k: np.concatenate([a[k], b[k]], axis=1) for k in ("points", "normals")}
+
+        return self._timed(timings, "shape_decoder", halves)
 
     def _coverage(self, feeds: dict, i: int, g: Garment, s: ServedSet, gen_pts: np.ndarray, gen_nml: np.ndarray,
                   timings: dict):
@@ -516,9 +516,7 @@ class Engine:
         extra = None
         if len(ids):
             if self.gathers:
-                sub = {k: v[i:i + 1] for k, v in feeds.items()}
-                sub["point_idx"] = ids
-                dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, sub)
+                dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings)
                 extra = (dec["points"][0], dec["normals"][0])
             else:
                 dec = self.sessions["shape_decoder"].run({k: v[i:i + 1] for k, v in feeds.items()})
