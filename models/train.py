@@ -238,13 +238,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--png", help="with --plot: the PNG to write (default RUN/training.png)")
 
 
-def resolve_config(args: argparse.Namespace) -> Config:
-    cfg = preset(args.preset)
-    for kv in args.set:
+def apply_sets(cfg: Config, sets: list[str]) -> Config:
+    """``--set KEY=VALUE`` overrides applied to ``cfg`` (a preset's, or a resumed run's stored one)."""
+    for kv in sets:
         if "=" not in kv:
             raise SystemExit(f"--set expects KEY=VALUE, got {kv!r}")
         k, v = kv.split("=", 1)
         override(cfg, k.strip(), v.strip())
+    return cfg
+
+
+def resolve_config(args: argparse.Namespace) -> Config:
+    cfg = apply_sets(preset(args.preset), args.set)
     if args.steps is not None:
         cfg.train.steps = args.steps
     if args.epochs is not None:
@@ -359,12 +364,8 @@ def train(args: argparse.Namespace) -> int:
             return 2
         resume = read_checkpoint(out)
     if resume is not None:
-        cfg = from_dict(resume["config"])
-        for kv in args.set:  # on a resumed run: a fine-tune's changed weights (e.g. loss.w_expansion)
-            if "=" not in kv:
-                raise SystemExit(f"--set expects KEY=VALUE, got {kv!r}")
-            k, v = kv.split("=", 1)
-            override(cfg, k.strip(), v.strip())
+        # on a resumed run --set changes the stored config (a fine-tune's weights, e.g. loss.w_expansion)
+        cfg = apply_sets(from_dict(resume["config"]), args.set)
         if args.steps is not None:
             cfg.train.steps = args.steps
         if getattr(args, "autocast", None):

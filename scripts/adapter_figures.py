@@ -52,6 +52,12 @@ def pop_cd(pred, pred_n, ref, ref_n) -> float:
     return float((p2p + (d ** 2).mean()) * 1e4)
 
 
+def recovery(err: np.ndarray) -> dict:
+    """Mean / p99 / max of per-vertex recovery errors (bodies, vertices) in mm, as the JSON stores them."""
+    return {"recovery_mean_mm": round(float(err.mean()), 3), "recovery_p99_mm": round(float(np.percentile(err, 99)), 3),
+            "recovery_max_mm": round(float(err.max()), 3)}
+
+
 def engine():
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -83,7 +89,7 @@ def main() -> int:
     a = ap.parse_args()
     from threadpoolctl import threadpool_limits
 
-    threadpool_limits(1, user_api="blas")  # as the service runs numpy (service/app.py)
+    threadpool_limits(1, user_api="blas")  # as the service runs numpy (service/state.py, DRAPE_NUMPY_THREADS)
 
     from models.body import load_anny, pose_bodies, sample_phenotypes
     from models.motion import random_poses
@@ -161,19 +167,13 @@ def main() -> int:
         results["cases"][name] = {
             "source_verts": int(len(c["rest"])), "up": c["up"], "units": c["units"],
             "adapter_seconds": round(build_s, 1), "adapter_kb": None, "fit": ad.meta,
-            "recovery_mean_mm": round(float(err.mean()), 3), "recovery_p99_mm": round(float(np.percentile(err, 99)), 3),
-            "recovery_max_mm": round(float(err.max()), 3),
-            "floor_exact_rest_correspondence": {"recovery_mean_mm": round(float(floor.mean()), 3),
-                                                "recovery_p99_mm": round(float(np.percentile(floor, 99)), 3),
-                                                "recovery_max_mm": round(float(floor.max()), 3)},
+            **recovery(err),
+            "floor_exact_rest_correspondence": recovery(floor),
             "worst_vertices": [int(i) for i in np.argsort(err.max(0))[::-1][:6]],
             "recovery_max_mm_per_body": [round(float(e), 2) for e in err.max(1)],
             "ms_per_frame": round(float(np.median(ts)), 3),
             "skin_correction": ad.meta.get("skin_correction"),
-            "without_skin_correction": {"recovery_mean_mm": round(float(err_off.mean()), 3),
-                                        "recovery_p99_mm": round(float(np.percentile(err_off, 99)), 3),
-                                        "recovery_max_mm": round(float(err_off.max()), 3),
-                                        "bodies_over_15mm": int((err_off.max(1) > 15).sum())},
+            "without_skin_correction": {**recovery(err_off), "bodies_over_15mm": int((err_off.max(1) > 15).sum())},
             "bodies_over_15mm": int((err.max(1) > 15).sum()),
             "leg_holes_pct": {k: round(100 * float(np.mean(v)), 3) for k, v in holes.items()},
             "leg_holes_max_pct": {k: round(100 * float(np.max(v)), 3) for k, v in holes.items()},
