@@ -640,7 +640,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.backends import allowed_cpus, available, cpu_has_bf16
+    from service.backends import allowed_cpus, available, resolve_precision
     from service.bundle import Bundle
 
     log = lambda m: print(f"drape bench: {m}", flush=True)  # noqa: E731
@@ -666,7 +666,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_service:
         have = available()
         be = args.service_backend or ("openvino" if have["openvino"] else "cpu")
-        prec = args.service_precision or ("bf16" if be == "openvino" and cpu_has_bf16() else "fp32")
+        prec = resolve_precision(args.service_precision or "auto", be)  # the service's default: DRAPE_PRECISION=auto
         conc = (1,) if args.smoke else (1, 2, 4)
         svc = service_level(str(args.bundle), be, prec, threads, repeats if args.smoke else 15, conc,
                             walk[: (3 if args.smoke else 30)] if len(walk) >= 3 else walk, log)

@@ -323,8 +323,20 @@ class OpenVinoBackend(Backend):
                 "cpu_pinning": self.pin, "softplus_fused": dict(self.fused)}
 
 
+def resolve_precision(precision: str, kind: str) -> str:
+    """``DRAPE_PRECISION=auto`` (the default) for a resolved backend ``kind``: ``bf16`` on the
+    ``openvino`` runtime where the CPU runs bf16 natively (:func:`cpu_has_bf16`: the fast path, CD
+    change 0.15 % against fp32 on 20 held-out frames, docs/PERFORMANCE.md), ``fp32`` everywhere else.
+    Any other value is returned unchanged."""
+    if precision != "auto":
+        return precision
+    if kind == "openvino" and importlib.util.find_spec("openvino") is not None and cpu_has_bf16():
+        return "bf16"
+    return "fp32"
+
+
 def auto_openvino(precision: str = "fp32") -> bool:
-    """Whether ``auto`` picks OpenVINO: installed, an x86 CPU, fp32/bf16 (the int8 graph set is
+    """Whether ``auto`` picks OpenVINO: installed, an x86 CPU, auto/fp32/bf16 (the int8 graph set is
     ONNX Runtime's and measured there), and not opted out with ``DRAPE_AUTO_OPENVINO=0``.
 
     Every graph output matches ONNX Runtime's to ~2e-7 on the fake test bundle and 1 um on the
@@ -332,11 +344,13 @@ def auto_openvino(precision: str = "fp32") -> bool:
     subset's FPS breaking exact ties the other way (now tie-tolerant: drape.merge.FPS_TIE_TOL).
     """
     return (openvino_installed() and platform.machine().lower() in ("x86_64", "amd64")
-            and precision in ("fp32", "bf16") and os.environ.get("DRAPE_AUTO_OPENVINO", "1") != "0")
+            and precision in ("auto", "fp32", "bf16") and os.environ.get("DRAPE_AUTO_OPENVINO", "1") != "0")
 
 
 def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32") -> Backend:
-    """The backend for a setting (``DRAPE_BACKEND``).  Raises :class:`BackendUnavailable`."""
+    """The backend for a setting (``DRAPE_BACKEND``, ``DRAPE_PRECISION``: ``auto`` resolves by
+    :func:`resolve_precision` once the backend is chosen; ``describe()["precision"]`` is the one
+    that runs).  Raises :class:`BackendUnavailable`."""
     prov = ort_providers()
     if kind == "auto":
         if "CUDAExecutionProvider" in prov:
@@ -345,6 +359,7 @@ def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32"
             kind = "openvino"
         else:
             kind = "cpu"
+    precision = resolve_precision(precision, kind)
     if kind == "cpu":
         return OrtBackend(["CPUExecutionProvider"], threads, name="onnxruntime-cpu", precision=precision)
     if kind == "openvino":

@@ -11,9 +11,11 @@ variable                    default                  meaning
 DRAPE_BUNDLE                models/bundles/default   the model bundle folder (docs/BUNDLE.md)
 DRAPE_ADAPTERS              (the bundle's adapters/) folder of body-template adapters (docs/ADAPTERS.md)
 DRAPE_BACKEND               auto                     auto | cpu | openvino | cuda | tensorrt
-DRAPE_PRECISION             fp32                     fp32 | int8 (the bundle's int8 variant) | fp16 (its
-                                                     GPU variant; cuda/tensorrt) | bf16 (OpenVINO only:
-                                                     bf16 inference hint on AMX CPUs)
+DRAPE_PRECISION             auto                     auto (bf16 on OpenVINO where the CPU has AMX-BF16
+                                                     or AVX512-BF16, fp32 elsewhere) | fp32 | int8 (the
+                                                     bundle's int8 variant) | fp16 (its GPU variant;
+                                                     cuda/tensorrt) | bf16 (OpenVINO only: bf16
+                                                     inference hint on AMX CPUs)
 DRAPE_THREADS               0                        intra-op threads per inference lane; 0: the CPUs
                                                      this process may use // (workers x lanes)
 DRAPE_WORKERS               1                        uvicorn worker processes (each loads the bundle)
@@ -86,7 +88,9 @@ class Settings(BaseSettings):
     bundle: Path = DEFAULT_BUNDLE
     adapters: Path | None = None
     backend: Backend = "auto"
-    precision: Literal["fp32", "int8", "fp16", "bf16"] = "fp32"
+    #: "auto": bf16 where the OpenVINO runtime serves on a bf16 CPU (what `drape bench` measures as the
+    #: fast path, CD change 0.15 %), fp32 elsewhere (service.backends.resolve_precision)
+    precision: Literal["auto", "fp32", "int8", "fp16", "bf16"] = "auto"
     threads: int = Field(0, ge=0, le=1024)
     workers: int = Field(1, ge=1, le=256)
     lanes: int = Field(1, ge=1, le=64)

@@ -113,7 +113,7 @@ def load(state: ServiceState) -> None:
     def observe(stage, sec):
         m.observe_stage(stage, sec)
 
-    engine = Engine(bundle, backend, s.precision, observe=observe, max_generated=s.max_generated,
+    engine = Engine(bundle, backend, backend.precision, observe=observe, max_generated=s.max_generated,
                     stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs)
     for name, sess in engine.sessions.items():
         m.session_load.labels(name).set(sess.load_seconds)

@@ -76,13 +76,17 @@ def fake_bundle_dir(tmp_path_factory) -> Path:
 
 
 def make_client(bundle: Path, **settings):
-    """A TestClient (lifespan run, warm-up done) for a bundle; use as a context manager."""
+    """A TestClient (lifespan run, warm-up done) for a bundle; use as a context manager.
+
+    Precision is fp32 unless a test asks for another: the service's default (``auto``) runs bf16
+    where the CPU has it, so a test comparing numbers would depend on the machine; the default
+    itself is tested in tests/test_service_app.py (``test_default_precision_*``)."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
     from service.settings import Settings
 
-    kw = {"bundle": bundle, "warmup": "blocking", "log_level": "warning", **settings}
+    kw = {"bundle": bundle, "warmup": "blocking", "log_level": "warning", "precision": "fp32", **settings}
     return TestClient(create_app(Settings(_env_file=None, **kw)))
 
 

@@ -344,6 +344,7 @@ class Replica:
         self.url = f"http://127.0.0.1:{port}"
         env = {**os.environ, "PYTHONPATH": str(ROOT), "DRAPE_API_KEY": "", "DRAPE_LOG_FORMAT": "text",
                "DRAPE_THREADS": "1", "DRAPE_DRAIN_S": "0",
+               "DRAPE_PRECISION": "fp32",  # the golden response is the fp32 reference (auto runs bf16 on AMX)
                "DRAPE_WARMUP": "off"}  # the balancer is under test here, not the warm-up (test_service_e2e)
         with open(log, "wb") as f:
             self.proc = subprocess.Popen(

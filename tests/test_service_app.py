@@ -658,6 +658,33 @@ def test_openvino_backend(bundle_dir, example):  # noqa: F811
             np.testing.assert_allclose(two[1]["points"], pts, atol=tol)
 
 
+def test_default_precision_is_auto_and_resolves_per_backend(bundle_dir, monkeypatch):  # noqa: F811
+    """DRAPE_PRECISION defaults to auto: bf16 on the OpenVINO runtime where the CPU has bf16, fp32 on
+    every other backend or CPU; /v1/model reports the resolved one, the settings the asked one."""
+    from service import backends
+    from service.settings import Settings
+
+    assert Settings(_env_file=None).precision == "auto"
+    for kind in ("cpu", "cuda", "tensorrt"):
+        assert backends.resolve_precision("auto", kind) == "fp32"
+    for p in ("fp32", "int8", "bf16"):
+        assert backends.resolve_precision(p, "openvino") == p
+    monkeypatch.setattr(backends, "cpu_has_bf16", lambda: False)
+    assert backends.resolve_precision("auto", "openvino") == "fp32"
+    monkeypatch.undo()
+    with make_client(bundle_dir, backend="cpu", precision="auto") as c:
+        m = c.get("/v1/model").json()
+        assert m["settings"]["precision"] == "auto" and m["backend"]["precision"] == "fp32"
+        assert m["engine"]["precision"] == "fp32"
+    if backends.openvino_installed() and backends.cpu_has_bf16():
+        with make_client(bundle_dir, backend="openvino", precision="auto") as c:
+            m = c.get("/v1/model").json()
+            assert m["backend"]["precision"] == "bf16" and m["backend"]["inference_precision"] == "bf16"
+            assert m["engine"]["precision"] == "bf16"
+            assert c.post("/v1/clothe", json={"vertices": c.get("/v1/examples/" + c.get("/v1/examples").json()[
+                "examples"][0]).json()["vertices"]}).status_code == 200
+
+
 def test_cors(bundle_dir):  # noqa: F811
     with make_client(bundle_dir, cors_origins=["http://viewer.example"], api_key="k1") as c:
         pre = c.options("/v1/clothe", headers={"origin": "http://viewer.example", "access-control-request-method": "POST",
