@@ -84,16 +84,18 @@ class FusedGenerator(nn.Module):
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
         params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
-        x = torch.matmul(grid, self.w0) + self.b0  # (K, M, C0): the grid is shared by the batch
         off = 0
+        x = grid
         for i, w in enumerate(self.widths):
-            if i > 0:
-                x = torch.matmul(x, getattr(self, f"w{i}")) + getattr(self, f"b{i}")  # (B, K, M, C)
             mean, std = params[..., off:off + w], params[..., off + w:off + 2 * w]  # (B, K, C)
             off += 2 * w
             scale, shift = getattr(self, f"bn_scale{i}"), getattr(self, f"bn_shift{i}")
             mean = mean * scale + shift  # BatchNorm(eval) after AdaIN, folded into AdaIN's affine
             std = std * scale
+            if i == 0:
+                x = self._first_layer(grid, mean, std)
+                continue
+            x = torch.matmul(x, getattr(self, f"w{i}")) + getattr(self, f"b{i}")  # (B, K, M, C)
             mu = x.mean(-2, keepdim=True)
             xc = x - mu
             var = (xc * xc).mean(-2, keepdim=True)
@@ -103,6 +105,45 @@ class FusedGenerator(nn.Module):
         out = torch.tanh(torch.matmul(x, self.w_out) + self.b_out)  # (B, K, M, 6)
         out = out.reshape(B, -1, 6)
         return out[..., :3], _unit(out[..., 3:])
+
+    def _first_layer(self, grid, mean, std):
+        """Layer 0 (Linear -> AdaIN -> BN -> squeeze-excite -> ReLU) in closed form, one MatMul.
+
+        Its input is the 2-D grid, so the instance norm's statistics over the M grid points are
+        those of a linear map of the grid: mean ``g_mean @ W + b`` and per-channel variance
+        ``w_c^T Cov(grid) w_c`` (2 x 2 covariance), exactly; the normalised features have zero mean,
+        so the squeeze-excite mean is AdaIN's ``mean`` itself.  What is left is
+        ``relu((grid - g_mean) @ (W * r * std * gate) + mean * gate)``, per-frame weights on the two
+        grid coordinates, one fused element-wise pass instead of a MatMul and ~10 element-wise passes
+        and reductions over every (K, M, C0) feature (:meth:`_first_layer_reference` is the plain form it is tested against).
+
+        grid (M, 2); mean, std (B, K, C0) after the folded BatchNorm -> (B, K, M, C0).
+        """
+        gm = grid.mean(0, keepdim=True)  # (1, 2)
+        gc = grid - gm  # (M, 2)
+        cov = torch.matmul(gc.t(), gc) / grid.shape[0]  # (2, 2)
+        w0 = self.w0  # (K, 2, C0)
+        var = (torch.matmul(cov, w0) * w0).sum(1)  # (K, C0): w_c^T Cov w_c
+        r = torch.rsqrt(var + self.eps)  # (K, C0)
+        s = torch.relu(torch.matmul(mean[:, :, None, :], self.se1_0))  # (B, K, 1, h)
+        gate = torch.sigmoid(torch.matmul(s, self.se2_0))[:, :, 0, :]  # (B, K, C0)
+        g = r * std * gate  # (B, K, C0)
+        wu, wv = ((w0[:, j, :] * g)[:, :, None, :] for j in (0, 1))  # (B, K, 1, C0) each
+        # u * wu + v * wv as broadcast element-wise ops, not a K = 2 MatMul: OpenVINO fuses the chain
+        # (and the Cast to bf16 of the next MatMul) into one pass that writes the (B, K, M, C0) features
+        # once; a MatMul wrote them in f32 and a second pass re-read them (1.7 + 1.9 ms, one thread)
+        return torch.relu(gc[:, 0:1] * wu + gc[:, 1:2] * wv + (mean * gate)[:, :, None, :])
+
+    def _first_layer_reference(self, grid, mean, std):
+        """The plain layer 0 (what the model computes): the same arguments and result as
+        :meth:`_first_layer`."""
+        x = torch.matmul(grid, self.w0) + self.b0  # (K, M, C0): the grid is shared by the batch
+        mu = x.mean(-2, keepdim=True)
+        xc = x - mu
+        var = (xc * xc).mean(-2, keepdim=True)
+        x = xc * torch.rsqrt(var + self.eps) * std[:, :, None, :] + mean[:, :, None, :]  # (B, K, M, C)
+        s = torch.relu(torch.matmul(x.mean(-2, keepdim=True), self.se1_0))
+        return torch.relu(x * torch.sigmoid(torch.matmul(s, self.se2_0)))
 
 
 #: above this, softplus(x) = x in float32 (log1p(exp(-15)) = 3.1e-7 < half an ulp of 15)

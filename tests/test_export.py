@@ -237,3 +237,45 @@ def test_realtime_decoder_shape_exports_with_parity(tmp_path):
     assert len(dense) == 2 + 1 + 2 * (1 + 1), len(dense)
     # every MatMul is a dense layer (a 2-D weight); the rotation is no (3 x 3) @ (3 x 1) MatMul
     assert all(len(weights.get(n.input[1], ())) == 2 for n in dec.graph.node if n.op_type == "MatMul")
+
+
+def test_generator_first_layer_closed_form_equals_the_plain_layer():
+    """The exported generator's layer 0 (a linear map of the 2-D grid, so its instance-norm statistics
+    follow from the grid's mean and 2 x 2 covariance) equals the plain Linear -> AdaIN -> BN -> SE ->
+    ReLU on random weights, on regular and irregular grids, and the whole fused generator equals the
+    PyTorch generator it was made from."""
+    import torch
+
+    from export.graphs import FusedGenerator
+    from models.config import preset
+    from models.networks import Generator
+    from models.networks import unit_grid as torch_grid
+    from models.precompute import compute_tables
+    from models.toy import make_toy_template
+
+    torch.manual_seed(0)
+    cfg = preset("smoke").model
+    tpl = make_toy_template()
+    gen = Generator(cfg, compute_tables(tpl, cfg))
+    for m in gen.modules():  # non-trivial BatchNorm statistics, as after training
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    gen.eval()
+    fg = FusedGenerator(gen).eval()
+    B, K, C0 = 2, fg.K, fg.widths[0]
+    mean, std = torch.randn(B, K, C0), torch.rand(B, K, C0) + 0.5
+    for grid in (torch_grid(64), torch_grid(37), torch.rand(50, 2) * 2 - 1, torch.rand(1, 2)):
+        with torch.no_grad():
+            a, b = fg._first_layer(grid, mean, std), fg._first_layer_reference(grid, mean, std)
+        assert a.shape == b.shape == (B, K, len(grid), C0)
+        assert float((a - b).abs().max()) <= 1e-4 * max(1.0, float(b.abs().max())), float((a - b).abs().max())
+    posed = torch.randn(B, tpl.num_verts, 3) * 0.3
+    code = torch.randn(B, cfg.codes.global_dim)
+    with torch.no_grad():
+        p1, n1 = fg(posed, posed, code, torch_grid(16))
+        p0, n0 = gen(posed, posed, code, torch_grid(16))
+    assert p1.shape == (B, K * 16, 3)
+    assert float((p1 - p0).abs().max()) < 1e-5 and float((n1 - n0).abs().max()) < 1e-4

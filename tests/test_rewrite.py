@@ -134,27 +134,53 @@ def _generator_feeds(sess, rng, B, M):
     return feeds
 
 
-def test_generator_rewrites_match_the_exported_graph(smoke):
-    """rewrite_generator against the exported generator (the reference twin): the SE means read the
-    AdaIN shift, the first instance norm comes from the grid's covariance; within ~2x the graph's own
-    float32 noise (its output moves by ~6e-7 / 6e-6 when the grid moves by 1e-7)."""
-    src = onnx.load(str(smoke / "generator.onnx"))
+@pytest.fixture(scope="module")
+def smoke_plain_layer0(tmp_path_factory):
+    """The smoke bundle as exported before the generator's layer 0 was written in closed form
+    (export.graphs.FusedGenerator._first_layer): bundles made then are still rewritten by
+    affine_instance_norm."""
+    from export.graphs import FusedGenerator
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(FusedGenerator, "_first_layer", FusedGenerator._first_layer_reference)
+        return make_smoke_bundle(tmp_path_factory.mktemp("rewrite_plain"), exporter="dynamo", int8=False,
+                                 cache=False, name="smoke_plain")
+
+
+@pytest.mark.parametrize("form", ["closed", "plain"])
+def test_generator_rewrites_match_the_exported_graph(smoke, smoke_plain_layer0, form):
+    """rewrite_generator against the exported generator (the reference twin), within ~2x the graph's
+    own float32 noise (its output moves by ~6e-7 / 6e-6 when the grid moves by 1e-7).
+
+    ``closed``: today's export, whose layer 0 is already in closed form (no instance norm, no SE mean
+    over the grid's features): the second layer's SE mean reads the AdaIN shift, its norm goes by
+    moments and its scale / shift / gate chain collapses.  ``plain``: a bundle exported before that:
+    the first instance norm also comes from the grid's covariance (affine_instance_norm) and both
+    layers' chains collapse."""
+    bundle = smoke if form == "closed" else smoke_plain_layer0
+    src = onnx.load(str(bundle / "generator.onnx"))
     ref = _session(src)
-    new, counts = rewrite_generator(onnx.load(str(smoke / "generator.onnx")))
-    # the smoke model has 2 AdaIN layers: the first from the grid's covariance, the second by moments;
-    # both layers' scale / shift / gate chains collapse
-    assert counts == {"affine_instance_norm": 1, "drop_se_means": 2, "moment_variance": 1, "collapse_affine_chains": 2}
-    ops = [n.op_type for n in new.graph.node]
-    # 2 SE means and the first norm's mean and variance go; 2 means over the (M, 2) grid come in
-    assert ops.count("ReduceMean") == [n.op_type for n in src.graph.node].count("ReduceMean") - 2
-    # and fewer passes over the (B, K, M, C) activations: the second layer's bias Add, its centring Sub
-    # and, per layer, the scale / gate Muls fold into one Mul + Add
+    new, counts = rewrite_generator(onnx.load(str(bundle / "generator.onnx")))
+    if form == "closed":
+        assert counts == {"affine_instance_norm": 0, "drop_se_means": 1, "moment_variance": 1,
+                          "collapse_affine_chains": 1}
+        # the SE mean goes; the norm's two means stay (mean(X), mean(X^2))
+        assert [n.op_type for n in new.graph.node].count("ReduceMean") == \
+            [n.op_type for n in src.graph.node].count("ReduceMean") - 1
+    else:
+        assert counts == {"affine_instance_norm": 1, "drop_se_means": 2, "moment_variance": 1,
+                          "collapse_affine_chains": 2}
+        # 2 SE means and the first norm's mean and variance go; 2 means over the (M, 2) grid come in
+        assert [n.op_type for n in new.graph.node].count("ReduceMean") == \
+            [n.op_type for n in src.graph.node].count("ReduceMean") - 2
+    # fewer passes over the (B, K, M, C) activations: the second layer's bias Add, its centring Sub
+    # and the scale / gate Muls fold into one Mul + Add (per layer with a norm)
     big = {t for t, d in _static_shapes(new).items() if len(d) == 4 and d[2] not in (1, None) and d[3] not in (1, 3, 6)}
     big_src = {t for t, d in _static_shapes(src).items() if len(d) == 4 and d[2] not in (1, None) and d[3] not in (1, 3, 6)}
     elementwise = ("Mul", "Add", "Sub")
     n_new = sum(n.op_type in elementwise and n.output[0] in big for n in new.graph.node)
     n_src = sum(n.op_type in elementwise and n.output[0] in big_src for n in src.graph.node)
-    assert n_new <= n_src - 4, (n_new, n_src)
+    assert n_new <= n_src - (4 if form == "plain" else 2), (n_new, n_src)
     s = _session(new)
     rng = np.random.default_rng(3)
     for B, M in ((1, 64), (2, 333), (1, 4096)):
@@ -256,7 +282,7 @@ def test_bf16_matmuls_cast_only_the_per_patch_mlp():
     new, n = bf16_matmuls(onnx.load(str(DEFAULT / "generator.onnx")))
     assert n == 2
     casts = [x for x in new.graph.node if x.op_type == "Cast"]
-    assert len(casts) == 6 and [x.op_type for x in src.graph.node].count("Cast") == 0
+    assert len(casts) == 6 + [x.op_type for x in src.graph.node].count("Cast")  # 3 per rewritten MatMul
     from service.backends import cpu_has_bf16
 
     if not cpu_has_bf16():  # the backend applies it only where the CPU has bf16 (AMX / AVX512-BF16)
