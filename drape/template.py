@@ -145,6 +145,43 @@ class BodyTemplate:
             return barycentric_interpolate(verts, self.faces, self.point_face, self.point_bary)
         return barycentric_interpolate(verts, self.faces, self.point_face[ids], self.point_bary[ids])
 
+    def normals_on(self, verts: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        """Unit face normals of a mesh with this topology at body points (each point's own face):
+        what the scans' body points carry (models/synth.make_scan).
+
+        Args:
+            verts: (..., V, 3) vertices; ids: (M,) body points (default: all P).
+        Returns:
+            (..., P, 3) (or (..., M, 3)) unit normals, same dtype.
+        """
+        f = self.point_face if ids is None else self.point_face[ids]
+        return face_normals(verts, self.faces[f]).astype(verts.dtype, copy=False)
+
+    def surface_on(self, verts: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`points_on` and :meth:`normals_on` at the body points ``ids`` in one pass (the
+        service's per-frame path): the corners are gathered once per coordinate (structure of
+        arrays, contiguous rows), the cross product written out.  Equal to the two (tested).
+
+        Args:
+            verts: (B, V, 3) float32 vertices; ids: (M,) int body points.
+        Returns:
+            points (B, M, 3), unit normals (B, M, 3), float32.
+        """
+        tri = self.faces[self.point_face[ids]]
+        bary = self.point_bary[ids].astype(np.float32, copy=False)
+        B, M = verts.shape[0], len(ids)
+        pts = np.empty((B, M, 3), np.float32)
+        nrm = np.empty((B, M, 3), np.float32)
+        for b in range(B):
+            vt = np.ascontiguousarray(verts[b].T, dtype=np.float32)  # (3, V)
+            a, p, c = vt[:, tri[:, 0]], vt[:, tri[:, 1]], vt[:, tri[:, 2]]  # (3, M) each
+            pts[b] = (a * bary[:, 0] + p * bary[:, 1] + c * bary[:, 2]).T
+            u, v = p - a, c - a
+            n = np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+            n /= np.maximum(np.sqrt((n * n).sum(0)), 1e-12)
+            nrm[b] = n.T
+        return pts, nrm
+
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
         """Raise ValueError naming the first field whose shape or range is wrong."""

@@ -32,10 +32,12 @@ def _frames(data: Path, split: str, garments: list[str], every: int, max_frames:
 def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
                     num_points: int | None = -1, selection: str = "stable", coverage: bool = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
-                    progress: bool = True, render_dir: str | Path | None = None) -> dict:
+                    progress: bool = True, render_dir: str | Path | None = None,
+                    fixed_points: str = "surface") -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
+    ``fixed_points``: the engine's (the service default ``surface``, or ``decoder``).
     ``render_dir``: also write ``<garment>.<motion>.png`` there for each hard motion class
     (:data:`models.motion.HARD_MOTIONS`) in the split: its middle frame, the answer beside the GT
     scan, front and side (:func:`render_picks` chooses the frames).
@@ -46,7 +48,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
 
     data = Path(data)
     b = Bundle.load(bundle)
-    engine = Engine(b, create_backend(backend, threads), coverage=coverage)
+    engine = Engine(b, create_backend(backend, threads), coverage=coverage, fixed_points=fixed_points)
     names = engine.names
     wanted = garments or [g for g in names if (data / g / split).is_dir()]
     missing = set(wanted) - set(names)
@@ -94,7 +96,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     rows = [r for rs in per_garment.values() for r in rs]
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
-        "num_points": num_points, "coverage": coverage, "backend": backend,
+        "num_points": num_points, "coverage": coverage, "backend": backend, "fixed_points": fixed_points,
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
                   "uniformity": "coefficient of variation of nearest-neighbour spacing",
                   "leg_holes": "share of leg vertices", "below_floor": "share of points"},

@@ -318,7 +318,10 @@ def _engine(stage: Path, precision: str, threads: int):
     from service.backends import create_backend
     from service.inference import Engine
 
-    return Engine(Bundle.load(stage), create_backend("cpu", threads=threads), precision=precision)
+    # the graphs are what parity checks: every body point decoded, also the never-clothed parts that
+    # the service serves as the posed surface by default (Engine's fixed_points)
+    return Engine(Bundle.load(stage), create_backend("cpu", threads=threads), precision=precision,
+                  fixed_points="decoder")
 
 
 def _variant(vname, stage, files, fp32, frames, threads, timing_runs, time_it, write, done) -> dict:

@@ -117,6 +117,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                     "(export/evaluate_bundle.py): what a user receives")
     p.add_argument("--no-coverage", action="store_true", help="--bundle: without the per-frame coverage rule")
     p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
+    p.add_argument("--fixed-points", default="surface", choices=("surface", "decoder"),
+                   help="--bundle: the head, hands and feet as the posed surface (the service's default) or decoded")
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--split", default="test")
@@ -140,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         res = evaluate_bundle(args.bundle, args.data, args.split, args.garments,
                               -1 if args.num_points is None else args.num_points, args.selection,
                               coverage=not args.no_coverage, every=args.every, max_frames=args.max_frames,
-                              threads=args.threads or 0, progress=not args.quiet, render_dir=args.render)
+                              fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet, render_dir=args.render)
         print_table(res)
         if args.json:
             write_json(res, args.json)

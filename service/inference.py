@@ -43,7 +43,7 @@ from drape.coverage import inside_body, uncovered
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
 from drape.normalise import Frame, body_frame
-from drape.template import vertex_normals
+from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
@@ -167,6 +167,10 @@ class FrameOutput:
     selection: str
 
 
+#: how the engine serves the never-clothed body points (Engine's ``fixed_points``)
+FIXED_POINTS = ("surface", "decoder")
+
+
 # ------------------------------------------------------------------------------------ the engine
 class Engine:
     """Sessions + bundle arrays + the stable-selection cache.  Thread-safe; one per process.
@@ -190,11 +194,22 @@ class Engine:
         coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
             body points are decoded and appended (label deformed), generated points inside the
             posed body are dropped.  ``drape eval --bundle`` scores with it on.
+        fixed_points: the body points of the never-clothed parts (head, hands, feet:
+            :data:`drape.template.UNCLOTHED_PARTS`, the model's ``point_free`` mask, whose offset the
+            shape decoder zeroes by construction): ``"surface"`` (default) serves them as the posed
+            body's own points with its face normals, computed here, so the decoder runs only on the
+            points it moves (37 % fewer rows for the floor dress); ``"decoder"`` decodes them too
+            (the model's predicted normals; the same points).  The scans' body points carry those
+            face normals, so the surface ones are what the ground truth has.
     """
 
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
-                 stable_cache: int = 64, concurrent: bool = False, coverage: bool = False):
+                 stable_cache: int = 64, concurrent: bool = False, coverage: bool = False,
+                 fixed_points: str = "surface"):
+        if fixed_points not in FIXED_POINTS:
+            raise ValueError(f"fixed_points must be one of {FIXED_POINTS}, got {fixed_points!r}")
+        self.fixed_points = fixed_points
         self.data = data
         self.coverage = bool(coverage)
         self.tpl = data.template
@@ -215,6 +230,8 @@ class Engine:
         # normalise exactly as the model was trained (the manifest records it; default: undo the yaw)
         self.undo_yaw = bool((data.manifest.get("normalisation") or {}).get("undo_yaw", True))
         self.V, self.P = self.tpl.num_verts, self.tpl.num_points
+        self._fixed = self.tpl.part_mask(UNCLOTHED_PARTS, points=True)  # (P,) bool: offset zero in the model
+        self._fixed.setflags(write=False)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
@@ -456,6 +473,7 @@ class Engine:
             dec = self._timed(timings, "shape_decoder", self.sessions["shape_decoder"].run, feeds)
             for i, s in enumerate(served):
                 body[i] = (dec["points"][i][s.body_idx], dec["normals"][i][s.body_idx])
+                self._surface_rows(feeds["posed_verts"][i:i + 1], s.body_idx, body[i], timings)
         if job is not None:
             gen_pts, gen_nml = job.result()
         else:
@@ -477,6 +495,46 @@ class Engine:
         return res
 
     def _decode(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
+        """The body points ``idx`` (Q,) -> {points, normals} (B, Q, 3): the shape decoder on the
+        points it moves, the posed surface (points and face normals) on the fixed ones
+        (``fixed_points="surface"``, the class docstring; timed as the ``surface`` stage)."""
+        fixed = self._fixed[idx] if self.fixed_points == "surface" else None
+        if fixed is None or not fixed.any():
+            return self._decode_graph(feeds, idx, timings)
+        posed = feeds["posed_verts"]
+        B, Q = posed.shape[0], len(idx)
+        out = {k: np.empty((B, Q, 3), np.float32) for k in ("points", "normals")}
+        moved = np.flatnonzero(~fixed)
+        if len(moved):
+            dec = self._decode_graph(feeds, idx[moved], timings)
+            for k in out:
+                out[k][:, moved] = dec[k]
+
+        self._surface_rows(posed, idx, (out["points"], out["normals"]), timings, fixed)
+        return out
+
+    def _surface_rows(self, posed: np.ndarray, idx: np.ndarray, out: tuple, timings: dict,
+                      fixed: np.ndarray | None = None) -> None:
+        """Write the posed surface (points, face normals) into the rows of ``out`` = (points,
+        normals), (B, Q, 3) or (Q, 3), whose body points ``idx`` (Q,) are fixed (``fixed_points``
+        "surface"; a no-op for "decoder")."""
+        if self.fixed_points != "surface":
+            return
+        fixed = self._fixed[idx] if fixed is None else fixed
+        if not fixed.any():
+            return
+        t0 = time.perf_counter()
+        at = np.flatnonzero(fixed)
+        p, n = self.tpl.surface_on(posed, idx[at])
+        pts, nml = out
+        if pts.ndim == 2:
+            p, n = p[0], n[0]
+        pts[..., at, :], nml[..., at, :] = p, n
+        dt = time.perf_counter() - t0
+        timings["surface"] = timings.get("surface", 0.0) + dt * 1e3
+        self.observe("surface", dt)
+
+    def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
         """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
 
         On a concurrent engine the points are split in two halves, one decoded in a pool thread
@@ -623,5 +681,5 @@ class Engine:
                                "load_ms": round(s.load_seconds * 1e3, 1)}
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
-                "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
+                "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage, "fixed_points": self.fixed_points,
                 "patches": self.K}

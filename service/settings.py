@@ -32,6 +32,9 @@ DRAPE_MAX_BODY_BYTES        33554432                 larger request bodies (and 
 DRAPE_MAX_BATCH             8                        frames per /v1/clothe/batch or OIP request
 DRAPE_MAX_GENERATED         65536                    largest num_generated a raw garment code may ask for
 DRAPE_DEFAULT_SELECTION     stable                   stable | fps, when a request names none
+DRAPE_FIXED_POINTS          surface                  surface | decoder: the head, hands and feet (never
+                                                     moved by the model) as the posed body's own points
+                                                     and face normals, or decoded too
 DRAPE_API_KEY               (none)                   if set, every route except the health probes and
                                                      the viewer's page and static files needs
                                                      ``Authorization: Bearer <key>`` (SECURITY.md)
@@ -109,6 +112,9 @@ class Settings(BaseSettings):
     #: does not cover, drop generated points inside the body.  Off by default for now: it changes
     #: the point count and shifts generated indices, which the stable selection promises to keep
     coverage: bool = False
+    #: the head, hands and feet (the parts the model never moves): "surface" serves the posed body's
+    #: own points and face normals there and decodes only the rest; "decoder" decodes them too
+    fixed_points: Literal["surface", "decoder"] = "surface"
     api_key: SecretStr | None = None
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     log_level: Literal["debug", "info", "warning", "error"] = "info"

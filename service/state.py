@@ -114,7 +114,8 @@ def load(state: ServiceState) -> None:
         m.observe_stage(stage, sec)
 
     engine = Engine(bundle, backend, backend.precision, observe=observe, max_generated=s.max_generated,
-                    stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs)
+                    stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs,
+                    fixed_points=s.fixed_points)
     for name, sess in engine.sessions.items():
         m.session_load.labels(name).set(sess.load_seconds)
     try:

@@ -105,6 +105,7 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
     assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
     assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
     assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
+    # both with the default fixed_points="surface": the full decoder's engine overwrites the same rows
     engines = {k: Engine(Bundle.load(p), create_backend("cpu", 1)) for k, p in (("old", smoke), ("new", dst))}
     assert not engines["old"].gathers and engines["new"].gathers
     body = engines["old"]._canon_default * np.float32(1.01)

@@ -8,6 +8,8 @@ import io
 import json
 import threading
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -683,6 +685,49 @@ def test_default_precision_is_auto_and_resolves_per_backend(bundle_dir, monkeypa
             assert m["engine"]["precision"] == "bf16"
             assert c.post("/v1/clothe", json={"vertices": c.get("/v1/examples/" + c.get("/v1/examples").json()[
                 "examples"][0]).json()["vertices"]}).status_code == 200
+
+
+def test_fixed_points_surface_equals_the_decoded_points_with_the_body_normals():
+    """DRAPE_FIXED_POINTS=surface (the default) against decoder on the default bundle: the same
+    points to the bit (the decoder's offset is zero on the head, hands and feet, so its row there is
+    the posed point), the same labels and order, the decoded rows' normals unchanged, and on the fixed
+    parts the posed body's face normals; the decoder is asked for fewer rows."""
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+    from drape.template import UNCLOTHED_PARTS
+
+    root = Path(__file__).resolve().parents[1] / "models" / "bundles" / "default"
+    if not (root / "manifest.json").exists():
+        pytest.skip("models/bundles/default is not there")
+    b = Bundle.load(root)
+    ex = np.load(root / "examples.npz")
+    rows: dict = {}
+    eng = {m: Engine(b, create_backend("cpu", 1), "fp32", fixed_points=m) for m in ("surface", "decoder")}
+    for m, e in eng.items():
+        run = e.sessions["shape_decoder"].run
+        e.sessions["shape_decoder"].run = lambda f, run=run, m=m: rows.setdefault(m, len(f["point_idx"])) and run(f)
+    with pytest.raises(ValueError, match="fixed_points"):
+        Engine(b, create_backend("cpu", 1), "fp32", fixed_points="nope")
+    fixed_all = b.template.part_mask(UNCLOTHED_PARTS, points=True)
+    for gi in (0, 3):
+        outs = {}
+        for m, e in eng.items():
+            rows.pop(m, None)
+            f = e.validate_frame(PreparedFrame(ex["vertices"][gi].astype(np.float32), e.garment(gi), num_points=None))
+            outs[m] = e.run([f])[0]
+        s, d = outs["surface"], outs["decoder"]
+        np.testing.assert_array_equal(s.points, d.points)
+        np.testing.assert_array_equal(s.labels, d.labels)
+        served = eng["surface"].served(eng["surface"].validate_frame(PreparedFrame(
+            ex["vertices"][gi].astype(np.float32), eng["surface"].garment(gi), num_points=None)))
+        body = len(served.body_idx)
+        fixed = fixed_all[served.body_idx]
+        assert fixed.any() and rows["surface"] == int((~fixed).sum()) < rows["decoder"] == body
+        np.testing.assert_array_equal(s.normals[:body][~fixed], d.normals[:body][~fixed])
+        np.testing.assert_array_equal(s.normals[body:], d.normals[body:])
+        np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1.0, atol=1e-5)
+        assert "surface" in s.timings_ms and "surface" not in d.timings_ms
 
 
 def test_cors(bundle_dir):  # noqa: F811

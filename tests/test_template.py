@@ -87,3 +87,21 @@ def test_anny_template_builds_like_the_shipped_one(anny_template):
     np.testing.assert_array_equal(built.faces, anny_template.faces)
     np.testing.assert_array_equal(built.point_face, anny_template.point_face)
     np.testing.assert_array_equal(built.vert_parts, anny_template.vert_parts)
+
+
+def test_surface_on_equals_points_on_and_normals_on():
+    """The service's one-pass surface (points + face normals at body points) equals the two plain
+    helpers, for a batch, any subset, and the normals are the faces' right-hand-rule unit normals."""
+    from drape.template import face_normals
+
+    tpl = make_toy_template()
+    rng = np.random.default_rng(0)
+    verts = (tpl.verts[None] + rng.normal(0, 0.01, (2, tpl.num_verts, 3))).astype(np.float32)
+    for ids in (np.arange(tpl.num_points), rng.choice(tpl.num_points, 37, replace=False), np.array([5, 5, 0])):
+        p, n = tpl.surface_on(verts, ids)
+        assert p.shape == n.shape == (2, len(ids), 3) and p.dtype == n.dtype == np.float32
+        np.testing.assert_allclose(p, tpl.points_on(verts, ids=ids), atol=1e-6)
+        np.testing.assert_allclose(n, tpl.normals_on(verts, ids=ids), atol=1e-5)
+        np.testing.assert_allclose(n[1], face_normals(verts[1].astype(np.float64), tpl.faces)[tpl.point_face[ids]],
+                                   atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
