@@ -14,6 +14,8 @@ Two estimators:
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from .template import BodyTemplate
@@ -259,17 +261,52 @@ def _fit_weights(template: BodyTemplate):
     return cached
 
 
-def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate) -> np.ndarray:
+def _fit_subset(template: BodyTemplate, vertices: np.ndarray):
+    """What :func:`estimate_vtransf` needs for the rows ``vertices`` only, built once per template and
+    vertex set (kept on the template): the (J, C) fit matrix restricted to the bones that skin those
+    vertices (other bones' rows zero: they fall back to their parents, unused) and to the C vertices
+    those bones weight, the C vertex ids, and the (len(vertices), J) blend rows."""
+    cache = template.__dict__.setdefault("_fit_subsets", {})
+    key = hashlib.sha1(np.ascontiguousarray(vertices, np.int64).tobytes()).hexdigest()
+    hit = cache.get(key)
+    if hit is None:
+        w, wm, bm = _fit_weights(template)
+        bones = np.unique(template.skin_idx[vertices][template.skin_w[vertices] > 0])
+        keep = np.zeros(wm.shape[0], bool)
+        keep[bones] = True
+        sub = wm.multiply(keep[:, None]).tocsr()  # zero rows for the bones no wanted vertex uses
+        sub.eliminate_zeros()
+        cols = np.unique(sub.indices).astype(np.int64)
+        hit = cache[key] = (sub[:, cols].tocsr(), cols, bm[vertices].tocsr())
+    return hit
+
+
+def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate,
+                     vertices: np.ndarray | None = None) -> np.ndarray:
     """Per-vertex local->world rotations of a posed body.
 
     Args:
         posed: (V, 3) float posed vertices (any translation / orientation).
         canonical: (V, 3) float the same body in its rest pose.
         template: the body template (its skinning weights, if any, are used).
+        vertices: optional ascending (N,) vertex ids: only their rows are estimated (the same
+            rotations as the full estimate: each needed bone is fitted on all the vertices it
+            weights), the other rows are the identity.  The service asks for the vertices under the
+            body points its shape decoder moves (the head, hands and feet, 72 % of Anny's vertices,
+            are served as the posed surface).  Skinning templates only; others estimate every row.
     Returns:
         (V, 3, 3) float32 rotations.
     """
     if template.has_skinning:
+        if vertices is not None:
+            wm, cols, bm = _fit_subset(template, vertices)
+            rot = bone_rotations(posed[cols], canonical[cols], template.skin_idx, None, template.bone_parents,
+                                 min_weight=0.1, weight_matrix=wm)
+            out = np.empty((len(posed), 3, 3), np.float32)
+            out[:] = np.eye(3, dtype=np.float32)
+            out[vertices] = blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=bm,
+                                            dtype=np.float32)
+            return out
         w, wm, bm = _fit_weights(template)
         rot = bone_rotations(posed, canonical, template.skin_idx, w, template.bone_parents, min_weight=0.1,
                              weight_matrix=wm)

@@ -232,6 +232,10 @@ class Engine:
         self.V, self.P = self.tpl.num_verts, self.tpl.num_points
         self._fixed = self.tpl.part_mask(UNCLOTHED_PARTS, points=True)  # (P,) bool: offset zero in the model
         self._fixed.setflags(write=False)
+        #: the vertices whose vtransf the decoder reads: those under the points it decodes (the estimate
+        #: leaves the others at the identity; "decoder" mode reads every row)
+        self._vt_rows = (np.unique(self.tpl.faces[self.tpl.point_face[~self._fixed]]).astype(np.int64)
+                         if fixed_points == "surface" else None)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
@@ -630,7 +634,7 @@ class Engine:
                 if f.vtransf is not None:
                     vts.append(r.frames_to_local(f.vtransf))
                 else:
-                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl))
+                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl, vertices=self._vt_rows))
             vt = np.ascontiguousarray(np.stack(vts), np.float32)
             dt = time.perf_counter() - t0
             timings["vtransf"] = dt * 1e3

@@ -136,3 +136,24 @@ def test_cached_fit_weights_give_the_uncached_result(anny_template):
     rot = bone_rotations(posed, tpl.verts, tpl.skin_idx, tpl.skin_w ** FIT_POWER, tpl.bone_parents, min_weight=0.1)
     np.testing.assert_array_equal(first, second)
     np.testing.assert_allclose(first, blend_rotations(rot, tpl.skin_idx, tpl.skin_w), atol=1e-6)
+
+
+def test_vtransf_of_a_vertex_subset_equals_the_full_estimate_there(anny_template):
+    """estimate_vtransf(vertices=...) (the service's rows under the points its decoder moves): the
+    same rotations at those rows as the full estimate, the identity elsewhere, for the body-point
+    subset the service uses and a random one."""
+    from drape.template import UNCLOTHED_PARTS
+
+    tpl = anny_template
+    rng = np.random.default_rng(5)
+    posed = tpl.verts @ axis_angle_matrix([0.3, 0.2, 1], 0.7).T.astype(np.float32) + rng.normal(
+        scale=0.004, size=tpl.verts.shape).astype(np.float32)
+    full = estimate_vtransf(posed, tpl.verts, tpl)
+    moved = ~tpl.part_mask(UNCLOTHED_PARTS, points=True)
+    for rows in (np.unique(tpl.faces[tpl.point_face[moved]]).astype(np.int64),
+                 np.sort(rng.choice(tpl.num_verts, 50, replace=False))):
+        sub = estimate_vtransf(posed, tpl.verts, tpl, vertices=rows)
+        assert sub.shape == full.shape and sub.dtype == np.float32
+        np.testing.assert_allclose(sub[rows], full[rows], atol=2e-6)
+        other = np.setdiff1d(np.arange(tpl.num_verts), rows)
+        np.testing.assert_array_equal(sub[other], np.broadcast_to(np.eye(3, dtype=np.float32), (len(other), 3, 3)))
