@@ -55,19 +55,22 @@ class TensorInfo:
 
 
 def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int,
-                         decoder_point_idx: bool = False) -> dict:
+                         decoder_point_idx: bool = False, encoder_vertex_idx: bool = False) -> dict:
     """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
     of (name, shape, dtype, optional) tuples.  V vertices, P body points.
 
     ``decoder_point_idx``: the shape decoder takes ``point_idx`` (Q,) int64, the body points to
     decode (gathered before its MLP, ``export.rewrite.gather_points``), and gives (B, Q, 3)
-    outputs; without it the decoder decodes all P points."""
+    outputs; without it the decoder decodes all P points.  ``encoder_vertex_idx``: the pose encoder
+    takes ``vertex_idx`` (N,) int64, the vertices whose code it computes
+    (``drape.graph_rewrite.gather_vertices``), and gives (B, N, C)."""
     B = "B"
     f = "float32"
     Pout = "Q" if decoder_point_idx else P
     verts = [("cano_verts", [B, V, 3], f, False), ("posed_verts", [B, V, 3], f, False)]
     return {
-        "pose_encoder": {"inputs": verts, "outputs": [("pose_code", [B, V, pose_dim], f, False)]},
+        "pose_encoder": {"inputs": verts + ([("vertex_idx", ["N"], "int64", False)] if encoder_vertex_idx else []),
+                         "outputs": [("pose_code", [B, "N" if encoder_vertex_idx else V, pose_dim], f, False)]},
         "shape_decoder": {
             "inputs": [("pose_code", [B, V, pose_dim], f, False), *verts, ("vtransf", [B, V, 3, 3], f, False),
                        ("code_global", [B, global_dim], f, False), ("code_local", [B, V, local_dim], f, False),

@@ -9,6 +9,9 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   ``point_bary``, ``point_free`` or their constant-folded forms) before anything else, so every
   per-point tensor, the MLP included, has Q rows instead of P, and the outputs are (B, Q, 3).
   ``new(.., idx) == old(..)[:, idx]`` exactly (same arithmetic per row).
+* :func:`gather_vertices` -- the pose encoder computes its last feature propagation (the only
+  per-vertex stage) at the vertices it is asked for: a new input ``vertex_idx`` (N,) int64, the
+  output (B, N, C) = the old output's rows; exact per row.
 * :func:`fuse_softplus` -- the export form of softplus ``max(x, log(1 + exp(min(x, 15))))`` (five
   element-wise nodes: Clip, Exp, Add, Log, Max) becomes one ``Softplus`` node, which OpenVINO
   fuses into the preceding MatMul (one pass instead of five over a (Q, 128) tensor).  ONNX
@@ -38,6 +41,7 @@ import numpy as np
 #: the shape decoder's baked per-body-point tables (models.networks.ShapeDecoder buffers)
 POINT_TABLES = ("point_tri", "point_bary", "point_free")
 POINT_IDX = "point_idx"
+VERTEX_IDX = "vertex_idx"
 
 
 def _const_arrays(g) -> dict:
@@ -155,6 +159,118 @@ def gather_points(model, num_points: int | None = None):
             if d.HasField("dim_value") and d.dim_value == P:
                 d.Clear()
                 d.dim_param = "Q"
+    del g.value_info[:]
+    drop_unused_initializers(model)
+    onnx.checker.check_model(model)
+    return model
+
+
+def gather_vertices(model, num_verts: int | None = None):
+    """Rewrite a pose-encoder ModelProto (in place) to take ``vertex_idx`` (N,) int64; returns it.
+
+    The encoder's last feature propagation (coarsest-to-vertex: a 3-nearest-neighbour
+    interpolation from the first level's centroids with baked (V, 3) tables ``fp0_idx`` /
+    ``fp0_w``, concatenated with the vertices' own input features, then its MLP) is the only part
+    computed per vertex; after the rewrite it runs on the ``vertex_idx`` rows only (the tables are
+    gathered first, the per-vertex input features at the Concat that meets them), so the output
+    ``pose_code`` is (B, N, C) = the old output's rows ``vertex_idx`` (same arithmetic per row).
+    Everything before it (the set abstractions over all V vertices) is unchanged.  The service asks
+    for the vertices under the body points its decoder moves (3,851 of Anny's 13,718).  Applied
+    after :func:`split_corner_sums` (``export.rewrite``'s order: the propagation is then gathers of
+    rows, whose reshape targets are constants).  Raises ValueError when the graph has no (V, k)
+    per-vertex tables or already takes ``vertex_idx``.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    g = model.graph
+    if any(i.name == VERTEX_IDX for i in g.input):
+        raise ValueError("the graph already takes vertex_idx")
+    if num_verts is None:
+        d = g.output[0].type.tensor_type.shape.dim if len(g.output) else []
+        if len(d) != 3 or not d[1].HasField("dim_value"):
+            raise ValueError("not a pose encoder graph: the output is not (B, V, C) (pass num_verts)")
+        num_verts = d[1].dim_value
+    V = int(num_verts)
+    shapes = _static_shapes(model)
+    consts = _const_arrays(g)
+    # per-vertex tables: (V, k...) with at most 9 entries a row, or their flat (V * k,) fold
+    tables = {}
+    for i in g.initializer:
+        d = list(i.dims)
+        if len(d) >= 2 and d[0] == V and int(np.prod(d[1:])) <= 9:
+            tables[i.name] = None
+        elif len(d) == 1 and d[0] % V == 0 and 1 < d[0] // V <= 9:
+            tables[i.name] = d[0] // V
+    if not tables:
+        raise ValueError(f"not a pose encoder graph: no per-vertex tables of {V} rows")
+    new_nodes = [helper.make_node("Shape", [VERTEX_IDX], ["vertex_idx_count"], name="rewrite_vertex_count")]
+    repl = {}
+    for name, flat in tables.items():
+        repl[name] = f"{name}_v"
+        if flat is None:
+            new_nodes.append(helper.make_node("Gather", [name, VERTEX_IDX], [repl[name]], axis=0,
+                                              name=f"rewrite_gather_{name}"))
+            continue
+        for c, v in ((f"{name}_vrows", [V, flat]), (f"{name}_vflat", [-1])):
+            g.initializer.append(numpy_helper.from_array(np.array(v, np.int64), c))
+        new_nodes += [helper.make_node("Reshape", [name, f"{name}_vrows"], [f"{name}_v2d"], name=f"rewrite_vrows_{name}"),
+                      helper.make_node("Gather", [f"{name}_v2d", VERTEX_IDX], [f"{name}_vq"], axis=0,
+                                       name=f"rewrite_gather_{name}"),
+                      helper.make_node("Reshape", [f"{name}_vq", f"{name}_vflat"], [repl[name]],
+                                       name=f"rewrite_vflat_{name}")]
+    down = set(tables) | set(repl.values())  # tensors computed from the tables (per gathered vertex)
+    for n in g.node:
+        if any(x in down for x in n.input):
+            down.update(n.output)
+    k = 0
+    held = list(g.node)  # the nodes stay these wrappers (ids) while this list lives
+    before: dict[int, list] = {}  # nodes to put just before a node (gathers of its data inputs)
+    for n in held:
+        for i, x in enumerate(n.input):
+            if x in repl:
+                n.input[i] = repl[x]
+        if n.op_type in ("Reshape", "Expand") and n.input[0] in down:
+            a = consts.get(n.input[1])
+            if a is not None and a.dtype == np.int64 and a.ndim == 1 and (a == V).any():
+                parts = []
+                for j, v in enumerate(a.tolist()):
+                    if v == V:
+                        parts.append("vertex_idx_count")
+                    else:
+                        c = f"rewrite_vshape_{k}_{j}"
+                        g.initializer.append(numpy_helper.from_array(np.array([v], np.int64), c))
+                        parts.append(c)
+                out = f"rewrite_vshape_{k}"
+                new_nodes.append(helper.make_node("Concat", parts, [out], axis=0, name=out))
+                n.input[1] = out
+                k += 1
+        elif n.op_type == "Concat" and any(x in down for x in n.input):
+            for i, x in enumerate(n.input):
+                dims = shapes.get(x)
+                if x in down or not dims or V not in dims:
+                    continue
+                out = f"{x}_v{k}"
+                before.setdefault(id(n), []).append(helper.make_node(
+                    "Gather", [x, VERTEX_IDX], [out], axis=dims.index(V), name=f"rewrite_gather_rows_{k}"))
+                n.input[i] = out
+                k += 1
+    order = list(new_nodes)
+    for n in held:
+        order += before.get(id(n), []) + [n]
+    del g.node[:]
+    g.node.extend(order)
+    vi = helper.make_tensor_value_info(VERTEX_IDX, TensorProto.INT64, ["N"])
+    inits = {i.name for i in g.initializer}
+    ins = list(g.input)
+    j = next((i for i, v in enumerate(ins) if v.name in inits), len(ins))
+    del g.input[:]
+    g.input.extend(ins[:j] + [vi] + ins[j:])
+    for o in g.output:
+        for d in o.type.tensor_type.shape.dim:
+            if d.HasField("dim_value") and d.dim_value == V:
+                d.Clear()
+                d.dim_param = "N"
     del g.value_info[:]
     drop_unused_initializers(model)
     onnx.checker.check_model(model)

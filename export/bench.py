@@ -153,8 +153,9 @@ def generator_flops(model, km: int) -> float:
     return 2.0 * km * per_point
 
 
-def encoder_flops(model) -> float:
-    """The pose encoder's shared MLPs on their grouped points (rows of each SA / FP level)."""
+def encoder_flops(model, last_rows: int | None = None) -> float:
+    """The pose encoder's shared MLPs on their grouped points (rows of each SA / FP level; the last
+    propagation on ``last_rows`` vertices when given)."""
     from torch import nn
 
     enc = model.pose_encoder
@@ -164,7 +165,7 @@ def encoder_flops(model) -> float:
         total += rows * sum(m.in_features * m.out_features for m in mlp.modules() if isinstance(m, nn.Linear))
     for i, mlp in enumerate(enc.fp):
         l = enc.levels - 1 - i
-        rows = int(getattr(enc, f"fp{l}_idx").shape[0])
+        rows = int(getattr(enc, f"fp{l}_idx").shape[0]) if (l or last_rows is None) else int(last_rows)
         total += rows * sum(m.in_features * m.out_features for m in mlp.modules() if isinstance(m, nn.Linear))
     return 2.0 * total
 
@@ -193,22 +194,30 @@ def torch_model(preset: str, bundle, seed: int = 0):
     return model, cfg
 
 
-def time_torch(model, frame: dict, served, m_grid: int, repeats: int, bf16: bool, threads: int) -> dict:
-    """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast)."""
+def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int, repeats: int,
+               bf16: bool, threads: int) -> dict:
+    """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast), doing the
+    engine's work: the decoder on the body points ``rows`` it decodes, the pose encoder's last
+    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows)."""
     import torch
 
     from models.networks import unit_grid
 
     torch.set_num_threads(threads)
     x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame.items()}
-    idx = torch.from_numpy(np.array(served.body_idx, np.int64))[None]
+    idx = torch.from_numpy(np.array(rows, np.int64))[None]
+    vidx = None if vertices is None else torch.from_numpy(np.asarray(vertices, np.int64))
     grid = unit_grid(m_grid)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     res = {s: [] for s in (*STAGES, "model")}
     for r in range(repeats + 1):
         with torch.inference_mode(), ctx():
             t0 = time.perf_counter()
-            pc = model.pose_encoder(x["cano_verts"], x["posed_verts"])
+            if vidx is None:
+                pc = model.pose_encoder(x["cano_verts"], x["posed_verts"])
+            else:  # the engine's scatter of the coded rows
+                pc = torch.zeros(x["cano_verts"].shape[0], x["cano_verts"].shape[1], model.pose_encoder.code_dim)
+                pc[:, vidx] = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx)
             t1 = time.perf_counter()
             model.decoder.decode(pc, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
                                  x["code_local"], idx)
@@ -337,16 +346,21 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     # torch (random weights of the preset: same shapes and FLOPs)
     tm, _cfg = torch_model(preset, bundle)
     x = engine_frame_inputs(engines["ort_fp32"], frames[0], g)
-    fl = {"pose_encoder": encoder_flops(tm), "shape_decoder": decoder_flops(tm, len(served.body_idx)),
+    # the work the engine does, given to PyTorch too: the decoder on the points it moves (the head,
+    # hands and feet are the posed surface), the encoder's last stage at the vertices under them
+    rows, vrows = engines["ort_fp32"].decoder_rows(served), engines["ort_fp32"].encoder_rows
+    out["decoded_points"] = int(len(rows))
+    out["encoded_vertices"] = int(bundle.template.num_verts if vrows is None else len(vrows))
+    fl = {"pose_encoder": encoder_flops(tm, out["encoded_vertices"]), "shape_decoder": decoder_flops(tm, len(rows)),
           "generator": generator_flops(tm, g.num_generated)}
     fl["model"] = sum(fl.values())
     out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
     per: dict = {}
     log(f"{label}: torch eager fp32")
-    per["torch"] = time_torch(tm, x, served, g.num_generated // max(1, engines["ort_fp32"].K), repeats, False, threads)
+    m_grid = g.num_generated // max(1, engines["ort_fp32"].K)
+    per["torch"] = time_torch(tm, x, rows, vrows, m_grid, repeats, False, threads)
     log(f"{label}: torch bf16 autocast")
-    per["torch_bf16"] = time_torch(tm, x, served, g.num_generated // max(1, engines["ort_fp32"].K), repeats, True,
-                                   threads)
+    per["torch_bf16"] = time_torch(tm, x, rows, vrows, m_grid, repeats, True, threads)
     for name, e in engines.items():
         log(f"{label}: {name}")
         clouds(e, frames[:1], g)  # compile / warm every shape first
@@ -429,7 +443,7 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
 
     import onnx
 
-    from drape.graph_rewrite import gather_points, rewrite_generator, split_corner_sums
+    from drape.graph_rewrite import gather_points, gather_vertices, rewrite_generator, split_corner_sums
     from drape.bundle_format import sha256_file
     from export.graphs import export_modules, graph_specs
     from export.onnx_export import to_onnx
@@ -465,21 +479,24 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
     for g in mods:
         log(f"paper: exporting {g}")
         to_onnx(mods[g], args[g], specs[g], dst / f"{g}.onnx", "dynamo", 18, g)
-        if g in ("shape_decoder", "generator"):  # the rewrites export.rewrite gives the default bundle
-            m = onnx.load(str(dst / f"{g}.onnx"))
-            if g == "shape_decoder":
-                gather_points(m, bundle.template.num_points)
-                split_corner_sums(m)
-            else:
-                rewrite_generator(m)
-            onnx.save(m, str(dst / f"{g}.onnx"))
+        m = onnx.load(str(dst / f"{g}.onnx"))  # the rewrites export.rewrite gives the default bundle
+        if g == "shape_decoder":
+            gather_points(m, bundle.template.num_points)
+            split_corner_sums(m)
+        elif g == "pose_encoder":
+            split_corner_sums(m)
+            gather_vertices(m, V)
+        else:
+            rewrite_generator(m)
+        onnx.save(m, str(dst / f"{g}.onnx"))
         e = man["graphs"][g]
         e["sha256"], e["bytes"] = sha256_file(dst / f"{g}.onnx"), (dst / f"{g}.onnx").stat().st_size
-        if g == "shape_decoder":
-            pass
-        else:
+        if g != "shape_decoder":
             e["inputs"] = [t.to_json() for t in specs[g]["inputs"]]
             e["outputs"] = [t.to_json() for t in specs[g]["outputs"]]
+        if g == "pose_encoder":
+            e["inputs"].append({"name": "vertex_idx", "shape": ["N"], "dtype": "int64"})
+            e["outputs"] = [{**t, "shape": [t["shape"][0], "N", *t["shape"][2:]]} for t in e["outputs"]]
     dec = man["graphs"]["shape_decoder"]
     dec["inputs"] = [t.to_json() for t in specs["shape_decoder"]["inputs"]] + [
         {"name": "point_idx", "shape": ["Q"], "dtype": "int64"}]

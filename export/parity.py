@@ -212,6 +212,8 @@ def graphs_alone(engine, x: dict[str, np.ndarray], grid: np.ndarray | None, ref:
     """Each graph through the engine's sessions on the reference's own inputs: max |torch - onnx|."""
     s = engine.sessions
     feeds = dict(x, pose_code=ref["pose_code"])
+    if "vertex_idx" in s["pose_encoder"].input_names:  # a gathering encoder (export.rewrite): every vertex
+        feeds["vertex_idx"] = np.arange(engine.V, dtype=np.int64)
     out = {"pose_encoder": _maxdiff(s["pose_encoder"].run(feeds)["pose_code"], ref["pose_code"])}
     if "point_idx" in s["shape_decoder"].input_names:  # a gathering decoder (export.rewrite): every point
         feeds["point_idx"] = np.arange(engine.P, dtype=np.int64)

@@ -4,7 +4,8 @@ keeping the weights, and update the manifest's specs and checksums:
 * shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
   barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`);
 * pose encoder: its 3-nearest-neighbour feature propagations as three gathers
-  (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums);
+  (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums), and its last
+  propagation only at the vertices asked for (:func:`drape.graph_rewrite.gather_vertices`);
 * generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
   grid's covariance, the other norms' variances from the second moment, per-channel affine chains
   as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`).
@@ -20,8 +21,8 @@ import argparse
 import json
 from pathlib import Path
 
-from drape.graph_rewrite import (POINT_IDX, fuse_softplus, gather_points, rewrite_generator,  # noqa: F401
-                                 split_corner_sums)
+from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, fuse_softplus, gather_points,  # noqa: F401
+                                 gather_vertices, rewrite_generator, split_corner_sums)
 
 
 # ------------------------------------------------------------------------------------ the bundle
@@ -40,6 +41,7 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
     man = json.loads(mpath.read_text())
     done = {}
     P = int(man["template"]["num_points"])
+    V = int(man["template"]["num_verts"])
 
     def entries(name):
         out = [man["graphs"][name]] if name in man["graphs"] else []
@@ -63,8 +65,12 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         return {k: v for k, v in counts.items() if v}
 
     def pose_encoder(m):
-        _, n = split_corner_sums(m)
-        return {"split_corner_sums": n} if n else {}
+        _, n = split_corner_sums(m)  # first: it matches the exported propagations' constant tables
+        steps = {"split_corner_sums": n} if n else {}
+        if not any(i.name == VERTEX_IDX for i in m.graph.input):
+            gather_vertices(m, V)
+            steps["gather_vertices"] = 1
+        return steps
 
     for name, fn in (("shape_decoder", decoder), ("generator", generator), ("pose_encoder", pose_encoder)):
         for e in entries(name):
@@ -85,12 +91,19 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         dec["inputs"].append({"name": POINT_IDX, "shape": ["Q"], "dtype": "int64"})
     for t in dec["outputs"]:
         t["shape"] = [d if not (isinstance(d, int) and d == P) else "Q" for d in t["shape"]]
+    enc = man["graphs"]["pose_encoder"]  # the variants' entries carry a file, not specs
+    if not any(t["name"] == VERTEX_IDX for t in enc["inputs"]):
+        enc["inputs"].append({"name": VERTEX_IDX, "shape": ["N"], "dtype": "int64"})
+    for t in enc["outputs"]:
+        t["shape"] = [t["shape"][0], "N", *t["shape"][2:]]
     rw = man.setdefault("rewrites", {})
     whats = {"shape_decoder": ("export.rewrite.gather_points, drape.graph_rewrite.split_corner_sums",
                                "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3); "
                                "barycentric corner sums as three gathers"),
-             "pose_encoder": ("drape.graph_rewrite.split_corner_sums",
-                              "the 3-nearest-neighbour feature propagations as three gathers and a weighted sum"),
+             "pose_encoder": ("drape.graph_rewrite.split_corner_sums, drape.graph_rewrite.gather_vertices",
+                              "the 3-nearest-neighbour feature propagations as three gathers and a weighted sum; "
+                              "vertex_idx (N,) selects the vertices whose code the last propagation computes; "
+                              "output (B, N, C)"),
              "generator": ("drape.graph_rewrite.rewrite_generator",
                            "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
                            "grid's covariance; the other norms' variances as mean(X^2) - mean(X)^2 (their bias "

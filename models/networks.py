@@ -225,7 +225,11 @@ class PoseEncoder(nn.Module):
             coarse = mlp[-1]
         self.code_dim = coarse
 
-    def forward(self, cano_verts: torch.Tensor, posed_verts: torch.Tensor) -> torch.Tensor:
+    def forward(self, cano_verts: torch.Tensor, posed_verts: torch.Tensor,
+                vertex_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """``vertex_idx`` (N,) int64: the last feature propagation (the only per-vertex stage) only
+        at those vertices, returning (B, N, C) = those rows of the full output (what the service's
+        rewritten graph computes, :func:`drape.graph_rewrite.gather_vertices`)."""
         feats = [torch.cat([cano_verts, posed_verts], -1)]  # reference: cat(cano_verts, body_verts)
         for l in range(self.levels):
             centre = gather(cano_verts, getattr(self, f"sa{l}_vidx"))  # (B, S, 3)
@@ -235,8 +239,11 @@ class PoseEncoder(nn.Module):
         x = feats[-1]
         for i in range(self.levels):
             l = self.levels - 1 - i  # propagate level l -> level l-1
-            up = interpolate(x, getattr(self, f"fp{l}_idx"), getattr(self, f"fp{l}_w"))
-            x = self.fp[i](torch.cat([up, feats[l]], -1))
+            idx, w, fine = getattr(self, f"fp{l}_idx"), getattr(self, f"fp{l}_w"), feats[l]
+            if l == 0 and vertex_idx is not None:
+                idx, w, fine = idx[vertex_idx], w[vertex_idx], fine[:, vertex_idx]
+            up = interpolate(x, idx, w)
+            x = self.fp[i](torch.cat([up, fine], -1))
         return x
 
 

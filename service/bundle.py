@@ -369,7 +369,9 @@ class Bundle:
         self.pose_dim = pe_out[0].shape[2]
         # a shape decoder rewritten to decode only the points asked for (export.rewrite) takes point_idx
         gathered = any(t.name == "point_idx" for t in graphs["shape_decoder"].inputs)
-        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered)
+        # a pose encoder rewritten to code only the vertices asked for takes vertex_idx
+        coded = any(t.name == "vertex_idx" for t in graphs["pose_encoder"].inputs)
+        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered, coded)
         self.graphs = {}
         for gname, gspec in graphs.items():
             self.graphs[gname] = self._graph(gname, BASE_VARIANT, gspec, expected[gname], f"graphs.{gname}.")

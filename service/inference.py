@@ -236,6 +236,7 @@ class Engine:
         #: leaves the others at the identity; "decoder" mode reads every row)
         self._vt_rows = (np.unique(self.tpl.faces[self.tpl.point_face[~self._fixed]]).astype(np.int64)
                          if fixed_points == "surface" else None)
+        self._all_rows = np.arange(self.V, dtype=np.int64)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
@@ -452,16 +453,15 @@ class Engine:
         gen_timings: dict = {}
         pose_timings: dict = {}
         feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
-        pose = self.sessions["pose_encoder"]
         job = pose_job = None
         if self._pool is not None:
             job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings)
-            pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", pose.run, dict(feeds))
+            pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
         feeds["vtransf"] = vt() if callable(vt) else vt
         if pose_job is not None:
-            feeds["pose_code"] = pose_job.result()["pose_code"]
+            feeds["pose_code"] = pose_job.result()
         else:
-            feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", pose.run, feeds)["pose_code"]
+            feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", self._encode, feeds)
         timings.update(pose_timings)
         body: list = [None] * len(garments)
         if self.gathers:
@@ -497,6 +497,32 @@ class Engine:
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def decoder_rows(self, s: ServedSet) -> np.ndarray:
+        """The body points of ``s`` the shape decoder runs on (not the fixed ones in "surface" mode)."""
+        if self.fixed_points != "surface":
+            return s.body_idx
+        return s.body_idx[~self._fixed[s.body_idx]]
+
+    @property
+    def encoder_rows(self) -> np.ndarray | None:
+        """The vertices a gathering pose encoder is asked for (None: every vertex)."""
+        return self._vt_rows if "vertex_idx" in self.sessions["pose_encoder"].input_names else None
+
+    def _encode(self, feeds: dict) -> np.ndarray:
+        """The pose code (B, V, C) of every vertex the decoder reads.  A pose encoder rewritten to
+        code only the vertices asked for (``vertex_idx``, :func:`drape.graph_rewrite.gather_vertices`)
+        gets the rows under the points the decoder moves (:attr:`_vt_rows`; every vertex in
+        ``decoder`` mode); the other rows of the result are zero and never read."""
+        pose = self.sessions["pose_encoder"]
+        if "vertex_idx" not in pose.input_names:
+            return pose.run(feeds)["pose_code"]
+        if self._vt_rows is None:
+            return pose.run({**feeds, "vertex_idx": self._all_rows})["pose_code"]
+        code = pose.run({**feeds, "vertex_idx": self._vt_rows})["pose_code"]  # (B, N, C)
+        out = np.zeros((code.shape[0], self.V, code.shape[2]), np.float32)
+        out[:, self._vt_rows] = code
+        return out
 
     def _decode(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
         """The body points ``idx`` (Q,) -> {points, normals} (B, Q, 3): the shape decoder on the

@@ -90,6 +90,17 @@ def test_forward_shapes_and_determinism(tpl, tables):
     assert a["gen_points"].abs().max() <= 1.0  # tanh-bounded posed coordinates
 
 
+def test_pose_encoder_on_a_vertex_subset_equals_those_rows(tpl, tables):
+    """PoseEncoder(vertex_idx=...) (the reference of the service's gathered graph) equals the rows
+    of the full pose code."""
+    model = make_model(tpl, tables).eval()
+    cano, posed, _ = inputs(tpl)
+    with torch.no_grad():
+        full = model.pose_encoder(cano, posed)
+        for idx in (torch.arange(tpl.num_verts), torch.tensor([7, 0, 7, 3]), torch.randperm(tpl.num_verts)[:50]):
+            torch.testing.assert_close(model.pose_encoder(cano, posed, idx), full[:, idx], rtol=0, atol=1e-6)
+
+
 def test_region0_offsets_are_zero(tpl, tables):
     model = make_model(tpl, tables).eval()
     cano, posed, vt = inputs(tpl)

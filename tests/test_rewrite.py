@@ -13,8 +13,9 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 from drape.merge import merge, merge_served, served_set  # noqa: E402
-from drape.graph_rewrite import (POINT_IDX, affine_instance_norm, drop_se_means, fuse_softplus,  # noqa: E402
-                                 _static_shapes, gather_points, rewrite_generator, split_corner_sums)
+from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, affine_instance_norm, drop_se_means,  # noqa: E402
+                                 fuse_softplus, _static_shapes, gather_points, gather_vertices,
+                                 rewrite_generator, split_corner_sums)
 from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
@@ -91,6 +92,38 @@ def test_fuse_softplus_matches_the_exported_form(smoke):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.parametrize("variant", ["", "int8/"])
+def test_gather_vertices_equals_the_rows_of_the_full_encoder(smoke, variant):
+    """gather_vertices (after split_corner_sums, as export.rewrite applies them): the pose encoder's
+    last propagation on the vertices asked for equals those rows of the full encoder's output,
+    exactly; a second time is refused."""
+    for src in (split_corner_sums(onnx.load(str(smoke / f"{variant}pose_encoder.onnx")))[0],
+                onnx.load(str(DEFAULT / f"{variant}pose_encoder.onnx")) if not variant else None):
+        if src is None:
+            continue
+        if any(i.name == VERTEX_IDX for i in src.graph.input):  # the default bundle, already rewritten
+            continue
+        full = _session(src)
+        V = [d.dim_value for d in src.graph.output[0].type.tensor_type.shape.dim][1]
+        new = gather_vertices(onnx.load_from_string(src.SerializeToString()))
+        assert VERTEX_IDX in [i.name for i in new.graph.input]
+        assert new.graph.output[0].type.tensor_type.shape.dim[1].dim_param == "N"
+        s = _session(new)
+        rng = np.random.default_rng(1)
+        for B in (1, 2):
+            feeds = {i.name: rng.normal(0, 0.3, [B if isinstance(d, str) or d is None else d for d in i.shape]
+                                        ).astype(np.float32) for i in full.get_inputs()}
+            ref = full.run(None, feeds)[0]
+            for idx in (np.arange(V), np.sort(rng.choice(V, V // 3, replace=False)), np.array([4, 4, 0])):
+                out = s.run(None, {**feeds, VERTEX_IDX: idx.astype(np.int64)})[0]
+                # int8: the rows feed a dynamically quantised MatMul whose scale follows its input rows
+                np.testing.assert_allclose(out, ref[:, idx], atol=0 if not variant else 5e-2)
+        with pytest.raises(ValueError, match="already takes vertex_idx"):
+            gather_vertices(new)
+    with pytest.raises(ValueError, match="pose encoder"):
+        gather_vertices(onnx.load(str(smoke / "generator.onnx")))
+
+
 def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -102,6 +135,7 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
     assert set(done) == {"shape_decoder.onnx", "int8/shape_decoder.onnx", "generator.onnx", "pose_encoder.onnx",
                          "int8/pose_encoder.onnx"}
     assert done["pose_encoder.onnx"]["rewrites"]["split_corner_sums"] >= 1  # its feature propagations
+    assert done["pose_encoder.onnx"]["rewrites"]["gather_vertices"] == 1
     assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
     assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
     assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
@@ -266,6 +300,8 @@ def test_io_binding_path_equals_plain_run():
     ex = np.load(DEFAULT / "examples.npz")
     for B in (1, 2):
         feeds = {"cano_verts": ex["rest_verts"][:B].astype(np.float32), "posed_verts": ex["vertices"][:B].astype(np.float32)}
+        if "vertex_idx" in plain.input_names:  # the rewritten encoder (export.rewrite)
+            feeds["vertex_idx"] = np.arange(0, ex["vertices"].shape[1], 3, dtype=np.int64)
         np.testing.assert_array_equal(plain.run(feeds)["pose_code"], bound.run(feeds)["pose_code"])
 
 
