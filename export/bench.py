@@ -216,8 +216,9 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
             if vidx is None:
                 pc = model.pose_encoder(x["cano_verts"], x["posed_verts"])
             else:  # the engine's scatter of the coded rows
-                pc = torch.zeros(x["cano_verts"].shape[0], x["cano_verts"].shape[1], model.pose_encoder.code_dim)
-                pc[:, vidx] = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx)
+                code = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx)
+                pc = code.new_zeros(code.shape[0], x["cano_verts"].shape[1], code.shape[2])
+                pc[:, vidx] = code
             t1 = time.perf_counter()
             model.decoder.decode(pc, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
                                  x["code_local"], idx)

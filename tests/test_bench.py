@@ -14,7 +14,12 @@ from export.testing import make_smoke_bundle  # noqa: E402
 def test_bench_smoke_writes_the_documented_json(tmp_path):
     from drape.cli import main
 
-    bundle = make_smoke_bundle(tmp_path / "b")
+    from export.rewrite import rewrite_bundle
+
+    # rewritten as the default bundle is (export.rewrite): the decoder gathers the served points and
+    # the pose encoder codes only the vertices under them, so PyTorch gets the same work
+    bundle = make_smoke_bundle(tmp_path / "b", exporter="dynamo")
+    rewrite_bundle(bundle, log=lambda m: None)
     out = tmp_path / "bench.json"
     assert main(["bench", "--smoke", "--bundle", str(bundle), "--json", str(out)]) == 0
     r = json.loads(out.read_text())
@@ -23,6 +28,7 @@ def test_bench_smoke_writes_the_documented_json(tmp_path):
     for k in ("torch_ms", "torch_bf16_ms", "ort_fp32_ms", "ort_int8_ms"):
         assert d[k] > 0
     assert set(d["per_graph_ms"]["ort_fp32"]) >= {"pose_encoder", "shape_decoder", "model"}
+    assert 0 < d["decoded_points"] < d["served_points"] and 0 < d["encoded_vertices"]
     assert d["accuracy_vs_ort_fp32"]["ort_int8"]["frames"] >= 2
     s = d["service"]
     assert s["binary_fps"] > 0 and s["json_fps"] > 0 and "temporal" in s
