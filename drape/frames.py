@@ -267,6 +267,9 @@ def _fit_subset(template: BodyTemplate, vertices: np.ndarray):
     vertices (other bones' rows zero: they fall back to their parents, unused) and to the C vertices
     those bones weight, the C vertex ids, and the (len(vertices), J) blend rows."""
     cache = template.__dict__.setdefault("_fit_subsets", {})
+    last = cache.get("last")  # the caller's own array again (the service's, every frame): no hashing
+    if last is not None and last[0] is vertices:
+        return last[1]
     key = hashlib.sha1(np.ascontiguousarray(vertices, np.int64).tobytes()).hexdigest()
     hit = cache.get(key)
     if hit is None:
@@ -278,6 +281,8 @@ def _fit_subset(template: BodyTemplate, vertices: np.ndarray):
         sub.eliminate_zeros()
         cols = np.unique(sub.indices).astype(np.int64)
         hit = cache[key] = (sub[:, cols].tocsr(), cols, bm[vertices].tocsr())
+    if not vertices.flags.writeable:  # a read-only array cannot change under the cached entry
+        cache["last"] = (vertices, hit)
     return hit
 
 

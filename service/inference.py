@@ -237,6 +237,9 @@ class Engine:
         self._vt_rows = (np.unique(self.tpl.faces[self.tpl.point_face[~self._fixed]]).astype(np.int64)
                          if fixed_points == "surface" else None)
         self._all_rows = np.arange(self.V, dtype=np.int64)
+        for a in (self._vt_rows, self._all_rows):
+            if a is not None:
+                a.setflags(write=False)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
