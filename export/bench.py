@@ -522,6 +522,13 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
 
     proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16)
     out: dict = {"backend": backend, "precision": precision}
+    # the client lives in the bench's process, whose heap holds the PyTorch models and every engine of
+    # the model level: freeze those objects out of the garbage collector, so decoding a JSON answer
+    # (~350,000 new floats) does not rescan them (a client process of its own has no such heap)
+    import gc
+
+    gc.collect()
+    gc.freeze()
     try:
         c0 = httpx.Client(base_url=url, timeout=300)
         info = c0.get("/v1/model").json()
