@@ -11,6 +11,7 @@ services:
     environment:
       DRAPE_THREADS: "1"
       DRAPE_DRAIN_S: "2"
+      DRAPE_PRECISION: fp32  # the golden response is the fp32 reference (auto is bf16 in an OpenVINO image on AMX)
     healthcheck:
       interval: 2s
       retries: 30
@@ -21,6 +22,7 @@ services:
     environment:
       DRAPE_THREADS: "1"
       DRAPE_DRAIN_S: "2"
+      DRAPE_PRECISION: fp32
       DRAPE_LOG_FORMAT: json
     healthcheck:
       test: ["CMD", "python3", "/opt/drape/healthcheck.py"]

@@ -65,19 +65,11 @@ def gather_points(model, num_points: int | None = None):
     exporter baked) is rebuilt from ``Shape(point_idx)``.  Raises ValueError when the graph does
     not look like a shape decoder (no point tables) or already takes ``point_idx``.
     """
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     g = model.graph
-    if any(i.name == POINT_IDX for i in g.input):
-        raise ValueError("the graph already takes point_idx")
+    P = _index_rewrite_size(g, POINT_IDX, num_points, "not a shape decoder graph: outputs are not (B, P, 3)")
     inits = {i.name: i for i in g.initializer}
-    if num_points is None:  # the documented outputs are (B, P, 3)
-        d = g.output[0].type.tensor_type.shape.dim if len(g.output) else []
-        if len(d) != 3 or not d[1].HasField("dim_value"):
-            raise ValueError("not a shape decoder graph: outputs are not (B, P, 3) (pass num_points)")
-        num_points = d[1].dim_value
-    P = int(num_points)
     consts = _const_arrays(g)
     # shape vectors holding P (Reshape / Expand targets the exporter baked) become dynamic
     shape_ops = {"Reshape": 1, "Expand": 1, "Concat": None, "Tile": 1, "ConstantOfShape": 0}
@@ -147,18 +139,40 @@ def gather_points(model, num_points: int | None = None):
     old = list(g.node)
     del g.node[:]
     g.node.extend(new_nodes + old)
-    # inputs: point_idx after the documented ones (before any initializer-backed inputs)
-    pi = helper.make_tensor_value_info(POINT_IDX, TensorProto.INT64, ["Q"])
+    return _add_index_input(model, POINT_IDX, P, "Q")
+
+
+def _index_rewrite_size(g, name: str, size: int | None, not_this: str) -> int:
+    """The start of a gathering rewrite: refuse a graph that already takes ``name``; the size of the
+    gathered axis, ``size`` or else axis 1 of the first (B, n, C) output (``not_this`` when it has none)."""
+    if any(i.name == name for i in g.input):
+        raise ValueError(f"the graph already takes {name}")
+    if size is None:
+        d = g.output[0].type.tensor_type.shape.dim if len(g.output) else []
+        if len(d) != 3 or not d[1].HasField("dim_value"):
+            raise ValueError(f"{not_this} (pass the size)")
+        size = d[1].dim_value
+    return int(size)
+
+
+def _add_index_input(model, name: str, size: int, dim: str):
+    """The end of a gathering rewrite: a new (dim,) int64 input ``name`` after the documented inputs
+    (before any initializer-backed ones), every output axis of length ``size`` renamed ``dim``,
+    stale shape info and unused initializers dropped, the model checked; returns it."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    g = model.graph
+    inits = {i.name for i in g.initializer}
     ins = list(g.input)
     k = next((i for i, v in enumerate(ins) if v.name in inits), len(ins))
     del g.input[:]
-    g.input.extend(ins[:k] + [pi] + ins[k:])
+    g.input.extend(ins[:k] + [helper.make_tensor_value_info(name, TensorProto.INT64, [dim])] + ins[k:])
     for o in g.output:
-        dims = o.type.tensor_type.shape.dim
-        for d in dims:
-            if d.HasField("dim_value") and d.dim_value == P:
+        for d in o.type.tensor_type.shape.dim:
+            if d.HasField("dim_value") and d.dim_value == size:
                 d.Clear()
-                d.dim_param = "Q"
+                d.dim_param = dim
     del g.value_info[:]
     drop_unused_initializers(model)
     onnx.checker.check_model(model)
@@ -180,18 +194,10 @@ def gather_vertices(model, num_verts: int | None = None):
     rows, whose reshape targets are constants).  Raises ValueError when the graph has no (V, k)
     per-vertex tables or already takes ``vertex_idx``.
     """
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     g = model.graph
-    if any(i.name == VERTEX_IDX for i in g.input):
-        raise ValueError("the graph already takes vertex_idx")
-    if num_verts is None:
-        d = g.output[0].type.tensor_type.shape.dim if len(g.output) else []
-        if len(d) != 3 or not d[1].HasField("dim_value"):
-            raise ValueError("not a pose encoder graph: the output is not (B, V, C) (pass num_verts)")
-        num_verts = d[1].dim_value
-    V = int(num_verts)
+    V = _index_rewrite_size(g, VERTEX_IDX, num_verts, "not a pose encoder graph: the output is not (B, V, C)")
     shapes = _static_shapes(model)
     consts = _const_arrays(g)
     # per-vertex tables: (V, k...) with at most 9 entries a row, or their flat (V * k,) fold
@@ -260,21 +266,7 @@ def gather_vertices(model, num_verts: int | None = None):
         order += before.get(id(n), []) + [n]
     del g.node[:]
     g.node.extend(order)
-    vi = helper.make_tensor_value_info(VERTEX_IDX, TensorProto.INT64, ["N"])
-    inits = {i.name for i in g.initializer}
-    ins = list(g.input)
-    j = next((i for i, v in enumerate(ins) if v.name in inits), len(ins))
-    del g.input[:]
-    g.input.extend(ins[:j] + [vi] + ins[j:])
-    for o in g.output:
-        for d in o.type.tensor_type.shape.dim:
-            if d.HasField("dim_value") and d.dim_value == V:
-                d.Clear()
-                d.dim_param = "N"
-    del g.value_info[:]
-    drop_unused_initializers(model)
-    onnx.checker.check_model(model)
-    return model
+    return _add_index_input(model, VERTEX_IDX, V, "N")
 
 
 def drop_unused_initializers(model) -> int:

@@ -25,6 +25,7 @@ import os
 import platform
 import tempfile
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,6 +112,9 @@ class Backend:
     """
 
     name = "base"
+    #: whether the backend compiles each new input shape (the engine then pads the decoder's row count
+    #: to a few sizes, :func:`service.inference.row_bucket`, so a stream of varying counts reuses them)
+    static_shapes = False
 
     def load(self, model: bytes | Path, name: str | None = None) -> Session:  # pragma: no cover - interface
         raise NotImplementedError
@@ -229,6 +233,10 @@ class OpenVinoBackend(Backend):
     """
 
     name = "openvino"
+    static_shapes = True
+    #: compiled shapes kept per graph (least recently used out): a client asking for a new point count
+    #: every request must cost compiles, not memory
+    max_shapes = 16
 
     def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU", fuse: bool = True,
                  pin: bool = False, f32_graphs: tuple[str, ...] = ("generator",), bf16_mlp: bool = True):
@@ -287,28 +295,29 @@ class OpenVinoBackend(Backend):
         self.hints[sname] = f"f32, {cast} MLP MatMuls bf16" if cast else hint
         config = {"INFERENCE_NUM_THREADS": self.threads, "INFERENCE_PRECISION_HINT": hint,
                   "ENABLE_CPU_PINNING": self.pin, "PERFORMANCE_HINT": "LATENCY"}
-        compiled: dict = {}
+        compiled: OrderedDict = OrderedDict()  # shapes -> (compiled model, {thread id: infer request})
         lock = threading.Lock()
-        local = threading.local()
+        cap = self.max_shapes
 
         def get(shapes):
             with lock:
-                c = compiled.get(shapes)
-                if c is None:
+                hit = compiled.get(shapes)
+                if hit is None:
                     m = model.clone()
                     m.reshape({n: list(s) for n, s in zip(ins, shapes)})
-                    c = compiled[shapes] = self.core.compile_model(m, self.device, config)
-                return c
+                    hit = compiled[shapes] = (self.core.compile_model(m, self.device, config), {})
+                    while len(compiled) > cap:  # a request running elsewhere keeps its own references
+                        compiled.popitem(last=False)
+                compiled.move_to_end(shapes)
+                return hit
 
         def run(feeds):
             shapes = tuple(tuple(feeds[n].shape) for n in ins)
-            c = get(shapes)
-            reqs = getattr(local, "reqs", None)
-            if reqs is None:
-                reqs = local.reqs = {}
-            r = reqs.get(shapes)
+            c, reqs = get(shapes)
+            tid = threading.get_ident()
+            r = reqs.get(tid)
             if r is None:  # one request per thread and shape: thread-safe, no per-call allocation
-                r = reqs[shapes] = c.create_infer_request()
+                r = reqs[tid] = c.create_infer_request()
             # zero-copy inputs (C-contiguous float32 arrays that live through this synchronous call);
             # the outputs come back as fresh numpy copies (share_outputs=False), not copied again
             res = r.infer({n: np.ascontiguousarray(feeds[n]) for n in ins}, share_inputs=True)

@@ -171,6 +171,15 @@ class FrameOutput:
 FIXED_POINTS = ("surface", "decoder")
 
 
+def row_bucket(n: int, steps: int = 8) -> int:
+    """``n`` rounded up to one of ``steps`` sizes per power of two (at most 1 / steps more rows): the
+    decoder's row counts on a backend that compiles every new shape (OpenVINO), so varying point
+    counts (``num_points`` per request, the coverage rule's extra points) reuse a few compiled shapes."""
+    n = int(n)
+    unit = 1 << max(n.bit_length() - 1 - (steps.bit_length() - 1), 0)
+    return -(-n // unit) * unit
+
+
 # ------------------------------------------------------------------------------------ the engine
 class Engine:
     """Sessions + bundle arrays + the stable-selection cache.  Thread-safe; one per process.
@@ -575,6 +584,8 @@ class Engine:
         calling thread's path -- uses both cores while the generator is done or waiting for one;
         each row is the same arithmetic either way (the MLP is per point)."""
         run = self.sessions["shape_decoder"].run
+        if getattr(self.backend, "static_shapes", False):
+            run = self._padded(run)
         if self._pool is None or not self.split_decoder or len(idx) < 2 * self.min_split:
             return self._timed(timings, "shape_decoder", run, {**feeds, "point_idx": idx})
         h = len(idx) // 2
@@ -586,6 +597,20 @@ class Engine:
             return {k: np.concatenate([a[k], b[k]], axis=1) for k in ("points", "normals")}
 
         return self._timed(timings, "shape_decoder", halves)
+
+    @staticmethod
+    def _padded(run):
+        """``run`` of the gathered decoder with ``point_idx`` padded to :func:`row_bucket` rows (the
+        last index repeated) and the outputs cut back: the same rows (each row is its own arithmetic)."""
+        def padded(feeds: dict) -> dict:
+            idx = feeds["point_idx"]
+            n = len(idx)
+            m = row_bucket(n)
+            if m == n or n == 0:
+                return run(feeds)
+            out = run({**feeds, "point_idx": np.concatenate([idx, np.repeat(idx[-1:], m - n)])})
+            return {k: v[:, :n] for k, v in out.items()}
+        return padded
 
     def _coverage(self, feeds: dict, i: int, g: Garment, s: ServedSet, gen_pts: np.ndarray, gen_nml: np.ndarray,
                   timings: dict):

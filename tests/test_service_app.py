@@ -730,6 +730,47 @@ def test_fixed_points_surface_equals_the_decoded_points_with_the_body_normals():
         assert "surface" in s.timings_ms and "surface" not in d.timings_ms
 
 
+def test_static_shape_backend_pads_rows_and_bounds_its_compiled_shapes():
+    """On OpenVINO (a compile per input shape) the decoder's row count is padded to a few sizes
+    (row_bucket: at most 1/8 more rows) and each graph keeps at most max_shapes compiled shapes; the
+    answers for many point counts equal ONNX Runtime's."""
+    pytest.importorskip("openvino")
+    from service.backends import OpenVinoBackend, create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame, row_bucket
+
+    for n in (1, 7, 8, 9, 17, 37, 100, 1000, 7561, 15123, 47911):
+        m = row_bucket(n)
+        assert n <= m <= n + max(1, n // 8) and row_bucket(m) == m
+    assert len({row_bucket(n) for n in range(4097, 8193)}) == 8  # one octave: 8 sizes
+    root = Path(__file__).resolve().parents[1] / "models" / "bundles" / "default"
+    if not (root / "manifest.json").exists():
+        pytest.skip("models/bundles/default is not there")
+    b = Bundle.load(root)
+    ov = OpenVinoBackend(1, "fp32")
+    ov.max_shapes = 2
+    e_ov = Engine(b, ov, "fp32")
+    e_ort = Engine(b, create_backend("cpu", 1), "fp32")
+    v = np.load(root / "examples.npz")["vertices"][0].astype(np.float32)
+    seen: list = []
+    run = e_ov.sessions["shape_decoder"].run
+    e_ov.sessions["shape_decoder"].run = lambda f: (seen.append(dict(f)), run(f))[1]
+    e_ov.run([e_ov.validate_frame(PreparedFrame(v, e_ov.garment(0), num_points=-1))])
+    feeds = {k: x for k, x in seen[0].items() if k != "point_idx"}  # one frame's real decoder inputs
+    e_ov.sessions["shape_decoder"].run = run
+    rng = np.random.default_rng(0)
+    for n in (7561, 7000, 37, 15123, 7561, 3):  # more decoder shapes than the cache keeps
+        idx = np.sort(rng.choice(b.template.num_points, n, replace=False)).astype(np.int64)
+        a, c = (e._decode_graph(feeds, idx, {}) for e in (e_ov, e_ort))
+        assert a["points"].shape == c["points"].shape == (1, n, 3)
+        np.testing.assert_allclose(a["points"], c["points"], atol=1e-5)
+        np.testing.assert_allclose(a["normals"], c["normals"], atol=1e-4)
+    # and whole answers still come for many point counts (their stable subsets may differ by an ulp tie)
+    for n in (20000, 20011, 47911):
+        o = e_ov.run([e_ov.validate_frame(PreparedFrame(v, e_ov.garment(0), num_points=n))])[0]
+        assert len(o.points) == n and np.isfinite(o.points).all()
+
+
 def test_cors(bundle_dir):  # noqa: F811
     with make_client(bundle_dir, cors_origins=["http://viewer.example"], api_key="k1") as c:
         pre = c.options("/v1/clothe", headers={"origin": "http://viewer.example", "access-control-request-method": "POST",
