@@ -220,7 +220,8 @@ def gather_vertices(model, num_verts: int | None = None):
             continue
         for c, v in ((f"{name}_vrows", [V, flat]), (f"{name}_vflat", [-1])):
             g.initializer.append(numpy_helper.from_array(np.array(v, np.int64), c))
-        new_nodes += [helper.make_node("Reshape", [name, f"{name}_vrows"], [f"{name}_v2d"], name=f"rewrite_vrows_{name}"),
+        new_nodes += [helper.make_node("Reshape", [name, f"{name}_vrows"], [f"{name}_v2d"],
+                                       name=f"rewrite_vrows_{name}"),
                       helper.make_node("Gather", [f"{name}_v2d", VERTEX_IDX], [f"{name}_vq"], axis=0,
                                        name=f"rewrite_gather_{name}"),
                       helper.make_node("Reshape", [f"{name}_vq", f"{name}_vflat"], [repl[name]],

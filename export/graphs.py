@@ -115,7 +115,8 @@ class FusedGenerator(nn.Module):
         so the squeeze-excite mean is AdaIN's ``mean`` itself.  What is left is
         ``relu((grid - g_mean) @ (W * r * std * gate) + mean * gate)``, per-frame weights on the two
         grid coordinates, one fused element-wise pass instead of a MatMul and ~10 element-wise passes
-        and reductions over every (K, M, C0) feature (:meth:`_first_layer_reference` is the plain form it is tested against).
+        and reductions over every (K, M, C0) feature (:meth:`_first_layer_reference` is the plain
+        form it is tested against).
 
         grid (M, 2); mean, std (B, K, C0) after the folded BatchNorm -> (B, K, M, C0).
         """

@@ -142,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
         res = evaluate_bundle(args.bundle, args.data, args.split, args.garments,
                               -1 if args.num_points is None else args.num_points, args.selection,
                               coverage=not args.no_coverage, every=args.every, max_frames=args.max_frames,
-                              fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet, render_dir=args.render)
+                              fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
+                              render_dir=args.render)
         print_table(res)
         if args.json:
             write_json(res, args.json)

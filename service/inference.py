@@ -551,7 +551,6 @@ class Engine:
             dec = self._decode_graph(feeds, idx[moved], timings)
             for k in out:
                 out[k][:, moved] = dec[k]
-
         self._surface_rows(posed, idx, (out["points"], out["normals"]), timings, fixed)
         return out
 
@@ -739,5 +738,5 @@ class Engine:
                                "load_ms": round(s.load_seconds * 1e3, 1)}
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
-                "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage, "fixed_points": self.fixed_points,
-                "patches": self.K}
+                "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
+                "fixed_points": self.fixed_points, "patches": self.K}
