@@ -65,7 +65,7 @@ def gather_points(model, num_points: int | None = None):
     exporter baked) is rebuilt from ``Shape(point_idx)``.  Raises ValueError when the graph does
     not look like a shape decoder (no point tables) or already takes ``point_idx``.
     """
-    from onnx import helper, numpy_helper
+    from onnx import helper
 
     g = model.graph
     P = _index_rewrite_size(g, POINT_IDX, num_points, "not a shape decoder graph: outputs are not (B, P, 3)")
@@ -99,39 +99,11 @@ def gather_points(model, num_points: int | None = None):
     new_nodes = [helper.make_node("Shape", [POINT_IDX], ["point_idx_count"], name="rewrite_point_count")]
     repl = {}
     for name, (kind, arg) in tables.items():
-        out = f"{name}_q"
-        if kind == "axis":
-            new_nodes.append(helper.make_node("Gather", [name, POINT_IDX], [out], axis=arg, name=f"rewrite_gather_{name}"))
-        else:
-            shp = f"{name}_rw_rows"
-            g.initializer.append(numpy_helper.from_array(np.array([P, arg], np.int64), shp))
-            flat = f"{name}_rw_flat"
-            if flat not in inits:
-                g.initializer.append(numpy_helper.from_array(np.array([-1], np.int64), flat))
-            new_nodes += [helper.make_node("Reshape", [name, shp], [f"{name}_rw_2d"], name=f"rewrite_rows_{name}"),
-                          helper.make_node("Gather", [f"{name}_rw_2d", POINT_IDX], [f"{name}_rw_q2d"], axis=0,
-                                           name=f"rewrite_gather_{name}"),
-                          helper.make_node("Reshape", [f"{name}_rw_q2d", flat], [out], name=f"rewrite_flat_{name}")]
-        repl[name] = out
+        repl[name] = f"{name}_q"
+        new_nodes += _gather_table(g, name, kind, arg, P, POINT_IDX, repl[name], "rw")
     for name in sorted(pvec):
-        a = consts[name]
-        parts = []
-        pos = np.flatnonzero(a == P)
-        start = 0
-        for k, p in enumerate(pos):
-            if p > start:
-                c = f"{name}_rw_c{k}"
-                g.initializer.append(numpy_helper.from_array(a[start:p].astype(np.int64), c))
-                parts.append(c)
-            parts.append("point_idx_count")
-            start = p + 1
-        if start < len(a):
-            c = f"{name}_rw_tail"
-            g.initializer.append(numpy_helper.from_array(a[start:].astype(np.int64), c))
-            parts.append(c)
-        out = f"{name}_q"
-        new_nodes.append(helper.make_node("Concat", parts, [out], axis=0, name=f"rewrite_shape_{name}"))
-        repl[name] = out
+        repl[name] = f"{name}_q"
+        new_nodes += _count_shape(g, consts[name], P, "point_idx_count", repl[name], f"{name}_rw")
     for n in g.node:
         for i, x in enumerate(n.input):
             if x in repl:
@@ -140,6 +112,45 @@ def gather_points(model, num_points: int | None = None):
     del g.node[:]
     g.node.extend(new_nodes + old)
     return _add_index_input(model, POINT_IDX, P, "Q")
+
+
+def _gather_table(g, name: str, kind: str, arg: int, size: int, idx: str, out: str, tag: str) -> list:
+    """Nodes writing ``out``: the rows ``idx`` of a baked per-row table of ``size`` rows -- ``kind``
+    "axis" (rows along axis ``arg``) or "flat" (a row-major (size, arg) table stored flat; gathered as
+    (size, arg) and flattened again).  ``tag`` names the helper constants it adds."""
+    from onnx import helper, numpy_helper
+
+    if kind == "axis":
+        return [helper.make_node("Gather", [name, idx], [out], axis=arg, name=f"rewrite_gather_{name}")]
+    rows, flat = f"{name}_{tag}_rows", f"{name}_{tag}_flat"
+    have = {i.name for i in g.initializer}
+    for c, v in ((rows, [size, arg]), (flat, [-1])):
+        if c not in have:
+            g.initializer.append(numpy_helper.from_array(np.array(v, np.int64), c))
+    return [helper.make_node("Reshape", [name, rows], [f"{name}_{tag}_2d"], name=f"rewrite_rows_{name}"),
+            helper.make_node("Gather", [f"{name}_{tag}_2d", idx], [f"{name}_{tag}_q2d"], axis=0,
+                             name=f"rewrite_gather_{name}"),
+            helper.make_node("Reshape", [f"{name}_{tag}_q2d", flat], [out], name=f"rewrite_flat_{name}")]
+
+
+def _count_shape(g, a: np.ndarray, size: int, count: str, out: str, tag: str) -> list:
+    """Nodes writing ``out``: the int64 shape vector ``a`` with every entry equal to ``size`` replaced
+    by the 1-element tensor ``count`` (a Concat of constant runs and ``count``)."""
+    from onnx import helper, numpy_helper
+
+    parts, start = [], 0
+    for k, p in enumerate(np.flatnonzero(a == size)):
+        if p > start:
+            c = f"{tag}_c{k}"
+            g.initializer.append(numpy_helper.from_array(a[start:p].astype(np.int64), c))
+            parts.append(c)
+        parts.append(count)
+        start = p + 1
+    if start < len(a):
+        c = f"{tag}_tail"
+        g.initializer.append(numpy_helper.from_array(a[start:].astype(np.int64), c))
+        parts.append(c)
+    return [helper.make_node("Concat", parts, [out], axis=0, name=f"rewrite_shape_{out}")]
 
 
 def _index_rewrite_size(g, name: str, size: int | None, not_this: str) -> int:
@@ -194,7 +205,7 @@ def gather_vertices(model, num_verts: int | None = None):
     rows, whose reshape targets are constants).  Raises ValueError when the graph has no (V, k)
     per-vertex tables or already takes ``vertex_idx``.
     """
-    from onnx import helper, numpy_helper
+    from onnx import helper
 
     g = model.graph
     V = _index_rewrite_size(g, VERTEX_IDX, num_verts, "not a pose encoder graph: the output is not (B, V, C)")
@@ -205,27 +216,16 @@ def gather_vertices(model, num_verts: int | None = None):
     for i in g.initializer:
         d = list(i.dims)
         if len(d) >= 2 and d[0] == V and int(np.prod(d[1:])) <= 9:
-            tables[i.name] = None
+            tables[i.name] = ("axis", 0)
         elif len(d) == 1 and d[0] % V == 0 and 1 < d[0] // V <= 9:
-            tables[i.name] = d[0] // V
+            tables[i.name] = ("flat", d[0] // V)
     if not tables:
         raise ValueError(f"not a pose encoder graph: no per-vertex tables of {V} rows")
     new_nodes = [helper.make_node("Shape", [VERTEX_IDX], ["vertex_idx_count"], name="rewrite_vertex_count")]
     repl = {}
-    for name, flat in tables.items():
+    for name, (kind, arg) in tables.items():
         repl[name] = f"{name}_v"
-        if flat is None:
-            new_nodes.append(helper.make_node("Gather", [name, VERTEX_IDX], [repl[name]], axis=0,
-                                              name=f"rewrite_gather_{name}"))
-            continue
-        for c, v in ((f"{name}_vrows", [V, flat]), (f"{name}_vflat", [-1])):
-            g.initializer.append(numpy_helper.from_array(np.array(v, np.int64), c))
-        new_nodes += [helper.make_node("Reshape", [name, f"{name}_vrows"], [f"{name}_v2d"],
-                                       name=f"rewrite_vrows_{name}"),
-                      helper.make_node("Gather", [f"{name}_v2d", VERTEX_IDX], [f"{name}_vq"], axis=0,
-                                       name=f"rewrite_gather_{name}"),
-                      helper.make_node("Reshape", [f"{name}_vq", f"{name}_vflat"], [repl[name]],
-                                       name=f"rewrite_vflat_{name}")]
+        new_nodes += _gather_table(g, name, kind, arg, V, VERTEX_IDX, repl[name], "v")
     down = set(tables) | set(repl.values())  # tensors computed from the tables (per gathered vertex)
     for n in g.node:
         if any(x in down for x in n.input):
@@ -240,16 +240,8 @@ def gather_vertices(model, num_verts: int | None = None):
         if n.op_type in ("Reshape", "Expand") and n.input[0] in down:
             a = consts.get(n.input[1])
             if a is not None and a.dtype == np.int64 and a.ndim == 1 and (a == V).any():
-                parts = []
-                for j, v in enumerate(a.tolist()):
-                    if v == V:
-                        parts.append("vertex_idx_count")
-                    else:
-                        c = f"rewrite_vshape_{k}_{j}"
-                        g.initializer.append(numpy_helper.from_array(np.array([v], np.int64), c))
-                        parts.append(c)
                 out = f"rewrite_vshape_{k}"
-                new_nodes.append(helper.make_node("Concat", parts, [out], axis=0, name=out))
+                new_nodes += _count_shape(g, a, V, "vertex_idx_count", out, out)
                 n.input[1] = out
                 k += 1
         elif n.op_type == "Concat" and any(x in down for x in n.input):
