@@ -14,7 +14,7 @@ Two estimators:
 
 from __future__ import annotations
 
-import hashlib
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -261,56 +261,65 @@ def _fit_weights(template: BodyTemplate):
     return cached
 
 
-def _fit_subset(template: BodyTemplate, vertices: np.ndarray):
-    """What :func:`estimate_vtransf` needs for the rows ``vertices`` only, built once per template and
-    vertex set (kept on the template): the (J, C) fit matrix restricted to the bones that skin those
-    vertices (other bones' rows zero: they fall back to their parents, unused) and to the C vertices
-    those bones weight, the C vertex ids, and the (len(vertices), J) blend rows."""
-    cache = template.__dict__.setdefault("_fit_subsets", {})
-    last = cache.get("last")  # the caller's own array again (the service's, every frame): no hashing
-    if last is not None and last[0] is vertices:
-        return last[1]
-    key = hashlib.sha1(np.ascontiguousarray(vertices, np.int64).tobytes()).hexdigest()
-    hit = cache.get(key)
-    if hit is None:
-        w, wm, bm = _fit_weights(template)
-        bones = np.unique(template.skin_idx[vertices][template.skin_w[vertices] > 0])
-        keep = np.zeros(wm.shape[0], bool)
-        keep[bones] = True
-        sub = wm.multiply(keep[:, None]).tocsr()  # zero rows for the bones no wanted vertex uses
-        sub.eliminate_zeros()
-        cols = np.unique(sub.indices).astype(np.int64)
-        hit = cache[key] = (sub[:, cols].tocsr(), cols, bm[vertices].tocsr())
-    if not vertices.flags.writeable:  # a read-only array cannot change under the cached entry
-        cache["last"] = (vertices, hit)
-    return hit
+@dataclass(frozen=True)
+class VtransfRows:
+    """What :func:`estimate_vtransf` needs to estimate the rows ``vertices`` only (:func:`vtransf_rows`).
+
+    Attributes:
+        vertices: (N,) int64 ascending vertex ids.
+        fit: (J, C) sparse fit weights, rows zero for the bones that skin none of ``vertices`` (they
+            fall back to their parents, unused), columns the C vertices the other bones weight.
+        cols: (C,) int64 those vertices.
+        blend: (N, J) sparse blend weights of ``vertices``.
+    """
+
+    vertices: np.ndarray
+    fit: object
+    cols: np.ndarray
+    blend: object
+
+
+def vtransf_rows(template: BodyTemplate, vertices: np.ndarray) -> VtransfRows:
+    """The restricted fit and blend of ``vertices`` (ascending ids) for a skinning template, built once
+    by the caller (the service's engine, at load) and passed to every :func:`estimate_vtransf`."""
+    if not template.has_skinning:
+        raise ValueError("vtransf_rows needs a template with skinning weights")
+    vertices = np.asarray(vertices, np.int64)
+    _, wm, bm = _fit_weights(template)
+    bones = np.unique(template.skin_idx[vertices][template.skin_w[vertices] > 0])
+    keep = np.zeros(wm.shape[0], bool)
+    keep[bones] = True
+    sub = wm.multiply(keep[:, None]).tocsr()  # zero rows for the bones no wanted vertex uses
+    sub.eliminate_zeros()
+    cols = np.unique(sub.indices).astype(np.int64)
+    return VtransfRows(vertices, sub[:, cols].tocsr(), cols, bm[vertices].tocsr())
 
 
 def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate,
-                     vertices: np.ndarray | None = None) -> np.ndarray:
+                     rows: VtransfRows | None = None) -> np.ndarray:
     """Per-vertex local->world rotations of a posed body.
 
     Args:
         posed: (V, 3) float posed vertices (any translation / orientation).
         canonical: (V, 3) float the same body in its rest pose.
         template: the body template (its skinning weights, if any, are used).
-        vertices: optional ascending (N,) vertex ids: only their rows are estimated (the same
-            rotations as the full estimate: each needed bone is fitted on all the vertices it
-            weights), the other rows are the identity.  The service asks for the vertices under the
-            body points its shape decoder moves (the head, hands and feet, 72 % of Anny's vertices,
-            are served as the posed surface).  Skinning templates only; others estimate every row.
+        rows: optional :func:`vtransf_rows` of this template: only the rows of its vertices are
+            estimated (the same rotations as the full estimate: each needed bone is fitted on all
+            the vertices it weights), the other rows are the identity.  The service asks for the
+            vertices under the body points its shape decoder moves (the head, hands and feet, 72 %
+            of Anny's vertices, are served as the posed surface).  Ignored by templates without
+            skinning, which estimate every row.
     Returns:
         (V, 3, 3) float32 rotations.
     """
     if template.has_skinning:
-        if vertices is not None:
-            wm, cols, bm = _fit_subset(template, vertices)
-            rot = bone_rotations(posed[cols], canonical[cols], template.skin_idx, None, template.bone_parents,
-                                 min_weight=0.1, weight_matrix=wm)
+        if rows is not None:
+            rot = bone_rotations(posed[rows.cols], canonical[rows.cols], template.skin_idx, None,
+                                 template.bone_parents, min_weight=0.1, weight_matrix=rows.fit)
             out = np.empty((len(posed), 3, 3), np.float32)
             out[:] = np.eye(3, dtype=np.float32)
-            out[vertices] = blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=bm,
-                                            dtype=np.float32)
+            out[rows.vertices] = blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=rows.blend,
+                                                 dtype=np.float32)
             return out
         w, wm, bm = _fit_weights(template)
         rot = bone_rotations(posed, canonical, template.skin_idx, w, template.bone_parents, min_weight=0.1,

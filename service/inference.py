@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drape.frames import estimate_vtransf
+from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import inside_body, uncovered
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
@@ -249,6 +249,8 @@ class Engine:
         for a in (self._vt_rows, self._all_rows):
             if a is not None:
                 a.setflags(write=False)
+        self._vt_fit = (vtransf_rows(self.tpl, self._vt_rows)
+                        if self._vt_rows is not None and self.tpl.has_skinning else None)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
@@ -687,7 +689,7 @@ class Engine:
                 if f.vtransf is not None:
                     vts.append(r.frames_to_local(f.vtransf))
                 else:
-                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl, vertices=self._vt_rows))
+                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl, rows=self._vt_fit))
             vt = np.ascontiguousarray(np.stack(vts), np.float32)
             dt = time.perf_counter() - t0
             timings["vtransf"] = dt * 1e3

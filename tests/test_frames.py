@@ -139,9 +139,10 @@ def test_cached_fit_weights_give_the_uncached_result(anny_template):
 
 
 def test_vtransf_of_a_vertex_subset_equals_the_full_estimate_there(anny_template):
-    """estimate_vtransf(vertices=...) (the service's rows under the points its decoder moves): the
+    """estimate_vtransf(rows=vtransf_rows(...)) (the service's rows under the points its decoder moves): the
     same rotations at those rows as the full estimate, the identity elsewhere, for the body-point
     subset the service uses and a random one."""
+    from drape.frames import vtransf_rows
     from drape.template import UNCLOTHED_PARTS
 
     tpl = anny_template
@@ -152,7 +153,7 @@ def test_vtransf_of_a_vertex_subset_equals_the_full_estimate_there(anny_template
     moved = ~tpl.part_mask(UNCLOTHED_PARTS, points=True)
     for rows in (np.unique(tpl.faces[tpl.point_face[moved]]).astype(np.int64),
                  np.sort(rng.choice(tpl.num_verts, 50, replace=False))):
-        sub = estimate_vtransf(posed, tpl.verts, tpl, vertices=rows)
+        sub = estimate_vtransf(posed, tpl.verts, tpl, rows=vtransf_rows(tpl, rows))
         assert sub.shape == full.shape and sub.dtype == np.float32
         np.testing.assert_allclose(sub[rows], full[rows], atol=2e-6)
         other = np.setdiff1d(np.arange(tpl.num_verts), rows)
