@@ -439,15 +439,13 @@ def gpu_level(bundle, frames: list, repeats: int, log, kinds=("cuda", "tensorrt"
 
 def paper_bundle(tmp: Path, bundle, log) -> Path:
     """A bundle of the ``paper`` preset with random weights on the default template (graphs exported
-    now, decoder rewritten to take point_idx), for model-level timing only."""
+    now, then rewritten by ``export.rewrite`` as the default bundle is), for model-level timing only."""
     import shutil
 
-    import onnx
-
-    from drape.graph_rewrite import gather_points, gather_vertices, rewrite_generator, split_corner_sums
     from drape.bundle_format import sha256_file
     from export.graphs import export_modules, graph_specs
     from export.onnx_export import to_onnx
+    from export.rewrite import rewrite_bundle
 
     import torch
 
@@ -480,33 +478,17 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
     for g in mods:
         log(f"paper: exporting {g}")
         to_onnx(mods[g], args[g], specs[g], dst / f"{g}.onnx", "dynamo", 18, g)
-        m = onnx.load(str(dst / f"{g}.onnx"))  # the rewrites export.rewrite gives the default bundle
-        if g == "shape_decoder":
-            gather_points(m, bundle.template.num_points)
-            split_corner_sums(m)
-        elif g == "pose_encoder":
-            split_corner_sums(m)
-            gather_vertices(m, V)
-        else:
-            rewrite_generator(m)
-        onnx.save(m, str(dst / f"{g}.onnx"))
         e = man["graphs"][g]
         e["sha256"], e["bytes"] = sha256_file(dst / f"{g}.onnx"), (dst / f"{g}.onnx").stat().st_size
-        if g != "shape_decoder":
-            e["inputs"] = [t.to_json() for t in specs[g]["inputs"]]
-            e["outputs"] = [t.to_json() for t in specs[g]["outputs"]]
-        if g == "pose_encoder":
-            e["inputs"].append({"name": "vertex_idx", "shape": ["N"], "dtype": "int64"})
-            e["outputs"] = [{**t, "shape": [t["shape"][0], "N", *t["shape"][2:]]} for t in e["outputs"]]
-    dec = man["graphs"]["shape_decoder"]
-    dec["inputs"] = [t.to_json() for t in specs["shape_decoder"]["inputs"]] + [
-        {"name": "point_idx", "shape": ["Q"], "dtype": "int64"}]
-    dec["outputs"] = [{**t.to_json(), "shape": ["B", "Q", 3]} for t in specs["shape_decoder"]["outputs"]]
+        e["inputs"] = [t.to_json() for t in specs[g]["inputs"]]
+        e["outputs"] = [t.to_json() for t in specs[g]["outputs"]]
+    man.pop("rewrites", None)  # the default bundle's record; export.rewrite writes this bundle's
     man["variants"] = {}
     man["codes"]["sha256"] = sha256_file(dst / "garments.npz")
     man["codes"]["global_dim"], man["codes"]["local_dim"] = Cg, Cl
     man["name"] = "paper-random"
     (dst / "manifest.json").write_text(json.dumps(man, indent=1))
+    rewrite_bundle(dst, log=lambda m: None)  # the rewrites the default bundle has (export.rewrite)
     return dst
 
 
