@@ -339,7 +339,7 @@ def resolve_precision(precision: str, kind: str) -> str:
     Any other value is returned unchanged."""
     if precision != "auto":
         return precision
-    if kind == "openvino" and importlib.util.find_spec("openvino") is not None and cpu_has_bf16():
+    if kind == "openvino" and openvino_installed() and cpu_has_bf16():
         return "bf16"
     return "fp32"
 
