@@ -92,7 +92,7 @@ def available() -> dict[str, bool]:
     prov = ort_providers()
     return {
         "cpu": True,
-        "openvino": importlib.util.find_spec("openvino") is not None or "OpenVINOExecutionProvider" in prov,
+        "openvino": openvino_installed() or "OpenVINOExecutionProvider" in prov,
         "cuda": "CUDAExecutionProvider" in prov,
         "tensorrt": "TensorrtExecutionProvider" in prov,
     }
@@ -372,7 +372,7 @@ def create_backend(kind: str = "auto", threads: int = 1, precision: str = "fp32"
     if kind == "cpu":
         return OrtBackend(["CPUExecutionProvider"], threads, name="onnxruntime-cpu", precision=precision)
     if kind == "openvino":
-        if importlib.util.find_spec("openvino") is not None:
+        if openvino_installed():
             return OpenVinoBackend(threads, precision)
         if "OpenVINOExecutionProvider" in prov:
             opts = [{"device_type": "CPU", "precision": "BF16" if precision == "bf16" else "FP32",
