@@ -287,8 +287,8 @@ def realtime() -> Config:
     body points and the generator's patch decoders (256/128/64) over 32,768 points.  Here: pose
     code 32 wide, a decoder of width 64 with ReLU instead of softplus, 2 shared layers + the skip
     layer and 1 hidden layer per head (7 layers), patch decoders 128/64/32 with AdaIN hidden 128.
-    Same data, schedule and point subsets as ``cpu``.  What it costs in accuracy is measured in docs/RESULTS.md; its speed
-    in docs/PERFORMANCE.md.
+    Same data, schedule and point subsets as ``cpu``.  What it costs in accuracy is measured in
+    docs/RESULTS.md; its speed in docs/PERFORMANCE.md.
     """
     cfg = cpu()
     cfg.preset = "realtime"
