@@ -65,8 +65,6 @@ def gather_points(model, num_points: int | None = None):
     exporter baked) is rebuilt from ``Shape(point_idx)``.  Raises ValueError when the graph does
     not look like a shape decoder (no point tables) or already takes ``point_idx``.
     """
-    from onnx import helper
-
     g = model.graph
     P = _index_rewrite_size(g, POINT_IDX, num_points, "not a shape decoder graph: outputs are not (B, P, 3)")
     inits = {i.name: i for i in g.initializer}
@@ -96,11 +94,7 @@ def gather_points(model, num_points: int | None = None):
             tables[name] = ("flat", dims[0] // P)
     if not tables:
         raise ValueError(f"not a shape decoder graph: no per-point tables of {P} rows")
-    new_nodes = [helper.make_node("Shape", [POINT_IDX], ["point_idx_count"], name="rewrite_point_count")]
-    repl = {}
-    for name, (kind, arg) in tables.items():
-        repl[name] = f"{name}_q"
-        new_nodes += _gather_table(g, name, kind, arg, P, POINT_IDX, repl[name], "rw")
+    new_nodes, repl = _gather_tables(g, tables, P, POINT_IDX, "point_idx_count", "q", "rw")
     for name in sorted(pvec):
         repl[name] = f"{name}_q"
         new_nodes += _count_shape(g, consts[name], P, "point_idx_count", repl[name], f"{name}_rw")
@@ -112,6 +106,20 @@ def gather_points(model, num_points: int | None = None):
     del g.node[:]
     g.node.extend(new_nodes + old)
     return _add_index_input(model, POINT_IDX, P, "Q")
+
+
+def _gather_tables(g, tables: dict, size: int, idx: str, count: str, suffix: str, tag: str) -> tuple[list, dict]:
+    """The first nodes of a gathering rewrite: ``count`` = Shape(``idx``), then the rows ``idx`` of
+    every table of ``tables`` ({name: (kind, arg)}, :func:`_gather_table`) as ``<name>_<suffix>``;
+    returns (nodes, {table: its gathered name})."""
+    from onnx import helper
+
+    nodes = [helper.make_node("Shape", [idx], [count], name=f"rewrite_{count}")]
+    repl = {}
+    for name, (kind, arg) in tables.items():
+        repl[name] = f"{name}_{suffix}"
+        nodes += _gather_table(g, name, kind, arg, size, idx, repl[name], tag)
+    return nodes, repl
 
 
 def _gather_table(g, name: str, kind: str, arg: int, size: int, idx: str, out: str, tag: str) -> list:
@@ -221,11 +229,7 @@ def gather_vertices(model, num_verts: int | None = None):
             tables[i.name] = ("flat", d[0] // V)
     if not tables:
         raise ValueError(f"not a pose encoder graph: no per-vertex tables of {V} rows")
-    new_nodes = [helper.make_node("Shape", [VERTEX_IDX], ["vertex_idx_count"], name="rewrite_vertex_count")]
-    repl = {}
-    for name, (kind, arg) in tables.items():
-        repl[name] = f"{name}_v"
-        new_nodes += _gather_table(g, name, kind, arg, V, VERTEX_IDX, repl[name], "v")
+    new_nodes, repl = _gather_tables(g, tables, V, VERTEX_IDX, "vertex_idx_count", "v", "v")
     down = set(tables) | set(repl.values())  # tensors computed from the tables (per gathered vertex)
     for n in g.node:
         if any(x in down for x in n.input):
