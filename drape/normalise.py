@@ -53,10 +53,11 @@ class Frame:
         """(..., 3) world points -> (..., 3) float32 normalised points."""
         return ((x.astype(np.float64) - self.root) @ self.rotation).astype(np.float32)
 
-    def to_world(self, x: np.ndarray) -> np.ndarray:
+    def to_world(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(..., 3) normalised points -> (..., 3) float32 world points (float32 arithmetic: the answer's
-        ~48k points are float32 anyway; ~1e-7 relative, a quarter of the float64 version's time)."""
-        x = np.asarray(x, np.float32) @ self.rotation.T.astype(np.float32)
+        ~48k points are float32 anyway; ~1e-7 relative, a quarter of the float64 version's time).
+        ``out``: a float32 array of ``x``'s shape to write them into (the service's answer buffer)."""
+        x = np.matmul(np.asarray(x, np.float32), self.rotation.T.astype(np.float32), out=out)
         x += self.root.astype(np.float32)
         return x
 
@@ -64,9 +65,9 @@ class Frame:
         """(..., 3) world directions (normals) -> normalised frame."""
         return (n.astype(np.float64) @ self.rotation).astype(np.float32)
 
-    def dirs_to_world(self, n: np.ndarray) -> np.ndarray:
-        """(..., 3) normalised directions -> world (float32, as :meth:`to_world`)."""
-        return np.asarray(n, np.float32) @ self.rotation.T.astype(np.float32)
+    def dirs_to_world(self, n: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """(..., 3) normalised directions -> world (float32, as :meth:`to_world`; ``out`` as there)."""
+        return np.matmul(np.asarray(n, np.float32), self.rotation.T.astype(np.float32), out=out)
 
     def frames_to_local(self, vtransf: np.ndarray) -> np.ndarray:
         """(V, 3, 3) world local->global rotations -> rotations in the normalised frame."""

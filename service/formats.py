@@ -41,6 +41,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+import sys
 
 import numpy as np
 
@@ -209,8 +210,45 @@ def _c(a, dtype) -> np.ndarray:
 
 
 def encode_octet(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> bytes:
-    """The planar octet-stream layout (25 N bytes)."""
+    """The planar octet-stream layout (25 N bytes); the reference of :func:`octet_body`."""
     return _c(points, "f4").tobytes() + _c(normals, "f4").tobytes() + _c(labels, "u1").tobytes()
+
+
+def answer_block(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (n, 3) float32, normals (n, 3) float32 and labels (n,) uint8 to write an answer into.
+
+    On a little-endian host they are views, in that order, of one new 25 n-byte buffer laid out as
+    :func:`encode_octet` writes it, so :func:`octet_body` sends that buffer without a copy (the
+    engine writes its world-frame answer here: 3 copies of ~1.2 MB fewer per frame).
+    """
+    if sys.byteorder != "little":  # the layout is little-endian: separate arrays, encoded by copying
+        return np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.uint8)
+    block = np.empty(25 * n, np.uint8)
+    return (block[:12 * n].view(np.float32).reshape(n, 3), block[12 * n:24 * n].view(np.float32).reshape(n, 3),
+            block[24 * n:])
+
+
+def _owner(a: np.ndarray) -> np.ndarray:
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a
+
+
+def octet_body(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> bytes | memoryview:
+    """:func:`encode_octet`'s bytes: the buffer itself (no copy) when the three arrays are still the
+    views :func:`answer_block` made, in its order; else encoded by :func:`encode_octet`."""
+    n = len(labels)
+    block = _owner(labels)
+    if (sys.byteorder == "little" and block.dtype == np.uint8 and block.ndim == 1 and block.nbytes == 25 * n
+            and points.shape == (n, 3) and normals.shape == (n, 3) and points.dtype == np.float32
+            and normals.dtype == np.float32 and labels.dtype == np.uint8
+            and all(a.flags.c_contiguous for a in (points, normals, labels))
+            and _owner(points) is block and _owner(normals) is block):
+        at = block.__array_interface__["data"][0]
+        if (points.__array_interface__["data"][0] == at and normals.__array_interface__["data"][0] == at + 12 * n
+                and labels.__array_interface__["data"][0] == at + 24 * n):
+            return block.data
+    return encode_octet(points, normals, labels)
 
 
 def decode_octet(buf: bytes, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -348,7 +386,8 @@ def ws_encode_request(frame_id: int, vertices: np.ndarray) -> bytes:
 
 
 def ws_encode_response(frame_id: int, points, normals, labels, stable: bool) -> bytes:
-    return WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable)) + encode_octet(points, normals, labels)
+    return b"".join((WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable)),
+                     octet_body(points, normals, labels)))
 
 
 def ws_decode_response(msg: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, int]:

@@ -47,6 +47,7 @@ from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
+from .formats import answer_block
 
 #: largest |coordinate| accepted, metres (beyond it float32 loses millimetres)
 MAX_COORD = 1.0e4
@@ -708,11 +709,14 @@ class Engine:
             if f.num_points is not None and f.selection == "fps":
                 m = m.take(select_fps(m.points, f.num_points))
             t1 = time.perf_counter()
-            pts, nml = r.to_world(m.points), r.dirs_to_world(m.normals)
+            pts, nml, lab = answer_block(len(m.points))  # the octet answer's own buffer (octet_body)
+            r.to_world(m.points, out=pts)
+            r.dirs_to_world(m.normals, out=nml)
+            lab[...] = m.labels
             t2 = time.perf_counter()
             t_sel += t1 - t0
             t_rest += t2 - t1
-            outs.append(FrameOutput(pts, nml, m.labels, n_merged, r, {}, f.garment.label, f.selection))
+            outs.append(FrameOutput(pts, nml, lab, n_merged, r, {}, f.garment.label, f.selection))
         timings["select"] = t_sel * 1e3
         timings["restore"] = t_rest * 1e3
         self.observe("select", t_sel)

@@ -67,6 +67,31 @@ def test_octet_npy_round_trip():
         fm.decode_raw(v.tobytes() + b"x", 10, batch=True)
 
 
+def test_octet_body_is_encode_octet():
+    """The engine's answer buffer is sent as it is; anything else is encoded by the reference."""
+    p, q, lab = _cloud()
+    want = fm.encode_octet(p, q, lab)
+    P, Q, L = fm.answer_block(len(p))
+    P[...], Q[...], L[...] = p, q, lab
+    body = fm.octet_body(P, Q, L)
+    assert isinstance(body, memoryview) and bytes(body) == want  # no copy: the block itself
+    P[0, 0] = 7.0  # ... so it is the block's memory, not a snapshot
+    assert np.frombuffer(body, "<f4", 1)[0] == 7.0
+    P[0, 0] = p[0, 0]
+    # not the block's views in order (a copy, a subset, swapped, a replaced array): encoded by copying
+    for args in ((P.copy(), Q, L), (P[:10], Q[:10], L[:10]), (Q, P, L), (P, Q, lab), (P[::-1], Q, L)):
+        out = fm.octet_body(*args)
+        assert isinstance(out, bytes) and out == fm.encode_octet(*args)
+    # float64 input: converted like encode_octet does
+    assert fm.octet_body(p.astype(np.float64), q, lab) == want
+    assert fm.octet_body(*fm.answer_block(0)) == b""
+    fid, a, b, c, flags = fm.ws_decode_response(fm.ws_encode_response(3, P, Q, L, True))
+    assert fid == 3 and flags == 1
+    np.testing.assert_array_equal(a, p)
+    np.testing.assert_array_equal(b, q)
+    np.testing.assert_array_equal(c, lab)
+
+
 def test_ply_and_glb_read_back():
     import trimesh
 

@@ -64,7 +64,7 @@ def _server_timing(t: dict) -> str:
     return ", ".join(f"{k};dur={v:.2f}" for k, v in t.items())
 
 
-def encode(state: ServiceState, outs: list[FrameOutput], media: str, batch: bool) -> tuple[bytes, dict]:
+def encode(state: ServiceState, outs: list[FrameOutput], media: str, batch: bool) -> tuple[bytes | memoryview, dict]:
     """Clothed frames -> (body, headers) in ``media``."""
     up = state.engine.tpl.up.astype(np.float64)
     t = outs[0].timings_ms
@@ -76,7 +76,9 @@ def encode(state: ServiceState, outs: list[FrameOutput], media: str, batch: bool
     if media == fm.OCTET:
         headers["X-Drape-Layout"] = fm.LAYOUT
         headers["X-Drape-Frames"] = str(len(outs))
-        return b"".join(fm.encode_octet(o.points, o.normals, o.labels) for o in outs), headers
+        if len(outs) == 1:  # the engine's answer buffer as it is (fm.octet_body)
+            return fm.octet_body(outs[0].points, outs[0].normals, outs[0].labels), headers
+        return b"".join(fm.octet_body(o.points, o.normals, o.labels) for o in outs), headers
     if media == fm.NPY:
         arrs = [fm.packed(o.points, o.normals, o.labels) for o in outs]
         if batch:
