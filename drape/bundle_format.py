@@ -191,6 +191,14 @@ class GeneratorSpec(_Spec):
     default_grid: list[int] = Field(min_length=2, max_length=2)
 
 
+class StableSpec(FileSpec):
+    """The stable subsets chosen at export (``stable.npz``: one ascending index array per garment
+    name into that garment's merged cloud), for the default body at ``num_points``."""
+
+    num_points: int = Field(ge=1)
+    body: Literal["default"]
+
+
 class TrainingSpec(_Spec):
     preset: str
     variant: Literal[MODEL_VARIANTS]  # type: ignore[valid-type]
@@ -213,6 +221,7 @@ class Manifest(_Spec):
     graphs: dict[str, GraphSpec]
     generator: GeneratorSpec | None = None
     variants: dict[str, VariantSpec] = Field(default_factory=dict)
+    stable: StableSpec | None = None
 
 
 class ManifestError(ValueError):

@@ -35,6 +35,7 @@ from .bundle_writer import (build_manifest, garment_entries, publish, staging_di
                             write_manifest, write_template)
 from .graphs import GRAPH_NAMES, export_modules, graph_specs
 from .parity import batch_inputs, compare, frames_from_data, frames_from_examples, trivial_examples
+from .stable import write_stable
 from drape.bundle_format import grid_shape, sha256_file, unit_grid
 from service.bundle import Bundle
 
@@ -275,6 +276,10 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
             raise ExportError(f"parity failed: max |torch - onnx| {parity['max_abs_points_m']:.3e} m on points, "
                               f"{parity['max_abs_normals']:.3e} on normals (limits 1e-4 m, 1e-3); "
                               f"per output {parity['outputs']}")
+
+        # the default body's stable subsets, chosen once here on the reference path (export.stable)
+        extra["stable"] = write_stable(stage, fp32)
+        manifest_with(parity, {}, {})
 
         # variants
         variants, skipped = {}, {}

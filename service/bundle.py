@@ -44,6 +44,7 @@ from drape.bundle_format import (BASE_VARIANT, CONTROL_FLOW, FORMAT_VERSION, GRA
                                   TensorSpec,
                                   expected_graph_specs, grid_shape, parse_manifest, sha256_bytes, sha256_file,
                                   unit_grid)
+from drape.merge import merged_count
 from drape.template import BodyTemplate
 
 
@@ -235,6 +236,9 @@ class Bundle:
         has_generator: whether a generator graph is present.
         num_patches (K), default_grid ([rows, cols]), num_output_points, pose_dim, global_dim,
         local_dim; training and parity (manifest dicts).
+        stable_subsets: {garment name: (n,) int32 ascending indices into its merged cloud}, the
+            stable subsets export chose for the default body at ``stable_num_points`` (empty when
+            the manifest has no ``stable`` entry; the engine then chooses them itself).
     """
 
     def __init__(self, path: Path, manifest: dict):
@@ -392,6 +396,26 @@ class Bundle:
                                  outputs=vg.outputs if vg.outputs is not None else [TensorSpec(**t.to_json()) for t in base.outputs])
                 self.variants[vname][gname] = self._graph(gname, vname, full, expected[gname], f"{w}graphs.{gname}.")
             self.variant_info[vname] = {k: val for k, val in self.manifest["variants"][vname].items() if k != "graphs"}
+
+        # the stable subsets chosen at export (optional: without them every replica chooses its own)
+        self.stable_subsets: dict[str, np.ndarray] = {}
+        self.stable_num_points = None
+        if spec.stable is not None:
+            st = spec.stable
+            arrays = self._npz(self._file(st.file, st.sha256, "stable"), st.file,
+                               {g.name: ((None,), "int32") for g in self.garments})
+            for g in self.garments:
+                idx = arrays[g.name]
+                total = merged_count(self.cut_maps[g.index], g.num_generated, self.model_variant)
+                want = min(st.num_points, total)
+                if len(idx) != want:
+                    raise BundleError(st.file, f"array '{g.name}' must hold {want} indices (min(num_points "
+                                               f"{st.num_points}, {total} merged points)), got {len(idx)}")
+                if len(idx) and (idx[0] < 0 or idx[-1] >= total or (np.diff(idx) <= 0).any()):
+                    raise BundleError(st.file, f"array '{g.name}' must be ascending distinct indices in "
+                                               f"0..{total - 1} (garment {g.name}'s merged points)")
+                idx.setflags(write=False)
+            self.stable_subsets, self.stable_num_points = {g.name: arrays[g.name] for g in self.garments}, st.num_points
 
     def _npz(self, data: bytes, rel: str, required: dict, optional: dict | None = None) -> dict[str, np.ndarray]:
         try:

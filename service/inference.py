@@ -259,6 +259,14 @@ class Engine:
         self.names = data.garment_names
         self._index = {n: i for i, n in enumerate(self.names)}
         self.default_garment = self.names[0] if self.names else None
+        # the bundle's own stable subsets (export chose them once on ONNX Runtime fp32): the default
+        # body's subsets at the default count are then the same on every backend, precision and
+        # replica; other bodies and counts are chosen here, on this backend (self.stable)
+        self._pinned = {}
+        for name, idx in getattr(data, "stable_subsets", {}).items():
+            g = self.garment(self._index[name])
+            if len(idx) < self.merged_count(g):  # all merged points need no subset
+                self._pinned[(g.key, g.num_generated, len(idx))] = idx.astype(np.int64)
         self.ready = threading.Event()
         # decoders rewritten by export.rewrite.gather_points decode only the served points
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
@@ -426,7 +434,9 @@ class Engine:
         g = f.garment
         if f.num_points is not None and f.selection == "stable":
             key = (g.key, self.body_key(f.canonical), g.num_generated)
-            idx = self.stable.get(key, lambda: self._rest_points(g, f.canonical), f.num_points)
+            idx = self._pinned.get((g.key, g.num_generated, f.num_points)) if f.canonical is None else None
+            if idx is None:
+                idx = self.stable.get(key, lambda: self._rest_points(g, f.canonical), f.num_points)
             skey = (key, f.num_points)
         else:
             idx, skey = None, (g.key, g.num_generated, "all")

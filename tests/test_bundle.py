@@ -260,3 +260,51 @@ def test_loader_does_not_import_torch(bundle):
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_stable_subsets_are_loaded_and_checked(bundle):
+    from drape.merge import merged_count
+
+    b = Bundle.load(bundle)
+    assert set(b.stable_subsets) == set(b.garment_names) and b.stable_num_points == b.num_output_points
+    for g in b.garments:
+        idx = b.stable_subsets[g.name]
+        total = merged_count(b.cut_maps[g.index], g.num_generated, b.model_variant)
+        assert idx.dtype == np.int32 and len(idx) == min(b.num_output_points, total)
+        assert (np.diff(idx) > 0).all() and 0 <= idx[0] and idx[-1] < total
+    with np.load(bundle / "stable.npz") as z:
+        good = dict(z)
+    name = b.garment_names[0]
+
+    def refused(fn) -> str:
+        arrays = {k: v.copy() for k, v in good.items()}
+        fn(arrays)
+        np.savez(bundle / "stable.npz", **arrays)
+        man = _manifest(bundle)
+        man["stable"]["sha256"] = _sha(bundle / "stable.npz")
+        _write_manifest(bundle, man)
+        with pytest.raises(BundleError) as e:
+            Bundle.load(bundle)
+        return str(e.value)
+
+    assert refused(lambda a: a.update({name: a[name][:-1]})).startswith(
+        f"stable.npz: array '{name}' must hold {len(good[name])} indices")
+    assert refused(lambda a: a[name].__setitem__(-1, 10 ** 6)).startswith(
+        f"stable.npz: array '{name}' must be ascending distinct indices")
+    assert refused(lambda a: a[name].__setitem__(1, a[name][0])).startswith(
+        f"stable.npz: array '{name}' must be ascending distinct indices")
+    assert refused(lambda a: a.update({name: a[name].astype(np.int64)})).startswith(
+        f"stable.npz: array '{name}' must be (N) int32, got ({len(good[name])},) int64")
+    assert refused(lambda a: a.pop(name)) == f"stable.npz: missing array '{name}'"
+    np.savez(bundle / "stable.npz", **good)
+    man = _manifest(bundle)
+    man["stable"]["sha256"] = _sha(bundle / "stable.npz")
+    _write_manifest(bundle, man)
+    assert Bundle.load(bundle).stable_subsets.keys() == good.keys()
+    msg = _mutate(bundle, lambda m: m["stable"].update(body="custom"))
+    assert msg.startswith("manifest.json: field 'stable.body'"), msg
+    # a bundle without them loads (the engine then chooses its own)
+    man = _manifest(bundle)
+    del man["stable"]
+    _write_manifest(bundle, man)
+    assert Bundle.load(bundle).stable_subsets == {}

@@ -279,3 +279,81 @@ def test_generator_first_layer_closed_form_equals_the_plain_layer():
         p0, n0 = gen(posed, posed, code, torch_grid(16))
     assert p1.shape == (B, K * 16, 3)
     assert float((p1 - p0).abs().max()) < 1e-5 and float((n1 - n0).abs().max()) < 1e-4
+
+
+def test_stable_subsets_chosen_at_export_are_served_by_every_backend(smoke, tmp_path):
+    """Export chooses the default body's stable subsets once (ORT fp32); ONNX Runtime and OpenVINO
+    engines then serve the same indices, which a bundle without them does not promise."""
+    import shutil
+
+    from export.stable import add_to_bundle, choose_subsets
+    from service.backends import create_backend
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(smoke)
+    stored = b.stable_subsets
+    fresh, n = choose_subsets(Engine(_without_stable(smoke, tmp_path), create_backend("cpu", 1), precision="fp32"))
+    assert n == b.num_output_points and fresh.keys() == stored.keys()
+    for k in stored:
+        np.testing.assert_array_equal(fresh[k], stored[k])  # what export wrote is the reference engine's FPS
+    body = b.examples["vertices"][0]
+    answers = {}
+    for kind, precision in (("cpu", "fp32"), ("openvino", "fp32"), ("openvino", "bf16")):
+        e = Engine(b, create_backend(kind, 1), precision=precision)
+        for i, name in enumerate(e.names):
+            g = e.garment(i)
+            out = e.run([e.validate_frame(PreparedFrame(body.copy(), g))])[0]
+            every = e.run([e.validate_frame(PreparedFrame(body.copy(), g, num_points=None))])[0]
+            idx = stored[name]
+            assert len(out.points) == len(idx) < len(every.points)
+            np.testing.assert_array_equal(out.labels, every.labels[idx])  # the stored subset, nothing else
+            np.testing.assert_allclose(out.points, every.points[idx], atol=1e-5)
+            answers.setdefault(name, []).append(out)
+    for name, outs in answers.items():
+        for o in outs[1:]:  # same indices: same labels, and points within each backend's precision
+            np.testing.assert_array_equal(o.labels, outs[0].labels)
+            assert np.abs(o.points - outs[0].points).max() < 0.05
+    # the engine serves whatever subset the bundle ships, not its own choice: a random one
+    from drape.bundle_format import sha256_file
+
+    rng = np.random.default_rng(0)
+    mine = tmp_path / "mine"
+    shutil.copytree(smoke, mine)
+    from drape.merge import merged_count
+
+    totals = {g.name: merged_count(b.cut_maps[g.index], g.num_generated, b.model_variant) for g in b.garments}
+    picked = {k: np.sort(rng.choice(totals[k], len(v), replace=False)).astype(np.int32) for k, v in stored.items()}
+    np.savez(mine / "stable.npz", **picked)
+    m = json.loads((mine / "manifest.json").read_text())
+    m["stable"]["sha256"] = sha256_file(mine / "stable.npz")
+    (mine / "manifest.json").write_text(json.dumps(m, indent=1))
+    e = Engine(Bundle.load(mine), create_backend("openvino", 1), precision="fp32")
+    for i, name in enumerate(e.names):
+        g = e.garment(i)
+        out = e.run([e.validate_frame(PreparedFrame(body.copy(), g))])[0]
+        every = e.run([e.validate_frame(PreparedFrame(body.copy(), g, num_points=None))])[0]
+        assert not np.array_equal(picked[name], stored[name])
+        np.testing.assert_array_equal(out.labels, every.labels[picked[name]])
+        np.testing.assert_allclose(out.points, every.points[picked[name]], atol=1e-5)
+    # a bundle exported before gets them added (and the same ones)
+    old = tmp_path / "old"
+    shutil.copytree(smoke, old)
+    _without_stable(old, None)
+    entry = add_to_bundle(old, log=lambda m: None)
+    assert entry["num_points"] == n and Bundle.load(old).stable_subsets.keys() == stored.keys()
+    for k in stored:
+        np.testing.assert_array_equal(Bundle.load(old).stable_subsets[k], stored[k])
+
+
+def _without_stable(bundle: Path, tmp_path: Path | None) -> Bundle:
+    """``bundle`` (a copy under ``tmp_path`` unless None) with no stable subsets; loaded."""
+    import shutil
+
+    if tmp_path is not None:
+        shutil.copytree(bundle, tmp_path / "bare")
+        bundle = tmp_path / "bare"
+    m = json.loads((bundle / "manifest.json").read_text())
+    m.pop("stable", None)
+    (bundle / "manifest.json").write_text(json.dumps(m, indent=1))
+    (bundle / "stable.npz").unlink(missing_ok=True)
+    return Bundle.load(bundle)
