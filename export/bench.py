@@ -483,6 +483,8 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
         e["inputs"] = [t.to_json() for t in specs[g]["inputs"]]
         e["outputs"] = [t.to_json() for t in specs[g]["outputs"]]
     man.pop("rewrites", None)  # the default bundle's record; export.rewrite writes this bundle's
+    man.pop("stable", None)  # the default weights' subsets; this bundle's engine chooses its own
+    (dst / "stable.npz").unlink(missing_ok=True)
     man["variants"] = {}
     man["codes"]["sha256"] = sha256_file(dst / "garments.npz")
     man["codes"]["global_dim"], man["codes"]["local_dim"] = Cg, Cl

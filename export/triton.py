@@ -159,6 +159,8 @@ exactly as the drape service does, with the numpy-only `drape` package (`drape.t
    generated points with label 2, and optionally reduce to `num_output_points` = {N} points by
    farthest point sampling (e.g. `fpsample.bucket_fps_kdline_sampling`), the step the service does
    in numpy (it is not an ONNX graph: an in-graph FPS loop is slower than the whole model on CPU).
+   For the default body, `stable.npz` (when the bundle has it) holds the subset the service serves
+   every frame: per garment name, the indices into the merged cloud in this order.
 7. **Undo the normalisation**: `frame.to_world(points)`, `frame.dirs_to_world(normals)`.
 
 Batching: `pose_encoder` and `shape_decoder` have `max_batch_size` {mbs} and dynamic batching
@@ -200,8 +202,9 @@ def write_repository(bundle: str | Path, out: str | Path, *, variant: str = "fp3
         outs = ", ".join(t.name for t in info.outputs)
         models.append(f"- `{g}/` ({'max_batch_size ' + str(mbs) if mbs else 'unbatched'}): {ins} -> {outs}")
     shutil.copyfile(b.path / MANIFEST, tmp / "bundle_manifest.json")
-    for key in ("template", "codes", "examples"):
-        shutil.copyfile(b.path / b.manifest[key]["file"], tmp / Path(b.manifest[key]["file"]).name)
+    for key in ("template", "codes", "examples", "stable"):
+        if key in b.manifest:  # stable (the default body's stable subsets) is optional
+            shutil.copyfile(b.path / b.manifest[key]["file"], tmp / Path(b.manifest[key]["file"]).name)
     merge = {"hybrid": "region-2 body points are dropped, the generator replaces them",
              "no-cutmap": "all body points are kept (ignore the labels for dropping) and the generated ones added",
              "deform-only": "all body points are kept; there is no generator"}[b.model_variant]

@@ -65,7 +65,7 @@ def test_configs_parse_and_match_their_graphs(bundle, tmp_path, variant):
                    "to_world", "max_batch_size: 0"):
         assert needle in readme, needle
     assert json.loads((repo / "bundle_manifest.json").read_text())["name"] == b.name
-    for f in ("template.npz", "garments.npz", "examples.npz"):
+    for f in ("template.npz", "garments.npz", "examples.npz", "stable.npz"):
         assert (repo / f).is_file()
 
 
