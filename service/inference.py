@@ -263,7 +263,7 @@ class Engine:
         # body's subsets at the default count are then the same on every backend, precision and
         # replica; other bodies and counts are chosen here, on this backend (self.stable)
         self._pinned = {}
-        for name, idx in getattr(data, "stable_subsets", {}).items():
+        for name, idx in data.stable_subsets.items():
             g = self.garment(self._index[name])
             if len(idx) < self.merged_count(g):  # all merged points need no subset
                 self._pinned[(g.key, g.num_generated, len(idx))] = idx.astype(np.int64)
