@@ -84,6 +84,47 @@ def _clients(worker, conc: int, lat: list[float]) -> dict:
     return {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(lat) / wall, 2), "n": len(lat)}
 
 
+class RawBinaryClient:
+    """A keep-alive HTTP/1.1 client on a bare socket for the binary route, no HTTP library: what a
+    native game client costs, next to the Python client (httpx) the other figures use.
+
+    ``post(body)`` sends one frame (raw float32 vertices) and returns (headers lower-cased, the
+    answer's bytes as a memoryview of the client's buffer, valid until the next call)."""
+
+    def __init__(self, url: str, query: str = ""):
+        import socket
+        from urllib.parse import urlsplit
+
+        u = urlsplit(url)
+        self.sock = socket.create_connection((u.hostname, u.port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.head = (f"POST /v1/clothe{'?' + query if query else ''} HTTP/1.1\r\nHost: {u.netloc}\r\n"
+                     f"Content-Type: application/octet-stream\r\nAccept: application/octet-stream\r\n")
+        self.buf = bytearray(16 << 20)
+
+    def post(self, body: bytes) -> tuple[dict, memoryview]:
+        self.sock.sendall(self.head.encode() + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+        buf, mv, n = self.buf, memoryview(self.buf), 0
+        while (i := buf.find(b"\r\n\r\n", 0, n)) < 0:
+            got = self.sock.recv_into(mv[n:])
+            if not got:
+                raise ConnectionError("the server closed the connection")
+            n += got
+        lines = bytes(buf[:i]).decode("latin-1").split("\r\n")
+        if not lines[0].startswith("HTTP/1.1 200"):
+            raise RuntimeError(f"the server answered {lines[0]!r}")
+        headers = dict(line.lower().split(": ", 1) for line in lines[1:])
+        end = i + 4 + int(headers["content-length"])
+        if end > len(buf):
+            raise RuntimeError(f"answer of {end} bytes exceeds the client's buffer")
+        while n < end:
+            n += self.sock.recv_into(mv[n:])
+        return headers, mv[i + 4:end]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def _stats(xs: list[float]) -> dict:
     xs = sorted(xs)
     q = lambda p: xs[min(len(xs) - 1, int(round(p * (len(xs) - 1))))]  # noqa: E731
@@ -565,6 +606,23 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats)
                 if conc == 1:
                     out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
+        log(f"service {backend}/{precision}: binary x1, bare-socket client")
+        raw_lat: list[float] = []
+
+        def raw_worker(ready):
+            rc = RawBinaryClient(url)
+            try:
+                h, b = rc.post(raw)  # warm the connection
+                decode_octet(b, int(h["x-drape-points"]))
+                ready()
+                for _ in range(repeats):
+                    t = time.perf_counter()
+                    h, b = rc.post(raw)
+                    decode_octet(b, int(h["x-drape-points"]))
+                    raw_lat.append((time.perf_counter() - t) * 1e3)
+            finally:
+                rc.close()
+        out["binary_raw_client"] = {"1": _clients(raw_worker, 1, raw_lat)}
         try:
             from websockets.sync.client import connect
 
@@ -607,6 +665,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["ws_fps"] = out["websocket"]["1"]["fps"] if isinstance(out["websocket"], dict) else None
         out["model_ms"] = round(model_ms, 2)
         out["outside_model_share"] = round(1 - model_ms / wall, 3) if wall else None
+        raw_wall = out["binary_raw_client"]["1"]["p50_ms"]
+        out["binary_raw_client_fps"] = out["binary_raw_client"]["1"]["fps"]
+        out["outside_model_share_raw_client"] = round(1 - model_ms / raw_wall, 3) if raw_wall else None
         out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")

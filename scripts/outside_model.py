@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 SERVER = r'''
 import json, os, signal, sys, time
@@ -89,27 +90,18 @@ def _port() -> int:
 
 
 def _client(port: int, body: bytes, frames: int) -> list[tuple[float, float, str]]:
-    """Raw HTTP/1.1 keep-alive posts of ``body``: (sent, answer read, Server-Timing) per frame."""
-    s = socket.create_connection(("127.0.0.1", port))
-    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    req = (f"POST /v1/clothe HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/octet-stream\r\n"
-           f"Accept: application/octet-stream\r\nContent-Length: {len(body)}\r\n\r\n").encode() + body
-    buf = bytearray(8 << 20)
-    mv = memoryview(buf)
+    """Keep-alive posts of ``body`` on a bare socket: (sent, answer read, Server-Timing) per frame."""
+    from export.bench import RawBinaryClient
+
+    rc = RawBinaryClient(f"http://127.0.0.1:{port}")
     out = []
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        s.sendall(req)
-        n = 0
-        while (i := buf.find(b"\r\n\r\n", 0, n)) < 0:
-            n += s.recv_into(mv[n:])
-        head = dict(line.split(": ", 1) for line in bytes(buf[:i]).decode().lower().split("\r\n")[1:])
-        if not bytes(buf[:12]).startswith(b"HTTP/1.1 200"):
-            raise RuntimeError(f"the server answered {bytes(buf[:i])[:200]!r}")
-        while n < i + 4 + int(head["content-length"]):
-            n += s.recv_into(mv[n:])
-        out.append((t0, time.perf_counter(), head["server-timing"]))
-    s.close()
+    try:
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            head, _ = rc.post(body)
+            out.append((t0, time.perf_counter(), head["server-timing"]))
+    finally:
+        rc.close()
     return out
 
 

@@ -32,3 +32,4 @@ def test_bench_smoke_writes_the_documented_json(tmp_path):
     assert d["accuracy_vs_ort_fp32"]["ort_int8"]["frames"] >= 2
     s = d["service"]
     assert s["binary_fps"] > 0 and s["json_fps"] > 0 and "temporal" in s
+    assert s["binary_raw_client_fps"] > 0 and s["outside_model_share_raw_client"] < 1  # the bare-socket client
