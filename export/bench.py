@@ -608,6 +608,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                     out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
         log(f"service {backend}/{precision}: binary x1, bare-socket client")
         raw_lat: list[float] = []
+        server_stage.clear()  # the stages of the bare client's own frames
 
         def raw_worker(ready):
             rc = RawBinaryClient(url)
@@ -620,9 +621,11 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                     h, b = rc.post(raw)
                     decode_octet(b, int(h["x-drape-points"]))
                     raw_lat.append((time.perf_counter() - t) * 1e3)
+                    stages(h)
             finally:
                 rc.close()
         out["binary_raw_client"] = {"1": _clients(raw_worker, 1, raw_lat)}
+        out["binary_raw_client_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
         try:
             from websockets.sync.client import connect
 
@@ -652,13 +655,17 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         except ImportError:
             out["websocket"] = "websockets not installed"
         st = out.get("binary_server_stages_ms", {})
+
+        def model_of(st: dict) -> float:
+            if out.get("concurrent"):
+                # the graphs overlap each other and the vtransf estimate: the model's wall time is the
+                # server's total less the stages that run alone (normalise, merge, select, restore)
+                return st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore"))
+            return sum(st.get(s, 0.0) for s in STAGES)
+
+        model_ms = model_of(st)
         if out.get("concurrent"):
-            # the graphs overlap each other and the vtransf estimate: the model's wall time is the
-            # server's total less the stages that run alone (normalise, merge, select, restore)
-            model_ms = st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore"))
             out["model_ms_note"] = "concurrent: wall time of the graphs + the vtransf estimate they overlap"
-        else:
-            model_ms = sum(st.get(s, 0.0) for s in STAGES)
         wall = out["binary"]["1"]["p50_ms"]
         out["binary_fps"] = out["binary"]["1"]["fps"]
         out["json_fps"] = out["json"]["1"]["fps"]
@@ -667,7 +674,8 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["outside_model_share"] = round(1 - model_ms / wall, 3) if wall else None
         raw_wall = out["binary_raw_client"]["1"]["p50_ms"]
         out["binary_raw_client_fps"] = out["binary_raw_client"]["1"]["fps"]
-        out["outside_model_share_raw_client"] = round(1 - model_ms / raw_wall, 3) if raw_wall else None
+        raw_model = model_of(out["binary_raw_client_server_stages_ms"])  # the same frames' server timings
+        out["outside_model_share_raw_client"] = round(1 - raw_model / raw_wall, 3) if raw_wall else None
         out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")
