@@ -61,8 +61,7 @@ def add_to_bundle(bundle: str | Path, log=print) -> dict:
     bundle = Path(bundle)
     man = json.loads((bundle / MANIFEST).read_text())
     man.pop("stable", None)
-    tmp = dict(man)
-    write_manifest(tmp, bundle)  # without the old entry: the engine below chooses afresh
+    write_manifest(man, bundle)  # without the old entry: the engine below chooses afresh
     engine = Engine(Bundle.load(bundle), create_backend("cpu"), precision="fp32")
     entry = write_stable(bundle, engine)
     man["stable"] = entry
