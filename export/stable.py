@@ -34,8 +34,7 @@ def choose_subsets(engine) -> tuple[dict[str, np.ndarray], int]:
     for i, name in enumerate(engine.names):
         g = engine.garment(i)
         n = engine.check_num_points(-1, g)  # the default count, at most every merged point
-        out[name] = np.asarray(engine.stable.get((g.key, engine.body_key(None), g.num_generated),
-                                                 lambda: engine._rest_points(g, None), n), np.int32)
+        out[name] = np.asarray(engine.stable_subset(g, None, n)[1], np.int32)
     return out, int(engine.data.num_output_points)
 
 

@@ -266,7 +266,7 @@ class Engine:
         for name, idx in data.stable_subsets.items():
             g = self.garment(self._index[name])
             if len(idx) < self.merged_count(g):  # all merged points need no subset
-                self._pinned[(g.key, g.num_generated, len(idx))] = idx.astype(np.int64)
+                self._pinned[((g.key, self.body_key(None), g.num_generated), len(idx))] = idx.astype(np.int64)
         self.ready = threading.Event()
         # decoders rewritten by export.rewrite.gather_points decode only the served points
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
@@ -433,11 +433,7 @@ class Engine:
         merged point (fps selects after the merge)."""
         g = f.garment
         if f.num_points is not None and f.selection == "stable":
-            key = (g.key, self.body_key(f.canonical), g.num_generated)
-            idx = self._pinned.get((g.key, g.num_generated, f.num_points)) if f.canonical is None else None
-            if idx is None:
-                idx = self.stable.get(key, lambda: self._rest_points(g, f.canonical), f.num_points)
-            skey = (key, f.num_points)
+            skey, idx = self.stable_subset(g, f.canonical, f.num_points)
         else:
             idx, skey = None, (g.key, g.num_generated, "all")
         s = self._served.get(skey)
@@ -447,6 +443,16 @@ class Engine:
                 self._served.clear()
             self._served[skey] = s
         return s
+
+    def stable_subset(self, g: Garment, canonical: np.ndarray | None, n: int) -> tuple[tuple, np.ndarray]:
+        """(cache key, ascending indices into ``g``'s merged cloud): the stable subset of ``n`` points
+        on the body ``canonical`` (None: the default body) -- the bundle's own (``stable.npz``) where
+        it has one for that body and count, else chosen here by FPS of the rest cloud (cached)."""
+        key = (g.key, self.body_key(canonical), g.num_generated)
+        idx = self._pinned.get((key, n))
+        if idx is None:
+            idx = self.stable.get(key, lambda: self._rest_points(g, canonical), n)
+        return (key, n), idx
 
     def _generate(self, cano, posed, cg, garments, timings) -> tuple[list, list]:
         B = len(garments)
