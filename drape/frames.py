@@ -175,14 +175,67 @@ def bone_rotations(posed: np.ndarray, canonical: np.ndarray, skin_idx: np.ndarra
     Wm = weight_matrix if weight_matrix is not None else _weight_matrix(skin_idx, skin_w, J)  # (J, V) sparse
     feats = np.concatenate([np.ones((len(c), 1)), c, p, (c[:, :, None] * p[:, None, :]).reshape(-1, 9)], 1)
     acc = np.asarray(Wm @ feats)  # (J, 16): weight sum, sum w c, sum w p, sum w c p^T
-    W = acc[:, 0]
+    return _rotations_from_moments(acc[:, 0], acc[:, 1:4], acc[:, 4:7], acc[:, 7:].reshape(J, 3, 3), parents,
+                                   min_weight, min_ratio)
+
+
+def _rotations_from_moments(W: np.ndarray, sum_c: np.ndarray, sum_p: np.ndarray, sum_cp: np.ndarray,
+                            parents: np.ndarray, min_weight: float, min_ratio: float) -> np.ndarray:
+    """Kabsch rotations from each bone's weighted moments: W (J,) weight sums, sum_c / sum_p (J, 3)
+    weighted sums of the canonical / posed points, sum_cp (J, 3, 3) sum w c p^T (overwritten)."""
     safe = np.maximum(W, 1e-12)
-    cbar, pbar = acc[:, 1:4] / safe[:, None], acc[:, 4:7] / safe[:, None]
-    H = acc[:, 7:].reshape(J, 3, 3)
+    cbar, pbar = sum_c / safe[:, None], sum_p / safe[:, None]
+    H = sum_cp
     H -= W[:, None, None] * cbar[:, :, None] * pbar[:, None, :]  # sum w (c-cbar)(p-pbar)^T
-    sv = np.linalg.svd(H, compute_uv=False)
-    rot = polar_rotation(np.swapaxes(H, 1, 2))
-    return _fallback_to_parents(rot, _conditioned(W, sv, min_weight, min_ratio), parents)
+    live = np.flatnonzero(W > min_weight)  # the others take their parents' rotations anyway
+    rot = np.tile(np.eye(3), (len(W), 1, 1))
+    ok = np.zeros(len(W), bool)
+    if len(live):
+        u, sv, vt = np.linalg.svd(np.swapaxes(H[live], 1, 2))  # one SVD: the polar part and the spread
+        d = np.sign(np.linalg.det(u @ vt))
+        u[..., :, 2] *= np.where(d == 0, 1.0, d)[..., None]
+        rot[live] = u @ vt
+        ok[live] = _conditioned(W[live], sv, min_weight, min_ratio)
+    return _fallback_to_parents(rot, ok, parents)
+
+
+@dataclass(frozen=True)
+class RestMoments:
+    """The rest body's share of :func:`bone_rotations`' moments, built once (:func:`rest_moments`).
+
+    The per-bone sums that involve only the canonical points (the weight sums, sum w c) do not change
+    from frame to frame, and sum w c p^T is linear in the posed points: one sparse (4J, C) product
+    with the posed points gives sum w p and sum w c p^T at once, instead of building the (C, 16)
+    features of every vertex each frame.
+
+    Attributes:
+        stacked: (4J, C) sparse: the fit weights W, then W * c_x, W * c_y, W * c_z (per column).
+        w_sum: (J,) float64 weight sums; sum_c: (J, 3) float64 sum w c.
+    """
+
+    stacked: object
+    w_sum: np.ndarray
+    sum_c: np.ndarray
+
+
+def rest_moments(canonical: np.ndarray, weight_matrix) -> RestMoments:
+    """:class:`RestMoments` of the rest points ``canonical`` (C, 3) under the (J, C) fit weights."""
+    from scipy.sparse import diags, vstack
+
+    c = np.asarray(canonical, np.float64)
+    W = weight_matrix.tocsr()
+    stacked = vstack([W] + [W @ diags(c[:, a]) for a in range(3)]).tocsr()
+    return RestMoments(stacked, np.asarray(W.sum(1)).ravel(), np.asarray(W @ c))
+
+
+def bone_rotations_rest(posed: np.ndarray, rest: RestMoments, parents: np.ndarray, min_weight: float = 1.0,
+                        min_ratio: float = 1e-3) -> np.ndarray:
+    """:func:`bone_rotations` of posed points (C, 3) against the rest body of ``rest`` (the same
+    rotations, to float64 rounding; tested)."""
+    J = len(parents)
+    acc = np.asarray(rest.stacked @ np.asarray(posed, np.float64))  # (4J, 3)
+    sum_cp = np.ascontiguousarray(acc[J:].reshape(3, J, 3).transpose(1, 0, 2))  # [j, a, b] = sum w c_a p_b
+    return _rotations_from_moments(rest.w_sum, rest.sum_c, acc[:J], sum_cp, parents, min_weight, min_ratio)
 
 
 def bone_rotations_reference(posed, canonical, skin_idx, skin_w, parents, min_weight=1.0, min_ratio=1e-3):
@@ -271,12 +324,15 @@ class VtransfRows:
             fall back to their parents, unused), columns the C vertices the other bones weight.
         cols: (C,) int64 those vertices.
         blend: (N, J) sparse blend weights of ``vertices``.
+        rest: the template's own rest body's moments over ``cols`` (:class:`RestMoments`), used when
+            :func:`estimate_vtransf` is given no canonical body.
     """
 
     vertices: np.ndarray
     fit: object
     cols: np.ndarray
     blend: object
+    rest: RestMoments | None = None
 
 
 def vtransf_rows(template: BodyTemplate, vertices: np.ndarray) -> VtransfRows:
@@ -292,16 +348,20 @@ def vtransf_rows(template: BodyTemplate, vertices: np.ndarray) -> VtransfRows:
     sub = wm.multiply(keep[:, None]).tocsr()  # zero rows for the bones no wanted vertex uses
     sub.eliminate_zeros()
     cols = np.unique(sub.indices).astype(np.int64)
-    return VtransfRows(vertices, sub[:, cols].tocsr(), cols, bm[vertices].tocsr())
+    fit = sub[:, cols].tocsr()
+    rest = rest_moments(np.asarray(template.verts, np.float32)[cols], fit)
+    return VtransfRows(vertices, fit, cols, bm[vertices].tocsr(), rest)
 
 
-def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTemplate,
+def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray | None, template: BodyTemplate,
                      rows: VtransfRows | None = None) -> np.ndarray:
     """Per-vertex local->world rotations of a posed body.
 
     Args:
         posed: (V, 3) float posed vertices (any translation / orientation).
-        canonical: (V, 3) float the same body in its rest pose.
+        canonical: (V, 3) float the same body in its rest pose; None: the template's own rest body
+            (``template.verts`` as float32; with ``rows``, its moments are precomputed there:
+            :class:`RestMoments`, about half the time of the estimate).
         template: the body template (its skinning weights, if any, are used).
         rows: optional :func:`vtransf_rows` of this template: only the rows of its vertices are
             estimated (the same rotations as the full estimate: each needed bone is fitted on all
@@ -312,10 +372,15 @@ def estimate_vtransf(posed: np.ndarray, canonical: np.ndarray, template: BodyTem
     Returns:
         (V, 3, 3) float32 rotations.
     """
+    if canonical is None and not (template.has_skinning and rows is not None and rows.rest is not None):
+        canonical = np.asarray(template.verts, np.float32)
     if template.has_skinning:
         if rows is not None:
-            rot = bone_rotations(posed[rows.cols], canonical[rows.cols], template.skin_idx, None,
-                                 template.bone_parents, min_weight=0.1, weight_matrix=rows.fit)
+            if canonical is None:
+                rot = bone_rotations_rest(posed[rows.cols], rows.rest, template.bone_parents, min_weight=0.1)
+            else:
+                rot = bone_rotations(posed[rows.cols], canonical[rows.cols], template.skin_idx, None,
+                                     template.bone_parents, min_weight=0.1, weight_matrix=rows.fit)
             out = np.empty((len(posed), 3, 3), np.float32)
             out[:] = np.eye(3, dtype=np.float32)
             out[rows.vertices] = blend_rotations(rot, template.skin_idx, template.skin_w, blend_matrix=rows.blend,

@@ -213,10 +213,11 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
         if gen_normals is None or gen_points.shape != gen_normals.shape or gen_points.ndim != 2:
             raise ValueError(f"generated points/normals must both be (G, 3), got {gen_points.shape} / "
                              f"{None if gen_normals is None else gen_normals.shape}")
+        # np.take / np.compress: numpy's fancy indexing of (G, 3) rows costs ~5x as much
         if served.gen_rows is not None:
-            gen_points, gen_normals = gen_points[served.gen_rows], gen_normals[served.gen_rows]
+            gen_points, gen_normals = (np.take(a, served.gen_rows, axis=0) for a in (gen_points, gen_normals))
         if gen_keep is not None:
-            gen_points, gen_normals = gen_points[gen_keep], gen_normals[gen_keep]
+            gen_points, gen_normals = (np.compress(gen_keep, a, axis=0) for a in (gen_points, gen_normals))
         pts.append(np.asarray(gen_points, np.float32))
         nml.append(np.asarray(gen_normals, np.float32))
         lab.append(np.full(len(gen_points), LABEL_GENERATED, np.uint8))

@@ -37,6 +37,19 @@ def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     return rotvec_to_matrix(a / np.linalg.norm(a) * float(angle))
 
 
+def add_rows(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``x += v`` for (..., 3) ``x`` and a (3,) vector, in place (returns ``x``).
+
+    numpy's broadcast over a last axis of 3 runs ~3x slower than adding two flat arrays, so a
+    contiguous ``x`` gets ``v`` tiled to its length; anything else the plain broadcast."""
+    if x.flags.c_contiguous and x.ndim >= 1 and x.shape[-1] == 3:
+        flat = x.reshape(-1)
+        np.add(flat, np.tile(np.asarray(v, x.dtype), flat.size // 3), out=flat)
+    else:
+        x += v
+    return x
+
+
 @dataclass(frozen=True)
 class Frame:
     """A rigid normalising transform: world = rotation @ local + root.
@@ -51,14 +64,15 @@ class Frame:
 
     def to_local(self, x: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (..., 3) float32 normalised points."""
-        return ((x.astype(np.float64) - self.root) @ self.rotation).astype(np.float32)
+        y = add_rows(np.array(x, np.float64), -self.root)  # float64 like training's normalisation
+        return (y @ self.rotation).astype(np.float32)
 
     def to_world(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(..., 3) normalised points -> (..., 3) float32 world points (float32 arithmetic: the answer's
         ~48k points are float32 anyway; ~1e-7 relative, a quarter of the float64 version's time).
         ``out``: a float32 array of ``x``'s shape to write them into (the service's answer buffer)."""
         x = np.matmul(np.asarray(x, np.float32), self.rotation.T.astype(np.float32), out=out)
-        x += self.root.astype(np.float32)
+        add_rows(x, self.root.astype(np.float32))
         return x
 
     def dirs_to_local(self, n: np.ndarray) -> np.ndarray:
@@ -84,13 +98,14 @@ def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True)
     Returns:
         the :class:`Frame` (world = R @ local + root).
     """
-    p = posed.astype(np.float64)
-    root = p[template.root_vertices].mean(0)
+    p = np.asarray(posed)
+    root = p[template.root_vertices].astype(np.float64).mean(0)
     if not undo_yaw:
         return Frame(root, np.eye(3))
     up = template.up.astype(np.float64)
     left = np.cross(up, template.front.astype(np.float64))
-    hip = p[template.left_hip_vertices].mean(0) - p[template.right_hip_vertices].mean(0)
+    hip = (p[template.left_hip_vertices].astype(np.float64).mean(0)
+           - p[template.right_hip_vertices].astype(np.float64).mean(0))
     hip = hip - up * (hip @ up)
     if np.linalg.norm(hip) < 1e-6:  # degenerate (hips stacked vertically): keep the yaw
         return Frame(root, np.eye(3))

@@ -563,36 +563,39 @@ class Engine:
         if fixed is None or not fixed.any():
             return self._decode_graph(feeds, idx, timings)
         posed = feeds["posed_verts"]
-        B, Q = posed.shape[0], len(idx)
-        out = {k: np.empty((B, Q, 3), np.float32) for k in ("points", "normals")}
-        moved = np.flatnonzero(~fixed)
-        if len(moved):
-            dec = self._decode_graph(feeds, idx[moved], timings)
-            for k in out:
-                out[k][:, moved] = dec[k]
-        self._surface_rows(posed, idx, (out["points"], out["normals"]), timings, fixed)
-        return out
+        moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+        if not len(moved):
+            return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
+        dec = self._decode_graph(feeds, idx[moved], timings)
+        surf = self._surface(posed, idx[at], timings)
+        # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
+        # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
+        order = np.empty(len(idx), np.int64)
+        order[np.concatenate([moved, at])] = np.arange(len(idx))
+        return {k: np.take(np.concatenate([dec[k], sv], axis=1), order, axis=1)
+                for k, sv in zip(("points", "normals"), surf)}
 
-    def _surface_rows(self, posed: np.ndarray, idx: np.ndarray, out: tuple, timings: dict,
-                      fixed: np.ndarray | None = None) -> None:
-        """Write the posed surface (points, face normals) into the rows of ``out`` = (points,
-        normals), (B, Q, 3) or (Q, 3), whose body points ``idx`` (Q,) are fixed (``fixed_points``
-        "surface"; a no-op for "decoder")."""
-        if self.fixed_points != "surface":
-            return
-        fixed = self._fixed[idx] if fixed is None else fixed
-        if not fixed.any():
-            return
+    def _surface(self, posed: np.ndarray, ids: np.ndarray, timings: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The posed surface (points, face normals) (B, M, 3) at the fixed body points ``ids`` (M,),
+        timed as the ``surface`` stage."""
         t0 = time.perf_counter()
-        at = np.flatnonzero(fixed)
-        p, n = self.tpl.surface_on(posed, idx[at])
-        pts, nml = out
-        if pts.ndim == 2:
-            p, n = p[0], n[0]
-        pts[..., at, :], nml[..., at, :] = p, n
+        p, n = self.tpl.surface_on(posed, ids)
         dt = time.perf_counter() - t0
         timings["surface"] = timings.get("surface", 0.0) + dt * 1e3
         self.observe("surface", dt)
+        return p, n
+
+    def _surface_rows(self, posed: np.ndarray, idx: np.ndarray, out: tuple, timings: dict) -> None:
+        """Write the posed surface (points, face normals) into the rows of ``out`` = (points,
+        normals), (Q, 3), whose body points ``idx`` (Q,) are fixed (``fixed_points`` "surface"; a
+        no-op for "decoder"): the path of a decoder of all points (older bundles)."""
+        if self.fixed_points != "surface":
+            return
+        at = np.flatnonzero(self._fixed[idx])
+        if not len(at):
+            return
+        p, n = self._surface(posed, idx[at], timings)
+        out[0][at], out[1][at] = p[0], n[0]
 
     def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
         """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
@@ -640,13 +643,13 @@ class Engine:
         """
         t0 = time.perf_counter()
         posed = feeds["posed_verts"][i]
-        rows = gen_pts if s.gen_rows is None else gen_pts[s.gen_rows]
-        nrm = gen_nml if s.gen_rows is None else gen_nml[s.gen_rows]
+        rows = gen_pts if s.gen_rows is None else np.take(gen_pts, s.gen_rows, axis=0)
+        nrm = gen_nml if s.gen_rows is None else np.take(gen_nml, s.gen_rows, axis=0)
         vn = vertex_normals(posed, self.tpl.faces)
         keep = ~inside_body(rows, posed, vn)
         cand = self._candidates(g, s)
         cand_pts = self.tpl.points_on(posed, ids=cand)
-        ids = cand[uncovered(cand_pts, rows[keep], nrm[keep])]
+        ids = cand[uncovered(cand_pts, np.compress(keep, rows, axis=0), np.compress(keep, nrm, axis=0))]
         extra = None
         if len(ids):
             if self.gathers:
@@ -706,7 +709,9 @@ class Engine:
                 if f.vtransf is not None:
                     vts.append(r.frames_to_local(f.vtransf))
                 else:
-                    vts.append(estimate_vtransf(posed[i], cano[i], self.tpl, rows=self._vt_fit))
+                    # the default body (no canonical sent): its rest moments are precomputed (RestMoments)
+                    rest = None if f.canonical is None and self._vt_fit is not None else cano[i]
+                    vts.append(estimate_vtransf(posed[i], rest, self.tpl, rows=self._vt_fit))
             vt = np.ascontiguousarray(np.stack(vts), np.float32)
             dt = time.perf_counter() - t0
             timings["vtransf"] = dt * 1e3

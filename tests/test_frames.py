@@ -158,3 +158,32 @@ def test_vtransf_of_a_vertex_subset_equals_the_full_estimate_there(anny_template
         np.testing.assert_allclose(sub[rows], full[rows], atol=2e-6)
         other = np.setdiff1d(np.arange(tpl.num_verts), rows)
         np.testing.assert_array_equal(sub[other], np.broadcast_to(np.eye(3, dtype=np.float32), (len(other), 3, 3)))
+
+
+def test_rest_moments_give_the_same_bone_rotations_and_vtransf(anny_template):
+    """bone_rotations_rest (the rest body's moments precomputed once, one sparse product a frame) equals
+    the per-bone reference and bone_rotations; estimate_vtransf with no canonical body uses them and
+    equals the estimate given the template's rest body."""
+    from drape.frames import bone_rotations_rest, rest_moments, vtransf_rows
+    from drape.template import UNCLOTHED_PARTS
+
+    tpl = anny_template
+    rng = np.random.default_rng(11)
+    posed = tpl.verts @ axis_angle_matrix([0.1, -0.4, 1], 1.1).T.astype(np.float32) + rng.normal(
+        scale=0.01, size=tpl.verts.shape).astype(np.float32)
+    w = tpl.skin_w ** 1.0
+    from drape.frames import _weight_matrix
+
+    wm = _weight_matrix(tpl.skin_idx, w, len(tpl.bone_names))
+    rest = rest_moments(tpl.verts, wm)
+    for mw in (0.1, 1.0):
+        fast = bone_rotations_rest(posed, rest, tpl.bone_parents, min_weight=mw)
+        ref = bone_rotations_reference(posed, tpl.verts, tpl.skin_idx, w, tpl.bone_parents, min_weight=mw)
+        vec = bone_rotations(posed, tpl.verts, tpl.skin_idx, w, tpl.bone_parents, min_weight=mw, weight_matrix=wm)
+        np.testing.assert_allclose(fast, ref, atol=1e-8)
+        np.testing.assert_allclose(fast, vec, atol=1e-10)
+    moved = ~tpl.part_mask(UNCLOTHED_PARTS, points=True)
+    rows = vtransf_rows(tpl, np.unique(tpl.faces[tpl.point_face[moved]]).astype(np.int64))
+    np.testing.assert_allclose(estimate_vtransf(posed, None, tpl, rows=rows),
+                               estimate_vtransf(posed, tpl.verts.astype(np.float32), tpl, rows=rows), atol=1e-6)
+    np.testing.assert_array_equal(estimate_vtransf(posed, None, tpl), estimate_vtransf(posed, tpl.verts, tpl))
