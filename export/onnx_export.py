@@ -171,8 +171,14 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                   fp16: bool = False, name: str | None = None, force: bool = False, frames: int = 4,
                   examples: int = 4, opset: int = DEFAULT_OPSET, exporter: str = "dynamo",
                   eval_json: str | Path | None = None, threads: int = 0, timing_runs: int = 5,
-                  time_variants: bool = True, log=None) -> dict:
+                  time_variants: bool = True, generated: dict[str, int] | None = None, log=None) -> dict:
     """Export a run folder to a bundle folder; returns the manifest.  See the module docstring.
+
+    ``generated``: {garment: points} the generator makes for a garment in this bundle instead of the
+    checkpoint's count (a multiple of the patch count K; the generator reads any grid).  The default
+    bundle's floor dress serves 24,576 rather than 32,768: the stable selection threw 29 % of the
+    32,768 away, and scored through the service the smaller count is closer to the scans
+    (docs/PERFORMANCE.md, round 7).
 
     Raises:
         ExportError: parity or a check failed (nothing written to ``out``).
@@ -191,8 +197,8 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
     tpl, cfg = ckpt["template"], ckpt["cfg"]
     garments = ckpt["garments"]
     names = [g["name"] for g in garments]
-    num_generated = [int(g["num_generated"]) for g in garments]
     K = model.cfg.generator.num_patches if model.generator is not None else 0
+    garments, changed = with_generated(garments, generated or {}, K)
     code_global = model.codes.global_codes.detach().numpy().astype(np.float32)
     code_local = model.codes.local_codes.detach().numpy().astype(np.float32)
     cut_maps = model.cut_labels.numpy().astype(np.uint8)
@@ -251,6 +257,7 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
             "normalisation": {"function": "drape.normalise.body_frame", "undo_yaw": True,
                               "note": "graphs take and give the normalised body frame"},
             "export": {"exporter": exporter, "torch_version": torch.__version__,
+                       **({"generated": changed} if changed else {}),
                        "onnx_version": __import__("onnx").__version__,
                        "created_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")},
         }
@@ -374,6 +381,44 @@ def _variant(vname, stage, files, fp32, frames, threads, timing_runs, time_it, w
     return res
 
 
+def with_generated(garments: list[dict], generated: dict[str, int], K: int) -> tuple[list[dict], dict]:
+    """The checkpoint's garment records with the generator point counts of ``generated`` ({name:
+    points}) -> (records, {name: {"checkpoint": old, "bundle": new}} of the changed ones).
+
+    Raises:
+        ValueError: an unknown garment, a model without a generator, or a count that is not a positive
+            multiple of the K patches.
+    """
+    names = [g["name"] for g in garments]
+    unknown = sorted(set(generated) - set(names))
+    if unknown:
+        raise ValueError(f"--generated: unknown garments {unknown}; the run has {names}")
+    if generated and not K:
+        raise ValueError("--generated: this model has no generator")
+    out, changed = [], {}
+    for g in garments:
+        n = generated.get(g["name"])
+        if n is None or int(n) == int(g["num_generated"]):
+            out.append(g)
+            continue
+        if isinstance(n, bool) or int(n) != n or n < K or n % K:
+            raise ValueError(f"--generated {g['name']}: points must be a positive multiple of the {K} patches, got {n}")
+        changed[g["name"]] = {"checkpoint": int(g["num_generated"]), "bundle": int(n)}
+        out.append({**g, "num_generated": int(n)})
+    return out, changed
+
+
+def parse_generated(items: list[str] | None) -> dict[str, int]:
+    """``["floor_dress=24576", ...]`` -> {name: points} (ValueError naming the bad item)."""
+    out = {}
+    for item in items or []:
+        name, sep, n = item.partition("=")
+        if not sep or not name or not n.strip().isdigit():
+            raise ValueError(f"--generated must be GARMENT=POINTS (e.g. floor_dress=24576), got {item!r}")
+        out[name.strip()] = int(n)
+    return out
+
+
 # ------------------------------------------------------------------------------------- cli
 
 
@@ -392,6 +437,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval", dest="eval_json", help="eval JSON of the run (default RUN/eval.json if present)")
     p.add_argument("--threads", type=int, default=0, help="torch and ONNX Runtime threads (default: theirs)")
     p.add_argument("--timing-runs", type=int, default=5, help="timed runs for a variant's speed ratio")
+    p.add_argument("--generated", action="append", metavar="GARMENT=POINTS",
+                   help="points the generator makes for a garment in this bundle (a multiple of its patch "
+                        "count; default: the checkpoint's); repeatable")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -404,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
         export_bundle(args.run, args.out, data=args.data, int8=args.int8, fp16=args.fp16, name=args.name,
                       force=args.force, frames=args.frames, examples=args.examples, opset=args.opset,
                       exporter=args.exporter, eval_json=args.eval_json, threads=args.threads,
-                      timing_runs=args.timing_runs)
+                      timing_runs=args.timing_runs, generated=parse_generated(args.generated))
     except (ExportError, FileExistsError, FileNotFoundError, ValueError) as e:
         print(f"drape export: {e}", file=sys.stderr)
         return 1

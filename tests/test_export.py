@@ -184,10 +184,35 @@ def test_existing_bundle_needs_force(smoke, run_folder, tmp_path):
     with pytest.raises(FileExistsError, match="--force"):
         onnx_export.export_bundle(run, out, exporter="torchscript", log=lambda m: None)
     assert (out / "keep").exists()
-    m = onnx_export.export_bundle(run, out, exporter="torchscript", force=True, frames=2, log=lambda m: None)
+    before = {g["name"]: g["num_generated"] for g in json.loads((smoke / "manifest.json").read_text())["garments"]}
+    K = json.loads((smoke / "manifest.json").read_text())["generator"]["patches"]
+    m = onnx_export.export_bundle(run, out, exporter="torchscript", force=True, frames=2, log=lambda m: None,
+                                  generated={"dress": 2 * K})
     assert not (out / "keep").exists() and Bundle.load(out).name == "b"
     # without --data: the examples are the canonical body at rest and turned + moved
     assert m["parity"]["source"].startswith("example bodies") and m["examples"]["count"] == 2
+    # --generated: the bundle's own generator count for a garment, parity checked on its grid
+    counts = {g["name"]: g["num_generated"] for g in m["garments"]}
+    assert counts == {**before, "dress": 2 * K} and m["parity"]["passed"]
+    assert m["export"]["generated"] == {"dress": {"checkpoint": before["dress"], "bundle": 2 * K}}
+    assert Bundle.load(out).garment("dress").num_generated == 2 * K
+
+
+def test_generated_counts_are_checked():
+    recs = [{"name": "dress", "num_generated": 64}, {"name": "skirt", "num_generated": 32}]
+    out, changed = onnx_export.with_generated(recs, {"dress": 48, "skirt": 32}, 8)
+    assert [g["num_generated"] for g in out] == [48, 32] and changed == {"dress": {"checkpoint": 64, "bundle": 48}}
+    assert recs[0]["num_generated"] == 64  # the checkpoint's records are not changed
+    for bad, msg in (({"coat": 8}, "unknown garments"), ({"dress": 12}, "multiple of the 8"),
+                     ({"dress": 0}, "multiple of the 8")):
+        with pytest.raises(ValueError, match=msg):
+            onnx_export.with_generated(recs, bad, 8)
+    with pytest.raises(ValueError, match="no generator"):
+        onnx_export.with_generated(recs, {"dress": 8}, 0)
+    assert onnx_export.parse_generated(["dress=48", " skirt = 16"]) == {"dress": 48, "skirt": 16}
+    for bad in ("dress", "dress=", "=8", "dress=-8", "dress=1.5"):
+        with pytest.raises(ValueError, match="GARMENT=POINTS"):
+            onnx_export.parse_generated([bad])
 
 
 @pytest.mark.slow
