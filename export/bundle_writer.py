@@ -27,8 +27,20 @@ def staging_dir(out: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
 
 
+def _folder_mode() -> int:
+    """The mode a plain ``mkdir`` gives under the process umask (mkdtemp's folders are 0700)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o777 & ~mask
+
+
 def publish(staging: Path, out: Path, force: bool = False) -> Path:
-    """Move a complete bundle folder into place; with ``force`` an existing ``out`` is replaced."""
+    """Move a complete bundle folder into place; with ``force`` an existing ``out`` is replaced.
+
+    The folder gets a plain folder's mode first: a bundle mounted into the image is read by its
+    ``drape`` user (uid 10001), which the staging folder's 0700 (``tempfile.mkdtemp``) would keep out.
+    """
+    os.chmod(staging, _folder_mode())
     if out.exists():
         if not force:
             raise FileExistsError(f"{out} exists; pass --force to replace it")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,10 @@ def test_existing_bundle_needs_force(smoke, run_folder, tmp_path):
     assert counts == {**before, "dress": 2 * K} and m["parity"]["passed"]
     assert m["export"]["generated"] == {"dress": {"checkpoint": before["dress"], "bundle": 2 * K}}
     assert Bundle.load(out).garment("dress").num_generated == 2 * K
+    # a plain folder's mode, not the staging folder's 0700: the image's drape user reads a mounted bundle
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask
 
 
 def test_generated_counts_are_checked():
