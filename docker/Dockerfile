@@ -1,7 +1,7 @@
 # drape serving image (docs/DEPLOY.md).  Build from the repository root:
 #
-#   docker build -f docker/Dockerfile -t drape .                          # CPU, ONNX Runtime
-#   docker build -f docker/Dockerfile --build-arg OPENVINO=1 -t drape .   # + OpenVINO (x86; DRAPE_BACKEND=openvino)
+#   docker build -f docker/Dockerfile -t drape .                          # CPU: ONNX Runtime, + OpenVINO on x86
+#   docker build -f docker/Dockerfile --build-arg OPENVINO=0 -t drape .   # ONNX Runtime only (~230 MB smaller)
 #   docker build -f docker/Dockerfile --target gpu -t drape:gpu .         # onnxruntime-gpu (CUDA 12 / cuDNN 9 wheels)
 #
 # BASE_IMAGE must provide Python 3.11 with `venv` (the official slim image does; `make docker-test`
@@ -11,7 +11,10 @@ ARG BASE_IMAGE=python:3.11-slim
 
 # ---------------------------------------------------------------------------------------------- build
 FROM ${BASE_IMAGE} AS build
-ARG OPENVINO=0
+# OPENVINO: auto (default) installs the openvino extra on x86_64, where DRAPE_BACKEND=auto then picks it
+# (bf16 on AMX / AVX512-BF16 CPUs: ~2x the frames a second of ONNX Runtime fp32, docs/PERFORMANCE.md);
+# 1 always, 0 never (ONNX Runtime, the portable path).
+ARG OPENVINO=auto
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
 # fpsample 1.0.2 is an sdist only (a C++ extension): a compiler, and Python's headers where the base
 # lacks them (Debian's python3 without -dev).  They stay in this stage; the runtime gets the venv only.
@@ -28,7 +31,7 @@ COPY service/ service/
 # Only drape/ and service/ are copied, so the wheel holds the serving code and nothing of models/ or export/.
 # websockets: uvicorn serves the /v1/stream WebSocket only with a WebSocket library installed, and
 # the base set of pyproject.toml has none (pinned by constraints.txt like the rest).
-RUN if [ "$OPENVINO" = "1" ]; then extra='[openvino]'; else extra=''; fi \
+RUN extra=''; if [ "$OPENVINO" = "1" ] || { [ "$OPENVINO" = "auto" ] && [ "$(uname -m)" = "x86_64" ]; }; then extra='[openvino]'; fi \
  && /opt/venv/bin/pip install -c constraints.txt ".${extra}" websockets \
  && /opt/venv/bin/python -c "import websockets" \
  && /opt/venv/bin/python -c "import sys, service.app; assert 'torch' not in sys.modules" \

@@ -9,7 +9,7 @@ services:
       target: runtime
       args:
         BASE_IMAGE: ${DRAPE_BASE_IMAGE:-python:3.11-slim}
-        OPENVINO: ${DRAPE_OPENVINO:-0}
+        OPENVINO: ${DRAPE_OPENVINO:-auto}       # auto: + OpenVINO on x86 (the fast path); 0: ONNX Runtime only
     image: ${DRAPE_IMAGE:-drape:latest}
     # No host port: with several replicas only nginx is published.
     expose:

@@ -107,13 +107,56 @@ def test_image_config(image):
     assert "DRAPE_BUNDLE=/opt/drape/bundles/default" in cfg["Env"]
     r = docker("run", "--rm", "--network", "host", "--entrypoint", "python3", image, "-c",
                "import os, importlib.util as u; print(os.getuid(), u.find_spec('torch') is None, "
-               "u.find_spec('models') is None, u.find_spec('onnxruntime') is not None)")
-    assert r.stdout.split() == ["10001", "True", "True", "True"], r.stdout
+               "u.find_spec('models') is None, u.find_spec('onnxruntime') is not None, "
+               "u.find_spec('openvino') is not None)")
+    # OPENVINO=auto (the default build): the openvino extra on x86_64, the fast path there
+    assert r.stdout.split() == ["10001", "True", "True", "True", str(X86)], r.stdout
+
+
+X86 = os.uname().machine == "x86_64"
+
+
+def test_default_container_serves_the_fast_path_close_to_fp32(image):
+    """At its defaults the image runs OpenVINO on x86 (bf16 where the CPU has it: the image sees the
+    host's CPU), and its answer stays within bf16's error of the fp32 golden file: the same points
+    in the same order, a mean displacement under 2 mm and 99 % of the points within 1 cm."""
+    from service.backends import cpu_has_bf16
+    from tests.deploy_checks import oip_binary_outputs, oip_binary_request
+    from tests.test_service_golden import GOLDEN
+
+    port = free_port()
+    name = _run("drape-t-default", port)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        _wait_ready(url + "/readyz", container=name)
+        backend = httpx.get(url + "/v1/model", timeout=10).json()["backend"]
+        if X86:
+            assert backend["name"] == "openvino", backend
+            assert backend["precision"] == ("bf16" if cpu_has_bf16() else "fp32"), backend
+        ex_name = httpx.get(url + "/v1/examples", timeout=10).json()["examples"][0]
+        ex = httpx.get(url + f"/v1/examples/{ex_name}", timeout=10).json()
+        body, headers = oip_binary_request(np.asarray(ex["vertices"], np.float32),
+                                           np.asarray(ex["canonical_vertices"], np.float32)
+                                           if ex.get("canonical_vertices") is not None else None, ex.get("garment"))
+        r = httpx.post(url + "/v2/models/drape/infer", content=body, headers=headers, timeout=120)
+        assert r.status_code == 200, r.text[:300]
+        out = oip_binary_outputs(r)
+        with np.load(GOLDEN / f"default_{ex_name}.npz") as g:
+            ref = g["points"]
+            assert out["points"].shape == ref.shape and np.array_equal(out["labels"], g["labels"])
+        d = np.linalg.norm(out["points"] - ref, axis=1)
+        _report(default_backend=backend["name"], default_precision=backend["precision"],
+                default_vs_fp32_mean_mm=round(float(d.mean()) * 1e3, 3),
+                default_vs_fp32_p99_mm=round(float(np.quantile(d, 0.99)) * 1e3, 3))
+        assert d.mean() < 2e-3 and np.quantile(d, 0.99) < 1e-2, (d.mean(), np.quantile(d, 0.99), d.max())
+    finally:
+        _rm(name)
 
 
 def test_container_healthy_and_golden_over_binary_http(image):
     port = free_port()
-    name = _run("drape-t-run", port)
+    # the golden file is the fp32 reference (DRAPE_PRECISION=auto is bf16 in the OpenVINO image on AMX)
+    name = _run("drape-t-run", port, env={"DRAPE_PRECISION": "fp32"})
     try:
         t0 = time.time()
         ready = _wait_ready(f"http://127.0.0.1:{port}/readyz", container=name)
