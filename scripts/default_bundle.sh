@@ -19,7 +19,8 @@
 #    files are regenerated.
 #
 # Environment: PRESET (realtime), DATA (data/synth), RUNS (runs), EVERY (every n-th test frame
-# scored, default 3), DEVICE (cpu), INSTALL (0).
+# scored, default 3), DEVICE (cpu), INSTALL (0), GENERATED (the hybrid bundle's `drape export
+# --generated`, default floor_dress=24576: docs/PERFORMANCE.md round 7; empty for the checkpoint's).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${1:-3200}
@@ -57,7 +58,9 @@ evals=()
 for v in "${VARIANTS[@]}"; do
   $DRAPE train --plot --out "$RUNS/$v"
   name=$([ "$v" = hybrid ] && echo default || echo "$v")
-  $DRAPE export "$RUNS/$v" --data "$DATA" --out "$RUNS/$v/bundle" --int8 --force --name "$name"
+  gen=()
+  if [ "$v" = hybrid ] && [ -n "${GENERATED-floor_dress=24576}" ]; then gen=(--generated "${GENERATED-floor_dress=24576}"); fi
+  $DRAPE export "$RUNS/$v" --data "$DATA" --out "$RUNS/$v/bundle" --int8 --force --name "$name" "${gen[@]}"
   $PY -m export.rewrite "$RUNS/$v/bundle"
   $DRAPE eval --bundle "$RUNS/$v/bundle" --data "$DATA" --every "$EVERY" --json "$RUNS/$v/served.json" --quiet \
     --render "docs/img/served/$v"
