@@ -282,7 +282,7 @@ paths:
                   precision: fp32
                   graph_set: fp32
                   concurrent: true
-                  coverage: false
+                  coverage: stable
                   patches: 8
                 backends_available:
                   cpu: true
@@ -468,6 +468,7 @@ paths:
               example:
                 num_points: 3
                 merged_points: 49311
+                coverage_points: 0
                 garment: knee_skirt
                 selection: stable
                 points:
@@ -537,6 +538,11 @@ paths:
               schema:
                 type: string
               description: points per frame (comma-separated for a batch)
+            X-Drape-Coverage-Points:
+              schema:
+                type: string
+              description: 'per frame, how many of the last points are the coverage rule''s (DRAPE_COVERAGE=stable):
+                the points before them are the selection, same index same point from frame to frame'
             X-Drape-Layout:
               schema:
                 type: string
@@ -703,6 +709,7 @@ paths:
                 frames:
                 - num_points: 3
                   merged_points: 49311
+                  coverage_points: 0
                   garment: knee_skirt
                   selection: stable
                   points:
@@ -771,6 +778,11 @@ paths:
               schema:
                 type: string
               description: points per frame (comma-separated for a batch)
+            X-Drape-Coverage-Points:
+              schema:
+                type: string
+              description: 'per frame, how many of the last points are the coverage rule''s (DRAPE_COVERAGE=stable):
+                the points before them are the selection, same index same point from frame to frame'
             X-Drape-Layout:
               schema:
                 type: string
@@ -1574,6 +1586,13 @@ components:
           description: points before selection
           title: Merged Points
           type: integer
+        coverage_points:
+          default: 0
+          description: 'the last coverage_points points are the per-frame coverage rule''s (DRAPE_COVERAGE=stable,
+            the default): loose-region body points the garment leaves bare this frame, label 1; the num_points -
+            coverage_points before them are the selection, in its order'
+          title: Coverage Points
+          type: integer
         garment:
           title: Garment
           type: string
@@ -2089,7 +2108,7 @@ components:
         bundle: models/bundles/default
         engine:
           concurrent: true
-          coverage: false
+          coverage: stable
           graph_set: fp32
           patches: 8
           precision: fp32

@@ -56,8 +56,13 @@ def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
         return np.zeros(0, bool)
     if len(gen_pts) == 0:
         return np.ones(len(cand), bool)
-    d, i = cKDTree(gen_pts).query(cand, k=1, workers=1)
-    behind = np.einsum("ij,ij->i", cand - gen_pts[i], gen_nrm[i]) < 0
+    # only neighbours nearer than behind_max matter: the search stops there (d = inf beyond, which
+    # is uncovered either way), several times faster for the candidates far from the garment
+    tree = cKDTree(gen_pts, balanced_tree=False, compact_nodes=False)  # built per frame: the faster build
+    d, i = tree.query(cand, k=1, workers=1, distance_upper_bound=rule.behind_max)
+    near = np.flatnonzero(np.isfinite(d))
+    behind = np.zeros(len(cand), bool)
+    behind[near] = np.einsum("ij,ij->i", cand[near] - gen_pts[i[near]], gen_nrm[i[near]]) < 0
     return (d > rule.margin) & ~(behind & (d < rule.behind_max))
 
 
@@ -79,9 +84,11 @@ def inside_body(gen_pts: np.ndarray, body_pts: np.ndarray, body_nrm: np.ndarray,
     """(G,) bool: generated points deeper than ``rule.depth`` behind the nearest body point's surface."""
     if len(gen_pts) == 0 or len(body_pts) == 0:
         return np.zeros(len(gen_pts), bool)
-    d, i = cKDTree(body_pts).query(gen_pts, k=1, workers=1)
-    signed = np.einsum("ij,ij->i", gen_pts - body_pts[i], body_nrm[i])
-    return (signed < -rule.depth) & (d < rule.reach)
+    d, i = cKDTree(body_pts).query(gen_pts, k=1, workers=1, distance_upper_bound=rule.reach)  # inf beyond
+    near = np.flatnonzero(np.isfinite(d))
+    out = np.zeros(len(gen_pts), bool)
+    out[near] = np.einsum("ij,ij->i", gen_pts[near] - body_pts[i[near]], body_nrm[i[near]]) < -rule.depth
+    return out
 
 
 def inside_body_reference(gen_pts, body_pts, body_nrm, rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:

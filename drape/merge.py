@@ -185,7 +185,8 @@ def served_set(cut_map: np.ndarray, num_generated: int, variant: str = "hybrid",
 
 def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: ServedSet,
                  gen_points: np.ndarray | None = None, gen_normals: np.ndarray | None = None,
-                 extra: tuple[np.ndarray, np.ndarray] | None = None, gen_keep: np.ndarray | None = None) -> Merged:
+                 extra: tuple[np.ndarray, np.ndarray] | None = None, gen_keep: np.ndarray | None = None,
+                 extra_last: bool = False) -> Merged:
     """One frame's served cloud from the decoder's rows for ``served.body_idx`` and the generator.
 
     Equal to ``merge(...)`` followed by ``take(selected)`` on the full outputs (tested), without
@@ -197,6 +198,9 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
         extra: (points (E, 3), normals (E, 3)) region-2 body points the per-frame coverage keeps
             (:mod:`drape.coverage`), appended after the served body points as deformed points.
         gen_keep: (G',) bool over the served generated rows: False drops a point (inside the body).
+        extra_last: put ``extra`` after the generated points instead: the served set's points come
+            first in their own order, so a stable subset keeps its indices (the service's ``stable``
+            coverage mode).
     """
     Q = len(served.body_idx)
     if body_points.shape != (Q, 3) or body_normals.shape != (Q, 3):
@@ -205,7 +209,8 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
     pts = [np.asarray(body_points, np.float32)]
     nml = [np.asarray(body_normals, np.float32)]
     lab = [served.body_labels]
-    if extra is not None and len(extra[0]):
+    tail = extra is not None and len(extra[0]) and extra_last
+    if extra is not None and len(extra[0]) and not extra_last:
         pts.append(np.asarray(extra[0], np.float32))
         nml.append(np.asarray(extra[1], np.float32))
         lab.append(np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))
@@ -221,6 +226,10 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
         pts.append(np.asarray(gen_points, np.float32))
         nml.append(np.asarray(gen_normals, np.float32))
         lab.append(np.full(len(gen_points), LABEL_GENERATED, np.uint8))
+    if tail:
+        pts.append(np.asarray(extra[0], np.float32))
+        nml.append(np.asarray(extra[1], np.float32))
+        lab.append(np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))
     return Merged(np.concatenate(pts), np.concatenate(nml), np.concatenate(lab))
 
 

@@ -689,8 +689,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 r = c0.post("/v1/clothe", params={"selection": sel}, content=np.ascontiguousarray(x, "<f4").tobytes(),
                             headers={"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"})
                 r.raise_for_status()
-                p = decode_octet(r.content, int(r.headers["x-drape-points"]))[0]
-                pts.append(body_frame(x, tpl_b.template).to_local(p))
+                n = int(r.headers["x-drape-points"])
+                p = decode_octet(r.content, n)[0][:n - int(r.headers.get("x-drape-coverage-points", 0))]
+                pts.append(body_frame(x, tpl_b.template).to_local(p))  # the selection (the coverage points vary)
             coh[f"{sel}_mm"] = round(1e3 * frame_jitter(pts), 3)
         coh["frames"] = len(frames)
         coh["note"] = "mean frame-to-frame displacement of same-index points in the body frame (root and yaw removed)"

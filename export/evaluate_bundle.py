@@ -5,7 +5,8 @@ What a user receives is what is scored: each test frame's posed vertices (world 
 estimated from the vertices (the frame's own vtransf is not given), the graphs, the merge, the
 service's default selection and point count -- with the body's rest vertices as
 ``canonical_vertices`` (what a client that knows its body sends).  The per-frame coverage rule is
-on unless ``--no-coverage``.  Metrics (:mod:`drape.metrics`) are computed on every returned
+on as trained (``--coverage on``, the default), or as the service serves it by default
+(``--coverage stable``), or off (``--no-coverage``).  Metrics (:mod:`drape.metrics`) are computed on every returned
 point, per garment, overall and per motion class.
 """
 
@@ -30,7 +31,7 @@ def _frames(data: Path, split: str, garments: list[str], every: int, max_frames:
 
 
 def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", garments: list[str] | None = None,
-                    num_points: int | None = -1, selection: str = "stable", coverage: bool = True,
+                    num_points: int | None = -1, selection: str = "stable", coverage: bool | str = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
                     progress: bool = True, render_dir: str | Path | None = None,
                     fixed_points: str = "surface") -> dict:
@@ -49,6 +50,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     data = Path(data)
     b = Bundle.load(bundle)
     engine = Engine(b, create_backend(backend, threads), coverage=coverage, fixed_points=fixed_points)
+    coverage = engine.coverage  # "on" / "stable" / "off" in the results
     names = engine.names
     wanted = garments or [g for g in names if (data / g / split).is_dir()]
     missing = set(wanted) - set(names)

@@ -115,7 +115,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", nargs="?", help="run folder (checkpoint.pt); or --bundle")
     p.add_argument("--bundle", help="score an exported bundle through the service's engine instead "
                                     "(export/evaluate_bundle.py): what a user receives")
-    p.add_argument("--no-coverage", action="store_true", help="--bundle: without the per-frame coverage rule")
+    p.add_argument("--no-coverage", action="store_true", help="--bundle: without the per-frame coverage rule "
+                                                                 "(= --coverage off)")
+    p.add_argument("--coverage", choices=("on", "stable", "off"), default="on",
+                   help="--bundle: the coverage rule as trained (on, default), the service's default (stable: "
+                        "the selection's points first, then the uncovered ones), or off")
     p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
     p.add_argument("--fixed-points", default="surface", choices=("surface", "decoder"),
                    help="--bundle: the head, hands and feet as the posed surface (the service's default) or decoded")
@@ -141,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
 
         res = evaluate_bundle(args.bundle, args.data, args.split, args.garments,
                               -1 if args.num_points is None else args.num_points, args.selection,
-                              coverage=not args.no_coverage, every=args.every, max_frames=args.max_frames,
+                              coverage="off" if args.no_coverage else args.coverage, every=args.every,
+                              max_frames=args.max_frames,
                               fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
                               render_dir=args.render)
         print_table(res)

@@ -55,7 +55,7 @@ from .state import ServiceState, load, warm_up
 
 __all__ = ["API_VERSION", "create_app", "openapi_document", "write_openapi"]
 log = logging.getLogger("drape.service")
-EXPOSE_HEADERS = ["X-Drape-Points", "X-Drape-Layout", "X-Drape-Frames", "X-Drape-Garment", "X-Request-ID",
+EXPOSE_HEADERS = ["X-Drape-Points", "X-Drape-Coverage-Points", "X-Drape-Layout", "X-Drape-Frames", "X-Drape-Garment", "X-Request-ID",
                   "Server-Timing", "Inference-Header-Content-Length"]
 
 

@@ -198,7 +198,7 @@ def jitter(c: DrapeClient, garment: str, num_points, frames: int, bundle: str | 
         for x in seq:
             cloud = c.clothe(x, garment=garment, selection=sel,
                              num_points=num_points if num_points is not None else "default")
-            clouds.append(cloud.points)
+            clouds.append(cloud.points[:cloud.selected])  # the coverage points vary per frame
         res[f"{sel}_mm"] = round(1e3 * frame_jitter(clouds), 2)
     return res
 

@@ -40,16 +40,23 @@ class DrapeError(RuntimeError):
 @dataclass
 class PointCloud:
     """A clothed body: points (N, 3) float32, normals (N, 3) float32, labels (N,) uint8
-    (0 unclothed, 1 deformed, 2 generated)."""
+    (0 unclothed, 1 deformed, 2 generated).  The last ``coverage_points`` are the per-frame coverage
+    rule's (their number varies from frame to frame); :attr:`selected` are the points before them."""
 
     points: np.ndarray
     normals: np.ndarray
     labels: np.ndarray
     frame_id: int | None = None
     info: dict = field(default_factory=dict)
+    coverage_points: int = 0
 
     def __len__(self) -> int:
         return len(self.points)
+
+    @property
+    def selected(self) -> int:
+        """How many leading points are the selection (same index, same point from frame to frame)."""
+        return len(self.points) - self.coverage_points
 
 
 def _raise_for(r: httpx.Response) -> None:
@@ -127,7 +134,8 @@ class DrapeClient:
             n = int(r.headers["X-Drape-Points"])
             p, q, lab = fm.decode_octet(r.content, n)
             return PointCloud(p.copy(), q.copy(), lab.copy(), info={"garment": r.headers.get("X-Drape-Garment"),
-                                                                    "server_timing": r.headers.get("Server-Timing")})
+                                                                    "server_timing": r.headers.get("Server-Timing")},
+                              coverage_points=int(r.headers.get("X-Drape-Coverage-Points", 0)))
         body = self._frame_json(vertices, garment, num_points, selection, canonical_vertices, vtransf, pose)
         r = self.http.post("/v1/clothe", json=body, headers={"Accept": fm.JSON})
         _raise_for(r)
@@ -156,7 +164,7 @@ class DrapeClient:
     def _cloud(d: dict) -> PointCloud:
         info = {k: v for k, v in d.items() if k not in ("points", "normals", "labels")}
         return PointCloud(np.asarray(d["points"], np.float32).reshape(-1, 3), np.asarray(d["normals"], np.float32).reshape(-1, 3),
-                          np.asarray(d["labels"], np.uint8), info=info)
+                          np.asarray(d["labels"], np.uint8), info=info, coverage_points=int(d.get("coverage_points", 0)))
 
     def clothe_batch(self, frames: list[np.ndarray], garment=None, num_points: int | None | str = "default",
                      selection: str | None = None, binary: bool = True) -> list[PointCloud]:
@@ -169,9 +177,11 @@ class DrapeClient:
                                content=body, headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
             _raise_for(r)
             out, off = [], 0
-            for n in (int(x) for x in r.headers["X-Drape-Points"].split(",")):
+            counts = [int(x) for x in r.headers["X-Drape-Points"].split(",")]
+            tails = [int(x) for x in r.headers.get("X-Drape-Coverage-Points", ",".join("0" * len(counts))).split(",")]
+            for n, tail in zip(counts, tails):
                 p, q, lab = fm.decode_octet(r.content[off:off + 25 * n], n)
-                out.append(PointCloud(p.copy(), q.copy(), lab.copy()))
+                out.append(PointCloud(p.copy(), q.copy(), lab.copy(), coverage_points=tail))
                 off += 25 * n
             return out
         body = {"frames": [self._frame_json(f, None, "default", None) for f in frames],
@@ -243,9 +253,9 @@ class Stream:
         while True:
             msg = self.ws.recv()
             if isinstance(msg, (bytes, bytearray)):
-                rid, p, q, lab, _ = fm.ws_decode_response(bytes(msg))
+                rid, p, q, lab, flags = fm.ws_decode_response(bytes(msg))
                 if rid == fid:
-                    return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid)
+                    return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid, coverage_points=flags >> 8)
                 continue
             d = json.loads(msg)
             if d.get("type") == "error" and d.get("frame_id") in (fid, None):

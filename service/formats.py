@@ -31,7 +31,9 @@ offset   type   field
 0        4s     magic: ``DRQ1`` (client -> server) / ``DRR1`` (server -> client)
 4        u32    frame id (echoed back)
 8        u32    count: vertices V (request) / points N (response)
-12       u32    flags (request: 0; response: bit 0 = stable selection)
+12       u32    flags (request: 0; response: bit 0 = stable selection, bits 8-31 = how many of
+                the last points are the per-frame coverage rule's: the points before them are
+                the selection)
 16       ...    request: float32 (V, 3); response: the octet-stream layout above
 =======  =====  =============================================================
 """
@@ -385,8 +387,10 @@ def ws_encode_request(frame_id: int, vertices: np.ndarray) -> bytes:
     return WS_HEADER.pack(WS_REQUEST_MAGIC, frame_id, len(vertices), 0) + _c(vertices, "f4").tobytes()
 
 
-def ws_encode_response(frame_id: int, points, normals, labels, stable: bool) -> bytes:
-    return b"".join((WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable)),
+def ws_encode_response(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0) -> bytes:
+    if not 0 <= coverage_points <= min(len(points), (1 << 24) - 1):
+        raise ValueError(f"coverage_points must be in 0..{min(len(points), (1 << 24) - 1)}, got {coverage_points}")
+    return b"".join((WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable) | (coverage_points << 8)),
                      octet_body(points, normals, labels)))
 
 

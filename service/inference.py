@@ -166,10 +166,31 @@ class FrameOutput:
     timings_ms: dict[str, float]
     garment: str
     selection: str
+    #: the last ``coverage_points`` points are the ``stable`` coverage mode's (label deformed); the
+    #: ones before them are the selection, in its order
+    coverage_points: int = 0
 
 
 #: how the engine serves the never-clothed body points (Engine's ``fixed_points``)
 FIXED_POINTS = ("surface", "decoder")
+#: the per-frame coverage rule's modes (Engine's ``coverage``)
+COVERAGE = ("off", "on", "stable")
+#: region-2 candidates the ``stable`` coverage mode tests per frame at most (every k-th one): a
+#: KD-tree query costs ~0.9 us a point here, so the test stays at ~3 ms beside the decoder; the kept
+#: points are then ~2 cm apart on a leg (the floor dress: every 10th), under the 3 cm of the leg-hole check
+COVERAGE_CANDIDATES = 2048
+#: ... against every k-th served generated point (the garment's points are ~1 cm apart, against the
+#: rule's 3 cm margin): half the KD-tree to build each frame
+COVERAGE_GEN_STRIDE = 2
+
+
+def coverage_mode(value) -> str:
+    """``coverage`` as one of :data:`COVERAGE` (booleans: True = "on", False = "off")."""
+    if isinstance(value, (bool, np.bool_)):
+        return "on" if value else "off"
+    if value not in COVERAGE:
+        raise ValueError(f"coverage must be one of {', '.join(COVERAGE)} (or a bool), got {value!r}")
+    return str(value)
 
 
 def row_bucket(n: int, steps: int = 8) -> int:
@@ -201,9 +222,17 @@ class Engine:
             (docs/PERFORMANCE.md, round 3); the split decoder took ONNX Runtime's concurrent frame
             from 91 to 71 ms (round 4).
             The service turns it on when it has 2 or more threads (``DRAPE_CONCURRENT=auto``).
-        coverage: apply the per-frame coverage rule (:mod:`drape.coverage`): uncovered region-2
-            body points are decoded and appended (label deformed), generated points inside the
-            posed body are dropped.  ``drape eval --bundle`` scores with it on.
+        coverage: the per-frame coverage rule (:mod:`drape.coverage`), one of :data:`COVERAGE`
+            (True / False read as ``"on"`` / ``"off"``):
+            ``"on"``: the rule as training sees it: uncovered region-2 body points are decoded and
+            placed after the served body points (label deformed), generated points inside the posed
+            body are dropped; ``drape eval --bundle`` scores with it.
+            ``"stable"`` (the service's default): the served points first, exactly the stable subset
+            in its order (so its indices hold every frame), then the uncovered region-2 points of at
+            most :data:`COVERAGE_CANDIDATES` candidates, tested against every
+            :data:`COVERAGE_GEN_STRIDE`-th served generated point; nothing is dropped.  The test runs in the
+            generator's thread right after the generator, beside the shape decoder, so only the
+            extra points' decoding is added to the frame.
         fixed_points: the body points of the never-clothed parts (head, hands, feet:
             :data:`drape.template.UNCLOTHED_PARTS`, the model's ``point_free`` mask, whose offset the
             shape decoder zeroes by construction): ``"surface"`` (default) serves them as the posed
@@ -215,13 +244,13 @@ class Engine:
 
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
-                 stable_cache: int = 64, concurrent: bool = False, coverage: bool = False,
+                 stable_cache: int = 64, concurrent: bool = False, coverage: bool | str = False,
                  fixed_points: str = "surface"):
         if fixed_points not in FIXED_POINTS:
             raise ValueError(f"fixed_points must be one of {FIXED_POINTS}, got {fixed_points!r}")
         self.fixed_points = fixed_points
         self.data = data
-        self.coverage = bool(coverage)
+        self.coverage = coverage_mode(coverage)
         self.tpl = data.template
         self.backend = backend
         self.observe = observe or (lambda stage, s: None)
@@ -454,10 +483,18 @@ class Engine:
             idx = self.stable.get(key, lambda: self._rest_points(g, canonical), n)
         return (key, n), idx
 
-    def _generate(self, cano, posed, cg, garments, timings) -> tuple[list, list]:
+    def _generate(self, cano, posed, cg, garments, timings, served: list | None = None,
+                  feeds: dict | None = None, ready: threading.Event | None = None) -> tuple[list, list, list]:
+        """The generator's points and normals per frame, and with ``served`` (the ``stable``
+        coverage mode) each frame's extra points: the uncovered region-2 body points
+        (:meth:`_uncovered_ids`), tested here in the generator's thread as soon as its points
+        exist, then decoded here too once ``ready`` says ``feeds`` has the pose code and vtransf
+        (the calling thread is decoding the served points meanwhile) -> [(points, normals) or None]
+        (a decoder of all points, older bundles: the ids, whose rows the caller takes from its output)."""
         B = len(garments)
         gen_pts: list = [None] * B
         gen_nml: list = [None] * B
+        extra: list = [None] * B
         if "generator" in self.sessions and self.variant != "deform-only":
             by_m: dict[int, list[int]] = {}
             for i, g in enumerate(garments):
@@ -468,10 +505,23 @@ class Engine:
                 out = self._timed(timings, "generator", self.sessions["generator"].run, sub)
                 for j, i in enumerate(rows):
                     gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
-        return gen_pts, gen_nml
+        if served is not None:
+            for i, (g, s) in enumerate(zip(garments, served)):
+                if gen_pts[i] is None:
+                    continue
+                ids = self._timed(timings, "coverage", self._uncovered_ids, posed[i], g, s, gen_pts[i], gen_nml[i])
+                if len(ids) and not self.gathers:  # a decoder of all points: the rows are taken from it
+                    extra[i] = ids
+                elif len(ids):
+                    if ready is not None:
+                        ready.wait()
+                    dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings)
+                    extra[i] = (dec["points"][0], dec["normals"][0])
+        return gen_pts, gen_nml, extra
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
-                 served: list[ServedSet], timings: dict, coverage: bool = True) -> list[Merged]:
+                 served: list[ServedSet], timings: dict, coverage: bool = True,
+                 tails: list | None = None) -> list[Merged]:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
 
         ``vt`` is the (B, V, 3, 3) array or a zero-argument callable that makes it: it is called
@@ -484,15 +534,22 @@ class Engine:
         gen_timings: dict = {}
         pose_timings: dict = {}
         feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
+        mode = self.coverage if coverage and self.variant == "hybrid" else "off"
+        # the stable mode's test and its points' decoding beside the served points' decoding
+        tail = served if mode == "stable" else None
+        ready = threading.Event()  # feeds has pose_code and vtransf (set in any case: no waiting forever)
         job = pose_job = None
-        if self._pool is not None:
-            job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings)
-            pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
-        feeds["vtransf"] = vt() if callable(vt) else vt
-        if pose_job is not None:
-            feeds["pose_code"] = pose_job.result()
-        else:
-            feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", self._encode, feeds)
+        try:
+            if self._pool is not None:
+                job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready)
+                pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
+            feeds["vtransf"] = vt() if callable(vt) else vt
+            if pose_job is not None:
+                feeds["pose_code"] = pose_job.result()
+            else:
+                feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", self._encode, feeds)
+        finally:
+            ready.set()
         timings.update(pose_timings)
         body: list = [None] * len(garments)
         if self.gathers:
@@ -510,19 +567,25 @@ class Engine:
                 body[i] = (dec["points"][i][s.body_idx], dec["normals"][i][s.body_idx])
                 self._surface_rows(feeds["posed_verts"][i:i + 1], s.body_idx, body[i], timings)
         if job is not None:
-            gen_pts, gen_nml = job.result()
+            gen_pts, gen_nml, tail_extra = job.result()
         else:
-            gen_pts, gen_nml = self._generate(cano, posed, cg, garments, gen_timings)
+            gen_pts, gen_nml, tail_extra = self._generate(cano, posed, cg, garments, gen_timings, tail, feeds)
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
         t0 = time.perf_counter()
         extra: list = [None] * len(garments)
         keep: list = [None] * len(garments)
-        if coverage and self.coverage and self.variant == "hybrid":
+        if mode == "on":
             for i, (g, s) in enumerate(zip(garments, served)):
                 if gen_pts[i] is not None:
                     extra[i], keep[i] = self._coverage(feeds, i, g, s, gen_pts[i], gen_nml[i], timings)
-        res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i], extra[i], keep[i])
+        elif mode == "stable":
+            extra = tail_extra
+            if not self.gathers:
+                extra = [None if e is None else (dec["points"][i][e], dec["normals"][i][e]) for i, e in enumerate(extra)]
+            if tails is not None:
+                tails[:] = [0 if e is None else len(e[0]) for e in extra]
+        res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i], extra[i], keep[i], extra_last=mode == "stable")
                for i, (b, s) in enumerate(zip(body, served))]
         dt = time.perf_counter() - t0
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
@@ -663,14 +726,29 @@ class Engine:
         self.observe("coverage", dt)
         return extra, keep
 
-    def _candidates(self, g: Garment, s: ServedSet) -> np.ndarray:
-        """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached)."""
-        key = ("candidates", g.key, len(s))
+    def _uncovered_ids(self, posed: np.ndarray, g: Garment, s: ServedSet, gen_pts: np.ndarray,
+                       gen_nml: np.ndarray) -> np.ndarray:
+        """The ``stable`` coverage mode's test for one frame: (E,) int64 region-2 body points (of at most
+        :data:`COVERAGE_CANDIDATES` candidates) that the served generated points (every
+        :data:`COVERAGE_GEN_STRIDE`-th of ``gen_pts`` (G, 3) + normals) do not cover
+        (:func:`drape.coverage.uncovered`, on the naked posed body (V, 3))."""
+        rows = np.arange(len(gen_pts)) if s.gen_rows is None else s.gen_rows
+        rows = rows[::COVERAGE_GEN_STRIDE]
+        cand = self._candidates(g, s, COVERAGE_CANDIDATES)
+        return cand[uncovered(self.tpl.points_on(posed, ids=cand), np.take(gen_pts, rows, axis=0),
+                              np.take(gen_nml, rows, axis=0))]
+
+    def _candidates(self, g: Garment, s: ServedSet, limit: int | None = None) -> np.ndarray:
+        """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached):
+        every k-th, k so that their density matches the served set's, and (``limit``) at most that many."""
+        key = ("candidates", g.key, len(s), limit)
         c = self._served.get(key)
         if c is None:
             region2 = np.flatnonzero(np.asarray(g.cut_map) == 2).astype(np.int64)
             total = merged_count(g.cut_map, g.num_generated, self.variant)
             stride = max(1, int(round(total / max(len(s), 1))))
+            if limit:
+                stride = max(stride, -(-len(region2) // int(limit)))
             c = region2[::stride]
             c.setflags(write=False)
             self._served[key] = c
@@ -690,8 +768,11 @@ class Engine:
             return "default"
         return hashlib.sha1(np.ascontiguousarray(cano, np.float32).tobytes()).hexdigest()[:16]
 
-    def run(self, frames: list[PreparedFrame]) -> list[FrameOutput]:
-        """Clothe validated frames (:meth:`validate_frame`) in one batched inference."""
+    def run(self, frames: list[PreparedFrame], coverage: bool = True) -> list[FrameOutput]:
+        """Clothe validated frames (:meth:`validate_frame`) in one batched inference.
+
+        ``coverage``: False serves them without the engine's coverage rule (the OIP route's batches,
+        whose outputs must be one rectangular tensor)."""
         if not frames:
             return []
         t_all = time.perf_counter()
@@ -721,14 +802,17 @@ class Engine:
         t0 = time.perf_counter()
         served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
         t_sel = time.perf_counter() - t0
-        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings)
+        tails = [0] * len(frames)  # the stable coverage mode's points at the end of each frame
+        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage,
+                               tails=tails)
         outs = []
         t_rest = 0.0
-        for r, f, m, s in zip(fr, frames, merged, served):
+        for r, f, m, s, tail in zip(fr, frames, merged, served, tails):
             t0 = time.perf_counter()
             n_merged = self.merged_count(f.garment)
             if f.num_points is not None and f.selection == "fps":
-                m = m.take(select_fps(m.points, f.num_points))
+                m = m.take(select_fps(m.points, f.num_points))  # from every point, the coverage ones too
+                tail = 0
             t1 = time.perf_counter()
             pts, nml, lab = answer_block(len(m.points))  # the octet answer's own buffer (octet_body)
             r.to_world(m.points, out=pts)
@@ -737,7 +821,7 @@ class Engine:
             t2 = time.perf_counter()
             t_sel += t1 - t0
             t_rest += t2 - t1
-            outs.append(FrameOutput(pts, nml, lab, n_merged, r, {}, f.garment.label, f.selection))
+            outs.append(FrameOutput(pts, nml, lab, n_merged, r, {}, f.garment.label, f.selection, tail))
         timings["select"] = t_sel * 1e3
         timings["restore"] = t_rest * 1e3
         self.observe("select", t_sel)

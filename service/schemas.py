@@ -71,6 +71,10 @@ class FrameInfo(BaseModel):
 class Clothed(BaseModel):
     num_points: int
     merged_points: int = Field(description="points before selection")
+    coverage_points: int = Field(0, description="the last coverage_points points are the per-frame coverage rule's "
+                                                "(DRAPE_COVERAGE=stable, the default): loose-region body points the "
+                                                "garment leaves bare this frame, label 1; the num_points - "
+                                                "coverage_points before them are the selection, in its order")
     garment: str
     selection: str
     points: list[Vec3]
@@ -81,7 +85,8 @@ class Clothed(BaseModel):
                                                      "generator, merge, select, restore, total)")
 
 
-CLOTHED_EXAMPLE = {"num_points": 3, "merged_points": 49311, "garment": "knee_skirt", "selection": "stable",
+CLOTHED_EXAMPLE = {"num_points": 3, "merged_points": 49311, "coverage_points": 0, "garment": "knee_skirt",
+                   "selection": "stable",
                    "points": [[0.012, -0.101, 1.02], [0.2, 0.05, 0.61], [-0.11, 0.2, 0.55]],
                    "normals": [[0.0, -1.0, 0.0], [0.9, 0.1, -0.4], [-0.3, 0.95, 0.0]], "labels": [0, 1, 2],
                    "frame": {"root": [0.0, 0.0, 0.95], "yaw_deg": 12.5},
@@ -201,7 +206,7 @@ class ModelInfo(BaseModel):
         "variants": {"fp32": {}, "int8": {"cd_change": 0.004, "speed_ratio": 2.1}},
         "backend": {"name": "onnxruntime-cpu", "runtime": "onnxruntime 1.32.0", "providers": ["CPUExecutionProvider"],
                     "precision": "fp32", "intra_op_threads": 2},
-        "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "concurrent": True, "coverage": False, "patches": 8},
+        "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "concurrent": True, "coverage": "stable", "patches": 8},
         "backends_available": {"cpu": True, "openvino": False, "cuda": False, "tensorrt": False},
         "ready": True, "warmup_s": 2.1, "settings": {"max_in_flight": 4}, "service_version": "1.0.0"}})
 
@@ -347,6 +352,9 @@ BINARY = {"schema": {"type": "string", "format": "binary"}}
 
 POINT_HEADERS = {
     "X-Drape-Points": {"schema": {"type": "string"}, "description": "points per frame (comma-separated for a batch)"},
+    "X-Drape-Coverage-Points": {"schema": {"type": "string"}, "description": "per frame, how many of the last points "
+                                "are the coverage rule's (DRAPE_COVERAGE=stable): the points before them are the "
+                                "selection, same index same point from frame to frame"},
     "X-Drape-Layout": {"schema": {"type": "string"}, "description": "for application/octet-stream: "
                        "points:float32[N,3];normals:float32[N,3];labels:uint8[N]"},
     "X-Drape-Garment": {"schema": {"type": "string"}, "description": "the garment as resolved"},

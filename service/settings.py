@@ -108,10 +108,12 @@ class Settings(BaseSettings):
     max_batch: int = Field(8, ge=1, le=1024)
     max_generated: int = Field(65536, ge=1)
     default_selection: Literal["stable", "fps"] = "stable"
-    #: per-frame coverage (drape/coverage.py): append the loose-region body points the garment
-    #: does not cover, drop generated points inside the body.  Off by default for now: it changes
-    #: the point count and shifts generated indices, which the stable selection promises to keep
-    coverage: bool = False
+    #: per-frame coverage (drape/coverage.py): "stable" (default) serves the points of the selection
+    #: first, indices unchanged, then the loose-region body points the garment does not cover (a
+    #: count that varies per frame); "on" is the rule as trained (those points in the middle, the
+    #: generated points inside the body dropped: indices shift); "off" serves the selection only.
+    #: 1/true and 0/false read as "on" and "off".
+    coverage: Literal["off", "on", "stable"] = "stable"
     #: the head, hands and feet (the parts the model never moves): "surface" serves the posed body's
     #: own points and face normals there and decodes only the rest; "decoder" decodes them too
     fixed_points: Literal["surface", "decoder"] = "surface"
@@ -129,6 +131,15 @@ class Settings(BaseSettings):
         if isinstance(v, str):
             return [o.strip() for o in v.split(",") if o.strip()]
         return v
+
+    @field_validator("coverage", mode="before")
+    @classmethod
+    def _coverage_bool(cls, v):
+        if isinstance(v, bool):
+            return "on" if v else "off"
+        if isinstance(v, str) and v.strip().lower() in ("1", "true", "yes", "0", "false", "no"):
+            return "on" if v.strip().lower() in ("1", "true", "yes") else "off"
+        return v.strip().lower() if isinstance(v, str) else v
 
     @field_validator("log_level", mode="before")
     @classmethod

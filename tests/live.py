@@ -35,7 +35,8 @@ class LiveServer:
         bundle: the bundle folder.
         wait_ready: wait for /readyz 200 on enter (else only for the port to answer).
         timeout: seconds to wait for that.
-        **settings: DRAPE_<NAME> values (e.g. ``max_in_flight=2``, ``api_key="k"``).
+        **settings: DRAPE_<NAME> values (e.g. ``max_in_flight=2``, ``api_key="k"``); coverage is
+            off unless given (tests/service_fixtures.make_client says why).
     """
 
     def __init__(self, bundle, wait_ready: bool = True, timeout: float = 120.0, **settings):
@@ -44,7 +45,7 @@ class LiveServer:
         self.wait_ready, self.timeout = wait_ready, timeout
         env = {k: v for k, v in os.environ.items() if not k.startswith("DRAPE_")}
         env.update({"DRAPE_BUNDLE": str(bundle), "DRAPE_LOG_FORMAT": "text", "DRAPE_LOG_LEVEL": "warning",
-                    "DRAPE_THREADS": "1", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
+                    "DRAPE_THREADS": "1", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "DRAPE_COVERAGE": "off"})
         env.update({f"DRAPE_{k.upper()}": str(v) for k, v in settings.items()})
         self.env = env
         self.proc: subprocess.Popen | None = None

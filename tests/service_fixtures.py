@@ -80,13 +80,17 @@ def make_client(bundle: Path, **settings):
 
     Precision is fp32 unless a test asks for another: the service's default (``auto``) runs bf16
     where the CPU has it, so a test comparing numbers would depend on the machine; the default
-    itself is tested in tests/test_service_app.py (``test_default_precision_*``)."""
+    itself is tested in tests/test_service_app.py (``test_default_precision_*``).  Coverage is off
+    unless a test asks: the default (``stable``) appends a number of points that varies per frame,
+    which the tests of exact counts and of transports agreeing do not expect; it is tested on every
+    transport in tests/test_service_app.py (``test_stable_coverage_*``)."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
     from service.settings import Settings
 
-    kw = {"bundle": bundle, "warmup": "blocking", "log_level": "warning", "precision": "fp32", **settings}
+    kw = {"bundle": bundle, "warmup": "blocking", "log_level": "warning", "precision": "fp32", "coverage": "off",
+          **settings}
     return TestClient(create_app(Settings(_env_file=None, **kw)))
 
 

@@ -245,7 +245,7 @@ def test_answer_comes_back_in_the_source_frame(soma_adapter, bodies):
     d = soma_adapter.parent.parent / "ycm"
     p = yc.save(d / "soma-cm-yup.npz")
     write_index_entry(d, p, yc)
-    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=d, warmup="off", api_key=None))
+    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=d, warmup="off", api_key=None, coverage="off"))
     src = to_frame(bodies[1][3], "y", "cm") + np.array([300.0, 0.0, -50.0], np.float32)
     with TestClient(app) as c:
         r = c.post("/v1/clothe", json={"vertices": src.tolist(), "num_points": 2000, "selection": "fps"})
@@ -268,7 +268,7 @@ def test_every_transport_takes_an_adapter_body(soma_adapter, bodies):
     from service.app import create_app
     from service.settings import Settings
 
-    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=soma_adapter.parent, warmup="off",
+    app = create_app(Settings(_env_file=None, bundle=BUNDLE, adapters=soma_adapter.parent, warmup="off", coverage="off",
                               api_key=None))
     soma = bodies[1][2] + np.array([0.3, -0.5, 0.0], np.float32)
     opts = {"num_points": 400, "selection": "stable"}

@@ -46,8 +46,9 @@ def test_engine_applies_the_rule(fake_bundle_dir):  # noqa: F811
     from service.inference import Engine, PreparedFrame
 
     b = Bundle.load(fake_bundle_dir)
-    off = Engine(b, create_backend("cpu", 1))
+    off = Engine(b, create_backend("cpu", 1), coverage="off")
     on = Engine(b, create_backend("cpu", 1), coverage=True)
+    assert (off.coverage, on.coverage) == ("off", "on")
     v = b.examples["vertices"][0].astype(np.float32)
     g = off.names[-1]
     a = off.run([off.validate_frame(PreparedFrame(v.copy(), off.garment(off._index[g]), num_points=None))])[0]
@@ -56,6 +57,62 @@ def test_engine_applies_the_rule(fake_bundle_dir):  # noqa: F811
     assert (a.labels == 1).sum() < (c.labels == 1).sum()
     assert (c.labels == 2).sum() <= (a.labels == 2).sum()
     assert len(c.points) == len(c.normals) == len(c.labels)
+    assert a.coverage_points == c.coverage_points == 0  # "on" interleaves them: no stable prefix to name
+
+
+def test_stable_mode_keeps_the_selection_first_and_appends_the_uncovered_points(fake_bundle_dir):  # noqa: F811
+    """coverage="stable" (the service's default): the selection's points first, exactly what "off"
+    serves (same order, same values), then uncovered region-2 points (label deformed) of at most
+    COVERAGE_CANDIDATES candidates, whose test is the rule's on every COVERAGE_GEN_STRIDE-th generated
+    point; every generated point stays.  The same on the concurrent engine (test + decoding in the
+    generator's thread) and sequentially; a frame served with coverage=False (OIP batches) has none."""
+    from drape.coverage import uncovered
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import COVERAGE_CANDIDATES, COVERAGE_GEN_STRIDE, Engine, PreparedFrame
+
+    b = Bundle.load(fake_bundle_dir)
+    off = Engine(b, create_backend("cpu", 1), coverage=False)
+    v = b.examples["vertices"][0].astype(np.float32)
+    g = off.names[-1]
+    for n in (None, 300):
+        a = off.run([off.validate_frame(PreparedFrame(v.copy(), off.garment(off._index[g]), num_points=n))])[0]
+        for concurrent in (False, True):
+            st = Engine(b, create_backend("cpu", 1), coverage="stable", concurrent=concurrent)
+            f = st.validate_frame(PreparedFrame(v.copy(), st.garment(st._index[g]), num_points=n))
+            c = st.run([f])[0]
+            k = len(a.points)
+            assert c.coverage_points == len(c.points) - k > 0
+            np.testing.assert_array_equal(c.points[:k], a.points)
+            np.testing.assert_array_equal(c.normals[:k], a.normals)
+            np.testing.assert_array_equal(c.labels[:k], a.labels)
+            assert (c.labels[k:] == 1).all()
+            # the same points as the rule's test on the candidates (the reference: drape.coverage.uncovered)
+            s = st.served(f)
+            cand = st._candidates(f.garment, s, COVERAGE_CANDIDATES)
+            assert len(cand) <= COVERAGE_CANDIDATES
+            fr = __import__("drape.normalise", fromlist=["body_frame"]).body_frame(v, st.tpl, st.undo_yaw)
+            posed = fr.to_local(v)
+            gen = st.sessions["generator"].run({"cano_verts": st._canon_default[None], "posed_verts": posed[None],
+                                                "code_global": f.garment.code_global[None].astype(np.float32),
+                                                "grid": __import__("drape.bundle_format", fromlist=["unit_grid"]).unit_grid(
+                                                    f.garment.num_generated // st.K)})
+            rows = (np.arange(f.garment.num_generated) if s.gen_rows is None else s.gen_rows)[::COVERAGE_GEN_STRIDE]
+            ids = cand[uncovered(st.tpl.points_on(posed, ids=cand), gen["points"][0][rows], gen["normals"][0][rows])]
+            assert len(ids) == c.coverage_points
+            assert st.run([f], coverage=False)[0].coverage_points == 0
+
+
+def test_coverage_setting_reads_modes_and_booleans(monkeypatch):
+    from service.settings import Settings
+
+    assert Settings().coverage == "stable"
+    for raw, mode in (("1", "on"), ("true", "on"), ("0", "off"), ("False", "off"), ("stable", "stable"), ("ON", "on")):
+        monkeypatch.setenv("DRAPE_COVERAGE", raw)
+        assert Settings().coverage == mode
+    monkeypatch.setenv("DRAPE_COVERAGE", "sometimes")
+    with __import__("pytest").raises(Exception, match="coverage"):
+        Settings()
 
 
 def test_training_loss_sees_the_served_candidates():

@@ -453,7 +453,8 @@ def test_lb_websocket_stream(lb, example):
         assert s.config["type"] == "config" and s.config["num_points"] == 500
         for _ in range(2):
             cloud = s.send(verts)
-            assert len(cloud) == 500 and set(np.unique(cloud.labels)) <= {0, 1, 2}
+            # the replicas run the default coverage (stable): the 500 selected points, then the frame's own
+            assert cloud.selected == 500 and set(np.unique(cloud.labels)) <= {0, 1, 2}
             assert np.allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-3)
 
 
@@ -469,7 +470,7 @@ def test_lb_large_frame_passes_oversized_gets_413(lb, example):
     with httpx.Client(base_url=lb["url"], timeout=60) as c:
         r = c.post("/v1/clothe", content=body, headers={"Content-Type": "application/json"})
         assert r.status_code == 200, r.text[:300]
-        assert len(r.json()["points"]) == 300
+        assert len(r.json()["points"]) - r.json()["coverage_points"] == 300
         # exactly DRAPE_MAX_BODY_BYTES reaches a replica (which rejects the nonsense body itself) ...
         junk = b"\0" * MAX_BODY
         r = c.post("/v1/clothe", content=junk, headers={"Content-Type": "application/octet-stream"})

@@ -118,8 +118,8 @@ X86 = os.uname().machine == "x86_64"
 
 def test_default_container_serves_the_fast_path_close_to_fp32(image):
     """At its defaults the image runs OpenVINO on x86 (bf16 where the CPU has it: the image sees the
-    host's CPU), and its answer stays within bf16's error of the fp32 golden file: the same points
-    in the same order, a mean displacement under 2 mm and 99 % of the points within 1 cm."""
+    host's CPU), and its answer stays within bf16's error of the fp32 golden file: the selection's
+    points in the same order, a mean displacement under 2 mm and 99 % of them within 1 cm."""
     from service.backends import cpu_has_bf16
     from tests.deploy_checks import oip_binary_outputs, oip_binary_request
     from tests.test_service_golden import GOLDEN
@@ -142,9 +142,12 @@ def test_default_container_serves_the_fast_path_close_to_fp32(image):
         assert r.status_code == 200, r.text[:300]
         out = oip_binary_outputs(r)
         with np.load(GOLDEN / f"default_{ex_name}.npz") as g:
-            ref = g["points"]
-            assert out["points"].shape == ref.shape and np.array_equal(out["labels"], g["labels"])
-        d = np.linalg.norm(out["points"] - ref, axis=1)
+            # the selection: up to the last generated point; the coverage points after it are tested per
+            # frame, and bf16's few millimetres may tip a candidate either way
+            k = int(np.flatnonzero(g["labels"] == 2)[-1]) + 1
+            ref = g["points"][:k]
+            assert len(out["points"]) >= k and np.array_equal(out["labels"][:k], g["labels"][:k])
+        d = np.linalg.norm(out["points"][:k] - ref, axis=1)
         _report(default_backend=backend["name"], default_precision=backend["precision"],
                 default_vs_fp32_mean_mm=round(float(d.mean()) * 1e3, 3),
                 default_vs_fp32_p99_mm=round(float(np.quantile(d, 0.99)) * 1e3, 3))

@@ -51,7 +51,7 @@ def test_eval_bundle_scores_what_the_service_serves(fake_bundle_dir, tmp_path): 
     assert m["below_floor"] == 0.0 and m["in_seat"] == 0.0
     assert m["leg_holes"] is not None and 0.0 <= m["leg_holes"] <= 1.0
     first = sorted((tmp_path / "data" / g / "test").glob("*.npz"))[0]
-    assert res["coverage"] is True and res["frames"][g][0]["points"] == len(np.load(first)["scan_pc"])
+    assert res["coverage"] == "on" and res["frames"][g][0]["points"] == len(np.load(first)["scan_pc"])
     # one render per hard motion class present (squat; walk is not hard), the answer beside the GT
     assert [Path(r).name for r in res["renders"]] == [f"{g}.squat.png"]
     from PIL import Image

@@ -154,6 +154,16 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
             np.testing.assert_allclose(a.normals, b.normals, atol=1e-4)
             np.testing.assert_array_equal(a.labels, b.labels)
             assert a.merged == b.merged
+    # the service's coverage mode: the gathered decoder decodes the uncovered points in the generator's
+    # thread (concurrent) or after it; the full decoder's rows are taken -- the same clouds
+    stable = {k: Engine(Bundle.load(p), create_backend("cpu", 1), coverage="stable", concurrent=(k == "new"))
+              for k, p in (("old", smoke), ("new", dst))}
+    outs = {k: e.run([e.validate_frame(PreparedFrame(body.copy(), e.garment(g), num_points=-1, selection="stable"))
+                      for g in (1, 0)]) for k, e in stable.items()}
+    for a, b in zip(outs["old"], outs["new"]):
+        assert a.coverage_points == b.coverage_points
+        np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+        np.testing.assert_array_equal(a.labels, b.labels)
 
 
 def _generator_feeds(sess, rng, B, M):

@@ -813,3 +813,46 @@ def test_stream_latest_frame_wins(client, example):
             assert got == [1, 3] and dropped == [2]
     finally:
         eng.run = real
+
+
+def test_stable_coverage_on_every_transport(fake_bundle_dir):  # noqa: F811
+    """DRAPE_COVERAGE=stable (the service's default): every transport serves the selection first,
+    exactly what coverage off serves, then the frame's coverage points (label 1), and says how many
+    (JSON ``coverage_points``, the ``X-Drape-Coverage-Points`` header, bits 8-31 of the WebSocket
+    flags); an OIP batch, one rectangular tensor, has none."""
+    from service.bundle import Bundle
+
+    b = Bundle.load(fake_bundle_dir)
+    v = b.examples["vertices"][0].astype(np.float32)
+    V = len(v)
+    g = b.garment_names[-1]
+    octet = {"Content-Type": fm.OCTET, "Accept": fm.OCTET}
+    with make_client(fake_bundle_dir) as off, make_client(fake_bundle_dir, coverage="stable") as on:
+        assert on.get("/v1/model").json()["engine"]["coverage"] == "stable"
+        ref = off.post("/v1/clothe", json={"vertices": v.tolist(), "garment": g}).json()
+        d = on.post("/v1/clothe", json={"vertices": v.tolist(), "garment": g}).json()
+        k, e = ref["num_points"], d["coverage_points"]
+        assert ref["coverage_points"] == 0 and e > 0 and d["num_points"] == k + e
+        np.testing.assert_array_equal(np.float32(d["points"][:k]), np.float32(ref["points"]))
+        assert d["labels"][:k] == ref["labels"] and set(d["labels"][k:]) == {1}
+        r = on.post("/v1/clothe", params={"garment": g}, content=v.tobytes(), headers=octet)
+        n = int(r.headers["X-Drape-Points"])
+        assert (n, int(r.headers["X-Drape-Coverage-Points"])) == (k + e, e)
+        np.testing.assert_allclose(fm.decode_octet(r.content, n)[0], d["points"], atol=1e-6)
+        r = on.post("/v1/clothe/batch", params={"garment": g}, content=v.tobytes() * 2, headers=octet)
+        assert r.headers["X-Drape-Points"] == f"{k + e},{k + e}" and r.headers["X-Drape-Coverage-Points"] == f"{e},{e}"
+        with on.websocket_connect(f"/v1/stream?garment={g}") as ws:
+            json.loads(ws.receive_text())
+            ws.send_bytes(fm.ws_encode_request(3, v))
+            fid, p, _, lab, flags = fm.ws_decode_response(ws.receive_bytes())
+            assert fid == 3 and flags & 1 and flags >> 8 == e and len(p) == k + e
+            np.testing.assert_allclose(p, d["points"], atol=1e-6)
+
+        def oip(B):
+            req = {"parameters": {"garment": g}, "inputs": [{"name": "vertices", "shape": [B, V, 3], "datatype": "FP32",
+                                                             "data": np.tile(v.ravel(), B).tolist()}]}
+            r = on.post("/v2/models/drape/infer", json=req)
+            assert r.status_code == 200, r.text[:300]
+            return {o["name"]: o for o in r.json()["outputs"]}["points"]["shape"]
+
+        assert oip(1) == [1, k + e, 3] and oip(2) == [2, k, 3]

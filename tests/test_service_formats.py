@@ -87,6 +87,10 @@ def test_octet_body_is_encode_octet():
     assert fm.octet_body(*fm.answer_block(0)) == b""
     fid, a, b, c, flags = fm.ws_decode_response(fm.ws_encode_response(3, P, Q, L, True))
     assert fid == 3 and flags == 1
+    # the coverage points' count rides in bits 8-31 of the flags
+    assert fm.ws_decode_response(fm.ws_encode_response(3, P, Q, L, True, 2))[4] == 1 | (2 << 8)
+    with pytest.raises(ValueError, match="coverage_points"):
+        fm.ws_encode_response(3, P, Q, L, True, len(P) + 1)
     np.testing.assert_array_equal(a, p)
     np.testing.assert_array_equal(b, q)
     np.testing.assert_array_equal(c, lab)

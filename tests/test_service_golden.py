@@ -70,7 +70,7 @@ def golden_check(name: str, out: dict, bundle: Path, tol: dict | None = None) ->
 
 
 def test_golden_fake_bundle(fake_bundle_dir):  # noqa: F811
-    with make_client(fake_bundle_dir) as c:
+    with make_client(fake_bundle_dir, coverage="stable") as c:  # the service's default
         ex = c.get("/v1/examples/stride").json()
         out = c.post("/v1/clothe", json={**ex, "garment": "dress", "num_points": 300, "selection": "stable"}).json()
     golden_check("fake_stride", out, fake_bundle_dir)
@@ -78,7 +78,7 @@ def test_golden_fake_bundle(fake_bundle_dir):  # noqa: F811
 
 @pytest.mark.skipif(not (DEFAULT_BUNDLE / "manifest.json").exists(), reason="models/bundles/default not committed yet")
 def test_golden_default_bundle():
-    with make_client(DEFAULT_BUNDLE) as c:
+    with make_client(DEFAULT_BUNDLE, coverage="stable") as c:  # what a deployment serves (tests/deploy_checks.py)
         name = c.get("/v1/examples").json()["examples"][0]
         ex = c.get(f"/v1/examples/{name}").json()
         # all merged points (no point selection): a farthest-point choice could flip on another CPU's

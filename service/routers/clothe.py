@@ -54,7 +54,8 @@ def _yaw_deg(o: FrameOutput, up: np.ndarray) -> float:
 
 
 def _frame_json(o: FrameOutput, up: np.ndarray) -> dict:
-    return {"num_points": len(o.points), "merged_points": o.merged, "garment": o.garment, "selection": o.selection,
+    return {"num_points": len(o.points), "merged_points": o.merged, "coverage_points": o.coverage_points,
+            "garment": o.garment, "selection": o.selection,
             "points": o.points, "normals": o.normals, "labels": o.labels,
             "frame": {"root": o.frame.root.astype(np.float32), "yaw_deg": round(_yaw_deg(o, up), 4)},
             "timings_ms": o.timings_ms}
@@ -69,7 +70,8 @@ def encode(state: ServiceState, outs: list[FrameOutput], media: str, batch: bool
     up = state.engine.tpl.up.astype(np.float64)
     t = outs[0].timings_ms
     headers = {"Server-Timing": _server_timing(t), "X-Drape-Garment": ",".join(dict.fromkeys(o.garment for o in outs)),
-               "X-Drape-Points": ",".join(str(len(o.points)) for o in outs)}
+               "X-Drape-Points": ",".join(str(len(o.points)) for o in outs),
+               "X-Drape-Coverage-Points": ",".join(str(o.coverage_points) for o in outs)}
     if media == fm.JSON:
         body = {"frames": [_frame_json(o, up) for o in outs], "timings_ms": t} if batch else _frame_json(outs[0], up)
         return fm.dumps_json(body), headers

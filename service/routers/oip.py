@@ -317,7 +317,8 @@ async def infer(request: Request, state: ServiceState, model_name: str, version:
                 if not isinstance(req, dict):
                     raise bad("request must be a JSON object {inputs: [...]}")
                 frames = parse(state, req, tail)
-                outs = to_source_frame(frames, state.engine.run(frames))
+                # a batch's outputs are one (B, N, 3) tensor: no per-frame coverage points (they vary per frame)
+                outs = to_source_frame(frames, state.engine.run(frames, coverage=len(frames) == 1))
                 state.metrics.frames.inc(len(outs))
                 state.metrics.batch.observe(len(outs))
                 return respond(req, outs)

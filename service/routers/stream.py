@@ -107,15 +107,17 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
     if ad is not None:  # the answer in the source's axes and units
         pts, nml = ad.points_to_source(pts), ad.dirs_to_source(nml)
     a, prev = snap["smoothing"], snap["prev"]
-    if a > 0 and prev is not None and prev[0].shape == pts.shape:
-        g = o.labels == 2
+    n = len(pts) - o.coverage_points  # the selection; the coverage points after it vary per frame
+    if a > 0 and prev is not None and prev[0].shape == (n, 3):
+        g = np.flatnonzero(o.labels[:n] == 2)
         pts = pts.copy()
         nml = nml.copy()
         pts[g] = a * prev[0][g] + (1 - a) * pts[g]
         nn = a * prev[1][g] + (1 - a) * nml[g]
         nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
     state.metrics.frames.inc()
-    return fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable"), (pts, nml)
+    return (fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points),
+            (pts[:n], nml[:n]))
 
 
 @router.websocket("/v1/stream")
