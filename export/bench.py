@@ -559,6 +559,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         info = c0.get("/v1/model").json()
         out["model"] = info.get("backend")
         out["concurrent"] = (info.get("engine") or {}).get("concurrent")
+        out["coverage"] = (info.get("engine") or {}).get("coverage")  # DRAPE_COVERAGE (default stable)
         v = frames[0]
         raw = np.ascontiguousarray(v, "<f4").tobytes()
         jbody = json.dumps({"vertices": v.tolist()}).encode()
