@@ -269,7 +269,7 @@ def test_compose_two_replicas_behind_nginx(image):
 
         with DrapeClient(lb) as c, c.stream(num_points=300) as st:
             cloud = st.send(c.example(c.examples()[0]))
-            assert len(cloud) == 300
+            assert cloud.selected == 300  # then the frame's coverage points (DRAPE_COVERAGE=stable)
         t1 = time.time()
         example = golden_over_binary_http(lb)
         _report(compose_up_to_ready_s=round(up_s, 1), nginx_golden_example=example,
