@@ -50,8 +50,9 @@ DEFAULT_RULE = CoverageRule()
 
 
 def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
-              rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
-    """(M,) bool: candidate body points (M, 3) the generated garment (G, 3) + normals does not cover."""
+              rule: CoverageRule = DEFAULT_RULE, workers: int = 1) -> np.ndarray:
+    """(M,) bool: candidate body points (M, 3) the generated garment (G, 3) + normals does not cover
+    (``workers``: threads of the KD-tree query)."""
     if len(cand) == 0:
         return np.zeros(0, bool)
     if len(gen_pts) == 0:
@@ -59,7 +60,7 @@ def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
     # only neighbours nearer than behind_max matter: the search stops there (d = inf beyond, which
     # is uncovered either way), several times faster for the candidates far from the garment
     tree = cKDTree(gen_pts, balanced_tree=False, compact_nodes=False)  # built per frame: the faster build
-    d, i = tree.query(cand, k=1, workers=1, distance_upper_bound=rule.behind_max)
+    d, i = tree.query(cand, k=1, workers=workers, distance_upper_bound=rule.behind_max)
     near = np.flatnonzero(np.isfinite(d))
     behind = np.zeros(len(cand), bool)
     behind[near] = np.einsum("ij,ij->i", cand[near] - gen_pts[i[near]], gen_nrm[i[near]]) < 0

@@ -179,9 +179,9 @@ COVERAGE = ("off", "on", "stable")
 #: KD-tree query costs ~0.9 us a point here, so the test stays at ~3 ms beside the decoder; the kept
 #: points are then ~2 cm apart on a leg (the floor dress: every 10th), under the 3 cm of the leg-hole check
 COVERAGE_CANDIDATES = 2048
-#: ... against every k-th served generated point (the garment's points are ~1 cm apart, against the
-#: rule's 3 cm margin): half the KD-tree to build each frame
-COVERAGE_GEN_STRIDE = 2
+#: ... against every k-th served generated point (the garment's points are ~1 cm apart: every 4th is
+#: ~2 cm, under the rule's 3 cm margin): a quarter of the KD-tree to build each frame
+COVERAGE_GEN_STRIDE = 4
 
 
 def coverage_mode(value) -> str:
@@ -735,8 +735,9 @@ class Engine:
         rows = np.arange(len(gen_pts)) if s.gen_rows is None else s.gen_rows
         rows = rows[::COVERAGE_GEN_STRIDE]
         cand = self._candidates(g, s, COVERAGE_CANDIDATES)
+        # the query on both cores of a concurrent engine: the other threads are done or finishing
         return cand[uncovered(self.tpl.points_on(posed, ids=cand), np.take(gen_pts, rows, axis=0),
-                              np.take(gen_nml, rows, axis=0))]
+                              np.take(gen_nml, rows, axis=0), workers=2 if self.concurrent else 1)]
 
     def _candidates(self, g: Garment, s: ServedSet, limit: int | None = None) -> np.ndarray:
         """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached):
