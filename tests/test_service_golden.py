@@ -35,12 +35,26 @@ def _manifest_sha(bundle: Path) -> str:
     return hashlib.sha256((Path(bundle) / "manifest.json").read_bytes()).hexdigest()
 
 
+def _selected(out: dict, labels: np.ndarray) -> int:
+    """How many leading points are the selection: the response's own count (``coverage_points``), or
+    for answers that carry none (OIP) up to the last generated point (the coverage points follow it)."""
+    if out.get("coverage_points") is not None:
+        return len(labels) - int(out["coverage_points"])
+    gen = np.flatnonzero(labels == 2)
+    return int(gen[-1]) + 1 if len(gen) else len(labels)
+
+
 def golden_check(name: str, out: dict, bundle: Path, tol: dict | None = None) -> None:
     """Compare a /v1/clothe JSON response with tests/golden/<name>.npz (or write it when regenerating).
 
+    The selection (the leading points) is compared point by point.  The coverage points after it
+    (``DRAPE_COVERAGE=stable``) come from a per-frame test against distance thresholds, which another
+    CPU's last-ulp differences could tip for a point lying on one: their count may differ by
+    ``max(3, 2 %)``, and their values are compared when the counts agree.
+
     Args:
         name: golden file stem.
-        out: the response (points, normals, labels).
+        out: the response (points, normals, labels; coverage_points when it has them).
         bundle: the bundle folder that produced it (its manifest hash is stored alongside).
         tol: max abs difference per array (labels are compared exactly).
     """
@@ -48,25 +62,34 @@ def golden_check(name: str, out: dict, bundle: Path, tol: dict | None = None) ->
     path = GOLDEN / f"{name}.npz"
     arrays = {"points": np.asarray(out["points"], np.float32), "normals": np.asarray(out["normals"], np.float32),
               "labels": np.asarray(out["labels"], np.uint8)}
+    k = _selected(out, arrays["labels"])
     sha = _manifest_sha(bundle)
     if REGEN:
         GOLDEN.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, manifest_sha256=np.str_(sha), **arrays)
+        np.savez_compressed(path, manifest_sha256=np.str_(sha), selected=np.int64(k), **arrays)
         return
     if not path.exists():
         pytest.fail(f"{path} is missing; create it with DRAPE_REGEN_GOLDEN=1 (see this module's docstring)")
     with np.load(path, allow_pickle=False) as z:
-        ref = {k: z[k] for k in z.files}
+        ref = {n: z[n] for n in z.files}
     changed = str(ref.pop("manifest_sha256")) != sha
+    k_ref = int(ref.pop("selected", len(ref["labels"])))
     hint = (" -- the bundle changed since the golden file was written: regenerate it" if changed else
             " -- same bundle: the service's output changed")
-    for k, a in arrays.items():
-        assert a.shape == ref[k].shape, f"{name}: {k} shape {a.shape} != golden {ref[k].shape}{hint}"
-        if k == "labels":
-            assert (a == ref[k]).all(), f"{name}: labels differ at {int((a != ref[k]).sum())} points{hint}"
-        else:
-            err = float(np.abs(a - ref[k]).max()) if a.size else 0.0
-            assert err <= tol[k], f"{name}: {k} differ by {err:.3g} > {tol[k]}{hint}"
+    assert k == k_ref, f"{name}: {k} selected points != golden {k_ref}{hint}"
+    tail, tail_ref = len(arrays["labels"]) - k, len(ref["labels"]) - k_ref
+    assert abs(tail - tail_ref) <= max(3, 0.02 * tail_ref), f"{name}: {tail} coverage points != golden {tail_ref}{hint}"
+    assert (arrays["labels"][k:] == 1).all(), f"{name}: the coverage points must be labelled 1 (deformed)"
+    parts = [(slice(0, k), slice(0, k_ref))] + ([(slice(k, None), slice(k_ref, None))] if tail == tail_ref else [])
+    for mine, theirs in parts:
+        for n, a in arrays.items():
+            a, b = a[mine], ref[n][theirs]
+            assert a.shape == b.shape, f"{name}: {n} shape {a.shape} != golden {b.shape}{hint}"
+            if n == "labels":
+                assert (a == b).all(), f"{name}: labels differ at {int((a != b).sum())} points{hint}"
+            else:
+                err = float(np.abs(a - b).max()) if a.size else 0.0
+                assert err <= tol[n], f"{name}: {n} differ by {err:.3g} > {tol[n]}{hint}"
 
 
 def test_golden_fake_bundle(fake_bundle_dir):  # noqa: F811
