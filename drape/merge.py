@@ -206,14 +206,11 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
     if body_points.shape != (Q, 3) or body_normals.shape != (Q, 3):
         raise ValueError(f"body points/normals must be ({Q}, 3) (the served body points), got {body_points.shape} / "
                          f"{body_normals.shape}")
-    pts = [np.asarray(body_points, np.float32)]
-    nml = [np.asarray(body_normals, np.float32)]
-    lab = [served.body_labels]
-    tail = extra is not None and len(extra[0]) and extra_last
-    if extra is not None and len(extra[0]) and not extra_last:
-        pts.append(np.asarray(extra[0], np.float32))
-        nml.append(np.asarray(extra[1], np.float32))
-        lab.append(np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))
+    parts = [(body_points, body_normals, served.body_labels)]  # (points, normals, labels) in merged order
+    kept = ([] if extra is None or not len(extra[0]) else
+            [(extra[0], extra[1], np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))])
+    if not extra_last:
+        parts += kept
     if served.num_generated and gen_points is not None:
         if gen_normals is None or gen_points.shape != gen_normals.shape or gen_points.ndim != 2:
             raise ValueError(f"generated points/normals must both be (G, 3), got {gen_points.shape} / "
@@ -223,14 +220,12 @@ def merge_served(body_points: np.ndarray, body_normals: np.ndarray, served: Serv
             gen_points, gen_normals = (np.take(a, served.gen_rows, axis=0) for a in (gen_points, gen_normals))
         if gen_keep is not None:
             gen_points, gen_normals = (np.compress(gen_keep, a, axis=0) for a in (gen_points, gen_normals))
-        pts.append(np.asarray(gen_points, np.float32))
-        nml.append(np.asarray(gen_normals, np.float32))
-        lab.append(np.full(len(gen_points), LABEL_GENERATED, np.uint8))
-    if tail:
-        pts.append(np.asarray(extra[0], np.float32))
-        nml.append(np.asarray(extra[1], np.float32))
-        lab.append(np.full(len(extra[0]), LABEL_DEFORMED, np.uint8))
-    return Merged(np.concatenate(pts), np.concatenate(nml), np.concatenate(lab))
+        parts.append((gen_points, gen_normals, np.full(len(gen_points), LABEL_GENERATED, np.uint8)))
+    if extra_last:
+        parts += kept
+    pts, nml, lab = zip(*parts)
+    return Merged(np.concatenate([np.asarray(p, np.float32) for p in pts]),
+                  np.concatenate([np.asarray(n, np.float32) for n in nml]), np.concatenate(lab))
 
 
 # ------------------------------------------------------------------------------------ point sampling

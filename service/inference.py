@@ -520,8 +520,7 @@ class Engine:
         return gen_pts, gen_nml, extra
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
-                 served: list[ServedSet], timings: dict, coverage: bool = True,
-                 tails: list | None = None) -> list[Merged]:
+                 served: list[ServedSet], timings: dict, coverage: bool = True) -> list[Merged]:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
 
         ``vt`` is the (B, V, 3, 3) array or a zero-argument callable that makes it: it is called
@@ -534,7 +533,7 @@ class Engine:
         gen_timings: dict = {}
         pose_timings: dict = {}
         feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
-        mode = self.coverage if coverage and self.variant == "hybrid" else "off"
+        mode = self._coverage_mode(coverage)
         # the stable mode's test and its points' decoding beside the served points' decoding
         tail = served if mode == "stable" else None
         ready = threading.Event()  # feeds has pose_code and vtransf (set in any case: no waiting forever)
@@ -583,14 +582,17 @@ class Engine:
             extra = tail_extra
             if not self.gathers:
                 extra = [None if e is None else (dec["points"][i][e], dec["normals"][i][e]) for i, e in enumerate(extra)]
-            if tails is not None:
-                tails[:] = [0 if e is None else len(e[0]) for e in extra]
         res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i], extra[i], keep[i], extra_last=mode == "stable")
                for i, (b, s) in enumerate(zip(body, served))]
         dt = time.perf_counter() - t0
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def _coverage_mode(self, coverage: bool) -> str:
+        """The coverage mode a call runs: the engine's, unless the call asks for none (``coverage``
+        False) or the model has nothing to cover with (not ``hybrid``)."""
+        return self.coverage if coverage and self.variant == "hybrid" else "off"
 
     def decoder_rows(self, s: ServedSet) -> np.ndarray:
         """The body points of ``s`` the shape decoder runs on (not the fixed ones in "surface" mode)."""
@@ -803,14 +805,14 @@ class Engine:
         t0 = time.perf_counter()
         served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
         t_sel = time.perf_counter() - t0
-        tails = [0] * len(frames)  # the stable coverage mode's points at the end of each frame
-        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage,
-                               tails=tails)
+        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage)
+        stable_tail = self._coverage_mode(coverage) == "stable"  # the served set, then its coverage points
         outs = []
         t_rest = 0.0
-        for r, f, m, s, tail in zip(fr, frames, merged, served, tails):
+        for r, f, m, s in zip(fr, frames, merged, served):
             t0 = time.perf_counter()
             n_merged = self.merged_count(f.garment)
+            tail = len(m.points) - len(s) if stable_tail else 0
             if f.num_points is not None and f.selection == "fps":
                 m = m.take(select_fps(m.points, f.num_points))  # from every point, the coverage ones too
                 tail = 0
