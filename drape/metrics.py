@@ -132,6 +132,41 @@ def frame_metrics(pred: dict[str, np.ndarray], gt: np.ndarray, gt_n: np.ndarray,
     return row
 
 
+def lattice_areas(points: np.ndarray, patches: int, rows: int, cols: int) -> np.ndarray:
+    """(patches,) surface area (m^2) of each generator patch's lattice: its cells' parallelogram
+    areas |(p[r+1, c] - p[r, c]) x (p[r, c+1] - p[r, c])| summed (``models.losses.patch_areas``'s
+    numpy twin).  ``points``: (patches * M, 3), patch k rows k*M.., M >= rows * cols (a truncated
+    last row of the lattice is left out)."""
+    m = len(points) // patches
+    p = np.asarray(points, np.float64).reshape(patches, m, 3)[:, :rows * cols].reshape(patches, rows, cols, 3)
+    o = p[:, :-1, :-1]
+    return np.linalg.norm(np.cross(p[:, 1:, :-1] - o, p[:, :-1, 1:] - o), axis=-1).sum((1, 2))
+
+
+def patch_stats(points: np.ndarray, patches: int, grid: tuple[int, int], gt: np.ndarray,
+                gt_n: np.ndarray) -> dict[str, np.ndarray]:
+    """Per generator patch of one frame (each (patches,) float64): ``area_m2`` (:func:`lattice_areas`),
+    ``spacing_mm`` (median nearest-neighbour distance of its points among all generated points),
+    ``m2s`` (mean squared point-to-plane distance of its points to the GT scan, m^2) and
+    ``gt_share`` (share of GT points whose nearest generated point is in the patch).
+
+    ``points``: (patches * M, 3) generated points, patch k rows k*M..; ``grid``: (rows, cols) of the
+    patch lattice (:func:`drape.bundle_format.grid_shape` of M, complete rows only).
+    """
+    m = len(points) // patches
+    rows, cols = grid
+    rows = min(rows, m // cols)
+    patch = np.arange(len(points)) // m
+    d, _ = cKDTree(points).query(points, k=2, workers=-1)
+    _, i = cKDTree(gt).query(points, workers=-1)
+    m2s = (((gt[i] - points) * gt_n[i]).sum(1)) ** 2
+    _, j = cKDTree(points).query(gt, workers=-1)
+    return {"area_m2": lattice_areas(points, patches, rows, cols),
+            "spacing_mm": np.array([np.median(d[patch == k, 1]) for k in range(patches)]) * 1e3,
+            "m2s": np.array([m2s[patch == k].mean() for k in range(patches)]),
+            "gt_share": np.bincount(patch[j], minlength=patches) / len(gt)}
+
+
 def leg_vertex_mask(vert_parts: np.ndarray) -> np.ndarray:
     """(V,) bool: the template's leg vertices (upper and lower legs)."""
     return np.isin(vert_parts, [PART[p] for p in LEG_PARTS])

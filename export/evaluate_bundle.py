@@ -34,7 +34,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
                     num_points: int | None = -1, selection: str = "stable", coverage: bool | str = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
                     progress: bool = True, render_dir: str | Path | None = None,
-                    fixed_points: str = "surface") -> dict:
+                    fixed_points: str = "surface", patches: bool = False) -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
@@ -42,6 +42,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     ``render_dir``: also write ``<garment>.<motion>.png`` there for each hard motion class
     (:data:`models.motion.HARD_MOTIONS`) in the split: its middle frame, the answer beside the GT
     scan, front and side (:func:`render_picks` chooses the frames).
+    ``patches``: also the generator's patches (``patches`` in the results, :func:`patch_report`).
     """
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -68,6 +69,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
 
         jobs = tqdm(jobs, desc="eval bundle", dynamic_ncols=True)
     per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
+    per_patch: dict[str, list[dict]] = {g: [] for g in wanted}
     t0 = time.time()
     for g, f in jobs:
         with np.load(f, allow_pickle=False) as z:
@@ -87,6 +89,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         row["motion"] = str(fr["motion"]) if "motion" in fr else None
         row["ms"] = float(sum(out.timings_ms.values()))
         per_garment[g].append(row)
+        if patches and "generator" in engine.sessions:
+            per_patch[g].append(patch_report(engine, g, verts, out.frame, fr["scan_pc"], fr["scan_n"]))
         if f in picks:
             from drape.render import render_png
 
@@ -106,9 +110,33 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         "overall": summarise(rows),
         "motions": by_motion(rows),
         "frames": per_garment,
+        **({"patches": {g: _mean_patches(rs) for g, rs in per_patch.items() if rs}} if patches else {}),
         "renders": rendered,
         "seconds": time.time() - t0,
     }
+
+
+def patch_report(engine, garment: str, verts: np.ndarray, frame, gt: np.ndarray, gt_n: np.ndarray) -> dict:
+    """:func:`drape.metrics.patch_stats` of one frame: the generator graph run once more on the frame
+    (the engine's normalisation, the garment's grid) so that its points keep their patch order, which
+    the served cloud does not; the points back in the world frame of the scan."""
+    from drape.bundle_format import grid_shape, unit_grid
+    from drape.metrics import patch_stats
+
+    g = engine.garment(engine._index[garment])
+    m = g.num_generated // engine.K
+    out = engine.sessions["generator"].run({
+        "cano_verts": engine.tpl.verts.astype(np.float32)[None], "posed_verts": frame.to_local(verts)[None],
+        "code_global": g.code_global[None].astype(np.float32), "grid": unit_grid(m)})
+    stats = patch_stats(frame.to_world(out["points"][0]), engine.K, grid_shape(m), gt, gt_n)
+    return {k: v.tolist() for k, v in stats.items()}
+
+
+def _mean_patches(rows: list[dict]) -> dict:
+    """Frames' :func:`patch_report` -> per patch means (m2s reported x1e-4 m^2), plus ``frames``."""
+    out = {k: np.mean([r[k] for r in rows], 0) for k in rows[0]}
+    out["m2s"] = out["m2s"] / 1e-4
+    return {**{k: [round(float(x), 4) for x in v] for k, v in out.items()}, "frames": len(rows)}
 
 
 def render_picks(jobs: list[tuple[str, Path]]) -> dict[Path, str]:
@@ -128,6 +156,11 @@ def print_table(res: dict) -> None:
     for g, m in list(res["garments"].items()) + [("overall", res["overall"])]:
         print(f"{g:>18}: " + "  ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in METRICS)
               + f"  ({m['frames']} frames)")
+    for g, p in (res.get("patches") or {}).items():
+        print(f"{g:>18} patches (area m^2 / spacing mm / m2s 1e-4 m^2 / share of the scan):")
+        for k in range(len(p["area_m2"])):
+            print(f"{'':>20}{k}: {p['area_m2'][k]:.3f} / {p['spacing_mm'][k]:.1f} / {p['m2s'][k]:.2f} / "
+                  f"{100 * p['gt_share'][k]:.1f}%")
 
 
 def write_json(res: dict, path: str | Path) -> None:

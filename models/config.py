@@ -138,6 +138,9 @@ class LossConfig:
     the patch's mean edge, their excess in metres, averaged over the edges); 0 = off (the reference
     has none; its generated points stretch over gaps, a spacing CV ~1.8x the scan's here)"""
     expansion_factor: float = 1.5
+    w_balance: float = 0.0
+    """generator: patch balance (the variance of the log patch areas across a sample's patches,
+    ``models.losses.balance_loss``): equal areas are equal densities; 0 = off (the reference has none)"""
     nn_chunk: int = 4096
 
 

@@ -123,6 +123,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
     p.add_argument("--fixed-points", default="surface", choices=("surface", "decoder"),
                    help="--bundle: the head, hands and feet as the posed surface (the service's default) or decoded")
+    p.add_argument("--patches", action="store_true",
+                   help="--bundle: also each generator patch's area, spacing, error and share of the scan")
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--split", default="test")
@@ -148,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
                               coverage="off" if args.no_coverage else args.coverage, every=args.every,
                               max_frames=args.max_frames,
                               fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
-                              render_dir=args.render)
+                              render_dir=args.render, patches=args.patches)
         print_table(res)
         if args.json:
             write_json(res, args.json)

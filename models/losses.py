@@ -7,6 +7,8 @@ afterwards, which gives the usual chamfer gradient.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .config import LossConfig
@@ -103,6 +105,56 @@ def expansion_loss_reference(gen_points, patches, rows, cols, factor=1.5):
     return total / n
 
 
+def patch_areas(gen_points: torch.Tensor, patches: int, rows: int, cols: int) -> torch.Tensor:
+    """(B, patches) surface area of each patch's lattice: the sum of its cells' parallelogram areas
+    |(p[r+1, c] - p[r, c]) x (p[r, c+1] - p[r, c])| (metres^2).
+
+    Args:
+        gen_points: (B, patches * rows * cols, 3), lattices as in :func:`expansion_loss`.
+    """
+    B = gen_points.shape[0]
+    p = gen_points.reshape(B, patches, rows, cols, 3)
+    o = p[:, :, :-1, :-1]
+    cell = torch.linalg.cross(p[:, :, 1:, :-1] - o, p[:, :, :-1, 1:] - o, dim=-1)
+    return (cell * cell).sum(-1).clamp_min(1e-20).sqrt().sum((2, 3))
+
+
+def balance_loss(gen_points: torch.Tensor, patches: int, rows: int, cols: int) -> torch.Tensor:
+    """Patch balance: the variance of the log patch areas (:func:`patch_areas`) across a sample's
+    patches, averaged over the batch.
+
+    Every patch has the same number of points, so patches of equal area are patches of equal
+    density.  Without it one patch of the trained generator spans the lower skirt on both legs
+    (2.1 m^2, ~10 mm spacing, its points 3-12 cm off the scan) while two others shrink to a few
+    dm^2 (1-2 mm spacing): the spread of the generated spacing (CV ~1.9x the scan's) and a large
+    part of the generated points' error.
+
+    Returns:
+        () tensor (dimensionless).
+    """
+    la = patch_areas(gen_points, patches, rows, cols).log()
+    return ((la - la.mean(-1, keepdim=True)) ** 2).mean()
+
+
+def balance_loss_reference(gen_points, patches, rows, cols):
+    """:func:`balance_loss` one cell at a time (tests)."""
+    B = gen_points.shape[0]
+    total = 0.0
+    for b in range(B):
+        logs = []
+        for k in range(patches):
+            a = 0.0
+            for r in range(rows - 1):
+                for c in range(cols - 1):
+                    i = k * rows * cols + r * cols + c
+                    o = gen_points[b, i]
+                    a += float(torch.linalg.cross(gen_points[b, i + cols] - o, gen_points[b, i + 1] - o).norm())
+            logs.append(math.log(a))
+        m = sum(logs) / len(logs)
+        total += sum((x - m) ** 2 for x in logs) / len(logs)
+    return total / B
+
+
 def normal_weight(cfg: LossConfig, progress: float) -> float:
     """Weight of the normal term at ``progress`` (fraction of the total steps done): ``w_nml`` from
     ``nml_start`` on, ``w_nml * nml_pre_factor`` before (the reference switches it on late)."""
@@ -160,7 +212,7 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         out: :meth:`models.networks.DrapeModel.forward` output.
         batch: needs scan_pc, scan_n (B, M, 3), posed_verts, body_normals (B, V, 3).
         progress: fraction of training done, in [0, 1] (switches the normal loss on).
-        lattice: (patches, rows, cols) of the generator's grid, for the expansion term.
+        lattice: (patches, rows, cols) of the generator's grid, for the expansion and balance terms.
     Returns:
         the weighted total and a dict of the unweighted terms (floats) plus ``loss``.
     """
@@ -179,11 +231,15 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         terms["collision"] = torch.zeros((), device=pred.device)
     if "gen_points" in out and cfg.w_expansion > 0 and lattice is not None:
         terms["expansion"] = expansion_loss(out["gen_points"], *lattice, factor=cfg.expansion_factor)
+    if "gen_points" in out and cfg.w_balance > 0 and lattice is not None:
+        terms["balance"] = balance_loss(out["gen_points"], *lattice)
     nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
     if "expansion" in terms:
         loss = loss + cfg.w_expansion * terms["expansion"]
+    if "balance" in terms:
+        loss = loss + cfg.w_balance * terms["balance"]
     logs = {k: float(v.detach()) for k, v in terms.items()}
     logs["loss"] = float(loss.detach())
     if "coverage_kept" in out:

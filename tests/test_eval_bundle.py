@@ -66,3 +66,31 @@ def test_eval_bundle_sees_a_shift(fake_bundle_dir, tmp_path):  # noqa: F811
     res = evaluate_bundle(fake_bundle_dir, tmp_path / "data", progress=False)
     # a 1 cm shift: both chamfer terms near 1e-4 m^2 (1.0 in reported units), point-to-plane smaller
     assert 0.3 < res["garments"][g]["cd"] < 2.5
+
+
+def test_eval_bundle_reports_the_generator_patches(fake_bundle_dir, tmp_path):  # noqa: F811
+    """--patches: per generator patch its lattice area, spacing, error and share of the scan, from
+    the generator run once more in the frame's normalisation (its points in the scan's world frame:
+    the scan here is the served answer at the default count, so the error of the generated points
+    is ~0 where the selection kept them all, and millimetres elsewhere)."""
+    from export.evaluate_bundle import evaluate_bundle
+    from service.bundle import Bundle
+
+    g = _dataset(tmp_path / "data", fake_bundle_dir, served_as_scan=True)
+    res = evaluate_bundle(fake_bundle_dir, tmp_path / "data", coverage="off", num_points=None, progress=False,
+                          patches=True)
+    p = res["patches"][g]
+    K = Bundle.load(fake_bundle_dir).num_patches
+    assert p["frames"] == 2 and all(len(p[k]) == K for k in ("area_m2", "spacing_mm", "m2s", "gt_share"))
+    assert all(a > 0 for a in p["area_m2"]) and all(s > 0 for s in p["spacing_mm"])
+    assert min(p["m2s"]) < 1e-6 and max(p["m2s"]) < 1.0  # reported x1e-4 m^2: under 1 cm rms
+    assert abs(sum(p["gt_share"]) - 1.0) < 1e-3  # every scan point has its nearest patch (4 decimals each)
+
+
+def test_lattice_areas_of_a_known_lattice():
+    from drape.metrics import lattice_areas
+
+    r, c = np.meshgrid(np.arange(4.0), np.arange(5.0), indexing="ij")
+    flat = np.stack([r, c, np.zeros_like(r)], -1).reshape(20, 3) * 0.01  # 1 cm cells: 12 cm^2
+    two = np.concatenate([flat, 2 * flat])
+    np.testing.assert_allclose(lattice_areas(two, 2, 4, 5), [12e-4, 48e-4])

@@ -9,7 +9,8 @@ import torch
 from drape.template import LEG_PARTS, PART, UNCLOTHED_PARTS, mirror_part_ids
 from models.config import from_dict, preset, to_dict
 from models.data import FrameDataset, collate, flip_sample, normalise, read_frame
-from models.losses import chamfer_terms, collision_loss, expansion_loss, expansion_loss_reference, total_loss
+from models.losses import (balance_loss, balance_loss_reference, chamfer_terms, collision_loss, expansion_loss,
+                           expansion_loss_reference, patch_areas, total_loss)
 from models.networks import (
     DrapeModel,
     adain,
@@ -243,6 +244,34 @@ def test_expansion_loss_matches_the_edge_loop_and_pulls_stretched_edges():
     assert stretched.grad[0, 19, 0] > 0  # descending moves it back
 
 
+def test_balance_loss_matches_the_cell_loop_and_evens_patch_areas():
+    """The patch balance term equals its plain loop twin, is zero for patches of one area, and its
+    gradient grows the small patch and shrinks the large one."""
+    g = torch.randn(2, 3 * 4 * 5, 3, dtype=torch.float64)
+    torch.testing.assert_close(balance_loss(g, 3, 4, 5), torch.tensor(balance_loss_reference(g, 3, 4, 5),
+                                                                       dtype=torch.float64))
+    r, c = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
+    flat = torch.stack([r, c, torch.zeros_like(r)], -1).reshape(1, 20, 3) * 0.01  # a 1 cm lattice: 12 cm^2
+    torch.testing.assert_close(patch_areas(flat, 1, 4, 5), torch.tensor([[12e-4]]))
+    two = torch.cat([flat, flat + 1.0], 1)  # two patches of one area
+    assert float(balance_loss(two, 2, 4, 5)) < 1e-12
+    uneven = torch.cat([flat, 3 * flat + 1.0], 1).requires_grad_(True)  # the second 9x the area
+    loss = balance_loss(uneven, 2, 4, 5)
+    assert float(loss) > 0
+    loss.backward()
+    # descending moves the small patch's last row outwards (point (3, 0) is index 15) and the large one's in
+    assert uneven.grad[0, 15, 0] < 0 and uneven.grad[0, 35, 0] > 0
+
+
+def test_patch_areas_equal_the_numpy_twin():
+    """The training term's areas (torch) and the evaluation's (drape.metrics.lattice_areas) agree."""
+    from drape.metrics import lattice_areas
+
+    g = torch.randn(2, 3 * 4 * 5, 3, dtype=torch.float64)
+    for b in range(2):
+        np.testing.assert_allclose(patch_areas(g, 3, 4, 5)[b].numpy(), lattice_areas(g[b].numpy(), 3, 4, 5))
+
+
 def test_total_loss_terms(tpl, tables, data):
     model = make_model(tpl, tables)
     ds = FrameDataset(data, "train", gt_points=256, body_points=128)
@@ -251,10 +280,11 @@ def test_total_loss_terms(tpl, tables, data):
                 batch["point_idx"], unit_grid(16))
     cfg = preset("smoke").loss
     cfg.w_expansion = 10.0
+    cfg.w_balance = 1.0
     loss, logs = total_loss(out, batch, cfg, progress=0.0, lattice=(model.generator.num_patches if hasattr(
         model.generator, "num_patches") else len(model.generator.patches), 4, 4))
     assert torch.isfinite(loss)
-    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion"}
+    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion", "balance"}
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
