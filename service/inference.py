@@ -32,7 +32,7 @@ import itertools
 import math
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -214,9 +214,10 @@ class Engine:
         observe: optional callback ``(stage, seconds)`` for metrics.
         max_generated: upper bound for a raw code's ``num_generated``.
         stable_cache: stable subsets kept.
-        concurrent: run the generator in one pool thread and the pose encoder in another while
-            the calling thread estimates vtransf, then the shape decoder in two halves (the calling
-            thread and the freed pool thread; every runtime releases the GIL); pays when the
+        concurrent: run the generator (and the stable coverage test) in a pool thread while the
+            calling thread estimates vtransf and runs the pose encoder and the shape decoder, whose
+            chunks the pool thread joins once the generator's work is done (every runtime releases
+            the GIL; two threads on two cores, :meth:`_forward`); pays when the
             backend's threads leave cores idle: on 2 idle cores, one thread per graph, 46.0 vs 61.6
             ms a frame for the default bundle against the sequential engine on 2 threads per graph
             (docs/PERFORMANCE.md, round 3); the split decoder took ONNX Runtime's concurrent frame
@@ -301,9 +302,10 @@ class Engine:
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
         self.concurrent = bool(concurrent)
         self._pool = ThreadPoolExecutor(2, thread_name_prefix="drape-graph") if self.concurrent else None
-        #: concurrent engines decode the body points in two halves, one in a pool thread (_decode)
+        #: concurrent engines decode the body points in chunks shared with a pool thread (_decode_graph)
         self.split_decoder = True
         self.min_split = 1024
+        self.decode_chunks = 4
         self._served: dict = {}
 
     # -------------------------------------------------------------- garments
@@ -515,7 +517,7 @@ class Engine:
                 elif len(ids):
                     if ready is not None:
                         ready.wait()
-                    dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings)
+                    dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings, split=False)
                     extra[i] = (dec["points"][0], dec["normals"][0])
         return gen_pts, gen_nml, extra
 
@@ -524,8 +526,14 @@ class Engine:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
 
         ``vt`` is the (B, V, 3, 3) array or a zero-argument callable that makes it: it is called
-        after the generator and the pose encoder have been started (neither needs vtransf), so on
-        a concurrent engine the estimate overlaps them.  ``coverage`` applies the per-frame
+        after the generator has been started (it needs no vtransf), so on a concurrent engine the
+        estimate overlaps it.  A concurrent engine keeps two threads busy, one per core: the
+        generator (then the stable coverage test and its points' decoding) in a pool thread, the
+        vtransf estimate, the pose encoder and the decoder in the calling thread; the pool thread
+        joins the decoder once the generator's work is done (:meth:`_decode_graph`).  The pose
+        encoder runs beside the estimate only when there is no generator (deform-only): a third
+        graph on two cores slowed the generator, the longer path, more than it saved (default
+        bundle, OpenVINO bf16: 25.8 -> 21.8 ms a frame).  ``coverage`` applies the per-frame
         coverage rule (when the engine has it on); the stable subset is chosen on the rule-free
         merged order, so its rest cloud is made without it."""
         cg = np.stack([g.code_global for g in garments]).astype(np.float32)
@@ -541,7 +549,8 @@ class Engine:
         try:
             if self._pool is not None:
                 job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready)
-                pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
+                if "generator" not in self.sessions or self.variant == "deform-only":  # a core to spare
+                    pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
             feeds["vtransf"] = vt() if callable(vt) else vt
             if pose_job is not None:
                 feeds["pose_code"] = pose_job.result()
@@ -557,7 +566,7 @@ class Engine:
                 groups.setdefault(s.key, []).append(i)
             for rows in groups.values():  # the whole batch in order: the feeds as they are (no copies)
                 sub = feeds if rows == list(range(len(served))) else {k: v[rows] for k, v in feeds.items()}
-                dec = self._decode(sub, served[rows[0]].body_idx, timings)
+                dec = self._decode(sub, served[rows[0]].body_idx, timings, after=job)
                 for j, i in enumerate(rows):
                     body[i] = (dec["points"][j], dec["normals"][j])
         else:  # a decoder of all P points (older bundles): keep the served rows
@@ -620,18 +629,19 @@ class Engine:
         out[:, self._vt_rows] = code
         return out
 
-    def _decode(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
+    def _decode(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
         """The body points ``idx`` (Q,) -> {points, normals} (B, Q, 3): the shape decoder on the
         points it moves, the posed surface (points and face normals) on the fixed ones
-        (``fixed_points="surface"``, the class docstring; timed as the ``surface`` stage)."""
+        (``fixed_points="surface"``, the class docstring; timed as the ``surface`` stage).
+        ``after``, ``split``: :meth:`_decode_graph`'s."""
         fixed = self._fixed[idx] if self.fixed_points == "surface" else None
         if fixed is None or not fixed.any():
-            return self._decode_graph(feeds, idx, timings)
+            return self._decode_graph(feeds, idx, timings, after, split)
         posed = feeds["posed_verts"]
         moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
         if not len(moved):
             return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
-        dec = self._decode_graph(feeds, idx[moved], timings)
+        dec = self._decode_graph(feeds, idx[moved], timings, after, split)
         surf = self._surface(posed, idx[at], timings)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
@@ -662,27 +672,58 @@ class Engine:
         p, n = self._surface(posed, idx[at], timings)
         out[0][at], out[1][at] = p[0], n[0]
 
-    def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict) -> dict:
+    def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
         """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
 
-        On a concurrent engine the points are split in two halves, one decoded in a pool thread
-        (free by now: the pose encoder has finished), so the decoder -- the longest graph on the
-        calling thread's path -- uses both cores while the generator is done or waiting for one;
-        each row is the same arithmetic either way (the MLP is per point)."""
+        On a concurrent engine (``split``, at least ``2 * min_split`` points) the points are cut into
+        ``decode_chunks`` chunks that the calling thread and one pool thread take in turn; the pool
+        thread starts taking once ``after`` (the generator's job, a future) is done, so the two
+        cores never run three graphs: until then the calling thread decodes alone, then both share
+        what is left (without a generator, at once).  Each row is the same arithmetic either way
+        (the MLP is per point).  The pool thread's own decode (the stable coverage points) passes
+        ``split=False``: it must not wait for a pool thread itself."""
         run = self.sessions["shape_decoder"].run
         if getattr(self.backend, "static_shapes", False):
             run = self._padded(run)
-        if self._pool is None or not self.split_decoder or len(idx) < 2 * self.min_split:
+        if self._pool is None or not self.split_decoder or not split or len(idx) < 2 * self.min_split:
             return self._timed(timings, "shape_decoder", run, {**feeds, "point_idx": idx})
-        h = len(idx) // 2
+        n = max(2, min(self.decode_chunks, len(idx) // self.min_split))
+        bounds = np.linspace(0, len(idx), n + 1).astype(np.int64)
+        parts: list = [None] * n
+        errors: list = []
+        state = {"next": 0, "done": 0}
+        cond = threading.Condition()
 
-        def halves() -> dict:  # timed as one stage: the wall time of both halves
-            job = self._pool.submit(run, {**feeds, "point_idx": idx[h:]})
-            a = run({**feeds, "point_idx": idx[:h]})
-            b = job.result()
-            return {k: np.concatenate([a[k], b[k]], axis=1) for k in ("points", "normals")}
+        def take() -> None:  # decode chunks until none is left
+            while True:
+                with cond:
+                    k = state["next"]
+                    state["next"] += 1
+                if k >= n:
+                    return
+                try:
+                    parts[k] = run({**feeds, "point_idx": idx[bounds[k]:bounds[k + 1]]})
+                except BaseException as e:  # re-raised by the calling thread
+                    errors.append(e)
+                with cond:
+                    state["done"] += 1
+                    cond.notify_all()
 
-        return self._timed(timings, "shape_decoder", halves)
+        def helper() -> None:
+            if after is not None:
+                wait([after])  # its own errors are the caller's to raise (job.result())
+            take()
+
+        def chunks() -> dict:  # timed as one stage: its wall time in the calling thread
+            self._pool.submit(helper)
+            take()
+            with cond:  # only the chunks still in flight in the pool thread
+                cond.wait_for(lambda: state["done"] >= n)
+            if errors:
+                raise errors[0]
+            return {k: np.concatenate([p[k] for p in parts], axis=1) for k in ("points", "normals")}
+
+        return self._timed(timings, "shape_decoder", chunks)
 
     @staticmethod
     def _padded(run):

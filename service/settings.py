@@ -21,9 +21,10 @@ DRAPE_THREADS               0                        intra-op threads per infere
 DRAPE_WORKERS               1                        uvicorn worker processes (each loads the bundle)
 DRAPE_LANES                 1                        inferences that run at the same time per process
 DRAPE_CONCURRENT            auto                     auto | on | off: within one inference, run the
-                                                     generator and the pose encoder beside the vtransf
-                                                     estimate and the shape decoder, each graph on half
-                                                     the lane's threads; auto: on with 2+ threads
+                                                     generator beside the vtransf estimate, the pose
+                                                     encoder and the shape decoder (whose chunks it
+                                                     joins when done), each graph on half the lane's
+                                                     threads; auto: on with 2+ threads
 DRAPE_MAX_IN_FLIGHT         4                        requests admitted at once per process (running +
                                                      waiting for a lane); more get 503 + Retry-After
 DRAPE_RETRY_AFTER_S         1                        the Retry-After value of those 503s (seconds)

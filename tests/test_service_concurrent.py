@@ -1,6 +1,6 @@
-"""The concurrent engine (generator and pose encoder beside the vtransf estimate, the decoder in
-two halves on two threads) returns what the sequential one does, and DRAPE_CONCURRENT decides it as
-documented."""
+"""The concurrent engine (the generator beside the vtransf estimate, pose encoder and decoder; the
+decoder in chunks that a pool thread joins once the generator is done) returns what the sequential
+one does, and DRAPE_CONCURRENT decides it as documented."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def test_concurrent_engine_matches_the_sequential_one(fake_bundle_dir, coverage)
 
 def test_split_decoder_matches_the_whole_decode():
     """The default bundle (a gathering decoder): the concurrent engine decodes the served body points
-    in two halves, one in a pool thread; the clouds equal one whole decode."""
+    in chunks shared with a pool thread; the clouds equal one whole decode."""
     from pathlib import Path
 
     from service.backends import create_backend
@@ -66,13 +66,48 @@ def test_split_decoder_matches_the_whole_decode():
         con.split_decoder = split
         sizes.clear()
         out[split] = con.run([con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))])[0]
-        if split:  # two halves, sizes differing by at most one
-            assert len(sizes) == 2 and abs(sizes[0] - sizes[1]) <= 1 and sum(sizes) >= 2 * con.min_split, sizes
+        if split:  # decode_chunks chunks, sizes differing by at most one
+            assert len(sizes) == con.decode_chunks and max(sizes) - min(sizes) <= 1, sizes
+            assert sum(sizes) >= 2 * con.min_split, sizes
         else:
             assert len(sizes) == 1, sizes
     np.testing.assert_allclose(out[True].points, out[False].points, atol=1e-6)
     np.testing.assert_allclose(out[True].normals, out[False].normals, atol=1e-5)
     np.testing.assert_array_equal(out[True].labels, out[False].labels)
+    con._pool.shutdown()
+
+
+def test_the_pool_thread_joins_the_decoder_only_after_the_generator():
+    """While the generator runs (made slow here), the calling thread decodes every chunk itself and
+    the pose encoder runs in the calling thread too: two threads on two cores, never three graphs."""
+    import threading
+    import time
+    from pathlib import Path
+
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
+    con = Engine(b, create_backend("cpu", 1), concurrent=True, coverage="stable")
+    v = b.examples["vertices"][0].astype(np.float32)
+    con.run([con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))])  # the stable subset first
+    where = []
+    for name in ("shape_decoder", "pose_encoder", "generator"):
+        sess = con.sessions[name]
+
+        def traced(feeds, _run=sess.run, _name=name):
+            if _name == "generator":
+                time.sleep(0.3)
+            where.append((_name, threading.current_thread() is threading.main_thread(), len(feeds.get("point_idx", []))))
+            return _run(feeds)
+
+        sess.run = traced
+    out = con.run([con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))])[0]
+    chunks = [w for w in where if w[0] == "shape_decoder" and w[1]]
+    assert len(chunks) == con.decode_chunks, where  # every chunk on the calling thread
+    assert ("pose_encoder", True, 0) in where and ("generator", False, 0) in where, where
+    assert len(out.points) > 0
     con._pool.shutdown()
 
 
