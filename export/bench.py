@@ -537,7 +537,12 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
 
 # ------------------------------------------------------------------------------------ service level
 def service_level(bundle_path: str, backend: str, precision: str, threads: int, repeats: int,
-                  concurrency: tuple, frames: list, log) -> dict:
+                  concurrency: tuple, frames: list, log, fast_repeats: int | None = None) -> dict:
+    """Service-level latency and throughput from real clients on loopback: ``repeats`` frames per
+    client of JSON, ``fast_repeats`` (default ``repeats``) of binary, the bare socket and the
+    WebSocket -- a second of frames or more at concurrency 1, so that a neighbour's burst on a
+    shared machine is a part of the median, not all of it."""
+    fast = fast_repeats or repeats
     import httpx
 
     from drape.merge import frame_jitter
@@ -604,7 +609,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             for conc in concurrency:
                 log(f"service {backend}/{precision}: {name} x{conc}")
                 server_stage.clear()
-                out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats)
+                out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats if name == "json" else fast)
                 if conc == 1:
                     out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
         log(f"service {backend}/{precision}: binary x1, bare-socket client")
@@ -617,7 +622,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 h, b = rc.post(raw)  # warm the connection
                 decode_octet(b, int(h["x-drape-points"]))
                 ready()
-                for _ in range(repeats):
+                for _ in range(fast):
                     t = time.perf_counter()
                     h, b = rc.post(raw)
                     decode_octet(b, int(h["x-drape-points"]))
@@ -638,7 +643,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
 
                 def worker(ready):
                     with connect(url.replace("http", "ws") + "/v1/stream", max_size=None) as ws:
-                        for i in range(repeats + 1):
+                        for i in range(fast + 1):
                             if i == 1:
                                 ready()  # the first frame warms the stream, untimed
                             t = time.perf_counter()
@@ -749,7 +754,8 @@ def run(args: argparse.Namespace) -> int:
         prec = resolve_precision(args.service_precision or "auto", be)  # the service's default: DRAPE_PRECISION=auto
         conc = (1,) if args.smoke else (1, 2, 4)
         svc = service_level(str(args.bundle), be, prec, threads, repeats if args.smoke else 15, conc,
-                            walk[: (3 if args.smoke else 30)] if len(walk) >= 3 else walk, log)
+                            walk[: (3 if args.smoke else 30)] if len(walk) >= 3 else walk, log,
+                            fast_repeats=None if args.smoke else 45)
         res["default"]["service"] = svc
         if not args.smoke and be != "cpu":
             res["default"]["service_ort_fp32"] = service_level(str(args.bundle), "cpu", "fp32", threads, 8, (1,),
