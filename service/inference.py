@@ -778,9 +778,10 @@ class Engine:
         rows = np.arange(len(gen_pts)) if s.gen_rows is None else s.gen_rows
         rows = rows[::COVERAGE_GEN_STRIDE]
         cand = self._candidates(g, s, COVERAGE_CANDIDATES)
-        # the query on both cores of a concurrent engine: the other threads are done or finishing
+        # one thread: the other core is decoding by now, and scipy starts new threads for every
+        # query with workers > 1 (no faster here: 2.07 vs 2.06 ms alone)
         return cand[uncovered(self.tpl.points_on(posed, ids=cand), np.take(gen_pts, rows, axis=0),
-                              np.take(gen_nml, rows, axis=0), workers=2 if self.concurrent else 1)]
+                              np.take(gen_nml, rows, axis=0), workers=1)]
 
     def _candidates(self, g: Garment, s: ServedSet, limit: int | None = None) -> np.ndarray:
         """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached):
