@@ -28,6 +28,9 @@ from drape.template import AXES
 
 #: label colours (0 unclothed body, 1 deformed body, 2 generated garment), RGB in [0, 1]; the viewer uses the same
 LABEL_COLOURS = np.array([[0.62, 0.62, 0.62], [0.25, 0.48, 0.85], [0.93, 0.45, 0.16]])
+#: a colour per generator patch (``drape eval --bundle --patches --render``), RGB in [0, 1]
+PATCH_COLOURS = np.array([[0.12, 0.47, 0.71], [1.0, 0.5, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16],
+                          [0.58, 0.4, 0.74], [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.5, 0.5, 0.5]])
 #: heights in pixels of the title strip and of each panel's caption strip in :func:`render_panels`
 TITLE_PX, CAPTION_PX = 18, 16
 
@@ -124,13 +127,16 @@ def normal_colours(normals: np.ndarray) -> np.ndarray:
     return np.clip((np.asarray(normals, np.float64) * 127.5 + 128.0) / 255.0, 0.0, 1.0)
 
 
-def label_colours(labels: np.ndarray) -> np.ndarray:
-    return LABEL_COLOURS[np.clip(np.asarray(labels, np.int64), 0, len(LABEL_COLOURS) - 1)]
+def label_colours(labels: np.ndarray, palette: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) colours of integer labels from ``palette`` (K, 3) (default :data:`LABEL_COLOURS`),
+    labels beyond it taking its last colour."""
+    pal = LABEL_COLOURS if palette is None else np.asarray(palette, np.float64)
+    return pal[np.clip(np.asarray(labels, np.int64), 0, len(pal) - 1)]
 
 
-def cloud_colours(c: Cloud, colour: str = "normal") -> np.ndarray:
+def cloud_colours(c: Cloud, colour: str = "normal", palette: np.ndarray | None = None) -> np.ndarray:
     if colour == "label" and c.labels is not None:
-        return label_colours(c.labels)
+        return label_colours(c.labels, palette)
     if c.normals is not None and colour in ("normal", "label"):
         return normal_colours(c.normals)
     return np.full((len(c.points), 3), 0.45)
@@ -143,12 +149,15 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------ panels
 def render_panels(clouds: Sequence[Cloud | tuple], size: int = 512, radius: int = 2, up: str = "+z",
                   front: str = "-y", colour: str = "normal", title: str | None = None,
-                  views: Sequence[str] = ("front", "back"), background: float = 1.0, captions: bool = True):
+                  views: Sequence[str] = ("front", "back"), background: float = 1.0, captions: bool = True,
+                  palette: np.ndarray | None = None):
     """One image: a column per cloud, a row per view; all clouds share one screen window per view.
 
     Args:
         clouds: :class:`Cloud`, or (label, points, normals[, labels]) tuples.
         size: panel side in pixels.
+        colour: ``normal``, or ``label`` (clouds with labels coloured from ``palette``, default
+            :data:`LABEL_COLOURS`; the others by normal).
     Returns:
         a ``PIL.Image.Image`` (RGB).
     """
@@ -167,7 +176,7 @@ def render_panels(clouds: Sequence[Cloud | tuple], size: int = 512, radius: int 
     if title:
         draw.text((6, 3), title, fill=(0, 0, 0))
     for j, c in enumerate(cl):
-        col = cloud_colours(c, colour)
+        col = cloud_colours(c, colour, palette)
         for i, v in enumerate(views):
             img = splat(c.points, col, bases[v], size, windows[v], radius, background)
             y = top + i * (size + cap)

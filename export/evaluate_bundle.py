@@ -99,6 +99,15 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
             rendered.append(str(render_png(
                 [("answer", out.points, out.normals), ("GT scan", fr["scan_pc"], fr["scan_n"])],
                 Path(render_dir) / f"{g}.{picks[f]}.png", views=("front", "side"), size=384, title=title)))
+            if patches and "generator" in engine.sessions:  # the generated points coloured by patch
+                from drape.render import PATCH_COLOURS
+
+                gp, gn, k = generated_by_patch(engine, g, verts, out.frame)
+                rendered.append(str(render_png(
+                    [("generated, a colour per patch", gp, gn, k), ("GT scan", fr["scan_pc"], fr["scan_n"])],
+                    Path(render_dir) / f"{g}.{picks[f]}.patches.png", views=("front", "side"), size=384,
+                    title=f"{Path(bundle).name} - {fr['scan_name']} ({picks[f]}): the generator's {engine.K} patches",
+                    colour="label", palette=PATCH_COLOURS)))
     rows = [r for rs in per_garment.values() for r in rs]
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
@@ -116,19 +125,30 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     }
 
 
-def patch_report(engine, garment: str, verts: np.ndarray, frame, gt: np.ndarray, gt_n: np.ndarray) -> dict:
-    """:func:`drape.metrics.patch_stats` of one frame: the generator graph run once more on the frame
-    (the engine's normalisation, the garment's grid) so that its points keep their patch order, which
-    the served cloud does not; the points back in the world frame of the scan."""
-    from drape.bundle_format import grid_shape, unit_grid
-    from drape.metrics import patch_stats
+def generated_by_patch(engine, garment: str, verts: np.ndarray, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The generator graph run once more on a frame (the engine's normalisation ``frame``, the
+    garment's grid) so that its points keep their patch order, which the served cloud does not:
+    (points (K*M, 3) world, normals (K*M, 3), patch (K*M,) int64)."""
+    from drape.bundle_format import unit_grid
 
     g = engine.garment(engine._index[garment])
     m = g.num_generated // engine.K
     out = engine.sessions["generator"].run({
         "cano_verts": engine.tpl.verts.astype(np.float32)[None], "posed_verts": frame.to_local(verts)[None],
         "code_global": g.code_global[None].astype(np.float32), "grid": unit_grid(m)})
-    stats = patch_stats(frame.to_world(out["points"][0]), engine.K, grid_shape(m), gt, gt_n)
+    pts = frame.to_world(out["points"][0])
+    return pts, frame.dirs_to_world(out["normals"][0]), np.arange(len(pts)) // m
+
+
+def patch_report(engine, garment: str, verts: np.ndarray, frame, gt: np.ndarray, gt_n: np.ndarray) -> dict:
+    """:func:`drape.metrics.patch_stats` of one frame (:func:`generated_by_patch`'s points, in the
+    world frame of the scan)."""
+    from drape.bundle_format import grid_shape
+    from drape.metrics import patch_stats
+
+    pts, _, _ = generated_by_patch(engine, garment, verts, frame)
+    m = engine.garment(engine._index[garment]).num_generated // engine.K
+    stats = patch_stats(pts, engine.K, grid_shape(m), gt, gt_n)
     return {k: v.tolist() for k, v in stats.items()}
 
 

@@ -78,13 +78,15 @@ def test_eval_bundle_reports_the_generator_patches(fake_bundle_dir, tmp_path):  
 
     g = _dataset(tmp_path / "data", fake_bundle_dir, served_as_scan=True)
     res = evaluate_bundle(fake_bundle_dir, tmp_path / "data", coverage="off", num_points=None, progress=False,
-                          patches=True)
+                          patches=True, render_dir=tmp_path / "img")
     p = res["patches"][g]
     K = Bundle.load(fake_bundle_dir).num_patches
     assert p["frames"] == 2 and all(len(p[k]) == K for k in ("area_m2", "spacing_mm", "m2s", "gt_share"))
     assert all(a > 0 for a in p["area_m2"]) and all(s > 0 for s in p["spacing_mm"])
     assert min(p["m2s"]) < 1e-6 and max(p["m2s"]) < 1.0  # reported x1e-4 m^2: under 1 cm rms
     assert abs(sum(p["gt_share"]) - 1.0) < 1e-3  # every scan point has its nearest patch (4 decimals each)
+    # with --render, the hard class's frame also as the generated points coloured by patch
+    assert sorted(Path(r).name for r in res["renders"]) == [f"{g}.squat.patches.png", f"{g}.squat.png"]
 
 
 def test_lattice_areas_of_a_known_lattice():

@@ -130,3 +130,12 @@ def test_render_refuses_bad_input(tmp_path, capsys):
     assert "(N, 3), (N, 6) or (N, 7)" in capsys.readouterr().err
     assert main(["render", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x.png")]) == 2
     assert main(["render", str(bad), "--views", "side", "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_label_colours_from_a_palette():
+    """Patch ids coloured from PATCH_COLOURS; labels beyond a palette take its last colour."""
+    from drape.render import LABEL_COLOURS, PATCH_COLOURS, label_colours
+
+    np.testing.assert_array_equal(label_colours(np.array([0, 7, 9]), PATCH_COLOURS),
+                                  PATCH_COLOURS[[0, 7, 7]])
+    np.testing.assert_array_equal(label_colours(np.array([2])), LABEL_COLOURS[[2]])
