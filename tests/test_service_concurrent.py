@@ -98,7 +98,7 @@ def test_the_pool_thread_joins_the_decoder_only_after_the_generator():
 
         def traced(feeds, _run=sess.run, _name=name):
             if _name == "generator":
-                time.sleep(0.3)
+                time.sleep(1.0)  # far longer than the calling thread needs for every chunk
             where.append((_name, threading.current_thread() is threading.main_thread(), len(feeds.get("point_idx", []))))
             return _run(feeds)
 
