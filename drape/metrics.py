@@ -157,10 +157,11 @@ def patch_stats(points: np.ndarray, patches: int, grid: tuple[int, int], gt: np.
     rows, cols = grid
     rows = min(rows, m // cols)
     patch = np.arange(len(points)) // m
-    d, _ = cKDTree(points).query(points, k=2, workers=-1)
+    tree = cKDTree(points)
+    d, _ = tree.query(points, k=2, workers=-1)
+    _, j = tree.query(gt, workers=-1)
     _, i = cKDTree(gt).query(points, workers=-1)
     m2s = (((gt[i] - points) * gt_n[i]).sum(1)) ** 2
-    _, j = cKDTree(points).query(gt, workers=-1)
     return {"area_m2": lattice_areas(points, patches, rows, cols),
             "spacing_mm": np.array([np.median(d[patch == k, 1]) for k in range(patches)]) * 1e3,
             "m2s": np.array([m2s[patch == k].mean() for k in range(patches)]),

@@ -89,8 +89,10 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         row["motion"] = str(fr["motion"]) if "motion" in fr else None
         row["ms"] = float(sum(out.timings_ms.values()))
         per_garment[g].append(row)
-        if patches and "generator" in engine.sessions:
-            per_patch[g].append(patch_report(engine, g, verts, out.frame, fr["scan_pc"], fr["scan_n"]))
+        by_patch = generated_by_patch(engine, g, verts, out.frame) if patches and "generator" in engine.sessions \
+            else None
+        if by_patch is not None:
+            per_patch[g].append(patch_report(engine, g, by_patch[0], fr["scan_pc"], fr["scan_n"]))
         if f in picks:
             from drape.render import render_png
 
@@ -99,12 +101,11 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
             rendered.append(str(render_png(
                 [("answer", out.points, out.normals), ("GT scan", fr["scan_pc"], fr["scan_n"])],
                 Path(render_dir) / f"{g}.{picks[f]}.png", views=("front", "side"), size=384, title=title)))
-            if patches and "generator" in engine.sessions:  # the generated points coloured by patch
+            if by_patch is not None:  # the generated points coloured by patch
                 from drape.render import PATCH_COLOURS
 
-                gp, gn, k = generated_by_patch(engine, g, verts, out.frame)
                 rendered.append(str(render_png(
-                    [("generated, a colour per patch", gp, gn, k), ("GT scan", fr["scan_pc"], fr["scan_n"])],
+                    [("generated, a colour per patch", *by_patch), ("GT scan", fr["scan_pc"], fr["scan_n"])],
                     Path(render_dir) / f"{g}.{picks[f]}.patches.png", views=("front", "side"), size=384,
                     title=f"{Path(bundle).name} - {fr['scan_name']} ({picks[f]}): the generator's {engine.K} patches",
                     colour="label", palette=PATCH_COLOURS)))
@@ -126,30 +127,24 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
 
 
 def generated_by_patch(engine, garment: str, verts: np.ndarray, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The generator graph run once more on a frame (the engine's normalisation ``frame``, the
-    garment's grid) so that its points keep their patch order, which the served cloud does not:
-    (points (K*M, 3) world, normals (K*M, 3), patch (K*M,) int64)."""
-    from drape.bundle_format import unit_grid
-
+    """The engine's generator (:meth:`service.inference.Engine._generate`) run once more on a frame in
+    its normalisation ``frame``, whose points are still in patch order, which the served cloud's are
+    not: (points (K*M, 3) world, normals (K*M, 3), patch (K*M,) int64)."""
     g = engine.garment(engine._index[garment])
-    m = g.num_generated // engine.K
-    out = engine.sessions["generator"].run({
-        "cano_verts": engine.tpl.verts.astype(np.float32)[None], "posed_verts": frame.to_local(verts)[None],
-        "code_global": g.code_global[None].astype(np.float32), "grid": unit_grid(m)})
-    pts = frame.to_world(out["points"][0])
-    return pts, frame.dirs_to_world(out["normals"][0]), np.arange(len(pts)) // m
+    pts, nml, _ = engine._generate(engine.tpl.verts.astype(np.float32)[None], frame.to_local(verts)[None],
+                                   g.code_global[None].astype(np.float32), [g], {})
+    p = frame.to_world(pts[0])
+    return p, frame.dirs_to_world(nml[0]), np.arange(len(p)) // (g.num_generated // engine.K)
 
 
-def patch_report(engine, garment: str, verts: np.ndarray, frame, gt: np.ndarray, gt_n: np.ndarray) -> dict:
-    """:func:`drape.metrics.patch_stats` of one frame (:func:`generated_by_patch`'s points, in the
-    world frame of the scan)."""
+def patch_report(engine, garment: str, points: np.ndarray, gt: np.ndarray, gt_n: np.ndarray) -> dict:
+    """:func:`drape.metrics.patch_stats` of one frame's :func:`generated_by_patch` points (K*M, 3),
+    in the world frame of the scan."""
     from drape.bundle_format import grid_shape
     from drape.metrics import patch_stats
 
-    pts, _, _ = generated_by_patch(engine, garment, verts, frame)
     m = engine.garment(engine._index[garment]).num_generated // engine.K
-    stats = patch_stats(pts, engine.K, grid_shape(m), gt, gt_n)
-    return {k: v.tolist() for k, v in stats.items()}
+    return {k: v.tolist() for k, v in patch_stats(points, engine.K, grid_shape(m), gt, gt_n).items()}
 
 
 def _mean_patches(rows: list[dict]) -> dict:
