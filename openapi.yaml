@@ -17,7 +17,15 @@ info:
 
     `vtransf` (per-vertex local-to-world rotations, else estimated), or `pose` instead of vertices
 
-    (Anny rig rotations + root translation, for bundles on the Anny template).
+    (Anny rig rotations + root translation, for bundles on the Anny template). A motion bundle
+
+    (`GET /v1/model`: `engine.motion`) also reads how the body moves: send `previous_vertices` (the
+
+    body a frame before) and `dt` (seconds, default 1/30), or over the WebSocket nothing at all (the
+
+    stream keeps the last answered frame; `fps` says what the frame ids count); without them a frame is
+
+    a still pose.
 
 
     **Bodies.** `application/json`; `application/octet-stream` = raw little-endian float32 V x 3
@@ -663,6 +671,20 @@ paths:
           - ply
           - glb
         description: response format, overrides Accept
+      - name: previous
+        in: query
+        required: false
+        schema:
+          type: boolean
+        description: 'binary bodies to /v1/clothe only: the body holds 2 bodies, this frame''s vertices then the
+          frame before''s (a motion bundle''s velocity)'
+      - name: dt
+        in: query
+        required: false
+        schema:
+          type: number
+        description: 'with previous=true: seconds between the two bodies (default 1/30)'
+        example: 0.0333
       requestBody:
         required: true
         content:
@@ -903,6 +925,20 @@ paths:
           - ply
           - glb
         description: response format, overrides Accept
+      - name: previous
+        in: query
+        required: false
+        schema:
+          type: boolean
+        description: 'binary bodies to /v1/clothe only: the body holds 2 bodies, this frame''s vertices then the
+          frame before''s (a motion bundle''s velocity)'
+      - name: dt
+        in: query
+        required: false
+        schema:
+          type: number
+        description: 'with previous=true: seconds between the two bodies (default 1/30)'
+        example: 0.0333
       requestBody:
         required: true
         content:
@@ -1863,6 +1899,25 @@ components:
             and vtransf in its order, axes and units; the answer comes back in them); absent: the template whose
             vertex count matches'
           title: Template
+        previous_vertices:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          description: '(V, 3) the same body''s vertices in the frame before (same template), so that a motion bundle
+            (GET /v1/model: engine.motion) sees how the body moves; absent: a still pose. Other bundles ignore it'
+          title: Previous Vertices
+        dt:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          description: seconds from previous_vertices to this frame (default 1/30)
+          title: Dt
       title: FrameInput
       type: object
     GarmentItem:

@@ -55,7 +55,8 @@ class TensorInfo:
 
 
 def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int,
-                         decoder_point_idx: bool = False, encoder_vertex_idx: bool = False) -> dict:
+                         decoder_point_idx: bool = False, encoder_vertex_idx: bool = False,
+                         motion: bool = False) -> dict:
     """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
     of (name, shape, dtype, optional) tuples.  V vertices, P body points.
 
@@ -63,13 +64,17 @@ def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_d
     decode (gathered before its MLP, ``export.rewrite.gather_points``), and gives (B, Q, 3)
     outputs; without it the decoder decodes all P points.  ``encoder_vertex_idx``: the pose encoder
     takes ``vertex_idx`` (N,) int64, the vertices whose code it computes
-    (``drape.graph_rewrite.gather_vertices``), and gives (B, N, C)."""
+    (``drape.graph_rewrite.gather_vertices``), and gives (B, N, C).  ``motion``: the pose encoder
+    and the generator also take ``velocity`` (B, V, 3) float32, the body's vertex velocity in m/s in
+    the normalised frame (``models.data.body_velocity``; zeros for a still pose), after the vertices
+    (the pose encoder) or the grid (the generator)."""
     B = "B"
     f = "float32"
     Pout = "Q" if decoder_point_idx else P
     verts = [("cano_verts", [B, V, 3], f, False), ("posed_verts", [B, V, 3], f, False)]
+    vel = [("velocity", [B, V, 3], f, False)] if motion else []
     return {
-        "pose_encoder": {"inputs": verts + ([("vertex_idx", ["N"], "int64", False)] if encoder_vertex_idx else []),
+        "pose_encoder": {"inputs": verts + vel + ([("vertex_idx", ["N"], "int64", False)] if encoder_vertex_idx else []),
                          "outputs": [("pose_code", [B, "N" if encoder_vertex_idx else V, pose_dim], f, False)]},
         "shape_decoder": {
             "inputs": [("pose_code", [B, V, pose_dim], f, False), *verts, ("vtransf", [B, V, 3, 3], f, False),
@@ -79,7 +84,7 @@ def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_d
         # the generator does not use cano_verts (grouping is baked); a graph may leave it out
         "generator": {
             "inputs": [("cano_verts", [B, V, 3], f, True), ("posed_verts", [B, V, 3], f, False),
-                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False)],
+                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False), *vel],
             "outputs": [("points", [B, "KM", 3], f, False), ("normals", [B, "KM", 3], f, False)]},
     }
 

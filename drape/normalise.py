@@ -88,6 +88,20 @@ class Frame:
         return np.einsum("ji,vjk->vik", self.rotation, vtransf.astype(np.float64)).astype(np.float32)
 
 
+def body_velocity(posed_local: np.ndarray, previous: np.ndarray, frame: Frame, dt: float) -> np.ndarray:
+    """The body's vertex velocity in this frame's normalised frame, m/s.
+
+    Args:
+        posed_local: (V, 3) this frame's vertices, normalised by ``frame`` (:meth:`Frame.to_local`).
+        previous: (V, 3) the previous frame's vertices, world.
+        frame: this frame's :class:`Frame`; dt: seconds between the two frames (> 0).
+    Returns:
+        (V, 3) float32 ``(posed_local - frame.to_local(previous)) / dt``: the world velocity turned
+        into the body's facing, the root's motion included.
+    """
+    return ((np.asarray(posed_local, np.float32) - frame.to_local(previous)) / np.float32(dt)).astype(np.float32)
+
+
 def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True) -> Frame:
     """The normalising frame of a posed body.
 

@@ -212,8 +212,9 @@ def encoder_flops(model, last_rows: int | None = None) -> float:
 
 
 # ------------------------------------------------------------------------------------ torch
-def torch_model(preset: str, bundle, seed: int = 0):
-    """A random-weight DrapeModel of ``preset`` on the bundle's template and cut maps (eval mode)."""
+def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
+    """A random-weight DrapeModel of ``preset`` on the bundle's template and cut maps (eval mode);
+    ``motion`` (default: the bundle's): it takes the velocity too (``model.motion``)."""
     import torch
 
     from drape.template import BodyTemplate  # noqa: F401
@@ -223,6 +224,7 @@ def torch_model(preset: str, bundle, seed: int = 0):
 
     torch.manual_seed(seed)
     cfg = PRESETS[preset]()
+    cfg.model.motion = bool(getattr(bundle, "motion", False)) if motion is None else motion
     tpl = bundle.template
     cache = Path(tempfile.gettempdir()) / f"drape-bench-tables-{preset}-{tpl.num_verts}-{tpl.num_points}.npz"
     tables = load_or_compute(tpl, cfg.model, cache)
@@ -248,6 +250,7 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
     x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame.items()}
     idx = torch.from_numpy(np.array(rows, np.int64))[None]
     vidx = None if vertices is None else torch.from_numpy(np.asarray(vertices, np.int64))
+    vel = x.get("velocity") if model.cfg.motion else None
     grid = unit_grid(m_grid)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     res = {s: [] for s in (*STAGES, "model")}
@@ -255,9 +258,9 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
         with torch.inference_mode(), ctx():
             t0 = time.perf_counter()
             if vidx is None:
-                pc = model.pose_encoder(x["cano_verts"], x["posed_verts"])
+                pc = model.pose_encoder(x["cano_verts"], x["posed_verts"], velocity=vel)
             else:  # the engine's scatter of the coded rows
-                code = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx)
+                code = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx, velocity=vel)
                 pc = code.new_zeros(code.shape[0], x["cano_verts"].shape[1], code.shape[2])
                 pc[:, vidx] = code
             t1 = time.perf_counter()
@@ -265,7 +268,7 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
                                  x["code_local"], idx)
             t2 = time.perf_counter()
             if model.generator is not None:
-                model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid)
+                model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid, vel)
             t3 = time.perf_counter()
         if r:  # the first run warms up
             for s, dt in zip((*STAGES, "model"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
@@ -289,6 +292,8 @@ def time_engine(engine, frames: list, garment, repeats: int) -> dict:
     for r in range(repeats + 1):
         v = frames[r % len(frames)]
         f = engine.validate_frame(PreparedFrame(v.copy(), garment, num_points=-1, selection="stable"))
+        if getattr(engine, "motion", False) and r:  # a motion bundle's velocity from the frame before
+            f.previous = frames[(r - 1) % len(frames)]
         t0 = time.perf_counter()
         o = engine.run([f])[0]
         wall = (time.perf_counter() - t0) * 1e3
@@ -361,9 +366,12 @@ def engine_frame_inputs(engine, v: np.ndarray, garment) -> dict:
     posed = fr.to_local(v).astype(np.float32)
     cano = engine._canon_default
     vt = estimate_vtransf(posed, cano, engine.tpl).astype(np.float32)
-    return {"cano_verts": cano[None], "posed_verts": posed[None], "vtransf": vt[None],
-            "code_global": garment.code_global[None].astype(np.float32),
-            "code_local": garment.code_local[None].astype(np.float32)}
+    out = {"cano_verts": cano[None], "posed_verts": posed[None], "vtransf": vt[None],
+           "code_global": garment.code_global[None].astype(np.float32),
+           "code_local": garment.code_local[None].astype(np.float32)}
+    if getattr(engine, "motion", False):
+        out["velocity"] = np.zeros_like(posed)[None]
+    return out
 
 
 # ------------------------------------------------------------------------------------ model level
@@ -490,7 +498,7 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
 
     import torch
 
-    model, cfg = torch_model("paper", bundle)
+    model, cfg = torch_model("paper", bundle, motion=False)  # the paper's model reads the pose alone
     dst = tmp / "paper"
     shutil.copytree(bundle.path, dst, ignore=shutil.ignore_patterns("int8", "*.onnx"))
     man = json.loads((dst / "manifest.json").read_text())

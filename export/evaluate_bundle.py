@@ -60,6 +60,12 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     tpl = engine.tpl
     legs = leg_vertex_mask(tpl.vert_parts)
     jobs = list(_frames(data, split, wanted, every, max_frames))
+    previous: dict = {}
+    if engine.motion:  # a motion bundle gets each frame's previous frame, as a stream would send it
+        from models.data import previous_frames
+        from models.motion import FPS
+
+        previous = previous_frames([f for g in wanted for f in sorted((data / g / split).glob("*.npz"))], FPS)
     if not jobs:
         raise SystemExit(f"drape eval --bundle: no {split} frames of {wanted} under {data}")
     picks = render_picks(jobs) if render_dir is not None else {}
@@ -79,6 +85,9 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
             raise SystemExit(f"{f}: body_verts must be ({tpl.num_verts}, 3) for the bundle's template, got {verts.shape}")
         pf = PreparedFrame(verts, engine.garment(engine._index[g]), num_points=num_points, selection=selection,
                            canonical=fr["cano_verts"].astype(np.float32) if "cano_verts" in fr else None)
+        if f in previous:
+            with np.load(previous[f][0], allow_pickle=False) as z:
+                pf.previous, pf.dt = z["body_verts"].astype(np.float32), previous[f][1]
         out = engine.run([engine.validate_frame(pf)])[0]
         pred = {"points": out.points, "normals": out.normals, "labels": out.labels}
         seat = fr["seat"] if bool(fr.get("seat_active", False)) else None
@@ -89,7 +98,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         row["motion"] = str(fr["motion"]) if "motion" in fr else None
         row["ms"] = float(sum(out.timings_ms.values()))
         per_garment[g].append(row)
-        by_patch = generated_by_patch(engine, g, verts, out.frame) if patches and "generator" in engine.sessions \
+        by_patch = generated_by_patch(engine, g, verts, out.frame, pf) if patches and "generator" in engine.sessions \
             else None
         if by_patch is not None:
             per_patch[g].append(patch_report(engine, g, by_patch[0], fr["scan_pc"], fr["scan_n"]))
@@ -126,13 +135,23 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     }
 
 
-def generated_by_patch(engine, garment: str, verts: np.ndarray, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def generated_by_patch(engine, garment: str, verts: np.ndarray, frame,
+                       prepared=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The engine's generator (:meth:`service.inference.Engine._generate`) run once more on a frame in
     its normalisation ``frame``, whose points are still in patch order, which the served cloud's are
-    not: (points (K*M, 3) world, normals (K*M, 3), patch (K*M,) int64)."""
+    not: (points (K*M, 3) world, normals (K*M, 3), patch (K*M,) int64).  ``prepared``: the frame's
+    :class:`service.inference.PreparedFrame` (its previous frame: a motion bundle's velocity)."""
+    from drape.normalise import body_velocity
+
     g = engine.garment(engine._index[garment])
-    pts, nml, _ = engine._generate(engine.tpl.verts.astype(np.float32)[None], frame.to_local(verts)[None],
-                                   g.code_global[None].astype(np.float32), [g], {})
+    posed = frame.to_local(verts)
+    feeds = None
+    if engine.motion:
+        prev = getattr(prepared, "previous", None)
+        vel = np.zeros_like(posed) if prev is None else body_velocity(posed, prev, frame, prepared.dt)
+        feeds = {"velocity": vel[None]}
+    pts, nml, _ = engine._generate(engine.tpl.verts.astype(np.float32)[None], posed[None],
+                                   g.code_global[None].astype(np.float32), [g], {}, feeds=feeds)
     p = frame.to_world(pts[0])
     return p, frame.dirs_to_world(nml[0]), np.arange(len(p)) // (g.num_generated // engine.K)
 

@@ -5,13 +5,15 @@ Three graphs (docs/BUNDLE.md):
 =============== ======================================================== =========================
 graph           inputs                                                   outputs
 =============== ======================================================== =========================
-pose_encoder    cano_verts (B,V,3), posed_verts (B,V,3)                  pose_code (B,V,C)
+pose_encoder    cano_verts (B,V,3), posed_verts (B,V,3) [, velocity]     pose_code (B,V,C)
 shape_decoder   pose_code (B,V,C), cano_verts, posed_verts (B,V,3),      points, normals (B,P,3)
                 vtransf (B,V,3,3), code_global (B,Cg), code_local
                 (B,V,Cl)
 generator       cano_verts, posed_verts (B,V,3), code_global (B,Cg),     points, normals (B,KM,3)
-                grid (M,2)
+                grid (M,2) [, velocity (B,V,3)]
 =============== ======================================================== =========================
+
+``velocity`` (m/s, normalised frame) only for a ``model.motion`` model.
 
 Before export every BatchNorm is folded: the ones after a Linear into the Linear
 (:func:`models.networks.fold_batchnorm_`), the generator's (after AdaIN, before squeeze-excite)
@@ -42,7 +44,7 @@ TensorSpec = TensorInfo
 class FusedGenerator(nn.Module):
     """:class:`models.networks.Generator` in eval mode, BatchNorm folded, K patches batched.
 
-    forward(cano_verts, posed_verts, code_global, grid) -> points (B, K*M, 3), normals (B, K*M, 3);
+    forward(cano_verts, posed_verts, code_global, grid[, velocity]) -> points (B, K*M, 3), normals (B, K*M, 3);
     the same values as the source generator (up to float rounding).  ``cano_verts`` is unused (the
     grouping is baked in), kept so the graph has the documented inputs.
     """
@@ -78,9 +80,9 @@ class FusedGenerator(nn.Module):
             self.register_buffer("b_out", torch.stack([p.out.bias for p in patches])[:, None, :].contiguous())
         self.eps = 1e-5  # models.networks.adain's default
 
-    def forward(self, cano_verts, posed_verts, code_global, grid):
+    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
         B = posed_verts.shape[0]
-        style = self.part_encoder(posed_verts)  # (B, 4, D)
+        style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
         params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
@@ -163,6 +165,18 @@ def export_softplus(x: torch.Tensor) -> torch.Tensor:
     return torch.maximum(x, torch.log1p(torch.exp(torch.clamp(x, max=SOFTPLUS_LINEAR_FROM))))
 
 
+class MotionPoseEncoder(nn.Module):
+    """A ``model.motion`` pose encoder with the graph's argument order: forward(cano_verts,
+    posed_verts, velocity) -> pose_code (B, V, C)."""
+
+    def __init__(self, enc: nn.Module):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, cano_verts, posed_verts, velocity):
+        return self.enc(cano_verts, posed_verts, velocity=velocity)
+
+
 def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
     """Folded, eval-mode copies of the model's graphs (the model itself is left untouched)."""
     m = copy.deepcopy(model).eval()
@@ -171,7 +185,8 @@ def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
     for d in m.decoder.modules():
         if isinstance(d, Dense) and d.act_name == "softplus":
             d._act = export_softplus
-    out = {"pose_encoder": m.pose_encoder, "shape_decoder": m.decoder}
+    out = {"pose_encoder": MotionPoseEncoder(m.pose_encoder) if m.cfg.motion else m.pose_encoder,
+           "shape_decoder": m.decoder}
     if m.generator is not None:
         out["generator"] = FusedGenerator(m.generator)
     for mod in out.values():
@@ -189,7 +204,7 @@ def graph_specs(model: DrapeModel) -> dict[str, dict[str, list[TensorSpec]]]:
     P = model.decoder.num_points
     C = model.pose_encoder.code_dim
     Cg, Cl = int(model.codes.global_codes.shape[1]), int(model.codes.local_codes.shape[2])
-    table = expected_graph_specs(V, P, C, Cg, Cl)
+    table = expected_graph_specs(V, P, C, Cg, Cl, motion=model.cfg.motion)
     names = [g for g in GRAPH_NAMES if g != "generator" or model.generator is not None]
     return {g: {side: [TensorSpec(n, tuple(shape), dtype) for n, shape, dtype, _optional in table[g][side]]
                 for side in ("inputs", "outputs")} for g in names}

@@ -208,7 +208,7 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
     try:
         # held-out frames and example bodies
         if data is not None:
-            fr, ex = frames_from_data(data, tpl, names, max(frames, examples))
+            fr, ex = frames_from_data(data, tpl, names, max(frames, examples), motion=cfg.model.motion)
             parity_frames, source = fr[:frames], f"{data} (test split)"
             ex = {k: (v[:examples] if k != "cano_verts" else v) for k, v in ex.items()}
         else:
@@ -220,14 +220,15 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         specs = graph_specs(model)
         modules = export_modules(model)
         trace = parity_frames[:2] if len(parity_frames) >= 2 else parity_frames * 2  # B = 2
-        x = {k: torch.from_numpy(v) for k, v in batch_inputs(trace, code_global, code_local).items()}
+        x = {k: torch.from_numpy(v) for k, v in batch_inputs(trace, code_global, code_local, cfg.model.motion).items()}
+        vel = (x["velocity"],) if cfg.model.motion else ()  # a motion model's graphs take the velocity last
         with torch.no_grad():
-            pose_code = modules["pose_encoder"](x["cano_verts"], x["posed_verts"])
-        args = {"pose_encoder": (x["cano_verts"], x["posed_verts"]),
+            pose_code = modules["pose_encoder"](x["cano_verts"], x["posed_verts"], *vel)
+        args = {"pose_encoder": (x["cano_verts"], x["posed_verts"], *vel),
                 "shape_decoder": (pose_code, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
                                   x["code_local"]),
                 "generator": (x["cano_verts"], x["posed_verts"], x["code_global"],
-                              torch.from_numpy(_grid(default_m or 1)))}
+                              torch.from_numpy(_grid(default_m or 1)), *vel)}
         files = {}
         for g in GRAPH_NAMES:
             if g not in modules:

@@ -45,8 +45,10 @@ class Frame:
     scan_n: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
     #: the world-frame body the service would be sent: vertices, canonical (rest pose), vtransf
-    #: (local -> world, or None: the engine estimates it)
+    #: (local -> world, or None: the engine estimates it); for a motion model also previous (the
+    #: vertices a frame before, or None) and dt (seconds)
     body: dict | None = None
+    velocity: np.ndarray | None = None  # (V, 3) normalised, m/s: a motion model's input
 
 
 def frames_from_examples(examples: dict[str, np.ndarray], tpl: BodyTemplate, num_garments: int) -> list[Frame]:
@@ -71,8 +73,9 @@ def frames_from_examples(examples: dict[str, np.ndarray], tpl: BodyTemplate, num
 
 
 def frames_from_data(data: str | Path, tpl: BodyTemplate, garment_names: list[str], max_frames: int,
-                     split: str = "test") -> tuple[list[Frame], dict[str, np.ndarray]]:
+                     split: str = "test", motion: bool = False) -> tuple[list[Frame], dict[str, np.ndarray]]:
     """Up to ``max_frames`` frames of a dataset split, spread over the garments (round robin).
+    ``motion``: with each frame's velocity and its body's previous frame (world), where it has one.
 
     Returns:
         the normalised frames (with GT scans) and the same frames as world-frame example bodies
@@ -86,7 +89,7 @@ def frames_from_data(data: str | Path, tpl: BodyTemplate, garment_names: list[st
     available = [g for g in garment_names if any((Path(data) / g / split).glob("*.npz"))]
     if not available:
         raise FileNotFoundError(f"{data}: no {split} frames for the run's garments {garment_names}")
-    ds = FrameDataset(data, split, tpl, available)
+    ds = FrameDataset(data, split, tpl, available, motion=motion)
     by_garment: dict[int, list[int]] = {}
     for i, (gi, _) in enumerate(ds.items):
         by_garment.setdefault(gi, []).append(i)
@@ -106,8 +109,12 @@ def frames_from_data(data: str | Path, tpl: BodyTemplate, garment_names: list[st
         cano = raw["cano_verts"] if raw["cano_verts"] is not None else tpl.verts
         body = {"vertices": np.asarray(raw["body_verts"], np.float32), "canonical": np.asarray(cano, np.float32),
                 "vtransf": np.asarray(raw["vtransf"], np.float32)}
+        if motion:
+            prev = ds._previous.get(path)
+            body["previous"] = None if prev is None else np.asarray(read_frame(prev[0])["body_verts"], np.float32)
+            body["dt"] = None if prev is None else prev[1]
         frames.append(Frame(s["scan_name"], garment_names.index(name), s["cano_verts"], s["posed_verts"],
-                            s["vtransf"], s["scan_pc"], s["scan_n"], body=body))
+                            s["vtransf"], s["scan_pc"], s["scan_n"], body=body, velocity=s.get("velocity")))
         ex["vertices"].append(body["vertices"])
         ex["rest_verts"].append(body["canonical"])
         ex["vtransf"].append(body["vtransf"])
@@ -137,24 +144,32 @@ def trivial_examples(tpl: BodyTemplate) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------- runners
 
 
-def batch_inputs(frames: list[Frame], code_global: np.ndarray, code_local: np.ndarray) -> dict[str, np.ndarray]:
+def batch_inputs(frames: list[Frame], code_global: np.ndarray, code_local: np.ndarray,
+                 motion: bool = False) -> dict[str, np.ndarray]:
+    """The graphs' inputs of a batch of frames; ``motion``: with ``velocity`` (zeros for a frame
+    without one)."""
     g = np.array([f.garment for f in frames])
-    return {"cano_verts": np.stack([f.cano_verts for f in frames]).astype(np.float32),
-            "posed_verts": np.stack([f.posed_verts for f in frames]).astype(np.float32),
-            "vtransf": np.stack([f.vtransf for f in frames]).astype(np.float32),
-            "code_global": np.ascontiguousarray(code_global[g], np.float32),
-            "code_local": np.ascontiguousarray(code_local[g], np.float32)}
+    out = {"cano_verts": np.stack([f.cano_verts for f in frames]).astype(np.float32),
+           "posed_verts": np.stack([f.posed_verts for f in frames]).astype(np.float32),
+           "vtransf": np.stack([f.vtransf for f in frames]).astype(np.float32),
+           "code_global": np.ascontiguousarray(code_global[g], np.float32),
+           "code_local": np.ascontiguousarray(code_local[g], np.float32)}
+    if motion:
+        out["velocity"] = np.stack([np.zeros_like(f.posed_verts) if f.velocity is None else f.velocity
+                                    for f in frames]).astype(np.float32)
+    return out
 
 
 @torch.no_grad()
 def run_torch(model, inputs: dict[str, np.ndarray], grid: np.ndarray | None) -> dict[str, np.ndarray]:
     """The reference: the original model's modules on the same inputs."""
     t = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in inputs.items()}
-    pc = model.pose_encoder(t["cano_verts"], t["posed_verts"])
+    vel = t.get("velocity")
+    pc = model.pose_encoder(t["cano_verts"], t["posed_verts"], velocity=vel)
     pts, nml = model.decoder(pc, t["cano_verts"], t["posed_verts"], t["vtransf"], t["code_global"], t["code_local"])
     out = {"pose_code": pc.numpy(), "points": pts.numpy(), "normals": nml.numpy()}
     if model.generator is not None and grid is not None:
-        gp, gn = model.generator(t["cano_verts"], t["posed_verts"], t["code_global"], torch.from_numpy(grid))
+        gp, gn = model.generator(t["cano_verts"], t["posed_verts"], t["code_global"], torch.from_numpy(grid), vel)
         out["gen_points"], out["gen_normals"] = gp.numpy(), gn.numpy()
     return out
 
@@ -172,9 +187,12 @@ def prepared(engine, f: Frame):
 
     if f.body is None:
         raise ValueError(f"parity frame {f.name}: no world-frame body")
+    from service.inference import DEFAULT_DT
+
     b = f.body
     return engine.validate_frame(PreparedFrame(b["vertices"], engine.garment(f.garment), canonical=b["canonical"],
-                                               vtransf=b["vtransf"], num_points=None))
+                                               vtransf=b["vtransf"], num_points=None, previous=b.get("previous"),
+                                               dt=b.get("dt") or DEFAULT_DT))
 
 
 def normalised(engine, f: Frame) -> Frame:
@@ -187,8 +205,15 @@ def normalised(engine, f: Frame) -> Frame:
     posed = fr.to_local(b["vertices"])
     vt = fr.frames_to_local(b["vtransf"]) if b["vtransf"] is not None else \
         estimate_vtransf(posed, b["canonical"], engine.tpl)
+    vel = None
+    if getattr(engine, "motion", False):
+        from drape.normalise import body_velocity
+        from service.inference import DEFAULT_DT
+
+        vel = np.zeros_like(posed) if b.get("previous") is None else \
+            body_velocity(posed, b["previous"], fr, b.get("dt") or DEFAULT_DT)
     n = Frame(f.name, f.garment, b["canonical"], posed.astype(np.float32), np.asarray(vt, np.float32), f.scan_pc,
-              f.scan_n, f.extra, b)
+              f.scan_n, f.extra, b, vel)
     n.extra = {**f.extra, "frame": fr}
     return n
 
@@ -200,7 +225,7 @@ def reference(model, engine, f: Frame, model_variant: str):
     n = normalised(engine, f)
     g = engine.garment(f.garment)
     grid = unit_grid(g.num_generated // engine.K) if g.num_generated else None
-    x = batch_inputs([n], engine.data.code_global, engine.data.code_local)
+    x = batch_inputs([n], engine.data.code_global, engine.data.code_local, getattr(engine, "motion", False))
     ref = run_torch(model, x, grid)
     m = merge(ref["points"][0], ref["normals"][0], g.cut_map, ref["gen_points"][0] if "gen_points" in ref else None,
               ref["gen_normals"][0] if "gen_normals" in ref else None, variant=model_variant)

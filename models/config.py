@@ -113,6 +113,10 @@ class ModelConfig:
     offset_scale: float = 0.01
     """residual_scaling of the reference (POP uses 0.02 on vtransf instead)"""
     part_sample_seed: int = 0
+    motion: bool = False
+    """the body's vertex velocity (m/s, this frame's normalised frame; from the previous frame) as 3
+    more input channels of the pose encoder and the generator's part encoder: a skirt's swing depends
+    on how the legs move, not only on where they are (not in the paper; zero velocity = a still pose)"""
 
 
 @dataclass
@@ -165,6 +169,9 @@ class TrainConfig:
     lr_step_gamma: float = 0.3
     grad_clip: float = 0.1
     flip_prob: float = 0.5
+    zero_velocity_prob: float = 0.1
+    """``model.motion``: share of samples trained with zero velocity (a still pose, what a client
+    without the previous frame sends)"""
     body_points: int = 0
     """body points decoded per sample per step (random subset); 0 = all allowed points"""
     gt_points: int = 0

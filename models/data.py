@@ -16,6 +16,13 @@ posed vertices): posed vertices, scan points and normals and ``vtransf`` go to t
 x-negate points / normals / vertices, permute vertices with ``tpl.mirror_vertex`` (so left and
 right parts swap, which the reference forgets), ``vtransf -> M R M`` with M = diag(-1, 1, 1), and
 mirror the cut map through the nearest mirrored body point.
+
+Motion (``motion=True``, the model's ``model.motion``): each item also carries ``velocity`` (V, 3),
+the body's vertex velocity in m/s, ``(posed_t - posed_prev) / dt`` with both frames in frame t's
+normalised frame, from the previous kept frame of the same sequence (files
+``<garment>.<seq>.<frame>.npz``, frame numbers at :data:`models.motion.FPS`); zero where there is
+none (a sequence's first kept frame, or a gap left by a rejected frame) and, with probability
+``zero_velocity_prob``, zero anyway so that the model also serves a single pose without its past.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from drape.normalise import Frame, body_frame
+from drape.normalise import Frame, body_frame, body_velocity  # noqa: F401 - body_velocity re-exported
 from drape.template import BodyTemplate, vertex_normals
 
 FLIP = np.array([-1.0, 1.0, 1.0], np.float32)
@@ -114,6 +121,29 @@ def normalise(raw: dict, tpl: BodyTemplate) -> tuple[dict[str, np.ndarray], Fram
     return out, fr
 
 
+def previous_frames(files: list[Path], fps: float) -> dict[Path, tuple[Path, float]]:
+    """For each frame file, the kept frame before it in its sequence and the seconds between them.
+
+    Files are ``<garment>.<seq>.<frame>.npz``; a frame has a predecessor when the sequence's previous
+    file is one stride back (the sequence's smallest frame gap), else none (not in the dict)."""
+    seqs: dict[str, list[tuple[int, Path]]] = {}
+    for f in files:
+        head, _, num = f.stem.rpartition(".")
+        if head and num.isdigit():
+            seqs.setdefault(head, []).append((int(num), f))
+    out: dict[Path, tuple[Path, float]] = {}
+    for frames in seqs.values():
+        frames.sort()
+        gaps = [b[0] - a[0] for a, b in zip(frames, frames[1:])]
+        if not gaps:
+            continue
+        stride = min(gaps)
+        for (n0, f0), (n1, f1) in zip(frames, frames[1:]):
+            if n1 - n0 == stride:
+                out[f1] = (f0, stride / fps)
+    return out
+
+
 def point_mirror_map(tpl: BodyTemplate) -> np.ndarray:
     """(P,) int64: the body point nearest to each body point mirrored across x = 0 (canonical)."""
     from scipy.spatial import cKDTree
@@ -134,6 +164,8 @@ def flip_sample(s: dict[str, np.ndarray], tpl: BodyTemplate) -> dict[str, np.nda
     out["vtransf"] = (M @ s["vtransf"][m] @ M).astype(np.float32)
     out["scan_pc"] = s["scan_pc"] * FLIP
     out["scan_n"] = s["scan_n"] * FLIP
+    if "velocity" in s:
+        out["velocity"] = s["velocity"][m] * FLIP
     return out
 
 
@@ -165,11 +197,14 @@ class FrameDataset(torch.utils.data.Dataset):
         coverage_points: hybrid only: region-2 candidates per item (``cand_idx`` (C,) int64) for
             the per-frame coverage rule in the loss (:func:`models.losses.apply_coverage`).
         seed: items are a deterministic function of (seed, epoch, index).
+        motion: also ``velocity`` (V, 3) float32 m/s (module docstring).
+        zero_velocity_prob: with motion, the probability that an item's velocity is zeroed.
     """
 
     def __init__(self, root: str | Path, split: str, tpl: BodyTemplate | None = None,
                  garments: list[str] | None = None, variant: str = "hybrid", flip_prob: float = 0.0,
-                 gt_points: int = 0, body_points: int = 0, seed: int = 0, coverage_points: int = 0):
+                 gt_points: int = 0, body_points: int = 0, seed: int = 0, coverage_points: int = 0,
+                 motion: bool = False, zero_velocity_prob: float = 0.0):
         self.root = Path(root)
         self.tpl = tpl if tpl is not None else load_template(root)
         self.garment_names = list(garments) if garments else list_garments(root)
@@ -188,6 +223,12 @@ class FrameDataset(torch.utils.data.Dataset):
         if not self.items:
             raise FileNotFoundError(f"{self.root}: no {split} frames for garments {self.garment_names}")
         self._point_mirror = point_mirror_map(self.tpl) if flip_prob > 0 else None
+        self.motion = motion
+        self.zero_velocity_prob = zero_velocity_prob
+        if motion:
+            from .motion import FPS
+
+            self._previous = previous_frames([f for _, f in self.items], FPS)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -198,7 +239,15 @@ class FrameDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         gi, path = self.items[i]
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        s, _ = normalise(read_frame(path), self.tpl)
+        s, fr = normalise(read_frame(path), self.tpl)
+        if self.motion:
+            prev = self._previous.get(path)
+            zero = self.zero_velocity_prob > 0 and rng.random() < self.zero_velocity_prob
+            if prev is None or zero:
+                s["velocity"] = np.zeros_like(s["posed_verts"])
+            else:
+                with np.load(prev[0], allow_pickle=False) as z:
+                    s["velocity"] = body_velocity(s["posed_verts"], z["body_verts"], fr, prev[1])
         labels = self.garments[gi].labels
         flipped = bool(self.flip_prob > 0 and rng.random() < self.flip_prob)
         if flipped:

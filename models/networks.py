@@ -198,19 +198,23 @@ class PoseEncoder(nn.Module):
     use the given ``cano_verts`` (the body's own rest shape), as the reference does with
     ``use_xyz=True``.  Every MLP layer is Linear(bias=False) + BN + ReLU (reference Conv2d/1d).
 
-    forward(cano_verts, posed_verts):
+    forward(cano_verts, posed_verts, vertex_idx=None, velocity=None):
         cano_verts: (B, V, 3) float32 rest-pose vertices of the body (template frame).
         posed_verts: (B, V, 3) float32 posed vertices, normalised (:func:`drape.normalise.body_frame`).
+        velocity: (B, V, 3) float32 m/s, with ``motion`` only (None: zeros, a still pose).
         returns pose_code: (B, V, C) float32, C = ``cfg.code_dim`` (128 in the paper).
+
+    ``motion``: the per-vertex input is cat(cano, posed, velocity) (9 channels, the velocity last).
     """
 
-    def __init__(self, cfg: PoseEncoderConfig, tables: dict):
+    def __init__(self, cfg: PoseEncoderConfig, tables: dict, motion: bool = False):
         super().__init__()
+        self.motion = motion
         self.levels = len(cfg.sa_points)
         for l in range(self.levels):
             _buffers(self, tables, [f"sa{l}_vidx", f"sa{l}_nbr", f"sa{l}_nbr_vidx", f"fp{l}_idx", f"fp{l}_w"],
                      prefix="pose_")
-        c, widths = 6, []
+        c, widths = 9 if motion else 6, []
         self.sa = nn.ModuleList()
         for mlp in cfg.sa_mlps:
             self.sa.append(shared_mlp(c + 3, mlp))
@@ -226,11 +230,14 @@ class PoseEncoder(nn.Module):
         self.code_dim = coarse
 
     def forward(self, cano_verts: torch.Tensor, posed_verts: torch.Tensor,
-                vertex_idx: torch.Tensor | None = None) -> torch.Tensor:
+                vertex_idx: torch.Tensor | None = None, velocity: torch.Tensor | None = None) -> torch.Tensor:
         """``vertex_idx`` (N,) int64: the last feature propagation (the only per-vertex stage) only
         at those vertices, returning (B, N, C) = those rows of the full output (what the service's
         rewritten graph computes, :func:`drape.graph_rewrite.gather_vertices`)."""
-        feats = [torch.cat([cano_verts, posed_verts], -1)]  # reference: cat(cano_verts, body_verts)
+        x0 = [cano_verts, posed_verts]  # reference: cat(cano_verts, body_verts)
+        if self.motion:
+            x0.append(torch.zeros_like(posed_verts) if velocity is None else velocity)
+        feats = [torch.cat(x0, -1)]
         for l in range(self.levels):
             centre = gather(cano_verts, getattr(self, f"sa{l}_vidx"))  # (B, S, 3)
             rel = gather(cano_verts, getattr(self, f"sa{l}_nbr_vidx")) - centre[:, :, None, :]  # (B, S, K, 3)
@@ -383,15 +390,19 @@ class PartEncoder(nn.Module):
     (``use_xyz=False``: features are posed xyz + normal; grouping tables in canonical space), whose
     last level is max-pooled.  style = cat(part feature, global feature).
 
-    forward(posed_verts): (B, V, 3) float32 -> style (B, 4, D) float32, D = ``cfg.style_dim``.
+    forward(posed_verts, velocity=None): (B, V, 3) float32 [, (B, V, 3) m/s with ``motion``, None =
+    zeros] -> style (B, 4, D) float32, D = ``cfg.style_dim``.  ``motion``: each sample's features are
+    posed xyz + normal + velocity (interpolated like the xyz), 9 channels.
     """
 
-    def __init__(self, cfg: PartEncoderConfig, tables: dict, se_reduction: int = 16):
+    def __init__(self, cfg: PartEncoderConfig, tables: dict, se_reduction: int = 16, motion: bool = False):
         super().__init__()
+        self.motion = motion
         _buffers(self, tables, ["part_tri", "part_bary"])
         self.levels = len(cfg.sa_points)
         _buffers(self, tables, [f"part_sa{l}_nbr" for l in range(self.levels)])
-        layers, c = [], 6
+        c_in = 9 if motion else 6
+        layers, c = [], c_in
         for i, w in enumerate(cfg.global_mlp):
             last = i == len(cfg.global_mlp) - 1
             layers.append(Dense(c, w, bias=True, bn=True, act="none"))
@@ -401,17 +412,23 @@ class PartEncoder(nn.Module):
         self.global_mlp = nn.Sequential(*layers)
         self.global_fc = Dense(c, cfg.global_fc, bias=True, bn=True, act="relu")
         self.sa = nn.ModuleList()
-        c = 6
+        c = c_in
         for mlp in cfg.sa_mlps:
             self.sa.append(shared_mlp(c, mlp))
             c = mlp[-1]
         self.style_dim = c + cfg.global_fc
 
-    def forward(self, posed_verts: torch.Tensor) -> torch.Tensor:
+    def forward(self, posed_verts: torch.Tensor, velocity: torch.Tensor | None = None) -> torch.Tensor:
         B = posed_verts.shape[0]
         corners = gather(posed_verts, self.part_tri)  # (B, 4M, 3, 3)
         pts = (corners * self.part_bary[None, :, :, None]).sum(2)
-        x = torch.cat([pts, _triangle_normals(corners)], -1)  # (B, 4M, 6) posed xyz + normal
+        feats = [pts, _triangle_normals(corners)]  # (B, 4M, 6) posed xyz + normal
+        if self.motion:
+            if velocity is None:
+                feats.append(torch.zeros_like(pts))
+            else:
+                feats.append((gather(velocity, self.part_tri) * self.part_bary[None, :, :, None]).sum(2))
+        x = torch.cat(feats, -1)
         glob = self.global_fc(self.global_mlp(x).amax(1))  # (B, Dglob)
         h = x
         for l in range(self.levels):
@@ -468,6 +485,7 @@ class Generator(nn.Module):
         code_global: (B, Dg) float32 garment code.
         grid: (M, 2) or (B, M, 2) float32 UV points of one patch in [-1, 1]^2 (:func:`unit_grid`);
             M sets the density: K * M points come out.
+        velocity: (B, V, 3) float32 m/s or None (``model.motion`` only; None = a still pose).
         returns points (B, K*M, 3) float32 (posed, normalised frame) and unit normals (B, K*M, 3);
         patch i is rows i*M .. (i+1)*M-1.
     """
@@ -477,7 +495,7 @@ class Generator(nn.Module):
         gc: GeneratorConfig = cfg.generator
         if gc.num_patches % NUM_LEG_PARTS:
             raise ValueError(f"generator.num_patches must be a multiple of {NUM_LEG_PARTS}, got {gc.num_patches}")
-        self.part_encoder = PartEncoder(cfg.parts, tables, gc.se_reduction)
+        self.part_encoder = PartEncoder(cfg.parts, tables, gc.se_reduction, motion=cfg.motion)
         self.condition_on_garment = gc.condition_on_garment
         s = self.part_encoder.style_dim + (cfg.codes.global_dim if gc.condition_on_garment else 0)
         self.adain_mlp = nn.Sequential(nn.Linear(s, gc.adain_hidden), nn.ReLU(),
@@ -485,9 +503,9 @@ class Generator(nn.Module):
         self.patches = nn.ModuleList([PatchDecoder(gc.widths, gc.se_reduction) for _ in range(gc.num_patches)])
         self.per_part = gc.num_patches // NUM_LEG_PARTS
 
-    def forward(self, cano_verts, posed_verts, code_global, grid):
+    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
         B = posed_verts.shape[0]
-        style = self.part_encoder(posed_verts)  # (B, 4, D)
+        style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
         params = self.adain_mlp(style)  # (B, 4, 2 * sum(widths))
@@ -526,7 +544,7 @@ class DrapeModel(nn.Module):
             raise ValueError(f"cut_labels must be (G, {P}), got {cut_labels.shape}")
         self.register_buffer("cut_labels", torch.as_tensor(cut_labels))
         self.register_buffer("num_generated", torch.as_tensor(np.asarray(num_generated, np.int64)))
-        self.pose_encoder = PoseEncoder(cfg.pose, tables)
+        self.pose_encoder = PoseEncoder(cfg.pose, tables, motion=cfg.motion)
         self.decoder = ShapeDecoder(cfg, tables, self.pose_encoder.code_dim)
         self.codes = GarmentCodes(len(cut_labels), num_verts, cfg.codes.global_dim, cfg.codes.local_dim,
                                   cfg.codes.init_std)
@@ -552,7 +570,7 @@ class DrapeModel(nn.Module):
 
     def forward(self, cano_verts: torch.Tensor, posed_verts: torch.Tensor, vtransf: torch.Tensor,
                 garment: torch.Tensor, point_idx: torch.Tensor | None = None,
-                grid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                grid: torch.Tensor | None = None, velocity: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """One batch.
 
         Args:
@@ -560,17 +578,18 @@ class DrapeModel(nn.Module):
             garment: (B,) int64 garment index.
             point_idx: (B, Q) int64 body points to decode, or None for all P.
             grid: (M, 2) patch grid, or None to skip the generator.
+            velocity: (B, V, 3) float32 m/s (``cfg.motion``; None = zeros, a still pose).
         Returns:
             dict: body_points, body_normals, body_offsets (B, Q, 3); gen_points, gen_normals
             (B, K*M, 3) when the generator runs; code_reg () garment-code L2.
         """
-        pose_code = self.pose_encoder(cano_verts, posed_verts)
+        pose_code = self.pose_encoder(cano_verts, posed_verts, velocity=velocity)
         g, l = self.codes(garment)
         body = self.decoder.decode(pose_code, cano_verts, posed_verts, vtransf, g, l, point_idx)
         out = {"body_points": body["points"], "body_normals": body["normals"], "body_offsets": body["offsets"],
                "code_reg": (g * g).mean() + (l * l).mean()}
         if self.generator is not None and grid is not None:
-            out["gen_points"], out["gen_normals"] = self.generator(cano_verts, posed_verts, g, grid)
+            out["gen_points"], out["gen_normals"] = self.generator(cano_verts, posed_verts, g, grid, velocity)
         return out
 
 

@@ -40,7 +40,9 @@ def predict(model: DrapeModel, sample: dict, garment: int, num_generated: int | 
     K = model.cfg.generator.num_patches
     n_gen = int(num_generated or int(model.num_generated[garment]))
     grid = unit_grid(max(1, n_gen // K), device=device) if model.generator is not None else None
-    out = model(t(sample["cano_verts"]), t(sample["posed_verts"]), t(sample["vtransf"]), g, None, grid)
+    vel = sample.get("velocity")
+    out = model(t(sample["cano_verts"]), t(sample["posed_verts"]), t(sample["vtransf"]), g, None, grid,
+                None if vel is None else t(vel))
     keep = model.body_point_mask(g)[0].cpu().numpy()
     cut = model.cut_labels[garment].cpu().numpy()
     pts = [out["body_points"][0].cpu().numpy()[keep]]

@@ -96,13 +96,44 @@ def read_checkpoint(run: Path, map_location: str | torch.device = "cpu") -> dict
     return ckpt
 
 
-def load_weights(model: DrapeModel, state: dict) -> None:
+#: the first layers that read the per-vertex input: ``model.motion`` appends 3 velocity channels to it
+MOTION_INPUT_WEIGHTS = ("pose_encoder.sa.0.0.linear.weight", f"pose_encoder.fp.{{last}}.0.linear.weight",
+                        "generator.part_encoder.global_mlp.0.linear.weight",
+                        "generator.part_encoder.sa.0.0.linear.weight")
+
+
+def pad_motion_inputs(model: DrapeModel, state: dict) -> tuple[dict, list[str]]:
+    """A pose-only state dict made loadable into a ``model.motion`` model: the velocity's 3 input
+    columns of :data:`MOTION_INPUT_WEIGHTS` added as zeros, so the model starts as the pose-only one
+    (the velocity is appended last to each layer's input).  Returns (state, padded keys)."""
+    if not model.cfg.motion:
+        return state, []
+    last = len(model.pose_encoder.fp) - 1
+    own = model.state_dict()
+    state, padded = dict(state), []
+    for key in (k.format(last=last) for k in MOTION_INPUT_WEIGHTS):
+        if key not in state or key not in own:
+            continue
+        w, want = state[key], own[key]
+        if w.shape == want.shape:
+            continue
+        if w.dim() != 2 or w.shape[0] != want.shape[0] or w.shape[1] + 3 != want.shape[1]:
+            raise RuntimeError(f"{key}: the checkpoint's {tuple(w.shape)} cannot become {tuple(want.shape)}")
+        state[key] = torch.cat([w, torch.zeros(w.shape[0], 3, dtype=w.dtype)], 1)
+        padded.append(key)
+    return state, padded
+
+
+def load_weights(model: DrapeModel, state: dict) -> list[str]:
     """Load a state dict; a weights-only one may lack the template-table buffers (the model's own,
-    built from the run's template, stay), nothing else."""
+    built from the run's template, stay), nothing else.  A pose-only state goes into a motion model
+    through :func:`pad_motion_inputs`; returns the keys it padded."""
+    state, padded = pad_motion_inputs(model, state)
     missing, unexpected = model.load_state_dict(state, strict=False)
     bad = sorted(set(missing) - table_buffer_keys(model)) + sorted(unexpected)
     if bad:
         raise RuntimeError(f"checkpoint does not match the model: missing or unexpected keys {bad[:8]}")
+    return padded
 
 
 def save_checkpoint(path: Path, model: DrapeModel, optimizer, step: int, epoch: int, cfg: Config,
@@ -298,12 +329,13 @@ def _dist() -> tuple[int, int, int]:
     return 0, 1, 0
 
 
-def heldout_frames(data: str | Path, tpl: BodyTemplate, garment_names: list[str], n: int) -> tuple:
+def heldout_frames(data: str | Path, tpl: BodyTemplate, garment_names: list[str], n: int,
+                   motion: bool = False) -> tuple:
     """(test dataset, ``n`` item indices evenly spaced over it), or (None, []) without a test split."""
     if n <= 0:
         return None, []
     try:
-        ds = FrameDataset(data, "test", tpl, garment_names)
+        ds = FrameDataset(data, "test", tpl, garment_names, motion=motion)
     except FileNotFoundError:
         return None, []
     return ds, sorted({int(i) for i in np.linspace(0, len(ds) - 1, min(n, len(ds)))})
@@ -399,8 +431,12 @@ def train(args: argparse.Namespace) -> int:
     optimizer = make_optimizer(model, cfg)
     step, epoch = 0, 0
     if resume is not None:
-        load_weights(model, resume["model"])
-        if "optimizer" in resume:
+        padded = load_weights(model, resume["model"])
+        if padded and rank == 0:
+            print(f"drape train: model.motion on a pose-only checkpoint: {len(padded)} input layers get zero "
+                  "velocity columns (the model starts as the pose-only one); Adam's moments start afresh",
+                  file=sys.stderr)
+        if "optimizer" in resume and not padded:
             optimizer.load_state_dict(resume["optimizer"])
         elif rank == 0:
             print(f"drape train: resuming from {out / WEIGHTS} (weights only): Adam's moments start afresh",
@@ -413,7 +449,8 @@ def train(args: argparse.Namespace) -> int:
     t = cfg.train
     ds = FrameDataset(args.data, "train", tpl, garment_names, variant=variant, flip_prob=t.flip_prob,
                       gt_points=t.gt_points or 40000, body_points=t.body_points, seed=t.seed,
-                      coverage_points=t.coverage_points)
+                      coverage_points=t.coverage_points, motion=cfg.model.motion,
+                      zero_velocity_prob=t.zero_velocity_prob)
     per_proc = max(1, t.batch_size // world)
     if per_proc < 2 and variant != "deform-only":
         # the part encoder's global feature is BatchNorm'ed over the batch (reference layout)
@@ -443,7 +480,8 @@ def train(args: argparse.Namespace) -> int:
 
         rows, cols = grid_shape(len(grid))
         lattice = (cfg.model.generator.num_patches, rows, cols) if rows * cols == len(grid) else None
-    test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames) if t.eval_every and rank == 0 \
+    test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames,
+                                      cfg.model.motion) if t.eval_every and rank == 0 \
         else (None, [])
 
     net = model
@@ -505,7 +543,7 @@ def train(args: argparse.Namespace) -> int:
                 idx = torch.cat([idx, batch["cand_idx"]], 1)
             with autocast(cfg, device):
                 out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
-                           idx, grid if model.generator is not None else None)
+                           idx, grid if model.generator is not None else None, batch.get("velocity"))
             out_ = {k: v.float() for k, v in out_.items()}  # losses (nearest neighbours, sums) in fp32
             if "cand_idx" in batch:
                 out_ = apply_coverage(out_, batch["point_idx"].shape[1])

@@ -375,7 +375,10 @@ class Bundle:
         gathered = any(t.name == "point_idx" for t in graphs["shape_decoder"].inputs)
         # a pose encoder rewritten to code only the vertices asked for takes vertex_idx
         coded = any(t.name == "vertex_idx" for t in graphs["pose_encoder"].inputs)
-        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered, coded)
+        # a model.motion bundle's pose encoder (and generator) take the body's vertex velocity
+        self.motion = any(t.name == "velocity" for t in graphs["pose_encoder"].inputs)
+        expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered, coded,
+                                        self.motion)
         self.graphs = {}
         for gname, gspec in graphs.items():
             self.graphs[gname] = self._graph(gname, BASE_VARIANT, gspec, expected[gname], f"graphs.{gname}.")

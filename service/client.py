@@ -122,14 +122,20 @@ class DrapeClient:
     # ------------------------------------------------------------------ clothe
     def clothe(self, vertices: np.ndarray | None = None, garment=None, num_points: int | None | str = "default",
                selection: str | None = None, binary: bool = True, canonical_vertices: np.ndarray | None = None,
-               vtransf: np.ndarray | None = None, pose: dict | None = None) -> PointCloud:
-        """Clothe one body.  ``num_points``: an int, None (all merged points) or "default"."""
+               vtransf: np.ndarray | None = None, pose: dict | None = None,
+               previous_vertices: np.ndarray | None = None, dt: float | None = None) -> PointCloud:
+        """Clothe one body.  ``num_points``: an int, None (all merged points) or "default".
+        ``previous_vertices``: the body a frame before (``dt`` seconds, default 1/30), for a motion
+        bundle's velocity."""
         if binary and canonical_vertices is None and vtransf is None and pose is None:
             params = {"garment": _garment_param(garment), "selection": selection,
                       "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
+            content = np.ascontiguousarray(vertices, "<f4").tobytes()
+            if previous_vertices is not None:  # the body, then the body a frame before
+                params.update(previous="true", dt=dt)
+                content += np.ascontiguousarray(previous_vertices, "<f4").tobytes()
             r = self.http.post("/v1/clothe", params={k: v for k, v in params.items() if v is not None},
-                               content=np.ascontiguousarray(vertices, "<f4").tobytes(),
-                               headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
+                               content=content, headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
             _raise_for(r)
             n = int(r.headers["X-Drape-Points"])
             p, q, lab = fm.decode_octet(r.content, n)
@@ -137,6 +143,10 @@ class DrapeClient:
                                                                     "server_timing": r.headers.get("Server-Timing")},
                               coverage_points=int(r.headers.get("X-Drape-Coverage-Points", 0)))
         body = self._frame_json(vertices, garment, num_points, selection, canonical_vertices, vtransf, pose)
+        if previous_vertices is not None:
+            body["previous_vertices"] = np.asarray(previous_vertices, np.float32).tolist()
+            if dt is not None:
+                body["dt"] = dt
         r = self.http.post("/v1/clothe", json=body, headers={"Accept": fm.JSON})
         _raise_for(r)
         return self._cloud(r.json())
@@ -192,18 +202,22 @@ class DrapeClient:
 
     # ------------------------------------------------------------------ stream
     def stream(self, garment=None, num_points: int | None | str = "default", selection: str = "stable",
-               smoothing: float = 0.0) -> "Stream":
-        """A WebSocket stream (context manager); ``send(vertices)`` returns that frame's cloud."""
-        return Stream(self, garment, num_points, selection, smoothing)
+               smoothing: float = 0.0, fps: float | None = None) -> "Stream":
+        """A WebSocket stream (context manager); ``send(vertices)`` returns that frame's cloud.
+        ``fps``: frames a second of the frame ids (the server's default 30), a motion bundle's dt."""
+        return Stream(self, garment, num_points, selection, smoothing, fps)
 
 
 class Stream:
     """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
 
-    def __init__(self, client: DrapeClient, garment, num_points, selection: str, smoothing: float):
+    def __init__(self, client: DrapeClient, garment, num_points, selection: str, smoothing: float,
+                 fps: float | None = None):
         from urllib.parse import urlencode
 
         q = {"selection": selection, "smoothing": smoothing}
+        if fps is not None:
+            q["fps"] = fps
         if garment is not None:
             q["garment"] = _garment_param(garment)
         if num_points != "default":

@@ -42,7 +42,7 @@ from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import inside_body, uncovered
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
-from drape.normalise import Frame, body_frame
+from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
@@ -143,6 +143,11 @@ class Garment:
     num_generated: int  # K * M (a multiple of the patch count)
 
 
+#: seconds between a frame and the previous one when a client does not say (30 frames a second,
+#: the training data's rate)
+DEFAULT_DT = 1.0 / 30.0
+
+
 @dataclass
 class PreparedFrame:
     """One frame to clothe, resolved against the bundle (world frame); requests arrive as
@@ -154,6 +159,10 @@ class PreparedFrame:
     vtransf: np.ndarray | None = None  # (V, 3, 3) world local -> world rotations
     num_points: int | None = -1  # -1: the bundle default; None: all merged points
     selection: str = "stable"
+    #: (V, 3) float32 the body's vertices in the frame before, world (a motion bundle's velocity,
+    #: :func:`drape.normalise.body_velocity`); None: a still pose (zero velocity)
+    previous: np.ndarray | None = None
+    dt: float = DEFAULT_DT  # seconds from ``previous`` to this frame
 
 
 @dataclass
@@ -266,6 +275,9 @@ class Engine:
         self.sessions = {name: backend.load(data.graph_bytes(name, self.graph_set), name) for name in self.graph_files}
         self.K = int(data.num_patches) if data.has_generator else 1
         self.variant = data.model_variant
+        #: the graphs take the body's vertex velocity (a ``model.motion`` bundle): frames may carry
+        #: their previous frame (PreparedFrame.previous)
+        self.motion = bool(getattr(data, "motion", False))
         self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)
         # normalise exactly as the model was trained (the manifest records it; default: undo the yaw)
         self.undo_yaw = bool((data.manifest.get("normalisation") or {}).get("undo_yaw", True))
@@ -446,6 +458,12 @@ class Engine:
             check_rotations(f.vtransf)
         if f.selection not in SELECTIONS:
             raise bad(f"selection must be one of {', '.join(SELECTIONS)}, got {f.selection!r}")
+        if f.previous is not None:
+            f.previous = as_array(f.previous, (V, 3), "previous_vertices")
+        if isinstance(f.dt, bool) or not isinstance(f.dt, (int, float)) or not math.isfinite(f.dt) \
+                or not 1e-4 <= f.dt <= 1.0:
+            raise bad(f"dt must be the seconds since the previous frame, in [0.0001, 1], got {f.dt!r}")
+        f.dt = float(f.dt)
         f.num_points = self.check_num_points(f.num_points, f.garment)
         return f
 
@@ -504,6 +522,9 @@ class Engine:
             for m, rows in by_m.items():  # one generator call per grid size
                 sub = {"cano_verts": cano[rows], "posed_verts": posed[rows], "code_global": cg[rows],
                        "grid": unit_grid(m)}
+                if self.motion:
+                    sub["velocity"] = feeds["velocity"][rows] if feeds is not None and "velocity" in feeds \
+                        else np.zeros_like(posed[rows])
                 out = self._timed(timings, "generator", self.sessions["generator"].run, sub)
                 for j, i in enumerate(rows):
                     gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
@@ -522,8 +543,12 @@ class Engine:
         return gen_pts, gen_nml, extra
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
-                 served: list[ServedSet], timings: dict, coverage: bool = True) -> list[Merged]:
+                 served: list[ServedSet], timings: dict, coverage: bool = True,
+                 vel: np.ndarray | None = None) -> list[Merged]:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
+
+        ``vel``: (B, V, 3) float32 m/s, a motion bundle's velocity input (None: zeros where the
+        graphs take it).
 
         ``vt`` is the (B, V, 3, 3) array or a zero-argument callable that makes it: it is called
         after the generator has been started (it needs no vtransf), so on a concurrent engine the
@@ -541,6 +566,8 @@ class Engine:
         gen_timings: dict = {}
         pose_timings: dict = {}
         feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
+        if self.motion:
+            feeds["velocity"] = np.zeros_like(posed) if vel is None else np.ascontiguousarray(vel, np.float32)
         mode = self._coverage_mode(coverage)
         # the stable mode's test and its points' decoding beside the served points' decoding
         tail = served if mode == "stable" else None
@@ -826,6 +853,10 @@ class Engine:
         fr = [body_frame(f.vertices, self.tpl, self.undo_yaw) for f in frames]
         posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
         cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
+        vel = None
+        if self.motion:  # the body's vertex velocity (m/s, normalised frame); zeros for a still pose
+            vel = np.stack([np.zeros_like(p) if f.previous is None else body_velocity(p, f.previous, r, f.dt)
+                            for p, r, f in zip(posed, fr, frames)])
         timings["normalise"] = (time.perf_counter() - t0) * 1e3
 
         def vtransf() -> np.ndarray:  # called by _forward once the generator / pose encoder run
@@ -847,7 +878,8 @@ class Engine:
         t0 = time.perf_counter()
         served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
         t_sel = time.perf_counter() - t0
-        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage)
+        merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage,
+                               vel=vel)
         stable_tail = self._coverage_mode(coverage) == "stable"  # the served set, then its coverage points
         outs = []
         t_rest = 0.0
@@ -895,4 +927,4 @@ class Engine:
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
                 "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
-                "fixed_points": self.fixed_points, "patches": self.K}
+                "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion}

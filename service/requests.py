@@ -246,6 +246,11 @@ class FrameInput(FrameOptions):
         None, description="the body's template: an adapter's name from GET /v1/templates (vertices, "
                           "canonical_vertices and vtransf in its order, axes and units; the answer comes back in "
                           "them); absent: the template whose vertex count matches")
+    previous_vertices: as_sent(list[Vec3] | None) = Field(
+        None, description="(V, 3) the same body's vertices in the frame before (same template), so that a "
+                          "motion bundle (GET /v1/model: engine.motion) sees how the body moves; absent: a "
+                          "still pose. Other bundles ignore it")
+    dt: as_sent(float | None) = Field(None, description="seconds from previous_vertices to this frame (default 1/30)")
 
     @field_validator("template", mode="before")
     @classmethod
@@ -283,14 +288,23 @@ class FrameInput(FrameOptions):
                     raise bad(str(e)) from None
                 vtransf = vt if vtransf is None else vtransf
             cano, adapter = self.canonical_vertices, None
+            previous = self.previous_vertices
+            if previous is not None and not has_v:
+                raise bad("previous_vertices goes with 'vertices' (a posed rig has no previous frame here)")
             if has_v and (adapters is not None and len(adapters) or self.template is not None):
                 verts, cano, vtransf, adapter = self._adapt(engine, adapters, verts, cano, vtransf)
+                if previous is not None and adapter is not None:
+                    from .inference import as_array
+
+                    previous = adapter.to_anny(as_array(previous, (adapter.num_verts, 3), "previous_vertices"))
             elif has_p and self.template is not None and adapters is not None and \
                     self.template != adapters.template_id:
                 raise bad(f"'pose' drives the bundle's own template ({adapters.template_id}); send 'vertices' "
                           f"for template {self.template!r}")
             f = PreparedFrame(verts, garment, cano, vtransf, opts["num_points"],
-                              opts["selection"] or default_selection)
+                              opts["selection"] or default_selection, previous=previous)
+            if self.dt is not None:
+                f.dt = self.dt
             f = engine.validate_frame(f)
             f.adapter = adapter
             return f
@@ -362,6 +376,9 @@ class StreamConfig(FrameOptions):
     passthrough: ClassVar[frozenset] = frozenset({"type"})
 
     smoothing: as_sent(float) = Field(0.0, description="[0, 1): weight of the previous frame's generated points")
+    fps: as_sent(float) = Field(30.0, description="frames a second the frame ids count: a motion bundle's velocity "
+                                                  "comes from the last answered frame, (id difference) / fps "
+                                                  "seconds before (at most 1 s); 0: every frame a still pose")
     canonical_vertices: as_sent(list[Vec3] | None) = None
     template: as_sent(str | None) = None
 
@@ -369,6 +386,20 @@ class StreamConfig(FrameOptions):
     @classmethod
     def _template(cls, v):
         return FrameInput._template(v)
+
+    @field_validator("fps", mode="before")
+    @classmethod
+    def _fps(cls, v):
+        import math
+
+        if isinstance(v, str):
+            try:
+                v = float(v)
+            except ValueError:
+                raise bad(f"fps must be a number in [0, 1000], got {v!r}") from None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 1000:
+            raise bad(f"fps must be a number in [0, 1000] (frames a second of the frame ids; 0: no motion), got {v!r}")
+        return float(v)
 
     @field_validator("smoothing", mode="before")
     @classmethod

@@ -26,7 +26,11 @@ points (N, 3) float32 metres, unit normals (N, 3) and a label per point (0 unclo
 (V, 3) float32 metres, anywhere in the world and facing any way; the output follows the input's
 translation and yaw exactly. Optional: `canonical_vertices` (the same body in its rest pose),
 `vtransf` (per-vertex local-to-world rotations, else estimated), or `pose` instead of vertices
-(Anny rig rotations + root translation, for bundles on the Anny template).
+(Anny rig rotations + root translation, for bundles on the Anny template). A motion bundle
+(`GET /v1/model`: `engine.motion`) also reads how the body moves: send `previous_vertices` (the
+body a frame before) and `dt` (seconds, default 1/30), or over the WebSocket nothing at all (the
+stream keeps the last answered frame; `fps` says what the frame ids count); without them a frame is
+a still pose.
 
 **Bodies.** `application/json`; `application/octet-stream` = raw little-endian float32 V x 3
 (B x V x 3 for a batch) with the options as query parameters; `application/x-npy` = one `.npy`
@@ -401,6 +405,11 @@ QUERY_PARAMS = [
     {"name": "format", "in": "query", "required": False,
      "schema": {"type": "string", "enum": ["json", "bin", "npy", "ply", "glb"]},
      "description": "response format, overrides Accept"},
+    {"name": "previous", "in": "query", "required": False, "schema": {"type": "boolean"},
+     "description": "binary bodies to /v1/clothe only: the body holds 2 bodies, this frame's vertices then the "
+                    "frame before's (a motion bundle's velocity)"},
+    {"name": "dt", "in": "query", "required": False, "schema": {"type": "number"},
+     "description": "with previous=true: seconds between the two bodies (default 1/30)", "example": 0.0333},
 ]
 
 

@@ -33,9 +33,17 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
         b = BatchInput.parse(obj)
         return [f.prepare(eng, sel, b, state.rig, state.rig_error, f"frames[{i}]: ", adapters=state.adapters)
                 for i, f in enumerate(b.frame_inputs(s.max_batch))]
-    opts = FrameOptions.from_query(query, allowed_extra=("format", "token", "template"))
+    opts = FrameOptions.from_query(query, allowed_extra=("format", "token", "template", "previous", "dt"))
     template = query.get("template")  # a body of another template (an adapter's name); else by vertex count
     counts = accepted_counts(state.adapters, template)
+    previous, dt = previous_query(query, batch)
+    if previous:  # the body holds this frame's vertices, then the frame before's
+        arr = fm.decode_raw(body, counts, True) if ctype == fm.OCTET else fm.decode_npy(body, counts, True)
+        if len(arr) != 2:
+            raise bad(f"with previous=true the body must be 2 bodies (this frame's vertices, then the frame "
+                      f"before's), got {len(arr)}")
+        return [FrameInput(vertices=arr[0], previous_vertices=arr[1], dt=dt, template=template).prepare(
+            eng, sel, opts, adapters=state.adapters)]
     arr = fm.decode_raw(body, counts, batch) if ctype == fm.OCTET else fm.decode_npy(body, counts, batch)
     arrs = list(arr) if batch else [arr]
     if batch:
@@ -43,6 +51,28 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
     return [FrameInput(vertices=a, template=template).prepare(eng, sel, opts, adapters=state.adapters,
                                                               where=f"frames[{i}]: " if batch else "")
             for i, a in enumerate(arrs)]
+
+
+def previous_query(query, batch: bool) -> tuple[bool, float | None]:
+    """A binary body's ``?previous=true&dt=S`` -> (previous, dt); ApiError on other values."""
+    import math
+
+    p, dt = query.get("previous"), query.get("dt")
+    if p is not None and p.lower() not in ("true", "false", "1", "0"):
+        raise bad(f"previous must be true or false, got {p!r}")
+    previous = p is not None and p.lower() in ("true", "1")
+    if previous and batch:
+        raise bad("previous=true is for POST /v1/clothe; a batch sends previous_vertices per frame in JSON")
+    if dt is not None:
+        try:
+            dt = float(dt)
+        except ValueError:
+            raise bad(f"dt must be the seconds since the previous frame, got {dt!r}") from None
+        if not math.isfinite(dt):
+            raise bad(f"dt must be the seconds since the previous frame, got {dt!r}")
+        if not previous:
+            raise bad("dt goes with previous=true")
+    return previous, dt
 
 
 # ------------------------------------------------------------------------------------ encoding

@@ -34,13 +34,15 @@ class StreamSettings:
     def __init__(self, state: ServiceState, query):
         self.state = state
         check_single(query)
-        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing", "template")
+        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing", "fps", "template")
              if query.get(k) is not None}
         start = StreamConfig.parse(q, text=True)
         self.garment_spec = start.garment
         self.num_points = start.num_points
         self.selection = start.selection or state.settings.default_selection
         self.smoothing = start.smoothing if "smoothing" in start.model_fields_set else 0.0
+        self.fps = start.fps
+        self.last_body = None  # (frame id, vertices in the bundle's template) of the last answered frame
         self.canonical = None
         self.template, self.adapter = start.template, None
         self.version = 0
@@ -55,6 +57,7 @@ class StreamSettings:
         n = eng.check_num_points(cfg.num_points if "num_points" in given else self.num_points, garment)
         sel = (cfg.selection or self.state.settings.default_selection) if "selection" in given else self.selection
         sm = cfg.smoothing if "smoothing" in given else self.smoothing
+        fps = cfg.fps if "fps" in given else self.fps
         if sm > 0 and sel != "stable":
             raise bad("smoothing needs selection 'stable' (same index = same point across frames)")
         tname = cfg.template if "template" in given else self.template
@@ -70,23 +73,37 @@ class StreamSettings:
             cano = ad.to_anny(cano) if ad is not None and cano is not None else cano
         self.garment_spec, self.garment, self.num_points, self.selection = spec, garment, n, sel
         self.smoothing, self.canonical, self.template, self.adapter = float(sm), cano, tname, ad
+        self.fps = float(fps)
         self.prev = None
+        self.last_body = None
         self.version += 1
 
     def describe(self) -> dict:
         return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
-                "selection": self.selection, "smoothing": self.smoothing,
+                "selection": self.selection, "smoothing": self.smoothing, "fps": self.fps,
+                "motion": bool(self.state.engine.motion),
                 "custom_body": self.canonical is not None, "template": self.template,
                 "vertices": self.adapter.num_verts if self.adapter is not None else self.state.engine.V}
 
     def snapshot(self) -> dict:
         return {"garment": self.garment, "canonical": self.canonical, "num_points": self.num_points,
                 "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version,
-                "adapter": self.adapter, "template": self.template}
+                "adapter": self.adapter, "template": self.template, "fps": self.fps, "last_body": self.last_body}
+
+
+def previous_body(snap: dict, fid: int, verts: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """The stream's previous frame for a motion bundle: the last answered frame's vertices and the
+    seconds since it, ``(fid - its id) / fps`` when that is in (0, 1] s; else (None, 0): a still pose."""
+    last, fps = snap.get("last_body"), snap.get("fps", 0.0)
+    if last is None or not fps or last[1].shape != verts.shape:
+        return None, 0.0
+    dt = (fid - last[0]) / fps
+    return (last[1], dt) if 0 < dt <= 1.0 else (None, 0.0)
 
 
 def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
-    """One binary stream message -> (encoded response, (points, normals) for smoothing)."""
+    """One binary stream message -> (encoded response, (points, normals) for smoothing, (frame id,
+    vertices in the bundle's template): the next frame's previous body)."""
     eng, adapters = state.engine, state.adapters
     ad = snap["adapter"]
     counts = [ad.num_verts] if ad is not None else adapters.counts()
@@ -102,6 +119,10 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
         verts, cano = ad.to_anny(verts), ad.canonical if cano is None else cano
     # the options were validated when the config arrived; only the body is new
     f = PreparedFrame(verts, snap["garment"], cano, None, snap["num_points"], snap["selection"])
+    if eng.motion:
+        prev, dt = previous_body(snap, fid, np.asarray(verts))
+        if prev is not None:
+            f.previous, f.dt = prev, dt
     o = eng.run([eng.validate_frame(f)])[0]
     pts, nml = o.points, o.normals
     if ad is not None:  # the answer in the source's axes and units
@@ -117,7 +138,7 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
         nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
     state.metrics.frames.inc()
     return (fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points),
-            (pts[:n], nml[:n]))
+            (pts[:n], nml[:n]), (fid, f.vertices))
 
 
 @router.websocket("/v1/stream")
@@ -159,9 +180,11 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
             snap = cfg.snapshot()
             try:
                 async with state.admit():
-                    out, last = await state.run(infer_frame, state, fid, msg, snap)
+                    out, last, body = await state.run(infer_frame, state, fid, msg, snap)
                 if snap["smoothing"] > 0 and cfg.version == snap["version"]:
                     cfg.prev = last
+                if cfg.version == snap["version"]:
+                    cfg.last_body = body
                 await ws.send_bytes(out)
             except ApiError as e:
                 await send_json({"type": "error", "frame_id": fid, **e.body()})
