@@ -151,11 +151,12 @@ def warm_up(state: ServiceState) -> None:
         log.exception("warm-up failed")
 
 
-def get_state(request: Request) -> ServiceState:
-    """Dependency: the app's :class:`ServiceState`."""
+async def get_state(request: Request) -> ServiceState:
+    """Dependency: the app's :class:`ServiceState`.  ``async``: FastAPI runs a plain ``def``
+    dependency in its thread pool, one more thread hop per request (0.06-0.24 ms a frame here)."""
     return request.app.state.drape
 
 
-def ws_state(ws: WebSocket) -> ServiceState:
-    """Dependency for WebSocket routes: the app's :class:`ServiceState`."""
+async def ws_state(ws: WebSocket) -> ServiceState:
+    """Dependency for WebSocket routes: the app's :class:`ServiceState` (``async``, as get_state)."""
     return ws.app.state.drape
