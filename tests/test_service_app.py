@@ -856,3 +856,27 @@ def test_stable_coverage_on_every_transport(fake_bundle_dir):  # noqa: F811
             return {o["name"]: o for o in r.json()["outputs"]}["points"]["shape"]
 
         assert oip(1) == [1, k + e, 3] and oip(2) == [2, k, 3]
+
+
+def test_route_dependencies_are_coroutines():
+    """FastAPI runs a plain ``def`` dependency in its thread pool: one more thread hop on every
+    frame (docs/PERFORMANCE.md, round 9). The service's own dependencies stay ``async``."""
+    import inspect
+
+    from service.app import _routers
+
+    seen = 0
+
+    def walk(dep):
+        nonlocal seen
+        for d in dep.dependencies:
+            if d.call is not None and getattr(d.call, "__module__", "").startswith("service."):
+                assert inspect.iscoroutinefunction(d.call), f"{d.call.__qualname__} is a plain def dependency"
+                seen += 1
+            walk(d)
+
+    for router in _routers():
+        for r in router.routes:
+            if getattr(r, "dependant", None) is not None:
+                walk(r.dependant)
+    assert seen >= 5
