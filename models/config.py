@@ -117,6 +117,11 @@ class ModelConfig:
     """the body's vertex velocity (m/s, this frame's normalised frame; from the previous frame) as 3
     more input channels of the pose encoder and the generator's part encoder: a skirt's swing depends
     on how the legs move, not only on where they are (not in the paper; zero velocity = a still pose)"""
+    motion_scale: float = 1.0
+    """the velocity is multiplied by this inside the model (the inputs stay m/s): a pose-only
+    checkpoint resumed into a motion model starts with zero velocity weights, and Adam moves a weight
+    by about the learning rate a step whatever its input's size, so a larger scale lets the velocity
+    matter sooner (the pilot at 1.0 left those weights ~40x smaller than the others')"""
 
 
 @dataclass

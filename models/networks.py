@@ -207,9 +207,10 @@ class PoseEncoder(nn.Module):
     ``motion``: the per-vertex input is cat(cano, posed, velocity) (9 channels, the velocity last).
     """
 
-    def __init__(self, cfg: PoseEncoderConfig, tables: dict, motion: bool = False):
+    def __init__(self, cfg: PoseEncoderConfig, tables: dict, motion: bool = False, motion_scale: float = 1.0):
         super().__init__()
         self.motion = motion
+        self.motion_scale = float(motion_scale)
         self.levels = len(cfg.sa_points)
         for l in range(self.levels):
             _buffers(self, tables, [f"sa{l}_vidx", f"sa{l}_nbr", f"sa{l}_nbr_vidx", f"fp{l}_idx", f"fp{l}_w"],
@@ -236,7 +237,8 @@ class PoseEncoder(nn.Module):
         rewritten graph computes, :func:`drape.graph_rewrite.gather_vertices`)."""
         x0 = [cano_verts, posed_verts]  # reference: cat(cano_verts, body_verts)
         if self.motion:
-            x0.append(torch.zeros_like(posed_verts) if velocity is None else velocity)
+            x0.append(torch.zeros_like(posed_verts) if velocity is None else
+                      velocity if self.motion_scale == 1.0 else velocity * self.motion_scale)
         feats = [torch.cat(x0, -1)]
         for l in range(self.levels):
             centre = gather(cano_verts, getattr(self, f"sa{l}_vidx"))  # (B, S, 3)
@@ -395,9 +397,11 @@ class PartEncoder(nn.Module):
     posed xyz + normal + velocity (interpolated like the xyz), 9 channels.
     """
 
-    def __init__(self, cfg: PartEncoderConfig, tables: dict, se_reduction: int = 16, motion: bool = False):
+    def __init__(self, cfg: PartEncoderConfig, tables: dict, se_reduction: int = 16, motion: bool = False,
+                 motion_scale: float = 1.0):
         super().__init__()
         self.motion = motion
+        self.motion_scale = float(motion_scale)
         _buffers(self, tables, ["part_tri", "part_bary"])
         self.levels = len(cfg.sa_points)
         _buffers(self, tables, [f"part_sa{l}_nbr" for l in range(self.levels)])
@@ -427,7 +431,8 @@ class PartEncoder(nn.Module):
             if velocity is None:
                 feats.append(torch.zeros_like(pts))
             else:
-                feats.append((gather(velocity, self.part_tri) * self.part_bary[None, :, :, None]).sum(2))
+                vel = (gather(velocity, self.part_tri) * self.part_bary[None, :, :, None]).sum(2)
+                feats.append(vel if self.motion_scale == 1.0 else vel * self.motion_scale)
         x = torch.cat(feats, -1)
         glob = self.global_fc(self.global_mlp(x).amax(1))  # (B, Dglob)
         h = x
@@ -495,7 +500,8 @@ class Generator(nn.Module):
         gc: GeneratorConfig = cfg.generator
         if gc.num_patches % NUM_LEG_PARTS:
             raise ValueError(f"generator.num_patches must be a multiple of {NUM_LEG_PARTS}, got {gc.num_patches}")
-        self.part_encoder = PartEncoder(cfg.parts, tables, gc.se_reduction, motion=cfg.motion)
+        self.part_encoder = PartEncoder(cfg.parts, tables, gc.se_reduction, motion=cfg.motion,
+                                        motion_scale=cfg.motion_scale)
         self.condition_on_garment = gc.condition_on_garment
         s = self.part_encoder.style_dim + (cfg.codes.global_dim if gc.condition_on_garment else 0)
         self.adain_mlp = nn.Sequential(nn.Linear(s, gc.adain_hidden), nn.ReLU(),
@@ -544,7 +550,7 @@ class DrapeModel(nn.Module):
             raise ValueError(f"cut_labels must be (G, {P}), got {cut_labels.shape}")
         self.register_buffer("cut_labels", torch.as_tensor(cut_labels))
         self.register_buffer("num_generated", torch.as_tensor(np.asarray(num_generated, np.int64)))
-        self.pose_encoder = PoseEncoder(cfg.pose, tables, motion=cfg.motion)
+        self.pose_encoder = PoseEncoder(cfg.pose, tables, motion=cfg.motion, motion_scale=cfg.motion_scale)
         self.decoder = ShapeDecoder(cfg, tables, self.pose_encoder.code_dim)
         self.codes = GarmentCodes(len(cut_labels), num_verts, cfg.codes.global_dim, cfg.codes.local_dim,
                                   cfg.codes.init_std)

@@ -238,3 +238,21 @@ def test_the_service_takes_the_previous_frame_on_every_transport(motion_bundle):
             assert r.status_code == 422 and want in r.json()["detail"], (params, r.text)
         with pytest.raises(DrapeError, match=rf"previous_vertices must be \({V}, 3\)"):
             c.clothe(v, binary=False, previous_vertices=prev[:5])
+
+
+def test_motion_scale_multiplies_the_velocity_inside_the_model(seq_data):
+    """``model.motion_scale`` s: the model fed v with scale s equals the model fed s * v with scale 1."""
+    cfg, ds, m1 = _smoke_model(seq_data, True)
+    cfg10 = preset("smoke")
+    cfg10.model.motion, cfg10.model.motion_scale = True, 10.0
+    torch.manual_seed(0)
+    m10 = train_mod.build_model(cfg10, ds.tpl, ds.garments, "hybrid")
+    m10.load_state_dict(m1.state_dict())
+    batch = collate([ds[1], ds[2]])
+    m1.eval(), m10.eval()
+    args = (batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"], None, unit_grid(16))
+    with torch.no_grad():
+        a = m10(*args, batch["velocity"])
+        b = m1(*args, batch["velocity"] * 10.0)
+    for k in ("body_points", "gen_points"):
+        torch.testing.assert_close(a[k], b[k])
