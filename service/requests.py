@@ -291,6 +291,8 @@ class FrameInput(FrameOptions):
             previous = self.previous_vertices
             if previous is not None and not has_v:
                 raise bad("previous_vertices goes with 'vertices' (a posed rig has no previous frame here)")
+            if self.dt is not None and previous is None:
+                raise bad("dt goes with previous_vertices (the seconds between that body and this one)")
             if has_v and (adapters is not None and len(adapters) or self.template is not None):
                 verts, cano, vtransf, adapter = self._adapt(engine, adapters, verts, cano, vtransf)
                 if previous is not None and adapter is not None:

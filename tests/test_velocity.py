@@ -238,6 +238,8 @@ def test_the_service_takes_the_previous_frame_on_every_transport(motion_bundle):
             assert r.status_code == 422 and want in r.json()["detail"], (params, r.text)
         with pytest.raises(DrapeError, match=rf"previous_vertices must be \({V}, 3\)"):
             c.clothe(v, binary=False, previous_vertices=prev[:5])
+        r = httpx.post(srv.url + "/v1/clothe", json={"vertices": v.tolist(), "dt": 0.1})
+        assert r.status_code == 422 and "dt goes with previous_vertices" in r.json()["detail"], r.text
 
 
 def test_motion_scale_multiplies_the_velocity_inside_the_model(seq_data):
