@@ -174,6 +174,9 @@ class TrainConfig:
     lr_step_gamma: float = 0.3
     grad_clip: float = 0.1
     flip_prob: float = 0.5
+    motion_only: bool = False
+    """``model.motion``: train only the velocity columns of the input layers (everything else and the
+    BatchNorm statistics frozen): what reading the motion adds to a fixed pose-only model"""
     zero_velocity_prob: float = 0.1
     """``model.motion``: share of samples trained with zero velocity (a still pose, what a client
     without the previous frame sends)"""

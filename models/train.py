@@ -167,9 +167,42 @@ def save_checkpoint(path: Path, model: DrapeModel, optimizer, step: int, epoch: 
     wtmp.replace(path.with_name(WEIGHTS))
 
 
+def motion_columns(model: DrapeModel) -> list[torch.nn.Parameter]:
+    """The weights of :data:`MOTION_INPUT_WEIGHTS` in ``model`` (its velocity columns are the last 3)."""
+    last = len(model.pose_encoder.fp) - 1
+    named = dict(model.named_parameters())
+    return [named[k.format(last=last)] for k in MOTION_INPUT_WEIGHTS if k.format(last=last) in named]
+
+
+def train_mode(model: DrapeModel, cfg: Config) -> None:
+    """``model.train()``; with ``train.motion_only`` the BatchNorm statistics stay frozen (eval)."""
+    model.train()
+    if cfg.train.motion_only:
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+
+
 def make_optimizer(model: DrapeModel, cfg: Config) -> torch.optim.Optimizer:
-    """Adam with the reference's groups: deformer 3e-4, generator 5e-4, codes 5e-4 (paper preset)."""
+    """Adam with the reference's groups: deformer 3e-4, generator 5e-4, codes 5e-4 (paper preset).
+
+    ``train.motion_only`` (a ``model.motion`` model): only the velocity columns of the motion input
+    layers train, at ``lr_deformer``; every other parameter is frozen (``requires_grad`` off, the
+    other columns' gradients zeroed), so what changes is what reading the motion adds."""
     t = cfg.train
+    if t.motion_only:
+        if not cfg.model.motion:
+            raise ValueError("train.motion_only needs model.motion=True")
+        weights = motion_columns(model)
+        for p in model.parameters():
+            p.requires_grad_(False)
+        for w in weights:
+            w.requires_grad_(True)
+            m = torch.zeros_like(w)
+            m[:, -3:] = 1.0
+            w.register_hook(lambda g, m=m: g * m)
+        return torch.optim.Adam([{"params": weights, "lr": t.lr_deformer, "name": "motion",
+                                  "initial_lr": t.lr_deformer}])
     groups = model.param_groups()
     lrs = {"deformer": t.lr_deformer, "generator": t.lr_generator, "codes": t.lr_codes}
     return torch.optim.Adam([{"params": p, "lr": lrs[k], "name": k, "initial_lr": lrs[k]}
@@ -362,7 +395,8 @@ def heldout_metrics(model: DrapeModel, ds: FrameDataset, indices: list[int], cfg
             rows.append(frame_metrics(pred, s["scan_pc"], s["scan_n"], ds.tpl.points_on(s["posed_verts"]),
                                       model.cut_labels[gi].cpu().numpy()))
     finally:
-        model.train(was_training)
+        if was_training:
+            train_mode(model, cfg)
     out = summarise(rows)
     return {k: out[k] for k in ("cd", "nml", "loose_cd", "loose_nml", "uniformity", "frames") if k in out}
 
@@ -520,7 +554,7 @@ def train(args: argparse.Namespace) -> int:
                                 "sec": round(time.time() - t_eval, 3)}) + "\n")
         jsonl.flush()
 
-    model.train()
+    train_mode(model, cfg)
     acc: dict[str, float] = {}
     n_acc = 0
     t0 = t_step = time.time()

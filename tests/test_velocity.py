@@ -258,3 +258,26 @@ def test_motion_scale_multiplies_the_velocity_inside_the_model(seq_data):
         b = m1(*args, batch["velocity"] * 10.0)
     for k in ("body_points", "gen_points"):
         torch.testing.assert_close(a[k], b[k])
+
+
+def test_motion_only_trains_the_velocity_columns_alone(seq_data, tmp_path):
+    """train.motion_only: after resuming a pose-only run into a motion one, only the velocity
+    columns of the 4 input layers change; every other weight and every BatchNorm statistic stays."""
+    run = Path(tmp_path / "run")
+    assert _train(seq_data, run, "--steps", "2") == 0
+    before, _ = train_mod.load_run(run)
+    assert _train(seq_data, run, "--resume", "--steps", "5", "--set", "model.motion=True",
+                  "--set", "train.motion_only=True", "--set", "train.lr_deformer=0.01") == 0
+    after, _ = train_mod.load_run(run)
+    b, a = before.state_dict(), after.state_dict()
+    padded = {k.format(last=len(after.pose_encoder.fp) - 1) for k in train_mod.MOTION_INPUT_WEIGHTS}
+    for k, v in a.items():
+        if k in padded:
+            torch.testing.assert_close(v[:, :-3], b[k], rtol=0, atol=0)
+            assert v[:, -3:].abs().max() > 0, k
+        else:
+            torch.testing.assert_close(v, b[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(ValueError, match="needs model.motion"):
+        cfg = preset("smoke")
+        cfg.train.motion_only = True
+        train_mod.make_optimizer(before, cfg)
