@@ -102,16 +102,21 @@ MOTION_INPUT_WEIGHTS = ("pose_encoder.sa.0.0.linear.weight", f"pose_encoder.fp.{
                         "generator.part_encoder.sa.0.0.linear.weight")
 
 
+def motion_input_keys(model: DrapeModel) -> list[str]:
+    """:data:`MOTION_INPUT_WEIGHTS` of ``model`` (the pose encoder's last propagation filled in)."""
+    last = len(model.pose_encoder.fp) - 1
+    return [k.format(last=last) for k in MOTION_INPUT_WEIGHTS]
+
+
 def pad_motion_inputs(model: DrapeModel, state: dict) -> tuple[dict, list[str]]:
     """A pose-only state dict made loadable into a ``model.motion`` model: the velocity's 3 input
     columns of :data:`MOTION_INPUT_WEIGHTS` added as zeros, so the model starts as the pose-only one
     (the velocity is appended last to each layer's input).  Returns (state, padded keys)."""
     if not model.cfg.motion:
         return state, []
-    last = len(model.pose_encoder.fp) - 1
     own = model.state_dict()
     state, padded = dict(state), []
-    for key in (k.format(last=last) for k in MOTION_INPUT_WEIGHTS):
+    for key in motion_input_keys(model):
         if key not in state or key not in own:
             continue
         w, want = state[key], own[key]
@@ -169,9 +174,8 @@ def save_checkpoint(path: Path, model: DrapeModel, optimizer, step: int, epoch: 
 
 def motion_columns(model: DrapeModel) -> list[torch.nn.Parameter]:
     """The weights of :data:`MOTION_INPUT_WEIGHTS` in ``model`` (its velocity columns are the last 3)."""
-    last = len(model.pose_encoder.fp) - 1
     named = dict(model.named_parameters())
-    return [named[k.format(last=last)] for k in MOTION_INPUT_WEIGHTS if k.format(last=last) in named]
+    return [named[k] for k in motion_input_keys(model) if k in named]
 
 
 def train_mode(model: DrapeModel, cfg: Config) -> None:
@@ -472,7 +476,7 @@ def train(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         if "optimizer" in resume and not padded:
             optimizer.load_state_dict(resume["optimizer"])
-        elif rank == 0:
+        elif rank == 0 and not padded:  # (a padded model said so above)
             print(f"drape train: resuming from {out / WEIGHTS} (weights only): Adam's moments start afresh",
                   file=sys.stderr)
         step, epoch = int(resume["step"]), int(resume["epoch"])

@@ -153,8 +153,7 @@ def test_a_motion_bundle_takes_the_velocity_and_serves_it_as_torch_does(motion_b
     model, _ = load_run(Path(m["training"]["checkpoint"]).parent)
     model.eval()
     with torch.no_grad():  # velocity weights as large as the others: the velocity must show
-        for key in train_mod.MOTION_INPUT_WEIGHTS:
-            key = key.format(last=len(model.pose_encoder.fp) - 1)
+        for key in train_mod.motion_input_keys(model):
             model.state_dict()[key][:, -3:] = model.state_dict()[key][:, :3]
     v = b.examples["vertices"][0].astype(np.float32)
     rng = np.random.default_rng(0)
@@ -270,7 +269,7 @@ def test_motion_only_trains_the_velocity_columns_alone(seq_data, tmp_path):
                   "--set", "train.motion_only=True", "--set", "train.lr_deformer=0.01") == 0
     after, _ = train_mod.load_run(run)
     b, a = before.state_dict(), after.state_dict()
-    padded = {k.format(last=len(after.pose_encoder.fp) - 1) for k in train_mod.MOTION_INPUT_WEIGHTS}
+    padded = set(train_mod.motion_input_keys(after))
     for k, v in a.items():
         if k in padded:
             torch.testing.assert_close(v[:, :-3], b[k], rtol=0, atol=0)

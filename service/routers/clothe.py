@@ -55,8 +55,6 @@ def frames_from_body(state: ServiceState, ctype: str, body: bytes, query, batch:
 
 def previous_query(query, batch: bool) -> tuple[bool, float | None]:
     """A binary body's ``?previous=true&dt=S`` -> (previous, dt); ApiError on other values."""
-    import math
-
     p, dt = query.get("previous"), query.get("dt")
     if p is not None and p.lower() not in ("true", "false", "1", "0"):
         raise bad(f"previous must be true or false, got {p!r}")
@@ -65,11 +63,9 @@ def previous_query(query, batch: bool) -> tuple[bool, float | None]:
         raise bad("previous=true is for POST /v1/clothe; a batch sends previous_vertices per frame in JSON")
     if dt is not None:
         try:
-            dt = float(dt)
+            dt = float(dt)  # its range is the engine's to check (Engine.validate_frame)
         except ValueError:
             raise bad(f"dt must be the seconds since the previous frame, got {dt!r}") from None
-        if not math.isfinite(dt):
-            raise bad(f"dt must be the seconds since the previous frame, got {dt!r}")
         if not previous:
             raise bad("dt goes with previous=true")
     return previous, dt
