@@ -6,7 +6,7 @@ Four presets (:data:`PRESETS`):
   ``generator.condition_on_garment`` is off; see ``drape info --preset paper``);
 * ``cpu``   -- sized for a 2-core CPU: trains one variant in about 15 minutes, bundle < 30 MB;
 * ``realtime`` -- ``cpu`` cut down to serve 30 frames a second on 2 CPU cores (the default
-  bundle's; 0.69 M parameters, 3.2 GFLOPs at 38,500 + 4,096 training points);
+  bundle's; 0.69 M parameters, trained at 16,384 generated points a sample);
 * ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``models/toy.py``).
 
 A :class:`Config` round-trips through a plain dict (:func:`to_dict` / :func:`from_dict`), which is
@@ -305,8 +305,11 @@ def realtime() -> Config:
     body points and the generator's patch decoders (256/128/64) over 32,768 points.  Here: pose
     code 32 wide, a decoder of width 64 with ReLU instead of softplus, 2 shared layers + the skip
     layer and 1 hidden layer per head (7 layers), patch decoders 128/64/32 with AdaIN hidden 128.
-    Same data, schedule and point subsets as ``cpu``.  What it costs in accuracy is measured in
-    docs/RESULTS.md; its speed in docs/PERFORMANCE.md.
+    Same data and schedule as ``cpu``; the generator is trained at the density it serves (16,384
+    points a sample against 16,000 scan points, not ``cpu``'s 4,096 against 8,000): at 3,200 steps
+    that was CD 6.39 -> 6.02, NML 1.52 -> 1.34 and leg holes 6.0 -> 2.4 % through the service, for
+    ~1.3x the step time (docs/RESULTS.md; the default bundle was fine-tuned so).  What the preset
+    costs in accuracy is measured in docs/RESULTS.md; its speed in docs/PERFORMANCE.md.
     """
     cfg = cpu()
     cfg.preset = "realtime"
@@ -314,6 +317,8 @@ def realtime() -> Config:
     m.pose.fp_mlps = ((128, 128), (128, 128), (128, 64), (64, 32))
     m.decoder = DecoderConfig(width=64, trunk_layers=2, head_layers=1, activation="relu")
     m.generator = GeneratorConfig(widths=(128, 64, 32), adain_hidden=128)
+    cfg.train.generated_points = 16384
+    cfg.train.gt_points = 16000
     return cfg
 
 
