@@ -556,7 +556,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
     from drape.merge import frame_jitter
     from drape.normalise import body_frame
     from service.bench import _server_total, start_server
-    from service.formats import decode_octet, ws_decode_response, ws_encode_request
+    from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
 
     proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16)
     out: dict = {"backend": backend, "precision": precision}
@@ -579,10 +579,8 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         server_stage: dict[str, list] = {}
 
         def stages(headers):
-            for part in headers.get("server-timing", "").split(","):
-                name, _, dur = part.strip().partition(";dur=")
-                if name and dur:
-                    server_stage.setdefault(name, []).append(float(dur))
+            for name, ms in parse_server_timing(headers.get("server-timing")).items():
+                server_stage.setdefault(name, []).append(ms)
 
         def binary(c):
             r = c.post("/v1/clothe", content=raw, headers={"Content-Type": "application/octet-stream",

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from tests.live import LiveServer
 from export.bench import RawBinaryClient
-from service.formats import decode_octet
+from service.formats import decode_octet, parse_server_timing
 from service.bundle import Bundle
 b = Bundle.load(str(ROOT / "models/bundles/default"))
 v = b.examples["vertices"][1].astype("<f4").tobytes()
@@ -34,8 +34,7 @@ with LiveServer(str(ROOT / "models/bundles/default"), timeout=120, **settings) a
     for _ in range(200):
         t0 = time.perf_counter(); h, body = rc.post(v); decode_octet(body, int(h["x-drape-points"]))
         lat.append((time.perf_counter() - t0) * 1e3)
-        st = dict(p.strip().split(";dur=") for p in h["server-timing"].split(","))
-        tot.append(float(st["total"]))
+        tot.append(parse_server_timing(h["server-timing"])["total"])
     rc.close()
     time.sleep(0.5)
     logs = srv.log()[srv_log_start:]

@@ -34,7 +34,7 @@ import numpy as np
 from drape.merge import frame_jitter
 
 from .client import DrapeClient
-from .formats import decode_octet, ws_decode_response, ws_encode_request
+from .formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,14 +79,10 @@ STAGES: dict[str, list[float]] = {}
 
 
 def _server_total(headers) -> float:
-    total = float("nan")
-    for part in headers.get("server-timing", "").split(","):
-        name, _, dur = part.strip().partition(";dur=")
-        if name:
-            STAGES.setdefault(name, []).append(float(dur))
-        if name == "total":
-            total = float(dur)
-    return total
+    st = parse_server_timing(headers.get("server-timing"))
+    for name, ms in st.items():
+        STAGES.setdefault(name, []).append(ms)
+    return st.get("total", float("nan"))
 
 
 def _stats(wall: list[float], server: list[float], frames: int = 1) -> dict:

@@ -263,6 +263,17 @@ def decode_octet(buf: bytes, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return p, q, lab
 
 
+def parse_server_timing(header: str | None) -> dict[str, float]:
+    """A ``Server-Timing`` header as the service writes it (``stage;dur=ms, ...``) -> {stage: ms};
+    entries without a duration are skipped."""
+    out: dict[str, float] = {}
+    for part in (header or "").split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        if name and dur:
+            out[name] = float(dur)
+    return out
+
+
 def packed(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """(N, 7) float32: x y z nx ny nz label."""
     return np.concatenate([points, normals, labels[:, None].astype(np.float32)], 1).astype(np.float32)

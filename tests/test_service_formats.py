@@ -203,3 +203,15 @@ def test_auto_openvino_opt_out(monkeypatch):
     assert not auto_openvino("fp32")
     monkeypatch.delenv("DRAPE_AUTO_OPENVINO")
     assert not auto_openvino("int8")
+
+
+def test_server_timing_parses_what_the_service_writes():
+    """``parse_server_timing`` reads back the header the routes write (``_server_timing``); the
+    benches and scripts all read it through this one parser."""
+    from service.formats import parse_server_timing
+    from service.routers.clothe import _server_timing
+
+    t = {"normalise": 0.45, "shape_decoder": 10.96, "total": 19.86}
+    assert parse_server_timing(_server_timing(t)) == t
+    assert parse_server_timing(None) == {} and parse_server_timing("") == {}
+    assert parse_server_timing("total;dur=3.5, cache, merge;dur=0.25") == {"total": 3.5, "merge": 0.25}
