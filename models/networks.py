@@ -191,6 +191,12 @@ def table_buffer_keys(model: nn.Module) -> set[str]:
 # ------------------------------------------------------------------------------------ (1) pose encoder
 
 
+def scale_velocity(v: torch.Tensor, scale: float) -> torch.Tensor:
+    """``model.motion_scale`` applied to a velocity input (..., 3); at 1.0 the tensor itself, so an
+    unscaled model's exported graph has no multiply."""
+    return v if scale == 1.0 else v * scale
+
+
 class PoseEncoder(nn.Module):
     """Ed: PointNet++ (4 SA + 4 FP levels) giving a pose code per template vertex.
 
@@ -237,8 +243,7 @@ class PoseEncoder(nn.Module):
         rewritten graph computes, :func:`drape.graph_rewrite.gather_vertices`)."""
         x0 = [cano_verts, posed_verts]  # reference: cat(cano_verts, body_verts)
         if self.motion:
-            x0.append(torch.zeros_like(posed_verts) if velocity is None else
-                      velocity if self.motion_scale == 1.0 else velocity * self.motion_scale)
+            x0.append(torch.zeros_like(posed_verts) if velocity is None else scale_velocity(velocity, self.motion_scale))
         feats = [torch.cat(x0, -1)]
         for l in range(self.levels):
             centre = gather(cano_verts, getattr(self, f"sa{l}_vidx"))  # (B, S, 3)
@@ -432,7 +437,7 @@ class PartEncoder(nn.Module):
                 feats.append(torch.zeros_like(pts))
             else:
                 vel = (gather(velocity, self.part_tri) * self.part_bary[None, :, :, None]).sum(2)
-                feats.append(vel if self.motion_scale == 1.0 else vel * self.motion_scale)
+                feats.append(scale_velocity(vel, self.motion_scale))
         x = torch.cat(feats, -1)
         glob = self.global_fc(self.global_mlp(x).amax(1))  # (B, Dglob)
         h = x
