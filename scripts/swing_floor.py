@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from drape.metrics import frame_metrics, leg_vertex_mask
 from drape.normalise import body_frame, body_velocity
+from models.cutmap import load_cut_map
 from models.data import previous_frames
 from models.motion import FPS
 from service.bundle import Bundle
@@ -59,6 +60,8 @@ def best_partners(feats: list[dict], gap: int, pose_m: float, vel_ms: float | No
     were within ``past_m`` too, each in its own frame's normalised frame), the closest in pose such."""
     n = len(feats)
     legs = np.stack([f["legs"] for f in feats])  # (n, L, 3)
+    has_vel = np.array([f["vel"] is not None for f in feats])
+    vels = np.stack([np.zeros_like(f["legs"]) if f["vel"] is None else f["vel"] for f in feats])  # (n, L, 3), 0 where none
     pairs = []
     for i in range(n):
         d = np.linalg.norm(legs - legs[i], axis=2).mean(1)
@@ -70,10 +73,9 @@ def best_partners(feats: list[dict], gap: int, pose_m: float, vel_ms: float | No
             dp[past:] = np.linalg.norm(legs[:n - past] - legs[i - past], axis=2).mean(1)
             d[dp >= past_m] = np.inf
         if vel_ms is not None:
-            if feats[i]["vel"] is None:
+            if not has_vel[i]:
                 continue
-            dv = np.array([np.inf if f["vel"] is None else np.linalg.norm(f["vel"] - feats[i]["vel"], axis=1).mean()
-                           for f in feats])
+            dv = np.where(has_vel, np.linalg.norm(vels - vels[i], axis=2).mean(1), np.inf)
             d[dv >= vel_ms] = np.inf
         else:
             dv = np.full(n, np.nan)
@@ -113,8 +115,7 @@ def main() -> int:
     data = Path(a.data)
     results = {"args": vars(a), "garments": {}}
     for g in a.garments:
-        with np.load(data / g / "cut_map.npz", allow_pickle=False) as z:
-            cut = z[z.files[0]]
+        cut = load_cut_map(data / g / "cut_map.npz", tpl.num_points)
         files = sorted((data / g / a.split).glob("*.npz"))
         prev = previous_frames(files, FPS)
         seqs: dict[str, list[Path]] = defaultdict(list)

@@ -61,10 +61,9 @@ def test_a_frame_scored_against_itself_moved_and_turned_is_exact(swing, tmp_path
     v = np.asarray(tpl.verts, np.float32)
     pts = tpl.points_on(v).astype(np.float32)
     nrm = np.tile(np.array([0, 0, 1], np.float32), (len(pts), 1))
-    k = np.asarray(tpl.up, np.float64)  # a turn about the up axis: the facing the body frame undoes
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    a = np.radians(70.0)
-    R = (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K).astype(np.float32)
+    from drape.normalise import axis_angle_matrix
+
+    R = axis_angle_matrix(tpl.up, np.radians(70.0)).astype(np.float32)  # a turn the body frame undoes
     t = np.array([1.0, -2.0, 0.0], np.float32)
     fa, fb = tmp_path / "a.npz", tmp_path / "b.npz"
     np.savez(fa, body_verts=v, scan_pc=pts, scan_n=nrm)
