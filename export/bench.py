@@ -555,10 +555,13 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
 
     from drape.merge import frame_jitter
     from drape.normalise import body_frame
-    from service.bench import _server_total, start_server
+    from service.bench import _free_port, _server_total, start_server
+    from service import formats as fm
+    from service.client import TcpStream
     from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
 
-    proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16)
+    tcp_port = _free_port()
+    proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16, tcp_port=tcp_port)
     out: dict = {"backend": backend, "precision": precision}
     # the client lives in the bench's process, whose heap holds the PyTorch models and every engine of
     # the model level: freeze those objects out of the garbage collector, so decoding a JSON answer
@@ -666,6 +669,36 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             out["websocket"] = ws_res
         except ImportError:
             out["websocket"] = "websockets not installed"
+        log(f"service {backend}/{precision}: TCP stream")
+        tcp_res = {}
+        for conc in concurrency:
+            lat = []
+            lock = threading.Lock()
+            tcp_stage: dict[str, list] = {}
+
+            def tcp_worker(ready):
+                with TcpStream("127.0.0.1", tcp_port, timings=True) as s:
+                    for i in range(fast + 1):
+                        if i == 1:
+                            ready()  # the first frame warms the stream, untimed
+                        t = time.perf_counter()
+                        s._send(fm.TCP_BINARY, ws_encode_request(i, v))
+                        while (m := s.recv())[0] != fm.TCP_BINARY:
+                            pass
+                        ws_decode_response(m[1])
+                        dt = (time.perf_counter() - t) * 1e3
+                        ms = json.loads(bytes(s.recv()[1]))["ms"]  # the frame's timings, after the answer
+                        if i:
+                            with lock:
+                                lat.append(dt)
+                                for k, x in ms.items():
+                                    tcp_stage.setdefault(k, []).append(x)
+            res = _clients(tcp_worker, conc, lat)
+            del res["n"]
+            tcp_res[str(conc)] = res
+            if conc == 1:
+                out["tcp_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in tcp_stage.items()}
+        out["tcp"] = tcp_res
         st = out.get("binary_server_stages_ms", {})
 
         def model_of(st: dict) -> float:
@@ -688,6 +721,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["binary_raw_client_fps"] = out["binary_raw_client"]["1"]["fps"]
         raw_model = model_of(out["binary_raw_client_server_stages_ms"])  # the same frames' server timings
         out["outside_model_share_raw_client"] = round(1 - raw_model / raw_wall, 3) if raw_wall else None
+        out["tcp_fps"] = out["tcp"]["1"]["fps"]
+        tcp_model = model_of(out["tcp_server_stages_ms"])
+        out["outside_model_share_tcp"] = round(1 - tcp_model / out["tcp"]["1"]["p50_ms"], 3)
         out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")

@@ -87,12 +87,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         else:
             state.engine.ready.set()
             state.metrics.ready.set(1)
+        if settings.tcp_port is not None:  # the stream over plain TCP, beside the HTTP routes (service/tcp.py)
+            from .tcp import TcpStreamServer
+
+            state.tcp = TcpStreamServer(state, settings.tcp_host, settings.tcp_port).start()
         try:
             yield
         finally:
             state.draining = True
             state.metrics.ready.set(0)
             log.info("shutting down")
+            if state.tcp is not None:
+                state.tcp.stop()
 
     app = FastAPI(title="drape", version=API_VERSION, lifespan=lifespan,
                   summary="Clothed point clouds for posed human bodies (FreeCloth-style hybrid model on ONNX Runtime)",

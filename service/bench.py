@@ -46,7 +46,10 @@ def _free_port() -> int:
 
 
 def start_server(bundle: str, threads: int | None = None, backend: str | None = None,
-                 precision: str | None = None, max_in_flight: int | None = None) -> tuple[subprocess.Popen, str]:
+                 precision: str | None = None, max_in_flight: int | None = None,
+                 tcp_port: int | None = None) -> tuple[subprocess.Popen, str]:
+    """``drape serve`` on a free loopback port (and the TCP stream on ``tcp_port``), once ready:
+    (the process, its URL)."""
     port = _free_port()
     cmd = [sys.executable, "-m", "service.cli", "--bundle", bundle, "--port", str(port), "--warmup", "blocking",
            "--log-level", "warning"]
@@ -58,6 +61,8 @@ def start_server(bundle: str, threads: int | None = None, backend: str | None = 
         cmd += ["--precision", precision]
     if max_in_flight:
         cmd += ["--max-in-flight", str(max_in_flight)]
+    if tcp_port:
+        cmd += ["--tcp-port", str(tcp_port)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     url = f"http://127.0.0.1:{port}"
     import httpx

@@ -26,7 +26,7 @@ FLAGS = {"bundle": "DRAPE_BUNDLE", "backend": "DRAPE_BACKEND", "precision": "DRA
          "threads": "DRAPE_THREADS", "workers": "DRAPE_WORKERS", "lanes": "DRAPE_LANES",
          "max_in_flight": "DRAPE_MAX_IN_FLIGHT", "max_body_bytes": "DRAPE_MAX_BODY_BYTES",
          "log_level": "DRAPE_LOG_LEVEL", "log_format": "DRAPE_LOG_FORMAT", "warmup": "DRAPE_WARMUP",
-         "drain_s": "DRAPE_DRAIN_S", "cors_origins": "DRAPE_CORS_ORIGINS"}
+         "drain_s": "DRAPE_DRAIN_S", "cors_origins": "DRAPE_CORS_ORIGINS", "tcp_port": "DRAPE_TCP_PORT"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-format", choices=["json", "text"], help="DRAPE_LOG_FORMAT")
     p.add_argument("--warmup", choices=["background", "blocking", "off"], help="DRAPE_WARMUP")
     p.add_argument("--drain-s", type=float, help="seconds of not-ready before shutting down (DRAPE_DRAIN_S)")
+    p.add_argument("--tcp-port", type=int, help="also serve the stream over plain TCP on this port (DRAPE_TCP_PORT; "
+                   "its interface is --host unless DRAPE_TCP_HOST is set)")
     p.add_argument("--write-openapi", metavar="FILE", help="write the OpenAPI document (YAML) and exit")
 
 
@@ -53,6 +55,8 @@ def _apply_flags(args) -> None:
         v = getattr(args, flag, None)
         if v is not None:
             os.environ[env] = str(v)
+    if getattr(args, "host", None) and "DRAPE_TCP_HOST" not in os.environ:  # the TCP stream beside HTTP
+        os.environ["DRAPE_TCP_HOST"] = args.host
 
 
 def run(args) -> int:

@@ -12,6 +12,8 @@
         with c.stream(garment="knee_skirt") as s:                 # WebSocket, stable points per frame
             for i, v in enumerate(motion):
                 cloud = s.send(v)                                 # returns frame i's cloud
+        with c.tcp_stream(9000, garment="knee_skirt") as s:       # the same over plain TCP (DRAPE_TCP_PORT)
+            cloud = s.send(body)
 
 Binary transport (raw float32 in, planar float32/uint8 out) is the default; ``binary=False`` sends
 and receives JSON (needed for ``canonical_vertices``, ``vtransf`` and ``pose``).
@@ -80,7 +82,7 @@ class DrapeClient:
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 60.0,
                  transport: httpx.BaseTransport | None = None):
         self.base_url = base_url.rstrip("/")
-        self.api_key = api_key
+        self.api_key, self.timeout = api_key, timeout
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
 
@@ -207,6 +209,15 @@ class DrapeClient:
         ``fps``: frames a second of the frame ids (the server's default 30), a motion bundle's dt."""
         return Stream(self, garment, num_points, selection, smoothing, fps)
 
+    def tcp_stream(self, port: int, garment=None, num_points: int | None | str = "default", selection: str = "stable",
+                   smoothing: float = 0.0, fps: float | None = None, host: str | None = None) -> "TcpStream":
+        """The stream over plain TCP (the service's DRAPE_TCP_PORT), on this client's host unless
+        ``host`` is given; as :meth:`stream` otherwise (context manager, ``send(vertices)``)."""
+        from urllib.parse import urlsplit
+
+        return TcpStream(host or urlsplit(self.base_url).hostname or "127.0.0.1", port, garment, num_points,
+                         selection, smoothing, fps, api_key=self.api_key, timeout=self.timeout)
+
 
 class Stream:
     """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
@@ -272,5 +283,99 @@ class Stream:
                     return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid, coverage_points=flags >> 8)
                 continue
             d = json.loads(msg)
+            if d.get("type") == "error" and d.get("frame_id") in (fid, None):
+                raise DrapeError(422, d.get("error", ""), d.get("detail", ""))
+
+
+class TcpStream:
+    """One TCP stream connection (service/tcp.py: the WebSocket's messages, length-prefixed; one
+    frame in flight).  ``send(vertices)`` returns that frame's :class:`PointCloud`."""
+
+    def __init__(self, host: str, port: int, garment=None, num_points: int | None | str = "default",
+                 selection: str = "stable", smoothing: float = 0.0, fps: float | None = None,
+                 api_key: str | None = None, timeout: float = 60.0, timings: bool = False):
+        self.address = (host, int(port))
+        first = {"type": "config", "selection": selection, "smoothing": smoothing}
+        if timings:  # each answer is followed by {"type": "timings", ...}: the engine's stages (drape bench)
+            first["timings"] = True
+        if fps is not None:
+            first["fps"] = fps
+        if garment is not None:
+            first["garment"] = garment
+        if num_points != "default":
+            first["num_points"] = num_points
+        if api_key:
+            first["token"] = api_key
+        self.first, self.timeout = first, timeout
+        self.sock = None
+        self.config: dict = {}
+        self.next_id = 0
+
+    def __enter__(self) -> "TcpStream":
+        import socket
+
+        self.sock = socket.create_connection(self.address, timeout=self.timeout)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            self._send(fm.TCP_TEXT, json.dumps(self.first).encode())
+            self.config = self._text()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def _send(self, kind: int, payload: bytes) -> None:
+        self.sock.sendall(fm.tcp_header(kind, len(payload)) + payload)
+
+    def _exact(self, n: int) -> bytearray:
+        buf = bytearray(n)
+        view, got = memoryview(buf), 0
+        while got < n:
+            k = self.sock.recv_into(view[got:])
+            if not k:
+                raise ConnectionError("the drape TCP stream closed the connection")
+            got += k
+        return buf
+
+    def recv(self) -> tuple[int, memoryview]:
+        """The next message from the server: (kind, payload)."""
+        size, kind = fm.TCP_HEADER.unpack(self._exact(fm.TCP_HEADER.size))
+        return kind, memoryview(self._exact(size))
+
+    def _text(self) -> dict:
+        kind, payload = self.recv()
+        if kind != fm.TCP_TEXT:
+            raise DrapeError(502, "protocol", "expected a text message from the server")
+        d = json.loads(bytes(payload))
+        if d.get("type") == "error":
+            raise DrapeError(422, d.get("error", ""), d.get("detail", ""))
+        return d
+
+    def configure(self, **cfg) -> dict:
+        """Change garment / num_points / selection / smoothing / canonical_vertices for later frames."""
+        self._send(fm.TCP_TEXT, json.dumps({"type": "config", **cfg}).encode())
+        self.config = self._text()
+        return self.config
+
+    def send(self, vertices: np.ndarray, frame_id: int | None = None) -> PointCloud:
+        fid = self.next_id if frame_id is None else frame_id
+        self.next_id = fid + 1
+        self._send(fm.TCP_BINARY, fm.ws_encode_request(fid, np.asarray(vertices, np.float32)))
+        while True:
+            kind, msg = self.recv()
+            if kind == fm.TCP_BINARY:
+                rid, p, q, lab, flags = fm.ws_decode_response(msg)
+                if rid == fid:
+                    return PointCloud(p, q, lab, frame_id=rid, coverage_points=flags >> 8)
+                continue
+            d = json.loads(bytes(msg))
             if d.get("type") == "error" and d.get("frame_id") in (fid, None):
                 raise DrapeError(422, d.get("error", ""), d.get("detail", ""))

@@ -67,6 +67,10 @@ LAYOUT = "points:float32[N,3];normals:float32[N,3];labels:uint8[N]"
 LABEL_COLOURS = np.array([[230, 190, 160], [70, 110, 200], [220, 60, 60]], np.uint8)
 WS_REQUEST_MAGIC, WS_RESPONSE_MAGIC = b"DRQ1", b"DRR1"
 WS_HEADER = struct.Struct("<4sIII")
+#: the TCP stream's message header (service/tcp.py): payload bytes (u32), kind (u8: the WebSocket
+#: opcodes, 1 = a UTF-8 JSON text message, 2 = a binary frame as on the WebSocket)
+TCP_HEADER = struct.Struct("<IB")
+TCP_TEXT, TCP_BINARY = 1, 2
 NPY_MAX_HEADER = 10000
 
 assert (LABEL_UNCLOTHED, LABEL_DEFORMED, LABEL_GENERATED) == (0, 1, 2)
@@ -412,3 +416,11 @@ def ws_decode_response(msg: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndar
         raise ValueError(f"not a drape response frame (magic {magic!r})")
     p, q, lab = decode_octet(msg[WS_HEADER.size:], n)
     return fid, p, q, lab, flags
+
+
+# ------------------------------------------------------------------------------------ TCP stream
+def tcp_header(kind: int, size: int) -> bytes:
+    """The 5-byte header of a TCP stream message (``kind`` :data:`TCP_TEXT` or :data:`TCP_BINARY`)."""
+    if kind not in (TCP_TEXT, TCP_BINARY):
+        raise ValueError(f"kind must be {TCP_TEXT} (text) or {TCP_BINARY} (binary), got {kind}")
+    return TCP_HEADER.pack(size, kind)

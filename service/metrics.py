@@ -10,8 +10,10 @@ drape_inference_duration_seconds            histogram stage: pose_encoder | shap
 drape_inference_frames_total                counter   frames clothed
 drape_batch_frames                          histogram frames per inference call
 drape_inflight_requests                     gauge     admitted requests (running + waiting for a lane)
-drape_rejected_requests_total               counter   reason: busy | too_large | unauthorized
+drape_rejected_requests_total               counter   reason: busy | too_large | unauthorized |
+                                                      connections (a TCP stream over DRAPE_TCP_MAX_CONNECTIONS)
 drape_stream_connections                    gauge     open WebSocket streams
+drape_tcp_stream_connections                gauge     open TCP streams (DRAPE_TCP_PORT, service/tcp.py)
 drape_stream_frames_dropped_total           counter   stream frames replaced by a newer one
 drape_stable_subsets_computed_total         counter   stable selections computed (cache misses)
 drape_session_load_seconds                  gauge     graph: ONNX session creation time
@@ -46,13 +48,14 @@ class Metrics:
         self.rejected = Counter("drape_rejected_requests_total", "requests refused before inference", ["reason"],
                                 registry=r)
         self.streams = Gauge("drape_stream_connections", "open WebSocket streams", registry=r)
+        self.tcp_streams = Gauge("drape_tcp_stream_connections", "open TCP streams", registry=r)
         self.dropped = Counter("drape_stream_frames_dropped_total", "stream frames replaced by a newer frame", registry=r)
         self.stable = Counter("drape_stable_subsets_computed_total", "stable point subsets computed", registry=r)
         self.session_load = Gauge("drape_session_load_seconds", "ONNX session creation time", ["graph"], registry=r)
         self.ready = Gauge("drape_ready", "1 when ready", registry=r)
         for s in GRAPH_STAGES:
             self.stage.labels(s)
-        for reason in ("busy", "too_large", "unauthorized"):
+        for reason in ("busy", "too_large", "unauthorized", "connections"):
             self.rejected.labels(reason)
 
     def observe_stage(self, stage: str, seconds: float) -> None:

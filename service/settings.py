@@ -47,6 +47,15 @@ DRAPE_WARMUP                background               background | blocking | off
 DRAPE_DRAIN_S               0                        on SIGTERM, report not-ready this long before
                                                      closing (lets a load balancer drain the replica)
 DRAPE_STABLE_CACHE          64                       stable point subsets kept (garment x body x N)
+DRAPE_TCP_PORT              (none)                   also serve the stream over plain TCP on this port
+                                                     (service/tcp.py, docs/SERVICE.md): the WebSocket's
+                                                     messages, length-prefixed, no HTTP framework
+DRAPE_TCP_HOST              127.0.0.1                the TCP stream's interface (``drape serve`` sets
+                                                     it from ``--host`` unless given)
+DRAPE_TCP_MAX_CONNECTIONS   16                       TCP stream connections at once per process (one
+                                                     thread each); more are refused with a message
+DRAPE_TCP_IDLE_S            300                      a TCP stream with no message this long is closed
+DRAPE_TCP_READ_S            10                       a started TCP message must arrive within this
 =========================== ======================== ==================================================
 """
 
@@ -125,6 +134,11 @@ class Settings(BaseSettings):
     warmup: Literal["background", "blocking", "off"] = "background"
     drain_s: float = Field(0.0, ge=0.0, le=600.0)
     stable_cache: int = Field(64, ge=1, le=100_000)
+    tcp_port: int | None = Field(None, ge=0, le=65535)  # 0: any free port (logged; tests)
+    tcp_host: str = "127.0.0.1"
+    tcp_max_connections: int = Field(16, ge=1, le=10_000)
+    tcp_idle_s: float = Field(300.0, gt=0.0, le=86_400.0)
+    tcp_read_s: float = Field(10.0, gt=0.0, le=600.0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -146,6 +160,11 @@ class Settings(BaseSettings):
     @classmethod
     def _lower(cls, v):
         return v.lower() if isinstance(v, str) else v
+
+    @field_validator("tcp_port", mode="before")
+    @classmethod
+    def _no_port(cls, v):
+        return None if v in ("", None) else v
 
     @field_validator("api_key", mode="before")
     @classmethod

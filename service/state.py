@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextvars
 import logging
+import threading
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -40,7 +41,13 @@ class ServiceState:
         self.rig_error = "the bundle is not loaded"
         self.adapters = AdapterSet()
         self.inflight = 0
+        self._admission = threading.Lock()  # the TCP stream's threads admit beside the event loop
         self.limiter: anyio.CapacityLimiter | None = None
+        #: the process's inference lanes (DRAPE_LANES), held around every inference: the HTTP routes
+        #: reach it through :meth:`run` (whose thread limiter is the same size, so it never waits there),
+        #: the TCP stream's connection threads directly (service/tcp.py)
+        self.lanes = threading.BoundedSemaphore(settings.lanes)
+        self.tcp = None  # the TCP stream's server (service/tcp.py), when DRAPE_TCP_PORT is set
         self.draining = False
         self.warmup_s: float | None = None
         self.warmup_error: str | None = None
@@ -73,27 +80,41 @@ class ServiceState:
             raise ApiError(503, "not ready", self.not_ready_reason(), {"Retry-After": str(self.settings.retry_after_s)})
         return self.engine
 
+    def try_admit(self) -> None:
+        """Take one admission slot (thread-safe), or ApiError 503 busy when DRAPE_MAX_IN_FLIGHT are in;
+        :meth:`release` gives it back."""
+        self.require_engine()
+        with self._admission:
+            if self.inflight >= self.settings.max_in_flight:
+                self.metrics.rejected.labels("busy").inc()
+                raise ApiError(503, "busy", f"{self.inflight} requests in flight (DRAPE_MAX_IN_FLIGHT="
+                               f"{self.settings.max_in_flight}); retry after {self.settings.retry_after_s} s",
+                               {"Retry-After": str(self.settings.retry_after_s)})
+            self.inflight += 1
+            self.metrics.inflight.set(self.inflight)
+
+    def release(self) -> None:
+        with self._admission:
+            self.inflight -= 1
+            self.metrics.inflight.set(self.inflight)
+
     @asynccontextmanager
     async def admit(self):
         """Admission control: 503 + Retry-After at once when DRAPE_MAX_IN_FLIGHT are in."""
-        self.require_engine()
-        if self.inflight >= self.settings.max_in_flight:
-            self.metrics.rejected.labels("busy").inc()
-            raise ApiError(503, "busy", f"{self.inflight} requests in flight (DRAPE_MAX_IN_FLIGHT="
-                           f"{self.settings.max_in_flight}); retry after {self.settings.retry_after_s} s",
-                           {"Retry-After": str(self.settings.retry_after_s)})
-        self.inflight += 1
-        self.metrics.inflight.set(self.inflight)
+        self.try_admit()
         try:
             yield
         finally:
-            self.inflight -= 1
-            self.metrics.inflight.set(self.inflight)
+            self.release()
 
     async def run(self, fn, *args):
         """Run blocking work in a worker thread, at most DRAPE_LANES at a time."""
         ctx = contextvars.copy_context()
-        return await anyio.to_thread.run_sync(lambda: ctx.run(fn, *args), limiter=self.limiter)
+
+        def laned():
+            with self.lanes:
+                return ctx.run(fn, *args)
+        return await anyio.to_thread.run_sync(laned, limiter=self.limiter)
 
 
 def load(state: ServiceState) -> None:

@@ -103,7 +103,8 @@ def previous_body(snap: dict, fid: int, verts: np.ndarray) -> tuple[np.ndarray |
 
 def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
     """One binary stream message -> (encoded response, (points, normals) for smoothing, (frame id,
-    vertices in the bundle's template): the next frame's previous body)."""
+    vertices in the bundle's template): the next frame's previous body, the engine's stage timings
+    {stage: ms})."""
     eng, adapters = state.engine, state.adapters
     ad = snap["adapter"]
     counts = [ad.num_verts] if ad is not None else adapters.counts()
@@ -138,7 +139,7 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
         nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
     state.metrics.frames.inc()
     return (fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points),
-            (pts[:n], nml[:n]), (fid, f.vertices))
+            (pts[:n], nml[:n]), (fid, f.vertices), o.timings_ms)
 
 
 @router.websocket("/v1/stream")
@@ -180,7 +181,7 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
             snap = cfg.snapshot()
             try:
                 async with state.admit():
-                    out, last, body = await state.run(infer_frame, state, fid, msg, snap)
+                    out, last, body, _ = await state.run(infer_frame, state, fid, msg, snap)
                 if snap["smoothing"] > 0 and cfg.version == snap["version"]:
                     cfg.prev = last
                 if cfg.version == snap["version"]:
