@@ -402,11 +402,18 @@ def ws_encode_request(frame_id: int, vertices: np.ndarray) -> bytes:
     return WS_HEADER.pack(WS_REQUEST_MAGIC, frame_id, len(vertices), 0) + _c(vertices, "f4").tobytes()
 
 
-def ws_encode_response(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0) -> bytes:
+def ws_response_parts(frame_id: int, points, normals, labels, stable: bool,
+                      coverage_points: int = 0) -> tuple[bytes, bytes | memoryview]:
+    """A stream answer as (its 16-byte header, its body) -- the body the answer buffer itself where
+    :func:`octet_body` can (the TCP stream sends the two without joining them)."""
     if not 0 <= coverage_points <= min(len(points), (1 << 24) - 1):
         raise ValueError(f"coverage_points must be in 0..{min(len(points), (1 << 24) - 1)}, got {coverage_points}")
-    return b"".join((WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable) | (coverage_points << 8)),
-                     octet_body(points, normals, labels)))
+    return (WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable) | (coverage_points << 8)),
+            octet_body(points, normals, labels))
+
+
+def ws_encode_response(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0) -> bytes:
+    return b"".join(ws_response_parts(frame_id, points, normals, labels, stable, coverage_points))
 
 
 def ws_decode_response(msg: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, int]:

@@ -45,6 +45,8 @@ log = logging.getLogger("drape.service")
 RECV_CHUNK = 1 << 20
 #: bytes :meth:`MessageReader.ready` reads at most per call
 READY_BUDGET = 8 << 20
+#: the connections' SO_SNDBUF (the kernel caps it at net.core.wmem_max)
+SEND_BUFFER = 4 << 20
 
 
 class ProtocolError(Exception):
@@ -197,6 +199,8 @@ class TcpStreamServer:
             except OSError:
                 return  # closed by stop()
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # an answer (~1.2 MB) fits the send buffer whole: written in one call while the client reads
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
             with self.lock:
                 full = len(self.conns) >= self.state.settings.tcp_max_connections
                 if not full:
@@ -299,7 +303,7 @@ class TcpStreamServer:
             st.try_admit()
             try:
                 with st.lanes:
-                    out, last, body, ms = infer_frame(st, fid, msg, snap)
+                    out, last, body, ms = infer_frame(st, fid, msg, snap, join=False)
             finally:
                 st.release()
         except ApiError as e:
@@ -323,17 +327,21 @@ def _frame_id(msg: bytes) -> int | None:
     return int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else None
 
 
-def _send(conn: socket.socket, kind: int, payload: bytes, timeout: float) -> None:
-    """One message, header and payload without joining them; a client that reads nothing for
-    ``timeout`` seconds fails the send (OSError), which ends its connection."""
+def _send(conn: socket.socket, kind: int, payload, timeout: float) -> None:
+    """One message: the header and the payload (bytes, or a sequence of buffers sent as one payload)
+    without joining them; a client that reads nothing for ``timeout`` seconds fails the send
+    (OSError), which ends its connection."""
+    parts = [memoryview(b).cast("B") for b in ((payload,) if isinstance(payload, (bytes, bytearray, memoryview))
+                                                else payload)]
+    parts.insert(0, memoryview(fm.tcp_header(kind, sum(len(b) for b in parts))))
     conn.settimeout(timeout)
-    head = fm.tcp_header(kind, len(payload))
-    n = conn.sendmsg([head, payload])  # may send less than all (then the rest in full)
-    if n < len(head):
-        conn.sendall(head[n:])
-        conn.sendall(payload)
-    elif n < len(head) + len(payload):
-        conn.sendall(memoryview(payload)[n - len(head):])
+    while parts:
+        n = conn.sendmsg(parts)  # may send less than all: then on from where it stopped
+        while parts and n >= len(parts[0]):
+            n -= len(parts[0])
+            parts.pop(0)
+        if parts and n:
+            parts[0] = parts[0][n:]
 
 
 def _send_json(conn: socket.socket, obj: dict, timeout: float) -> None:

@@ -101,10 +101,10 @@ def previous_body(snap: dict, fid: int, verts: np.ndarray) -> tuple[np.ndarray |
     return (last[1], dt) if 0 < dt <= 1.0 else (None, 0.0)
 
 
-def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
+def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict, join: bool = True):
     """One binary stream message -> (encoded response, (points, normals) for smoothing, (frame id,
     vertices in the bundle's template): the next frame's previous body, the engine's stage timings
-    {stage: ms})."""
+    {stage: ms}).  ``join=False``: the response as (header, body) (:func:`fm.ws_response_parts`)."""
     eng, adapters = state.engine, state.adapters
     ad = snap["adapter"]
     counts = [ad.num_verts] if ad is not None else adapters.counts()
@@ -138,8 +138,8 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict):
         nn = a * prev[1][g] + (1 - a) * nml[g]
         nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
     state.metrics.frames.inc()
-    return (fm.ws_encode_response(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points),
-            (pts[:n], nml[:n]), (fid, f.vertices), o.timings_ms)
+    parts = fm.ws_response_parts(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points)
+    return b"".join(parts) if join else parts, (pts[:n], nml[:n]), (fid, f.vertices), o.timings_ms
 
 
 @router.websocket("/v1/stream")
