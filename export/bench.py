@@ -238,10 +238,11 @@ def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
 
 
 def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int, repeats: int,
-               bf16: bool, threads: int) -> dict:
+               bf16: bool, threads: int, warmup: bool = True, raw: bool = False) -> dict:
     """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast), doing the
     engine's work: the decoder on the body points ``rows`` it decodes, the pose encoder's last
-    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows)."""
+    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows).  ``warmup``: one untimed
+    run first; ``raw``: the samples ({stage: [ms]}) instead of their statistics."""
     import torch
 
     from models.networks import unit_grid
@@ -254,7 +255,7 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
     grid = unit_grid(m_grid)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     res = {s: [] for s in (*STAGES, "model")}
-    for r in range(repeats + 1):
+    for r in range(0 if warmup else 1, repeats + 1):
         with torch.inference_mode(), ctx():
             t0 = time.perf_counter()
             if vidx is None:
@@ -273,7 +274,7 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
         if r:  # the first run warms up
             for s, dt in zip((*STAGES, "model"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
                 res[s].append(dt * 1e3)
-    return {s: _stats(v) for s, v in res.items()}
+    return res if raw else {s: _stats(v) for s, v in res.items()}
 
 
 # ------------------------------------------------------------------------------------ engine paths
@@ -284,16 +285,18 @@ def make_engine(bundle, kind: str, precision: str, threads: int, concurrent: boo
     return Engine(bundle, create_backend(kind, threads, precision), precision, concurrent=concurrent)
 
 
-def time_engine(engine, frames: list, garment, repeats: int) -> dict:
-    """Per-stage and whole-frame milliseconds of Engine.run on one frame (stable selection, default N)."""
+def time_engine(engine, frames: list, garment, repeats: int, warmup: bool = True, raw: bool = False,
+                start: int = 0) -> dict:
+    """Per-stage and whole-frame milliseconds of Engine.run on one frame (stable selection, default N);
+    ``warmup``, ``raw`` as :func:`time_torch`; ``start``: the first timed run's frame index."""
     from service.inference import PreparedFrame
 
     res: dict[str, list[float]] = {}
-    for r in range(repeats + 1):
-        v = frames[r % len(frames)]
+    for r in range(0 if warmup else 1, repeats + 1):
+        v = frames[(start + r) % len(frames)]
         f = engine.validate_frame(PreparedFrame(v.copy(), garment, num_points=-1, selection="stable"))
         if getattr(engine, "motion", False) and r:  # a motion bundle's velocity from the frame before
-            f.previous = frames[(r - 1) % len(frames)]
+            f.previous = frames[(start + r - 1) % len(frames)]
         t0 = time.perf_counter()
         o = engine.run([f])[0]
         wall = (time.perf_counter() - t0) * 1e3
@@ -303,7 +306,7 @@ def time_engine(engine, frames: list, garment, repeats: int) -> dict:
             res.setdefault("frame", []).append(wall)
             res.setdefault("model", []).append(sum(o.timings_ms.get(s, 0.0) for s in STAGES))
             res.setdefault("merge_select", []).append(o.timings_ms.get("merge", 0.0) + o.timings_ms.get("select", 0.0))
-    return {k: _stats(v) for k, v in res.items()}
+    return res if raw else {k: _stats(v) for k, v in res.items()}
 
 
 def clouds(engine, frames: list, garment, num_points=-1) -> list:
@@ -405,16 +408,25 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
           "generator": generator_flops(tm, g.num_generated)}
     fl["model"] = sum(fl.values())
     out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
-    per: dict = {}
-    log(f"{label}: torch eager fp32")
     m_grid = g.num_generated // max(1, engines["ort_fp32"].K)
-    per["torch"] = time_torch(tm, x, rows, vrows, m_grid, repeats, False, threads)
-    log(f"{label}: torch bf16 autocast")
-    per["torch_bf16"] = time_torch(tm, x, rows, vrows, m_grid, repeats, True, threads)
     for name, e in engines.items():
-        log(f"{label}: {name}")
+        log(f"{label}: {name}: compiling")
         clouds(e, frames[:1], g)  # compile / warm every shape first
-        per[name] = time_engine(e, frames, g, repeats)
+    # the paths take turns, one timed frame each per round (the order rotating from round to round):
+    # a neighbour's burst on a shared machine then slows every path a little, not one path a lot
+    runners = {"torch": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, False, threads, warmup=w, raw=True),
+               "torch_bf16": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, True, threads, warmup=w, raw=True),
+               **{name: (lambda e: lambda w, i: time_engine(e, frames, g, 1, warmup=w, raw=True, start=i))(e)
+                  for name, e in engines.items()}}
+    log(f"{label}: {', '.join(runners)}: {repeats} rounds, interleaved")
+    samples: dict = {name: {} for name in runners}
+    names = list(runners)
+    for rnd in range(repeats):
+        k = rnd % len(names)
+        for name in names[k:] + names[:k]:
+            for stage, xs in runners[name](rnd == 0, rnd).items():
+                samples[name].setdefault(stage, []).extend(xs)
+    per: dict = {name: {stage: _stats(xs) for stage, xs in sm.items()} for name, sm in samples.items()}
     # the service's default on 2+ threads (DRAPE_CONCURRENT=auto): the same graphs side by side,
     # each on half the threads; only its whole frame is comparable (its per-graph times overlap)
     fastest = "openvino_bf16" if "openvino_bf16" in engines else "ort_fp32"

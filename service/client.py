@@ -316,7 +316,6 @@ class TcpStream:
 
         self.sock = socket.create_connection(self.address, timeout=self.timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)  # an answer (~1.2 MB) at once
         try:
             self._send(fm.TCP_TEXT, json.dumps(self.first).encode())
             self.config = self._text()

@@ -45,8 +45,6 @@ log = logging.getLogger("drape.service")
 RECV_CHUNK = 1 << 20
 #: bytes :meth:`MessageReader.ready` reads at most per call
 READY_BUDGET = 8 << 20
-#: the connections' SO_SNDBUF (the kernel caps it at net.core.wmem_max)
-SEND_BUFFER = 4 << 20
 
 
 class ProtocolError(Exception):
@@ -199,8 +197,6 @@ class TcpStreamServer:
             except OSError:
                 return  # closed by stop()
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            # an answer (~1.2 MB) fits the send buffer whole: written in one call while the client reads
-            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
             with self.lock:
                 full = len(self.conns) >= self.state.settings.tcp_max_connections
                 if not full:
