@@ -295,18 +295,12 @@ class TcpStream:
                  selection: str = "stable", smoothing: float = 0.0, fps: float | None = None,
                  api_key: str | None = None, timeout: float = 60.0, timings: bool = False):
         self.address = (host, int(port))
-        first = {"type": "config", "selection": selection, "smoothing": smoothing}
-        if timings:  # each answer is followed by {"type": "timings", ...}: the engine's stages (drape bench)
-            first["timings"] = True
-        if fps is not None:
-            first["fps"] = fps
-        if garment is not None:
-            first["garment"] = garment
-        if num_points != "default":
-            first["num_points"] = num_points
-        if api_key:
-            first["token"] = api_key
-        self.first, self.timeout = first, timeout
+        # the options given; "timings": each answer followed by {"type": "timings", ...} (drape bench)
+        given = {"fps": fps, "garment": garment, "timings": True if timings else None, "token": api_key or None,
+                 "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
+        self.first = {"type": "config", "selection": selection, "smoothing": smoothing,
+                      **{k: v for k, v in given.items() if v is not None}}
+        self.timeout = timeout
         self.sock = None
         self.config: dict = {}
         self.next_id = 0
