@@ -694,7 +694,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                         if i == 1:
                             ready()  # the first frame warms the stream, untimed
                         t = time.perf_counter()
-                        s._send(fm.TCP_BINARY, ws_encode_request(i, v))
+                        s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
                         while (m := s.recv())[0] != fm.TCP_BINARY:
                             pass
                         ws_decode_response(m[1])

@@ -311,7 +311,7 @@ class TcpStream:
         self.sock = socket.create_connection(self.address, timeout=self.timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
-            self._send(fm.TCP_TEXT, json.dumps(self.first).encode())
+            self.send_message(fm.TCP_TEXT, json.dumps(self.first).encode())
             self.config = self._text()
         except BaseException:
             self.close()
@@ -326,7 +326,8 @@ class TcpStream:
             self.sock.close()
             self.sock = None
 
-    def _send(self, kind: int, payload: bytes) -> None:
+    def send_message(self, kind: int, payload: bytes) -> None:
+        """One message as it is (kind :data:`service.formats.TCP_TEXT` or ``TCP_BINARY``)."""
         self.sock.sendall(fm.tcp_header(kind, len(payload)) + payload)
 
     def _exact(self, n: int) -> bytearray:
@@ -355,14 +356,14 @@ class TcpStream:
 
     def configure(self, **cfg) -> dict:
         """Change garment / num_points / selection / smoothing / canonical_vertices for later frames."""
-        self._send(fm.TCP_TEXT, json.dumps({"type": "config", **cfg}).encode())
+        self.send_message(fm.TCP_TEXT, json.dumps({"type": "config", **cfg}).encode())
         self.config = self._text()
         return self.config
 
     def send(self, vertices: np.ndarray, frame_id: int | None = None) -> PointCloud:
         fid = self.next_id if frame_id is None else frame_id
         self.next_id = fid + 1
-        self._send(fm.TCP_BINARY, fm.ws_encode_request(fid, np.asarray(vertices, np.float32)))
+        self.send_message(fm.TCP_BINARY, fm.ws_encode_request(fid, np.asarray(vertices, np.float32)))
         while True:
             kind, msg = self.recv()
             if kind == fm.TCP_BINARY:

@@ -3,8 +3,8 @@
 A game or VR pipeline that asks for a cloud every frame pays, on the WebSocket, for the ASGI server,
 the framework and two thread hops per frame: ~4 ms on these two cores beside a ~21 ms model
 (docs/PERFORMANCE.md, round 11), several times the rest of the frame outside the model.  Here each
-connection has one thread that reads a frame, runs the engine and writes the answer itself: ~0.3 ms
-beyond the engine.  It lives in the service's process and shares its engine, lanes, admission
+connection has one thread that reads a frame, runs the engine and writes the answer itself: ~1.1-1.4 ms
+beyond the engine, most of it moving the 1.2 MB answer.  It lives in the service's process and shares its engine, lanes, admission
 (DRAPE_MAX_IN_FLIGHT), API key and metrics; the HTTP routes and the WebSocket are unchanged.
 
 Protocol (docs/SERVICE.md): every message, both ways, is a 5-byte header -- payload length (u32 LE)
@@ -18,7 +18,10 @@ and kind (u8: 1 text, 2 binary, the WebSocket's opcodes) -- then the payload:
   (:func:`service.formats.ws_encode_response`), and text config messages change later frames;
 * errors come as text ``{"type": "error", "frame_id": ..., "error": ..., "detail": ...}``; frames that
   arrive while one is being clothed are dropped but the newest (``{"type": "dropped", ...}``), as on
-  the WebSocket.
+  the WebSocket;
+* ``"timings": true`` in the first message (this transport's one option of its own) follows each
+  answer with a text ``{"type": "timings", "frame_id": ..., "ms": {stage: ms}}``: the engine's stages,
+  what the HTTP routes send as ``Server-Timing`` (``drape bench`` reads them).
 
 A connection is closed, after an error message naming why, when its first message is not a valid
 config, its key is wrong, a header announces more than DRAPE_MAX_BODY_BYTES or an unknown kind, a
@@ -217,9 +220,7 @@ class TcpStreamServer:
         s = st.settings
         reader = MessageReader(conn, s.max_body_bytes, s.tcp_idle_s, s.tcp_read_s)
         try:
-            cfg = self._handshake(conn, reader)
-            if cfg is None:
-                return
+            cfg, timings = self._handshake(conn, reader)
             while True:
                 msgs = [reader.next()] + reader.ready()
                 frames = [i for i, (kind, _) in enumerate(msgs) if kind == fm.TCP_BINARY]
@@ -231,7 +232,7 @@ class TcpStreamServer:
                         self._json(conn, {"type": "dropped", "frame_id": _frame_id(payload),
                                           "detail": "replaced by a newer frame"})
                     else:
-                        self._frame(conn, cfg, payload)
+                        self._frame(conn, cfg, payload, timings)
         except ProtocolError as e:
             if e.error == "frame too large":
                 st.metrics.rejected.labels("too_large").inc()
@@ -245,9 +246,10 @@ class TcpStreamServer:
             _close(conn)
             st.metrics.tcp_streams.dec()
 
-    def _handshake(self, conn: socket.socket, reader: MessageReader) -> StreamSettings | None:
-        """The first message: a text config (+ ``token``) -> the connection's settings, answered with
-        its description; None (after an error message) when the connection cannot go on."""
+    def _handshake(self, conn: socket.socket, reader: MessageReader) -> tuple[StreamSettings, bool]:
+        """The first message: a text config (+ ``token``, ``timings``) -> (the connection's settings,
+        whether its answers are followed by their timings), answered with its description;
+        :class:`ProtocolError` when the connection cannot go on."""
         st = self.state
         kind, payload = reader.next()
         try:
@@ -273,9 +275,8 @@ class TcpStreamServer:
             cfg.apply(StreamConfig.parse(obj))
         except ApiError as e:
             raise ProtocolError(e.error, e.detail) from None
-        cfg.timings = timings
         self._json(conn, {**cfg.describe(), "timings": timings})
-        return cfg
+        return cfg, timings
 
     def _config(self, conn: socket.socket, cfg: StreamSettings, payload: bytes) -> None:
         try:
@@ -290,8 +291,9 @@ class TcpStreamServer:
         except ApiError as e:
             self._json(conn, {"type": "error", "frame_id": None, **e.body()})
 
-    def _frame(self, conn: socket.socket, cfg: StreamSettings, msg: bytes) -> None:
-        """Clothe one frame in this thread (a lane and an admission slot held) and answer it."""
+    def _frame(self, conn: socket.socket, cfg: StreamSettings, msg: bytes, timings: bool) -> None:
+        """Clothe one frame in this thread (a lane and an admission slot held) and answer it (then its
+        stage timings, with ``timings``)."""
         st = self.state
         fid = _frame_id(msg)
         snap = cfg.snapshot()
@@ -315,7 +317,7 @@ class TcpStreamServer:
                 cfg.prev = last
             cfg.last_body = body
         _send(conn, fm.TCP_BINARY, out, self.state.settings.tcp_read_s)
-        if cfg.timings:
+        if timings:
             self._json(conn, {"type": "timings", "frame_id": fid, "ms": ms})
 
 

@@ -102,6 +102,15 @@ def test_tcp_answers_as_http_and_websocket(server):
             assert len(t.send(v)) == 50
             moved = t.send(v + np.float32([1, 2, 0]))
             np.testing.assert_allclose(moved.points, t.send(v).points + np.float32([1, 2, 0]), atol=1e-4)
+    # "timings": each answer is followed by the engine's stages (what drape bench reads)
+    r = Raw(server.tcp_port)
+    r.text({"type": "config", "garment": server.garment, "timings": True})
+    assert r.recv()[1]["timings"] is True
+    r.send(fm.TCP_BINARY, fm.ws_encode_request(5, v))
+    assert fm.ws_decode_response(r.recv()[1])[0] == 5
+    kind, t = r.recv()
+    assert t["type"] == "timings" and t["frame_id"] == 5 and t["ms"]["total"] > 0, t
+    r.close()
 
 
 def test_tcp_bad_messages_are_named_and_the_stream_goes_on(server):
@@ -132,6 +141,7 @@ def test_tcp_bad_messages_are_named_and_the_stream_goes_on(server):
     ("too large", "limited to 1048576 bytes"),
     ("partial", "did not arrive within 1.5 s"),
     ("bad first option", "num_points"),
+    ("bad timings", "timings must be true or false"),
 ])
 def test_tcp_fatal_messages_close_after_an_error(server, how, expect):
     r = Raw(server.tcp_port)
@@ -139,6 +149,8 @@ def test_tcp_fatal_messages_close_after_an_error(server, how, expect):
         r.send(fm.TCP_BINARY, fm.ws_encode_request(0, server.body))
     elif how == "bad first option":
         r.text({"type": "config", "num_points": -5})
+    elif how == "bad timings":
+        r.text({"type": "config", "timings": "yes"})
     else:
         r.text({"type": "config"})
         assert r.recv()[1]["ok"] is True
