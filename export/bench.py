@@ -683,33 +683,40 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             out["websocket"] = "websockets not installed"
         log(f"service {backend}/{precision}: TCP stream")
         tcp_res = {}
-        for conc in concurrency:
-            lat = []
-            lock = threading.Lock()
-            tcp_stage: dict[str, list] = {}
+        answer_bytes: dict = {}
+        for layout, concs in (("float32", concurrency), ("compact", (1,))):
+            for conc in concs:
+                lat = []
+                lock = threading.Lock()
+                tcp_stage: dict[str, list] = {}
 
-            def tcp_worker(ready):
-                with TcpStream("127.0.0.1", tcp_port, timings=True) as s:
-                    for i in range(fast + 1):
-                        if i == 1:
-                            ready()  # the first frame warms the stream, untimed
-                        t = time.perf_counter()
-                        s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
-                        while (m := s.recv())[0] != fm.TCP_BINARY:
-                            pass
-                        ws_decode_response(m[1])
-                        dt = (time.perf_counter() - t) * 1e3
-                        ms = json.loads(bytes(s.recv()[1]))["ms"]  # the frame's timings, after the answer
-                        if i:
-                            with lock:
-                                lat.append(dt)
-                                for k, x in ms.items():
-                                    tcp_stage.setdefault(k, []).append(x)
-            res = _clients(tcp_worker, conc, lat)
-            del res["n"]
-            tcp_res[str(conc)] = res
-            if conc == 1:
-                out["tcp_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in tcp_stage.items()}
+                def tcp_worker(ready):
+                    with TcpStream("127.0.0.1", tcp_port, timings=True, layout=layout) as s:
+                        for i in range(fast + 1):
+                            if i == 1:
+                                ready()  # the first frame warms the stream, untimed
+                            t = time.perf_counter()
+                            s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
+                            while (m := s.recv())[0] != fm.TCP_BINARY:
+                                pass
+                            ws_decode_response(m[1])
+                            dt = (time.perf_counter() - t) * 1e3
+                            answer_bytes[layout] = len(m[1])
+                            ms = json.loads(bytes(s.recv()[1]))["ms"]  # the frame's timings, after the answer
+                            if i:
+                                with lock:
+                                    lat.append(dt)
+                                    for k, x in ms.items():
+                                        tcp_stage.setdefault(k, []).append(x)
+                res = _clients(tcp_worker, conc, lat)
+                del res["n"]
+                key = "tcp" if layout == "float32" else "tcp_compact"
+                tcp_res.setdefault(key, {})[str(conc)] = res
+                if conc == 1:
+                    out[f"{key}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in tcp_stage.items()}
+        out["tcp_compact"] = tcp_res["tcp_compact"]
+        out["tcp_answer_bytes"] = answer_bytes
+        tcp_res = tcp_res["tcp"]
         out["tcp"] = tcp_res
         st = out.get("binary_server_stages_ms", {})
 
@@ -736,6 +743,9 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["tcp_fps"] = out["tcp"]["1"]["fps"]
         tcp_model = model_of(out["tcp_server_stages_ms"])
         out["outside_model_share_tcp"] = round(1 - tcp_model / out["tcp"]["1"]["p50_ms"], 3)
+        out["tcp_compact_fps"] = out["tcp_compact"]["1"]["fps"]
+        out["outside_model_share_tcp_compact"] = round(
+            1 - model_of(out["tcp_compact_server_stages_ms"]) / out["tcp_compact"]["1"]["p50_ms"], 3)
         out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")

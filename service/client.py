@@ -204,29 +204,34 @@ class DrapeClient:
 
     # ------------------------------------------------------------------ stream
     def stream(self, garment=None, num_points: int | None | str = "default", selection: str = "stable",
-               smoothing: float = 0.0, fps: float | None = None) -> "Stream":
+               smoothing: float = 0.0, fps: float | None = None, layout: str = "float32") -> "Stream":
         """A WebSocket stream (context manager); ``send(vertices)`` returns that frame's cloud.
-        ``fps``: frames a second of the frame ids (the server's default 30), a motion bundle's dt."""
-        return Stream(self, garment, num_points, selection, smoothing, fps)
+        ``fps``: frames a second of the frame ids (the server's default 30), a motion bundle's dt;
+        ``layout="compact"``: replies of 10 bytes a point instead of 25 (int16 positions, int8
+        normals: ~0.015 mm and 0.4 degrees on a body; service.formats.encode_compact)."""
+        return Stream(self, garment, num_points, selection, smoothing, fps, layout)
 
     def tcp_stream(self, port: int, garment=None, num_points: int | None | str = "default", selection: str = "stable",
-                   smoothing: float = 0.0, fps: float | None = None, host: str | None = None) -> "TcpStream":
+                   smoothing: float = 0.0, fps: float | None = None, host: str | None = None,
+                   layout: str = "float32") -> "TcpStream":
         """The stream over plain TCP (the service's DRAPE_TCP_PORT), on this client's host unless
         ``host`` is given; as :meth:`stream` otherwise (context manager, ``send(vertices)``)."""
         from urllib.parse import urlsplit
 
         return TcpStream(host or urlsplit(self.base_url).hostname or "127.0.0.1", port, garment, num_points,
-                         selection, smoothing, fps, api_key=self.api_key, timeout=self.timeout)
+                         selection, smoothing, fps, api_key=self.api_key, timeout=self.timeout, layout=layout)
 
 
 class Stream:
     """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
 
     def __init__(self, client: DrapeClient, garment, num_points, selection: str, smoothing: float,
-                 fps: float | None = None):
+                 fps: float | None = None, layout: str = "float32"):
         from urllib.parse import urlencode
 
         q = {"selection": selection, "smoothing": smoothing}
+        if layout != "float32":
+            q["layout"] = layout
         if fps is not None:
             q["fps"] = fps
         if garment is not None:
@@ -293,10 +298,12 @@ class TcpStream:
 
     def __init__(self, host: str, port: int, garment=None, num_points: int | None | str = "default",
                  selection: str = "stable", smoothing: float = 0.0, fps: float | None = None,
-                 api_key: str | None = None, timeout: float = 60.0, timings: bool = False):
+                 api_key: str | None = None, timeout: float = 60.0, timings: bool = False,
+                 layout: str = "float32"):
         self.address = (host, int(port))
         # the options given; "timings": each answer followed by {"type": "timings", ...} (drape bench)
         given = {"fps": fps, "garment": garment, "timings": True if timings else None, "token": api_key or None,
+                 "layout": None if layout == "float32" else layout,
                  "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
         self.first = {"type": "config", "selection": selection, "smoothing": smoothing,
                       **{k: v for k, v in given.items() if v is not None}}

@@ -63,6 +63,11 @@ ALIASES = {"application/npy": NPY, "application/ply": PLY, "application/x-ply": 
 FORMAT_QUERY = {"json": JSON, "bin": OCTET, "binary": OCTET, "octet-stream": OCTET, "npy": NPY, "ply": PLY,
                 "glb": GLB, "gltf": GLB}
 LAYOUT = "points:float32[N,3];normals:float32[N,3];labels:uint8[N]"
+#: the streams' compact answer (``"layout": "compact"``, :func:`encode_compact`): 16 + 10 N bytes
+COMPACT_LAYOUT = "origin:float32[3];scale:float32;points:int16[N,3];normals:int8[N,3];labels:uint8[N]"
+COMPACT_HEADER = struct.Struct("<4f")
+#: the stream reply's flag bit of a compact answer (bit 0: stable; bits 8-31: coverage points)
+FLAG_COMPACT = 2
 #: label -> RGB (unclothed skin, deformed body, generated garment)
 LABEL_COLOURS = np.array([[230, 190, 160], [70, 110, 200], [220, 60, 60]], np.uint8)
 WS_REQUEST_MAGIC, WS_RESPONSE_MAGIC = b"DRQ1", b"DRR1"
@@ -218,6 +223,74 @@ def _c(a, dtype) -> np.ndarray:
 def encode_octet(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> bytes:
     """The planar octet-stream layout (25 N bytes); the reference of :func:`octet_body`."""
     return _c(points, "f4").tobytes() + _c(normals, "f4").tobytes() + _c(labels, "u1").tobytes()
+
+
+def encode_compact(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> memoryview:
+    """The compact answer (:data:`COMPACT_LAYOUT`, 10 N + 16 bytes against 25 N): the points as int16
+    steps of ``scale`` from ``origin`` (the box's centre; ``scale`` = its largest half-extent / 32767,
+    so a 2 m body is kept to ~0.015 mm), the unit normals as int8 (x 127: within 0.4 degrees).
+    :func:`encode_compact_reference` is its one-point-at-a-time twin."""
+    p = np.ascontiguousarray(points, np.float32)
+    n = len(p)
+    if n:  # per-column reductions: numpy's reduce over axis 0 of an (n, 3) array is ~10x slower
+        lo = np.array([p[:, k].min() for k in range(3)], np.float32)
+        hi = np.array([p[:, k].max() for k in range(3)], np.float32)
+        origin = (lo + hi) * np.float32(0.5)
+        scale = np.float32(max(float((hi - lo).max()) * 0.5, 1e-9) / 32767.0)
+    else:
+        origin, scale = np.zeros(3, np.float32), np.float32(1.0)
+    buf = np.empty(COMPACT_HEADER.size + 10 * n, np.uint8)
+    COMPACT_HEADER.pack_into(buf, 0, *origin.tolist(), float(scale))
+    t = np.empty((n, 3), np.float32)  # one scratch array for both (fresh pages cost more than the arithmetic)
+    for k in range(3):  # per column: the (3,) broadcast over rows is ~3x slower
+        np.subtract(p[:, k], origin[k], out=t[:, k])
+    t *= np.float32(1.0) / scale
+    np.rint(t, out=t)
+    np.minimum(t, 32767, out=t)
+    np.maximum(t, -32767, out=t)
+    buf[16:16 + 6 * n].view("<i2").reshape(n, 3)[...] = t
+    np.multiply(np.asarray(normals, np.float32), np.float32(127.0), out=t)
+    np.rint(t, out=t)
+    np.minimum(t, 127, out=t)
+    np.maximum(t, -127, out=t)
+    buf[16 + 6 * n:16 + 9 * n].view(np.int8).reshape(n, 3)[...] = t
+    buf[16 + 9 * n:] = labels
+    return buf.data
+
+
+def encode_compact_reference(points, normals, labels) -> bytes:
+    """:func:`encode_compact` one value at a time (tests)."""
+    n = len(points)
+    lo = [min(float(points[i][k]) for i in range(n)) for k in range(3)] if n else [0.0] * 3
+    hi = [max(float(points[i][k]) for i in range(n)) for k in range(3)] if n else [0.0] * 3
+    origin = [float(np.float32((np.float32(a) + np.float32(b)) * np.float32(0.5))) for a, b in zip(lo, hi)]
+    ext = max(float(np.float32(np.float32(b) - np.float32(a))) for a, b in zip(lo, hi))
+    scale = float(np.float32(max(ext * 0.5, 1e-9) / 32767.0)) if n else 1.0
+    inv = float(np.float32(1.0) / np.float32(scale))
+    out = bytearray(COMPACT_HEADER.pack(*origin, scale))
+    for i in range(n):
+        for k in range(3):
+            v = float(np.float32(np.float32(points[i][k]) - np.float32(origin[k])) * np.float32(inv))
+            out += struct.pack("<h", int(max(-32767, min(32767, round(v)))))
+    for i in range(n):
+        for k in range(3):
+            out += struct.pack("<b", int(max(-127, min(127, round(float(np.float32(normals[i][k]) * np.float32(127)))))))
+    out += bytes(int(x) for x in labels)
+    return bytes(out)
+
+
+def decode_compact(buf, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`encode_compact`'s answer of ``n`` points -> points (n, 3) float32, unit normals (n, 3)
+    float32, labels (n,) uint8 (clients, tests)."""
+    if len(buf) != COMPACT_HEADER.size + 10 * n:
+        raise ValueError(f"expected {COMPACT_HEADER.size + 10 * n} bytes for {n} compact points, got {len(buf)}")
+    ox, oy, oz, scale = COMPACT_HEADER.unpack_from(buf)
+    p = np.frombuffer(buf, "<i2", 3 * n, 16).reshape(n, 3).astype(np.float32)
+    p *= np.float32(scale)
+    p += np.array([ox, oy, oz], np.float32)
+    q = np.frombuffer(buf, np.int8, 3 * n, 16 + 6 * n).reshape(n, 3).astype(np.float32)
+    q /= np.maximum(np.sqrt(np.einsum("ij,ij->i", q, q)), 1e-12)[:, None]
+    return p, q, np.frombuffer(buf, np.uint8, n, 16 + 9 * n)
 
 
 def answer_block(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -402,18 +475,21 @@ def ws_encode_request(frame_id: int, vertices: np.ndarray) -> bytes:
     return WS_HEADER.pack(WS_REQUEST_MAGIC, frame_id, len(vertices), 0) + _c(vertices, "f4").tobytes()
 
 
-def ws_response_parts(frame_id: int, points, normals, labels, stable: bool,
-                      coverage_points: int = 0) -> tuple[bytes, bytes | memoryview]:
+def ws_response_parts(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0,
+                      compact: bool = False) -> tuple[bytes, bytes | memoryview]:
     """A stream answer as (its 16-byte header, its body) -- the body the answer buffer itself where
-    :func:`octet_body` can (the TCP stream sends the two without joining them)."""
+    :func:`octet_body` can (the TCP stream sends the two without joining them); ``compact``: the
+    body in :func:`encode_compact`'s layout (flag :data:`FLAG_COMPACT`)."""
     if not 0 <= coverage_points <= min(len(points), (1 << 24) - 1):
         raise ValueError(f"coverage_points must be in 0..{min(len(points), (1 << 24) - 1)}, got {coverage_points}")
-    return (WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), int(stable) | (coverage_points << 8)),
-            octet_body(points, normals, labels))
+    flags = int(stable) | (FLAG_COMPACT if compact else 0) | (coverage_points << 8)
+    return (WS_HEADER.pack(WS_RESPONSE_MAGIC, frame_id, len(points), flags),
+            encode_compact(points, normals, labels) if compact else octet_body(points, normals, labels))
 
 
-def ws_encode_response(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0) -> bytes:
-    return b"".join(ws_response_parts(frame_id, points, normals, labels, stable, coverage_points))
+def ws_encode_response(frame_id: int, points, normals, labels, stable: bool, coverage_points: int = 0,
+                       compact: bool = False) -> bytes:
+    return b"".join(ws_response_parts(frame_id, points, normals, labels, stable, coverage_points, compact))
 
 
 def ws_decode_response(msg: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, int]:
@@ -421,7 +497,7 @@ def ws_decode_response(msg: bytes) -> tuple[int, np.ndarray, np.ndarray, np.ndar
     magic, fid, n, flags = WS_HEADER.unpack_from(msg)
     if magic != WS_RESPONSE_MAGIC:
         raise ValueError(f"not a drape response frame (magic {magic!r})")
-    p, q, lab = decode_octet(msg[WS_HEADER.size:], n)
+    p, q, lab = (decode_compact if flags & FLAG_COMPACT else decode_octet)(msg[WS_HEADER.size:], n)
     return fid, p, q, lab, flags
 
 

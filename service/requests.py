@@ -383,11 +383,21 @@ class StreamConfig(FrameOptions):
                                                   "seconds before (at most 1 s); 0: every frame a still pose")
     canonical_vertices: as_sent(list[Vec3] | None) = None
     template: as_sent(str | None) = None
+    layout: as_sent(Literal["float32", "compact"]) = Field(
+        "float32", description="the binary replies' body: float32 (25 bytes a point, service.formats.LAYOUT) or "
+                               "compact (10 bytes a point: int16 positions, int8 normals; formats.COMPACT_LAYOUT)")
 
     @field_validator("template", mode="before")
     @classmethod
     def _template(cls, v):
         return FrameInput._template(v)
+
+    @field_validator("layout", mode="before")
+    @classmethod
+    def _layout(cls, v):
+        if v not in ("float32", "compact"):
+            raise bad(f"layout must be 'float32' (25 bytes a point) or 'compact' (10 bytes a point), got {v!r}")
+        return v
 
     @field_validator("fps", mode="before")
     @classmethod

@@ -145,6 +145,39 @@ def test_ws_frames():
     out = fm.ws_encode_response(5, p, q, lab, True)
     fid, a, b, c, flags = fm.ws_decode_response(out)
     assert (fid, flags) == (5, 1) and (c == lab).all()
+    small = fm.ws_encode_response(5, p, q, lab, True, coverage_points=3, compact=True)
+    fid, a, b, c, flags = fm.ws_decode_response(small)
+    assert len(small) == 16 + 16 + 10 * 20 and flags == 1 | fm.FLAG_COMPACT | (3 << 8) and (c == lab).all()
+    np.testing.assert_allclose(a, p, atol=1e-4)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 57, 1000])
+def test_compact_layout_equals_its_reference_and_keeps_the_cloud(n):
+    rng = np.random.default_rng(n)
+    p = (rng.standard_normal((n, 3)) * [0.3, 0.25, 0.9] + [0.2, -0.1, 1.0]).astype(np.float32)  # a body's extent
+    q = rng.standard_normal((n, 3)).astype(np.float32)
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-9)
+    lab = rng.integers(0, 3, n).astype(np.uint8)
+    enc = bytes(fm.encode_compact(p, q, lab))
+    assert enc == fm.encode_compact_reference(p, q, lab)  # bit for bit
+    assert len(enc) == 16 + 10 * n
+    P, Q, L = fm.decode_compact(enc, n)
+    assert P.dtype == Q.dtype == np.float32 and P.shape == Q.shape == (n, 3) and (L == lab).all()
+    if n:
+        half = float((p.max(0) - p.min(0)).max()) / 2
+        assert np.abs(P - p).max() <= half / 32767 * 0.51 + 1e-7  # half a step of the int16 grid
+        np.testing.assert_allclose(np.linalg.norm(Q, axis=1), 1, atol=1e-5)
+        assert np.degrees(np.arccos(np.clip((Q * q).sum(1), -1, 1))).max() < 0.5
+    with pytest.raises(ValueError, match="compact points"):
+        fm.decode_compact(enc + b"x", n)
+
+
+def test_compact_layout_extremes():
+    p = np.array([[0, 0, 0], [0, 0, 0]], np.float32)  # one point twice: no extent, no division by zero
+    q = np.array([[1, 0, 0], [0, 0, -1.0000001]], np.float32)  # a normal a little over unit length
+    P, Q, _ = fm.decode_compact(bytes(fm.encode_compact(p, q, np.zeros(2, np.uint8))), 2)
+    np.testing.assert_allclose(P, p, atol=1e-8)
+    np.testing.assert_allclose(Q, [[1, 0, 0], [0, 0, -1]], atol=1e-6)
 
 
 def test_settings(tmp_path, monkeypatch):

@@ -113,6 +113,34 @@ def test_tcp_answers_as_http_and_websocket(server):
     r.close()
 
 
+def test_compact_replies_on_both_streams(server):
+    """``layout: compact``: 10 bytes a point instead of 25, the same cloud to the int16 grid's step."""
+    from service.client import DrapeClient
+
+    v = server.body
+    with DrapeClient(server.url) as c:
+        ref = c.clothe(v, garment=server.garment, num_points=100)
+        half = float((ref.points.max(0) - ref.points.min(0)).max()) / 2
+        with c.tcp_stream(server.tcp_port, garment=server.garment, num_points=100, layout="compact") as t, \
+                c.stream(garment=server.garment, num_points=100, layout="compact") as ws:
+            assert t.config["layout"] == ws.config["layout"] == "compact"
+            for got in (t.send(v), ws.send(v)):
+                assert np.abs(got.points - ref.points).max() <= half / 32767 + 1e-6
+                assert np.degrees(np.arccos(np.clip((got.normals * ref.normals).sum(1), -1, 1))).max() < 0.5
+                np.testing.assert_array_equal(got.labels, ref.labels)
+            assert t.configure(layout="float32")["layout"] == "float32"
+            np.testing.assert_array_equal(t.send(v).points, ref.points)
+    r = Raw(server.tcp_port)  # the reply's size and flag
+    r.text({"type": "config", "garment": server.garment, "num_points": 100, "layout": "compact"})
+    r.recv()
+    r.send(fm.TCP_BINARY, fm.ws_encode_request(1, v))
+    kind, msg = r.recv()
+    assert len(msg) == 16 + 16 + 10 * 100 and fm.ws_decode_response(msg)[4] & fm.FLAG_COMPACT
+    r.text({"type": "config", "layout": "half"})
+    assert "layout" in r.recv()[1]["detail"]
+    r.close()
+
+
 def test_tcp_bad_messages_are_named_and_the_stream_goes_on(server):
     v = server.body
     r = Raw(server.tcp_port)

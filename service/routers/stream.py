@@ -34,7 +34,7 @@ class StreamSettings:
     def __init__(self, state: ServiceState, query):
         self.state = state
         check_single(query)
-        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing", "fps", "template")
+        q = {k: query.get(k) for k in ("garment", "num_points", "selection", "smoothing", "fps", "template", "layout")
              if query.get(k) is not None}
         start = StreamConfig.parse(q, text=True)
         self.garment_spec = start.garment
@@ -42,6 +42,7 @@ class StreamSettings:
         self.selection = start.selection or state.settings.default_selection
         self.smoothing = start.smoothing if "smoothing" in start.model_fields_set else 0.0
         self.fps = start.fps
+        self.layout = start.layout
         self.last_body = None  # (frame id, vertices in the bundle's template) of the last answered frame
         self.canonical = None
         self.template, self.adapter = start.template, None
@@ -58,6 +59,7 @@ class StreamSettings:
         sel = (cfg.selection or self.state.settings.default_selection) if "selection" in given else self.selection
         sm = cfg.smoothing if "smoothing" in given else self.smoothing
         fps = cfg.fps if "fps" in given else self.fps
+        layout = cfg.layout if "layout" in given else self.layout
         if sm > 0 and sel != "stable":
             raise bad("smoothing needs selection 'stable' (same index = same point across frames)")
         tname = cfg.template if "template" in given else self.template
@@ -74,13 +76,14 @@ class StreamSettings:
         self.garment_spec, self.garment, self.num_points, self.selection = spec, garment, n, sel
         self.smoothing, self.canonical, self.template, self.adapter = float(sm), cano, tname, ad
         self.fps = float(fps)
+        self.layout = layout
         self.prev = None
         self.last_body = None
         self.version += 1
 
     def describe(self) -> dict:
         return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
-                "selection": self.selection, "smoothing": self.smoothing, "fps": self.fps,
+                "selection": self.selection, "smoothing": self.smoothing, "fps": self.fps, "layout": self.layout,
                 "motion": bool(self.state.engine.motion),
                 "custom_body": self.canonical is not None, "template": self.template,
                 "vertices": self.adapter.num_verts if self.adapter is not None else self.state.engine.V}
@@ -88,7 +91,8 @@ class StreamSettings:
     def snapshot(self) -> dict:
         return {"garment": self.garment, "canonical": self.canonical, "num_points": self.num_points,
                 "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version,
-                "adapter": self.adapter, "template": self.template, "fps": self.fps, "last_body": self.last_body}
+                "adapter": self.adapter, "template": self.template, "fps": self.fps, "last_body": self.last_body,
+                "layout": self.layout}
 
 
 def previous_body(snap: dict, fid: int, verts: np.ndarray) -> tuple[np.ndarray | None, float]:
@@ -138,7 +142,8 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict, join: boo
         nn = a * prev[1][g] + (1 - a) * nml[g]
         nml[g] = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
     state.metrics.frames.inc()
-    parts = fm.ws_response_parts(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points)
+    parts = fm.ws_response_parts(fid, pts, nml, o.labels, snap["selection"] == "stable", o.coverage_points,
+                                 compact=snap["layout"] == "compact")
     return b"".join(parts) if join else parts, (pts[:n], nml[:n]), (fid, f.vertices), o.timings_ms
 
 
