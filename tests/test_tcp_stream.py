@@ -318,3 +318,37 @@ def test_message_reader_framing_on_a_socket_pair():
             r2.next()
     finally:
         b.close()
+
+
+def test_admission_is_shared_and_thread_safe():
+    """The TCP stream's threads and the event loop take the same admission slots (ServiceState)."""
+    import threading
+
+    from service.errors import ApiError
+    from service.settings import Settings
+    from service.state import ServiceState
+
+    st = ServiceState(Settings(_env_file=None, max_in_flight=3, lanes=1))
+    st.engine = object()  # admission only needs an engine to be there
+    seen, errors = [], []
+
+    def worker():
+        for _ in range(2000):
+            try:
+                st.try_admit()
+            except ApiError as e:
+                errors.append(e.status)
+                continue
+            seen.append(st.inflight)
+            st.release()
+
+    ts = [threading.Thread(target=worker) for _ in range(8)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert st.inflight == 0 and max(seen) <= 3 and set(errors) <= {503}
+    for _ in range(3):
+        st.try_admit()
+    with pytest.raises(ApiError, match="DRAPE_MAX_IN_FLIGHT=3"):
+        st.try_admit()
