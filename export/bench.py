@@ -682,7 +682,6 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         except ImportError:
             out["websocket"] = "websockets not installed"
         log(f"service {backend}/{precision}: TCP stream")
-        tcp_res = {}
         answer_bytes: dict = {}
         for layout, concs in (("float32", concurrency), ("compact", (1,))):
             for conc in concs:
@@ -711,13 +710,10 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 res = _clients(tcp_worker, conc, lat)
                 del res["n"]
                 key = "tcp" if layout == "float32" else "tcp_compact"
-                tcp_res.setdefault(key, {})[str(conc)] = res
+                out.setdefault(key, {})[str(conc)] = res
                 if conc == 1:
                     out[f"{key}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in tcp_stage.items()}
-        out["tcp_compact"] = tcp_res["tcp_compact"]
         out["tcp_answer_bytes"] = answer_bytes
-        tcp_res = tcp_res["tcp"]
-        out["tcp"] = tcp_res
         st = out.get("binary_server_stages_ms", {})
 
         def model_of(st: dict) -> float:

@@ -471,6 +471,11 @@ def ws_decode_request(msg: bytes, V) -> tuple[int, np.ndarray]:
     return fid, np.frombuffer(msg, "<f4", 3 * V, WS_HEADER.size).reshape(V, 3).astype(np.float32)
 
 
+def ws_frame_id(msg: bytes) -> int | None:
+    """The frame id of a stream message (its header's second u32), None when it is too short to have one."""
+    return int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else None
+
+
 def ws_encode_request(frame_id: int, vertices: np.ndarray) -> bytes:
     return WS_HEADER.pack(WS_REQUEST_MAGIC, frame_id, len(vertices), 0) + _c(vertices, "f4").tobytes()
 

@@ -229,7 +229,7 @@ class TcpStreamServer:
                         self._config(conn, cfg, payload)
                     elif i != frames[-1]:  # latest frame wins, as on the WebSocket
                         st.metrics.dropped.inc()
-                        self._json(conn, {"type": "dropped", "frame_id": _frame_id(payload),
+                        self._json(conn, {"type": "dropped", "frame_id": fm.ws_frame_id(payload),
                                           "detail": "replaced by a newer frame"})
                     else:
                         self._frame(conn, cfg, payload, timings)
@@ -295,7 +295,7 @@ class TcpStreamServer:
         """Clothe one frame in this thread (a lane and an admission slot held) and answer it (then its
         stage timings, with ``timings``)."""
         st = self.state
-        fid = _frame_id(msg)
+        fid = fm.ws_frame_id(msg)
         snap = cfg.snapshot()
         try:
             st.try_admit()
@@ -321,10 +321,6 @@ class TcpStreamServer:
             self._json(conn, {"type": "timings", "frame_id": fid, "ms": ms})
 
 
-def _frame_id(msg: bytes) -> int | None:
-    return int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else None
-
-
 def _send(conn: socket.socket, kind: int, payload, timeout: float) -> None:
     """One message: the header and the payload (bytes, or a sequence of buffers sent as one payload)
     without joining them; a client that reads nothing for ``timeout`` seconds fails the send
@@ -347,9 +343,9 @@ def _send_json(conn: socket.socket, obj: dict, timeout: float) -> None:
 
 
 def _send_json_quietly(conn: socket.socket, obj: dict) -> None:
+    """:func:`_send_json` within a second, or not at all (the connection is being closed anyway)."""
     try:
-        conn.settimeout(1.0)
-        conn.sendall(fm.tcp_header(fm.TCP_TEXT, len(b := json.dumps(obj).encode())) + b)
+        _send_json(conn, obj, 1.0)
     except OSError:
         pass
 

@@ -182,7 +182,7 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
                 if closed.is_set():
                     return
                 continue
-            fid = int.from_bytes(msg[4:8], "little") if len(msg) >= 8 else 0
+            fid = fm.ws_frame_id(msg) or 0
             snap = cfg.snapshot()
             try:
                 async with state.admit():
@@ -216,8 +216,8 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
                 if pending["msg"] is not None:  # latest frame wins
                     old = pending["msg"]
                     state.metrics.dropped.inc()
-                    await send_json({"type": "dropped", "frame_id": int.from_bytes(old[4:8], "little")
-                                     if len(old) >= 8 else None, "detail": "replaced by a newer frame"})
+                    await send_json({"type": "dropped", "frame_id": fm.ws_frame_id(old),
+                                     "detail": "replaced by a newer frame"})
                 pending["msg"] = data
                 wake.set()
             elif msg.get("text") is not None:
