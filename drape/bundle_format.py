@@ -56,7 +56,7 @@ class TensorInfo:
 
 def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_dim: int,
                          decoder_point_idx: bool = False, encoder_vertex_idx: bool = False,
-                         motion: bool = False) -> dict:
+                         motion: bool = False, generator_plan: bool = False) -> dict:
     """The documented inputs/outputs of each graph: name -> {"inputs": [...], "outputs": [...]}
     of (name, shape, dtype, optional) tuples.  V vertices, P body points.
 
@@ -67,7 +67,10 @@ def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_d
     (``drape.graph_rewrite.gather_vertices``), and gives (B, N, C).  ``motion``: the pose encoder
     and the generator also take ``velocity`` (B, V, 3) float32, the body's vertex velocity in m/s in
     the normalised frame (``models.data.body_velocity``; zeros for a still pose), after the vertices
-    (the pose encoder) or the grid (the generator)."""
+    (the pose encoder) or the grid (the generator).  ``generator_plan``: the generator decodes
+    sampling-plan rows (:meth:`export.graphs.FusedGenerator.forward_plan`): ``grid`` (S, 2) only sets
+    the instance norms' statistics, ``query`` (R, Mq, 2) are the UV points it decodes, row r by
+    patch ``query_patch[r]`` (R,) int64, and the R*Mq points come out (:mod:`drape.sampling`)."""
     B = "B"
     f = "float32"
     Pout = "Q" if decoder_point_idx else P
@@ -84,8 +87,11 @@ def expected_graph_specs(V: int, P: int, pose_dim: int, global_dim: int, local_d
         # the generator does not use cano_verts (grouping is baked); a graph may leave it out
         "generator": {
             "inputs": [("cano_verts", [B, V, 3], f, True), ("posed_verts", [B, V, 3], f, False),
-                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False), *vel],
-            "outputs": [("points", [B, "KM", 3], f, False), ("normals", [B, "KM", 3], f, False)]},
+                       ("code_global", [B, global_dim], f, False), ("grid", ["M", 2], f, False),
+                       *([("query", ["R", "Mq", 2], f, False), ("query_patch", ["R"], "int64", False)]
+                         if generator_plan else []), *vel],
+            "outputs": [("points", [B, "RMq" if generator_plan else "KM", 3], f, False),
+                        ("normals", [B, "RMq" if generator_plan else "KM", 3], f, False)]},
     }
 
 

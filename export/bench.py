@@ -194,6 +194,16 @@ def generator_flops(model, km: int) -> float:
     return 2.0 * km * per_point
 
 
+def _generator_rows(bundle, engine, g) -> int:
+    """Points the generator graph decodes for ``g``: num_generated on a regular grid; on a sampling
+    plan its rows (padding included) plus the statistics grid's K*S (drape.sampling)."""
+    if not getattr(bundle, "generator_plan", False):
+        return int(g.num_generated)
+    pin, _ = engine.generator_inputs(g)
+    q = pin["query"]
+    return int(q.shape[0] * q.shape[1] + engine.K * len(pin["grid"]))
+
+
 def encoder_flops(model, last_rows: int | None = None) -> float:
     """The pose encoder's shared MLPs on their grouped points (rows of each SA / FP level; the last
     propagation on ``last_rows`` vertices when given)."""
@@ -238,11 +248,14 @@ def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
 
 
 def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int, repeats: int,
-               bf16: bool, threads: int, warmup: bool = True, raw: bool = False) -> dict:
+               bf16: bool, threads: int, warmup: bool = True, raw: bool = False, plan=None) -> dict:
     """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast), doing the
     engine's work: the decoder on the body points ``rows`` it decodes, the pose encoder's last
-    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows).  ``warmup``: one untimed
-    run first; ``raw``: the samples ({stage: [ms]}) instead of their statistics."""
+    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows), the generator on the
+    regular grid of ``m_grid`` points per patch or, for a bundle on a sampling plan, ``plan``
+    ((FusedGenerator, {grid, query, query_patch}): the plan rows the engine decodes, in eager
+    PyTorch).  ``warmup``: one untimed run first; ``raw``: the samples ({stage: [ms]}) instead of
+    their statistics."""
     import torch
 
     from models.networks import unit_grid
@@ -268,7 +281,11 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
             model.decoder.decode(pc, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
                                  x["code_local"], idx)
             t2 = time.perf_counter()
-            if model.generator is not None:
+            if plan is not None:
+                fg, pi = plan
+                fg.forward_plan(x["cano_verts"], x["posed_verts"], x["code_global"], pi["grid"], pi["query"],
+                                pi["query_patch"], vel)
+            elif model.generator is not None:
                 model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid, vel)
             t3 = time.perf_counter()
         if r:  # the first run warms up
@@ -405,17 +422,27 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     out["decoded_points"] = int(len(rows))
     out["encoded_vertices"] = int(bundle.template.num_verts if vrows is None else len(vrows))
     fl = {"pose_encoder": encoder_flops(tm, out["encoded_vertices"]), "shape_decoder": decoder_flops(tm, len(rows)),
-          "generator": generator_flops(tm, g.num_generated)}
+          "generator": generator_flops(tm, _generator_rows(bundle, engines["ort_fp32"], g))}
     fl["model"] = sum(fl.values())
     out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
     m_grid = g.num_generated // max(1, engines["ort_fp32"].K)
+    plan = None
+    if getattr(bundle, "generator_plan", False) and tm.generator is not None:
+        import torch
+
+        from export.graphs import FusedGenerator
+
+        pin, _keep = engines["ort_fp32"].generator_inputs(g)
+        plan = (FusedGenerator(tm.generator).eval(), {k: torch.from_numpy(np.array(v)) for k, v in pin.items()})
     for name, e in engines.items():
         log(f"{label}: {name}: compiling")
         clouds(e, frames[:1], g)  # compile / warm every shape first
     # the paths take turns, one timed frame each per round (the order rotating from round to round):
     # a neighbour's burst on a shared machine then slows every path a little, not one path a lot
-    runners = {"torch": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, False, threads, warmup=w, raw=True),
-               "torch_bf16": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, True, threads, warmup=w, raw=True),
+    runners = {"torch": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, False, threads, warmup=w, raw=True,
+                                                plan=plan),
+               "torch_bf16": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, True, threads, warmup=w, raw=True,
+                                                     plan=plan),
                **{name: (lambda e: lambda w, i: time_engine(e, frames, g, 1, warmup=w, raw=True, start=i))(e)
                   for name, e in engines.items()}}
     log(f"{label}: {', '.join(runners)}: {repeats} rounds, interleaved")

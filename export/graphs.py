@@ -108,6 +108,74 @@ class FusedGenerator(nn.Module):
         out = out.reshape(B, -1, 6)
         return out[..., :3], _unit(out[..., 3:])
 
+    def forward_plan(self, cano_verts, posed_verts, code_global, grid, query, query_patch, velocity=None):
+        """The generator on a sampling plan: any UV points per patch, normalised by a fixed grid's
+        statistics.
+
+        The patch decoders' instance norms take their statistics over the points they are given, so
+        the plain :meth:`forward` must be given a regular grid.  Here ``grid`` only sets the
+        statistics (per patch and layer: the mean and variance of its features); the points that
+        come out are those of ``query``, rows of UV points each decoded by patch ``query_patch[r]``
+        with those statistics, so every patch can get as many points as its surface needs
+        (:mod:`export.sampling_plan`).  With ``query = grid`` tiled K times and ``query_patch =
+        arange(K)`` it is :meth:`forward` (tested).  The squeeze-excite gates are the AdaIN means'
+        (normalised features have zero mean), so they need no statistics.
+
+        Args:
+            grid: (S, 2) float32 the statistics grid (:func:`drape.bundle_format.unit_grid`).
+            query: (R, Mq, 2) float32 UV points in [-1, 1]^2, R rows of Mq.
+            query_patch: (R,) int64 the patch of each row, in 0..K-1.
+        Returns:
+            points (B, R*Mq, 3) float32 (posed, normalised frame) and unit normals (B, R*Mq, 3); row
+            ``r*Mq + m`` is query[r, m].
+        """
+        B = posed_verts.shape[0]
+        style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
+        if self.condition_on_garment:
+            style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
+        params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
+        off = 0
+        xs = xq = None
+        last = len(self.widths) - 1
+        for i, w in enumerate(self.widths):
+            mean, std = params[..., off:off + w], params[..., off + w:off + 2 * w]  # (B, K, C)
+            off += 2 * w
+            scale, shift = getattr(self, f"bn_scale{i}"), getattr(self, f"bn_shift{i}")
+            mean = mean * scale + shift
+            std = std * scale
+            s = torch.relu(torch.matmul(mean[:, :, None, :], getattr(self, f"se1_{i}")))  # (B, K, 1, h)
+            gate = torch.sigmoid(torch.matmul(s, getattr(self, f"se2_{i}")))  # (B, K, 1, C)
+            if i == 0:
+                gm = grid.mean(0, keepdim=True)  # (1, 2)
+                gc = grid - gm
+                cov = torch.matmul(gc.t(), gc) / grid.shape[0]
+                w0 = self.w0  # (K, 2, C0)
+                r = torch.rsqrt((torch.matmul(cov, w0) * w0).sum(1) + self.eps)  # (K, C0)
+                g = r * std * gate[:, :, 0, :]  # (B, K, C0)
+                wu, wv = ((w0[:, j, :] * g)[:, :, None, :] for j in (0, 1))  # (B, K, 1, C0)
+                bias = (mean * gate[:, :, 0, :])[:, :, None, :]
+                if i < last:
+                    xs = torch.relu(gc[:, 0:1] * wu + gc[:, 1:2] * wv + bias)  # (B, K, S, C0)
+                qc = query - gm  # (R, Mq, 2)
+                xq = torch.relu(qc[..., 0:1] * torch.index_select(wu, 1, query_patch)
+                                + qc[..., 1:2] * torch.index_select(wv, 1, query_patch)
+                                + torch.index_select(bias, 1, query_patch))  # (B, R, Mq, C0)
+                continue
+            W, b = getattr(self, f"w{i}"), getattr(self, f"b{i}")  # (K, Cin, C), (K, 1, C)
+            xs = torch.matmul(xs, W) + b  # (B, K, S, C)
+            mu = xs.mean(-2, keepdim=True)
+            xc = xs - mu
+            a = torch.rsqrt((xc * xc).mean(-2, keepdim=True) + self.eps) * std[:, :, None, :] * gate  # (B, K, 1, C)
+            c = mean[:, :, None, :] * gate - mu * a
+            if i < last:
+                xs = torch.relu(xs * a + c)
+            xq = torch.matmul(xq, torch.index_select(W, 0, query_patch)) + torch.index_select(b, 0, query_patch)
+            xq = torch.relu(xq * torch.index_select(a, 1, query_patch) + torch.index_select(c, 1, query_patch))
+        out = torch.tanh(torch.matmul(xq, torch.index_select(self.w_out, 0, query_patch))
+                         + torch.index_select(self.b_out, 0, query_patch))  # (B, R, Mq, 6)
+        out = out.reshape(B, -1, 6)
+        return out[..., :3], _unit(out[..., 3:])
+
     def _first_layer(self, grid, mean, std):
         """Layer 0 (Linear -> AdaIN -> BN -> squeeze-excite -> ReLU) in closed form, one MatMul.
 
@@ -165,6 +233,19 @@ def export_softplus(x: torch.Tensor) -> torch.Tensor:
     return torch.maximum(x, torch.log1p(torch.exp(torch.clamp(x, max=SOFTPLUS_LINEAR_FROM))))
 
 
+class PlanGenerator(nn.Module):
+    """:meth:`FusedGenerator.forward_plan` as a graph: forward(cano_verts, posed_verts, code_global,
+    grid, query, query_patch[, velocity]) -> points, normals (B, R*Mq, 3)."""
+
+    def __init__(self, gen: FusedGenerator):
+        super().__init__()
+        self.gen = gen
+        self.K = gen.K
+
+    def forward(self, cano_verts, posed_verts, code_global, grid, query, query_patch, velocity=None):
+        return self.gen.forward_plan(cano_verts, posed_verts, code_global, grid, query, query_patch, velocity)
+
+
 class MotionPoseEncoder(nn.Module):
     """A ``model.motion`` pose encoder with the graph's argument order: forward(cano_verts,
     posed_verts, velocity) -> pose_code (B, V, C)."""
@@ -177,8 +258,9 @@ class MotionPoseEncoder(nn.Module):
         return self.enc(cano_verts, posed_verts, velocity=velocity)
 
 
-def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
-    """Folded, eval-mode copies of the model's graphs (the model itself is left untouched)."""
+def export_modules(model: DrapeModel, generator_plan: bool = False) -> dict[str, nn.Module]:
+    """Folded, eval-mode copies of the model's graphs (the model itself is left untouched);
+    ``generator_plan``: the generator as :class:`PlanGenerator`."""
     m = copy.deepcopy(model).eval()
     fold_batchnorm_(m.pose_encoder)
     fold_batchnorm_(m.decoder)
@@ -189,6 +271,8 @@ def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
            "shape_decoder": m.decoder}
     if m.generator is not None:
         out["generator"] = FusedGenerator(m.generator)
+        if generator_plan:
+            out["generator"] = PlanGenerator(out["generator"])
     for mod in out.values():
         mod.eval()
         for p in mod.parameters():
@@ -196,7 +280,7 @@ def export_modules(model: DrapeModel) -> dict[str, nn.Module]:
     return out
 
 
-def graph_specs(model: DrapeModel) -> dict[str, dict[str, list[TensorSpec]]]:
+def graph_specs(model: DrapeModel, generator_plan: bool = False) -> dict[str, dict[str, list[TensorSpec]]]:
     """Input/output specs of each graph of a model, in the order of the forward arguments: the
     bundle format's :func:`drape.bundle_format.expected_graph_specs` for this model's sizes (the
     exported generator keeps its optional ``cano_verts``)."""
@@ -204,7 +288,7 @@ def graph_specs(model: DrapeModel) -> dict[str, dict[str, list[TensorSpec]]]:
     P = model.decoder.num_points
     C = model.pose_encoder.code_dim
     Cg, Cl = int(model.codes.global_codes.shape[1]), int(model.codes.local_codes.shape[2])
-    table = expected_graph_specs(V, P, C, Cg, Cl, motion=model.cfg.motion)
+    table = expected_graph_specs(V, P, C, Cg, Cl, motion=model.cfg.motion, generator_plan=generator_plan)
     names = [g for g in GRAPH_NAMES if g != "generator" or model.generator is not None]
     return {g: {side: [TensorSpec(n, tuple(shape), dtype) for n, shape, dtype, _optional in table[g][side]]
                 for side in ("inputs", "outputs")} for g in names}

@@ -41,7 +41,7 @@ from service.bundle import Bundle
 
 DEFAULT_OPSET = 18
 EXPORTERS = ("dynamo", "torchscript")
-_DTYPES = {"float32": 1}
+_DTYPES = {"float32": 1, "int64": 7}
 
 
 class ExportError(RuntimeError):
@@ -61,7 +61,8 @@ def to_onnx(module: torch.nn.Module, args: tuple, spec: dict, path: Path, export
     if exporter == "dynamo":
         from torch.export import Dim
 
-        dims = {"B": Dim("B", min=1, max=1 << 16), "M": Dim("M", min=1, max=1 << 22)}
+        dims = {"B": Dim("B", min=1, max=1 << 16), "M": Dim("M", min=1, max=1 << 22),
+                "R": Dim("R", min=1, max=1 << 16), "Mq": Dim("Mq", min=1, max=1 << 22)}
         dynamic_shapes = {t.name: {a: dims[d] for a, d in enumerate(t.shape) if isinstance(d, str)}
                           for t in spec["inputs"]}
         from onnxscript import ir
@@ -171,7 +172,8 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                   fp16: bool = False, name: str | None = None, force: bool = False, frames: int = 4,
                   examples: int = 4, opset: int = DEFAULT_OPSET, exporter: str = "dynamo",
                   eval_json: str | Path | None = None, threads: int = 0, timing_runs: int = 5,
-                  time_variants: bool = True, generated: dict[str, int] | None = None, log=None) -> dict:
+                  time_variants: bool = True, generated: dict[str, int] | None = None, even: bool = False,
+                  plan_frames: int = 8, plan_grid_share: float = 0.0, log=None) -> dict:
     """Export a run folder to a bundle folder; returns the manifest.  See the module docstring.
 
     ``generated``: {garment: points} the generator makes for a garment in this bundle instead of the
@@ -179,6 +181,10 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
     bundle's floor dress serves 24,576 rather than 32,768: the stable selection threw 29 % of the
     32,768 away, and scored through the service the smaller count is closer to the scans
     (docs/PERFORMANCE.md, round 7).
+
+    ``even``: the generator graph decodes sampling plans (:mod:`export.sampling_plan`), one per
+    garment, chosen on ``plan_frames`` training frames of ``data`` so that its points are even on the
+    garment instead of as dense as each patch is stretched; the plans go to ``plans.npz``.
 
     Raises:
         ExportError: parity or a check failed (nothing written to ``out``).
@@ -217,8 +223,10 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         log(f"{len(parity_frames)} parity frames from {source}")
 
         # the graphs
-        specs = graph_specs(model)
-        modules = export_modules(model)
+        if even and K == 0:
+            raise ValueError("--even-sampling needs a model with a generator")
+        specs = graph_specs(model, even)
+        modules = export_modules(model, even)
         trace = parity_frames[:2] if len(parity_frames) >= 2 else parity_frames * 2  # B = 2
         x = {k: torch.from_numpy(v) for k, v in batch_inputs(trace, code_global, code_local, cfg.model.motion).items()}
         vel = (x["velocity"],) if cfg.model.motion else ()  # a motion model's graphs take the velocity last
@@ -229,6 +237,14 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                                   x["code_local"]),
                 "generator": (x["cano_verts"], x["posed_verts"], x["code_global"],
                               torch.from_numpy(_grid(default_m or 1)), *vel)}
+        if even:
+            from drape.sampling import stats_grid
+
+            stats = stats_grid(default_m)
+            g0 = _grid(default_m)
+            args["generator"] = (x["cano_verts"], x["posed_verts"], x["code_global"], torch.from_numpy(stats),
+                                 torch.from_numpy(np.ascontiguousarray(np.broadcast_to(g0, (K,) + g0.shape))),
+                                 torch.arange(K), *vel)
         files = {}
         for g in GRAPH_NAMES:
             if g not in modules:
@@ -250,8 +266,15 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         if K:
             generator = {"patches": K, "default_grid": list(grid_shape(default_m)), "points_per_patch": default_m,
                          "grid": "service.bundle.unit_grid(M) == models.networks.unit_grid(M); K*M points out"}
+        if even:
+            generator["stats_grid"] = {"reference": int(default_m), "rows": int(stats_rows(stats)[0]),
+                                       "cols": int(stats_rows(stats)[1])}
+            if data is not None:
+                generator["plans"] = write_plans(modules["generator"].gen, data, tpl, garments, code_global,
+                                                 stats, stage, plan_frames, plan_grid_share, log)
+        ck = run / "checkpoint.pt" if (run / "checkpoint.pt").exists() else run / "weights.pt"
         training = {"preset": cfg.preset, "variant": ckpt["variant"], "data": str(data) if data else None,
-                    "checkpoint": str(run / "checkpoint.pt"), "checkpoint_sha256": sha256_file(run / "checkpoint.pt"),
+                    "checkpoint": str(ck), "checkpoint_sha256": sha256_file(ck),
                     "step": int(ckpt["step"]), "garments": names,
                     "metrics": _metrics(Path(eval_json) if eval_json else run / "eval.json", ckpt["step"])}
         extra = {
@@ -315,6 +338,42 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
     finally:
         if stage.exists():
             shutil.rmtree(stage, ignore_errors=True)
+
+
+def stats_rows(stats: np.ndarray) -> tuple[int, int]:
+    """(rows, cols) of a midpoint lattice made by :func:`drape.sampling.stats_grid`."""
+    return len(np.unique(stats[:, 0])), len(np.unique(stats[:, 1]))
+
+
+def write_plans(fg, data, tpl, garments: list[dict], code_global: np.ndarray, stats: np.ndarray, stage: Path,
+                frames: int, grid_share: float, log) -> dict:
+    """``plans.npz`` in ``stage``: each generated garment's plan (:func:`export.sampling_plan.build`)
+    on ``frames`` of its training frames (seeded); returns the manifest entry."""
+    from drape.normalise import body_frame
+    from drape.sampling import PLANS_FILE, save
+
+    from .sampling_plan import build
+
+    plans, counts = {}, {}
+    for i, g in enumerate(garments):
+        n = int(g["num_generated"])
+        files = sorted((Path(data) / g["name"] / "train").glob("*.npz"))
+        if not n or not files:
+            continue
+        pick = np.random.default_rng(i).choice(len(files), min(frames, len(files)), replace=False)
+        posed = []
+        for j in sorted(pick):
+            with np.load(files[j], allow_pickle=False) as z:
+                v = z["body_verts"].astype(np.float32)
+            posed.append(body_frame(v, tpl).to_local(v).astype(np.float32))
+        plans[g["name"]] = p = build(fg, np.stack(posed), code_global[i], n, stats, grid_share=grid_share)
+        counts[g["name"]] = np.bincount(p.patch, minlength=fg.K).tolist()
+        log(f"plan {g['name']}: {n} points in {len(p.query)} rows of {p.query.shape[1]}, per patch {counts[g['name']]}")
+    save(stage / PLANS_FILE, plans)
+    return {"file": PLANS_FILE, "sha256": sha256_file(stage / PLANS_FILE), "frames": int(frames),
+            "candidates": 128, "row": 512, "grid_share": float(grid_share), "points_per_patch": counts,
+            "rule": "export.sampling_plan: farthest point sampling of a 128 x 128 midpoint lattice per patch on its "
+                    "mean position over training frames, from the unit grid of grid_share of the points"}
 
 
 def _grid(m: int) -> np.ndarray:
@@ -441,6 +500,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--generated", action="append", metavar="GARMENT=POINTS",
                    help="points the generator makes for a garment in this bundle (a multiple of its patch "
                         "count; default: the checkpoint's); repeatable")
+    p.add_argument("--even-sampling", action="store_true",
+                   help="a sampling plan per garment (export.sampling_plan): generated points even on the garment, "
+                        "chosen on training frames of --data")
+    p.add_argument("--plan-frames", type=int, default=8, help="training frames a plan is chosen on (default 8)")
+    p.add_argument("--plan-grid-share", type=float, default=0.0,
+                   help="share of a plan's points left on the regular grid (the model's own density); FPS "
+                        "spends the rest where they are farthest from those (default 0: all even)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -453,7 +519,9 @@ def run(args: argparse.Namespace) -> int:
         export_bundle(args.run, args.out, data=args.data, int8=args.int8, fp16=args.fp16, name=args.name,
                       force=args.force, frames=args.frames, examples=args.examples, opset=args.opset,
                       exporter=args.exporter, eval_json=args.eval_json, threads=args.threads,
-                      timing_runs=args.timing_runs, generated=parse_generated(args.generated))
+                      timing_runs=args.timing_runs, generated=parse_generated(args.generated),
+                      even=args.even_sampling, plan_frames=args.plan_frames,
+                      plan_grid_share=args.plan_grid_share)
     except (ExportError, FileExistsError, FileNotFoundError, ValueError) as e:
         print(f"drape export: {e}", file=sys.stderr)
         return 1

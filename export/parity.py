@@ -174,6 +174,22 @@ def run_torch(model, inputs: dict[str, np.ndarray], grid: np.ndarray | None) -> 
     return out
 
 
+@torch.no_grad()
+def run_plan(model, inputs: dict[str, np.ndarray], plan_inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The generator's reference on plan rows: (points, normals) (B, R*Mq, 3) of
+    :meth:`export.graphs.FusedGenerator.forward_plan` on the model's own generator."""
+    from .graphs import FusedGenerator
+
+    fg = getattr(model, "_parity_fused_generator", None)
+    if fg is None:
+        fg = FusedGenerator(model.generator)
+        object.__setattr__(model, "_parity_fused_generator", fg)
+    t = {k: torch.from_numpy(np.array(v)) for k, v in {**inputs, **plan_inputs}.items()}
+    gp, gn = fg.forward_plan(t["cano_verts"], t["posed_verts"], t["code_global"], t["grid"], t["query"],
+                             t["query_patch"], t.get("velocity"))
+    return gp.numpy(), gn.numpy()
+
+
 def _maxdiff(a: np.ndarray, b: np.ndarray) -> float:
     if a.shape != b.shape:
         raise AssertionError(f"shape {a.shape} != {b.shape}")
@@ -227,8 +243,17 @@ def reference(model, engine, f: Frame, model_variant: str):
     grid = unit_grid(g.num_generated // engine.K) if g.num_generated else None
     x = batch_inputs([n], engine.data.code_global, engine.data.code_local, getattr(engine, "motion", False))
     ref = run_torch(model, x, grid)
-    m = merge(ref["points"][0], ref["normals"][0], g.cut_map, ref["gen_points"][0] if "gen_points" in ref else None,
-              ref["gen_normals"][0] if "gen_normals" in ref else None, variant=model_variant)
+    keep = None
+    if grid is not None and getattr(engine.data, "generator_plan", False) and "gen_points" in ref:
+        # a plan graph: the reference decodes the same plan rows (FusedGenerator.forward_plan, tested
+        # equal to the model's generator on a regular grid)
+        grid, keep = engine.generator_inputs(g)
+        ref["gen_points"], ref["gen_normals"] = run_plan(model, x, grid)
+    gp = ref["gen_points"][0] if "gen_points" in ref else None
+    gn = ref["gen_normals"][0] if "gen_normals" in ref else None
+    if keep is not None:
+        gp, gn = gp[keep], gn[keep]
+    m = merge(ref["points"][0], ref["normals"][0], g.cut_map, gp, gn, variant=model_variant)
     fr = n.extra["frame"]
     return (fr.to_world(m.points), fr.dirs_to_world(m.normals), m.labels), ref, x, grid
 
@@ -245,7 +270,7 @@ def graphs_alone(engine, x: dict[str, np.ndarray], grid: np.ndarray | None, ref:
     dec = s["shape_decoder"].run(feeds)
     out["shape_decoder"] = max(_maxdiff(dec["points"], ref["points"]), _maxdiff(dec["normals"], ref["normals"]))
     if "gen_points" in ref and "generator" in s:
-        gen = s["generator"].run(dict(feeds, grid=grid))
+        gen = s["generator"].run(dict(feeds, **grid) if isinstance(grid, dict) else dict(feeds, grid=grid))
         out["generator"] = max(_maxdiff(gen["points"], ref["gen_points"]), _maxdiff(gen["normals"], ref["gen_normals"]))
     return out
 

@@ -61,6 +61,10 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         return steps
 
     def generator(m):
+        if any(i.name == "query" for i in m.graph.input):
+            # a plan graph (FusedGenerator.forward_plan) is written in these forms already, and the
+            # patterns, made for the grid graph, would match across its statistics and query branches
+            return {}
         _, counts = rewrite_generator(m)
         return {k: v for k, v in counts.items() if v}
 

@@ -61,7 +61,8 @@ def make_smoke_run(folder: Path, *, train_steps: int = 2, garments=("skirt", "dr
 
 def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True, fp16: bool = False,
                       exporter: str = "torchscript", garments=("skirt", "dress"), variant: str = "hybrid",
-                      name: str = "smoke", cache: bool = True, sets: tuple[str, ...] = ()) -> Path:
+                      name: str = "smoke", cache: bool = True, sets: tuple[str, ...] = (),
+                      even: bool = False) -> Path:
     """Build (or copy from this process's cache) a smoke bundle at ``tmp_path / name``; returns it.
 
     Args:
@@ -74,6 +75,7 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
         variant: the model variant (hybrid, deform-only, no-cutmap).
         cache: reuse a bundle built earlier in this process with the same arguments.
         sets: config overrides of the smoke preset (:func:`make_smoke_run`).
+        even: the generator on sampling plans (``drape export --even-sampling``).
     """
     import torch
 
@@ -81,7 +83,7 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
 
     tmp_path = Path(tmp_path)
     dest = tmp_path / name
-    key = (train_steps, int8, fp16, exporter, tuple(garments), variant, tuple(sets))
+    key = (train_steps, int8, fp16, exporter, tuple(garments), variant, tuple(sets), even)
     if not (cache and key in _CACHE):
         work = Path(tempfile.mkdtemp(prefix="smoke-", dir=_cache_root()))
         data, run = make_smoke_run(work, train_steps=train_steps, garments=garments, variant=variant, sets=sets)
@@ -89,7 +91,7 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
         torch.set_num_threads(1)
         try:
             export_bundle(run, work / "bundle", data=data, int8=int8, fp16=fp16, name=name, frames=2, examples=2,
-                          exporter=exporter, threads=1, timing_runs=2, log=lambda msg: None)
+                          exporter=exporter, threads=1, timing_runs=2, even=even, log=lambda msg: None)
         finally:
             torch.set_num_threads(n)
         _CACHE[key] = work / "bundle"

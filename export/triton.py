@@ -205,6 +205,9 @@ def write_repository(bundle: str | Path, out: str | Path, *, variant: str = "fp3
     for key in ("template", "codes", "examples", "stable"):
         if key in b.manifest:  # stable (the default body's stable subsets) is optional
             shutil.copyfile(b.path / b.manifest[key]["file"], tmp / Path(b.manifest[key]["file"]).name)
+    plans = (b.manifest.get("generator") or {}).get("plans")
+    if plans:  # the sampling plans a plan graph decodes (drape.sampling)
+        shutil.copyfile(b.path / plans["file"], tmp / Path(plans["file"]).name)
     merge = {"hybrid": "region-2 body points are dropped, the generator replaces them",
              "no-cutmap": "all body points are kept (ignore the labels for dropping) and the generated ones added",
              "deform-only": "all body points are kept; there is no generator"}[b.model_variant]
@@ -213,6 +216,13 @@ def write_repository(bundle: str | Path, out: str | Path, *, variant: str = "fp3
         gen_step = (f"; and `generator` (cano_verts, posed_verts, code_global, grid) -> `points`, `normals` "
                     f"`(B, K*M, 3)`, K = {b.num_patches}, with `grid = service.bundle.unit_grid(M)`, "
                     f"M = num_generated // K of the garment (default grid {b.default_grid}).")
+        if getattr(b, "generator_plan", False):
+            gen_step += (" This bundle's generator decodes sampling plans: it also takes `query` (R, Mq, 2) and "
+                         "`query_patch` (R,) int64, and `grid` only sets its normalisation; for a garment with a "
+                         "plan send `grid = drape.sampling.stats_grid(...)` (manifest `generator.stats_grid`) and "
+                         "the garment's `query`, `query_patch` from `plans.npz`, and keep the output rows `keep`; "
+                         "for any other garment send the unit grid as `grid`, the same grid tiled K times as "
+                         "`query` and `query_patch = 0..K-1`.")
     (tmp / "README.md").write_text(README.format(
         name=b.name, variant=variant, bundle=b.path, models="\n".join(models), V=b.template.num_verts,
         P=b.template.num_points, template=b.template.template_id, gen_step=gen_step, model_variant=b.model_variant,

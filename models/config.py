@@ -150,6 +150,12 @@ class LossConfig:
     w_balance: float = 0.0
     """generator: patch balance (the variance of the log patch areas across a sample's patches,
     ``models.losses.balance_loss``): equal areas are equal densities; 0 = off (the reference has none)"""
+    area_weighted: bool = False
+    """generator: weight each generated point's prediction -> scan term by the lattice area it stands
+    for (``models.losses.lattice_point_weights``), as if the garment were sampled evenly over its
+    surface; a stretched region (few points, much surface) then costs what its surface is wrong by,
+    which is what an even sampling plan serves (``export.sampling_plan``).  False: per point (the
+    reference)"""
     nn_chunk: int = 4096
 
 

@@ -16,7 +16,8 @@ from .ops import batch_gather, nearest_neighbours, nearest_one_way
 
 
 def chamfer_terms(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt_n: torch.Tensor,
-                  bidirectional_normals: bool = True, chunk: int = 4096) -> dict[str, torch.Tensor]:
+                  bidirectional_normals: bool = True, chunk: int = 4096,
+                  weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """POP / FreeCloth point and normal terms.
 
     m2s = mean_p ((x_NN(p) - p) . n_NN(p))^2   (squared point-to-plane, prediction -> GT)
@@ -27,13 +28,15 @@ def chamfer_terms(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt
     Args:
         pred, pred_n: (B, N, 3) predicted points and unit normals.
         gt, gt_n: (B, M, 3) GT scan points and unit normals.
+        weights: (B, N) float32 per predicted point weights of m2s (mean 1), or None (all 1).
     Returns:
         dict of scalar tensors m2s, s2m, nml (means over points and batch).
     """
     p2g, g2p = nearest_neighbours(pred, gt, chunk=chunk)
     g = batch_gather(gt, p2g)
     gn = batch_gather(gt_n, p2g)
-    m2s = (((g - pred) * gn).sum(-1) ** 2).mean()
+    e = ((g - pred) * gn).sum(-1) ** 2  # (B, N)
+    m2s = (e if weights is None else e * weights).mean()
     s2m = ((gt - batch_gather(pred, g2p)) ** 2).sum(-1).mean()
     nml = (pred_n - gn).abs().mean()
     if bidirectional_normals:
@@ -117,6 +120,45 @@ def patch_areas(gen_points: torch.Tensor, patches: int, rows: int, cols: int) ->
     o = p[:, :, :-1, :-1]
     cell = torch.linalg.cross(p[:, :, 1:, :-1] - o, p[:, :, :-1, 1:] - o, dim=-1)
     return (cell * cell).sum(-1).clamp_min(1e-20).sqrt().sum((2, 3))
+
+
+def lattice_point_weights(gen_points: torch.Tensor, patches: int, rows: int, cols: int,
+                          cap: float = 10.0) -> torch.Tensor:
+    """(B, patches * rows * cols) detached weights of mean 1 per sample: the area of the lattice cell
+    each point opens (the last row and column take their neighbour's), over the sample's mean cell
+    area, capped at ``cap`` and renormalised -- a weighted mean over the points is then a mean over
+    the surface they span (:attr:`models.config.LossConfig.area_weighted`).
+
+    Args:
+        gen_points: (B, patches * rows * cols, 3), lattices as in :func:`expansion_loss` (rows, cols >= 2).
+    """
+    B = gen_points.shape[0]
+    with torch.no_grad():
+        p = gen_points.detach().float().reshape(B, patches, rows, cols, 3)
+        o = p[:, :, :-1, :-1]
+        a = torch.linalg.cross(p[:, :, 1:, :-1] - o, p[:, :, :-1, 1:] - o, dim=-1).norm(dim=-1)
+        a = torch.cat([a, a[:, :, -1:]], 2)
+        a = torch.cat([a, a[:, :, :, -1:]], 3).reshape(B, -1)  # (B, G)
+        w = (a / a.mean(1, keepdim=True).clamp_min(1e-20)).clamp_max(cap)
+        return w / w.mean(1, keepdim=True).clamp_min(1e-20)
+
+
+def lattice_point_weights_reference(gen_points, patches, rows, cols, cap=10.0):
+    """:func:`lattice_point_weights` one cell at a time (tests)."""
+    B = gen_points.shape[0]
+    out = torch.zeros(B, patches * rows * cols)
+    for b in range(B):
+        for k in range(patches):
+            for r in range(rows):
+                for c in range(cols):
+                    r0, c0 = min(r, rows - 2), min(c, cols - 2)
+                    i = k * rows * cols + r0 * cols + c0
+                    o = gen_points[b, i]
+                    out[b, k * rows * cols + r * cols + c] = float(torch.linalg.cross(
+                        gen_points[b, i + cols] - o, gen_points[b, i + 1] - o).norm())
+        w = (out[b] / out[b].mean()).clamp_max(cap)
+        out[b] = w / w.mean()
+    return out
 
 
 def balance_loss(gen_points: torch.Tensor, patches: int, rows: int, cols: int) -> torch.Tensor:
@@ -220,7 +262,13 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
     if "gen_points" in out:
         pred = torch.cat([pred, out["gen_points"]], 1)
         pred_n = torch.cat([pred_n, out["gen_normals"]], 1)
-    terms = chamfer_terms(pred, pred_n, batch["scan_pc"], batch["scan_n"], cfg.nml_bidirectional, cfg.nn_chunk)
+    weights = None
+    if "gen_points" in out and cfg.area_weighted and lattice is not None:
+        nb = out["body_points"].shape[1]
+        gw = lattice_point_weights(out["gen_points"], *lattice)
+        weights = torch.cat([torch.ones(gw.shape[0], nb, device=gw.device), gw.to(pred.device)], 1)
+    terms = chamfer_terms(pred, pred_n, batch["scan_pc"], batch["scan_n"], cfg.nml_bidirectional, cfg.nn_chunk,
+                          weights)
     terms["cd"] = terms["m2s"] + terms["s2m"]
     terms["reg"] = (out["body_offsets"] ** 2).mean()  # global frame, already x0.01, region 0 = 0
     terms["latent"] = out["code_reg"]

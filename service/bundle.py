@@ -377,8 +377,10 @@ class Bundle:
         coded = any(t.name == "vertex_idx" for t in graphs["pose_encoder"].inputs)
         # a model.motion bundle's pose encoder (and generator) take the body's vertex velocity
         self.motion = any(t.name == "velocity" for t in graphs["pose_encoder"].inputs)
+        # a generator that decodes sampling-plan rows (drape.sampling) takes query and query_patch
+        self.generator_plan = self.has_generator and any(t.name == "query" for t in graphs["generator"].inputs)
         expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered, coded,
-                                        self.motion)
+                                        self.motion, self.generator_plan)
         self.graphs = {}
         for gname, gspec in graphs.items():
             self.graphs[gname] = self._graph(gname, BASE_VARIANT, gspec, expected[gname], f"graphs.{gname}.")
@@ -400,6 +402,12 @@ class Bundle:
                 self.variants[vname][gname] = self._graph(gname, vname, full, expected[gname], f"{w}graphs.{gname}.")
             self.variant_info[vname] = {k: val for k, val in self.manifest["variants"][vname].items() if k != "graphs"}
 
+        # the sampling plans chosen at export (drape.sampling; a plan graph's statistics grid)
+        self.plans: dict = {}
+        self.stats_grid = None
+        if self.generator_plan:
+            self._load_plans(spec.generator.model_extra or {})
+
         # the stable subsets chosen at export (optional: without them every replica chooses its own)
         self.stable_subsets: dict[str, np.ndarray] = {}
         self.stable_num_points = None
@@ -419,6 +427,49 @@ class Bundle:
                                                f"0..{total - 1} (garment {g.name}'s merged points)")
                 idx.setflags(write=False)
             self.stable_subsets, self.stable_num_points = {g.name: arrays[g.name] for g in self.garments}, st.num_points
+
+    def _load_plans(self, gen: dict) -> None:
+        """``generator.stats_grid`` ({reference, rows, cols}) and ``generator.plans`` ({file, sha256}):
+        a plan per garment whose kept points are its ``num_generated``, rows decoded by patches 0..K-1."""
+        from drape.sampling import Plan, stats_grid
+
+        sg = gen.get("stats_grid")
+        if not isinstance(sg, dict) or not all(isinstance(sg.get(k), int) and sg.get(k) > 0
+                                               for k in ("reference", "rows", "cols")):
+            raise BundleError(MANIFEST, f"generator.stats_grid must be {{reference, rows, cols}} positive "
+                                        f"integers for a generator with a query input, got {sg!r:.120}")
+        self.stats_grid = stats_grid(sg["reference"], sg["rows"], sg["cols"])
+        self.stats_grid.setflags(write=False)
+        pl = gen.get("plans")
+        if pl is None:
+            return
+        if not isinstance(pl, dict) or not isinstance(pl.get("file"), str) or not isinstance(pl.get("sha256"), str):
+            raise BundleError(MANIFEST, f"generator.plans must be {{file, sha256}}, got {pl!r:.120}")
+        spec = {}
+        for g in self.garments:
+            spec.update({f"{g.name}.query": ((None, None, 2), "float32"), f"{g.name}.query_patch": ((None,), "int64"),
+                         f"{g.name}.keep": ((None,), "int64")})
+        data = self._npz(self._file(pl["file"], pl["sha256"], "generator.plans"), pl["file"], {}, spec)
+        for g in self.garments:
+            parts = [data.get(f"{g.name}.{k}") for k in ("query", "query_patch", "keep")]
+            if all(a is None for a in parts):
+                continue
+            if any(a is None for a in parts):
+                raise BundleError(pl["file"], f"garment {g.name}: needs query, query_patch and keep")
+            q, qp, keep = parts
+            if len(qp) != len(q):
+                raise BundleError(pl["file"], f"{g.name}.query_patch must have {len(q)} rows (one per query row), got {len(qp)}")
+            if len(qp) and (qp.min() < 0 or qp.max() >= self.num_patches):
+                raise BundleError(pl["file"], f"{g.name}.query_patch must be in 0..{self.num_patches - 1}")
+            if len(keep) != g.num_generated:
+                raise BundleError(pl["file"], f"{g.name}.keep must hold num_generated = {g.num_generated} rows, got {len(keep)}")
+            if len(keep) and (keep.min() < 0 or keep.max() >= q.shape[0] * q.shape[1] or (np.diff(keep) <= 0).any()):
+                raise BundleError(pl["file"], f"{g.name}.keep must be ascending indices below {q.shape[0] * q.shape[1]}")
+            if not np.isfinite(q).all() or np.abs(q).max(initial=0) > 1:
+                raise BundleError(pl["file"], f"{g.name}.query must be finite UV points in [-1, 1]")
+            for a in parts:
+                a.setflags(write=False)
+            self.plans[g.name] = Plan(q, qp, keep)
 
     def _npz(self, data: bytes, rel: str, required: dict, optional: dict | None = None) -> dict[str, np.ndarray]:
         try:

@@ -503,6 +503,40 @@ class Engine:
             idx = self.stable.get(key, lambda: self._rest_points(g, canonical), n)
         return (key, n), idx
 
+    def _plan(self, g: Garment):
+        """The bundle's sampling plan for a named garment at its own count (drape.sampling), or None."""
+        if not self.data.generator_plan or g.key[0] != "name":
+            return None
+        plan = self.data.plans.get(g.key[1])
+        return plan if plan is not None and plan.n == g.num_generated else None
+
+    def _generator_key(self, g: Garment) -> tuple:
+        return ("plan", g.key[1]) if self._plan(g) is not None else ("grid", g.num_generated // self.K)
+
+    def generator_inputs(self, g: Garment) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """The generator's UV inputs for a garment and the rows of its output to keep (None: all).
+
+        A plan graph (``query`` input) decodes a named garment's sampling plan, normalised by the
+        bundle's statistics grid, and keeps ``plan.keep``; any other garment (a raw code, another
+        count) gets the regular grid as both statistics and points, which is the plain generator's
+        output exactly.  A plain graph takes ``grid`` (M, 2)."""
+        m = max(1, g.num_generated // self.K)
+        if not self.data.generator_plan:
+            return {"grid": unit_grid(m)}, None
+        plan = self._plan(g)
+        if plan is not None:
+            return {"grid": self.data.stats_grid, "query": plan.query, "query_patch": plan.query_patch}, plan.keep
+        grid = unit_grid(m)
+        return {"grid": grid, "query": np.ascontiguousarray(np.broadcast_to(grid, (self.K, m, 2))),
+                "query_patch": np.arange(self.K, dtype=np.int64)}, None
+
+    def generated_patch(self, g: Garment) -> np.ndarray:
+        """(num_generated,) int64 the patch of each generated point, in the generator's output order."""
+        plan = self._plan(g)
+        if plan is not None:
+            return plan.patch
+        return np.arange(g.num_generated, dtype=np.int64) // max(1, g.num_generated // self.K)
+
     def _generate(self, cano, posed, cg, garments, timings, served: list | None = None,
                   feeds: dict | None = None, ready: threading.Event | None = None) -> tuple[list, list, list]:
         """The generator's points and normals per frame, and with ``served`` (the ``stable``
@@ -516,18 +550,19 @@ class Engine:
         gen_nml: list = [None] * B
         extra: list = [None] * B
         if "generator" in self.sessions and self.variant != "deform-only":
-            by_m: dict[int, list[int]] = {}
+            by_m: dict[tuple, list[int]] = {}
             for i, g in enumerate(garments):
-                by_m.setdefault(g.num_generated // self.K, []).append(i)
-            for m, rows in by_m.items():  # one generator call per grid size
-                sub = {"cano_verts": cano[rows], "posed_verts": posed[rows], "code_global": cg[rows],
-                       "grid": unit_grid(m)}
+                by_m.setdefault(self._generator_key(g), []).append(i)
+            for _, rows in by_m.items():  # one generator call per grid size or plan
+                inputs, keep = self.generator_inputs(garments[rows[0]])
+                sub = {"cano_verts": cano[rows], "posed_verts": posed[rows], "code_global": cg[rows], **inputs}
                 if self.motion:
                     sub["velocity"] = feeds["velocity"][rows] if feeds is not None and "velocity" in feeds \
                         else np.zeros_like(posed[rows])
                 out = self._timed(timings, "generator", self.sessions["generator"].run, sub)
                 for j, i in enumerate(rows):
-                    gen_pts[i], gen_nml[i] = out["points"][j], out["normals"][j]
+                    p, n = out["points"][j], out["normals"][j]
+                    gen_pts[i], gen_nml[i] = (p, n) if keep is None else (p[keep], n[keep])
         if served is not None:
             for i, (g, s) in enumerate(zip(garments, served)):
                 if gen_pts[i] is None:
