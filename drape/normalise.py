@@ -40,11 +40,15 @@ def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
 def add_rows(x: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``x += v`` for (..., 3) ``x`` and a (3,) vector, in place (returns ``x``).
 
-    numpy's broadcast over a last axis of 3 runs ~3x slower than adding two flat arrays, so a
-    contiguous ``x`` gets ``v`` tiled to its length; anything else the plain broadcast."""
-    if x.flags.c_contiguous and x.ndim >= 1 and x.shape[-1] == 3:
-        flat = x.reshape(-1)
-        np.add(flat, np.tile(np.asarray(v, x.dtype), flat.size // 3), out=flat)
+    numpy's broadcast over a last axis of 3 runs its inner loop 3 elements at a time; three strided
+    column adds ran a (48000, 3) float32 array in 0.064 ms against 0.35 ms (and 0.17 ms for adding
+    ``v`` tiled to a flat copy, the form before), so a C-contiguous ``x`` gets those; anything else
+    the plain broadcast."""
+    if x.flags.c_contiguous and x.ndim >= 1 and x.shape[-1] == 3 and x.size:
+        rows = x.reshape(-1, 3)  # a view: x is contiguous
+        v = np.asarray(v, x.dtype)
+        for j in range(3):
+            rows[:, j] += v[j]
     else:
         x += v
     return x
@@ -63,9 +67,23 @@ class Frame:
     rotation: np.ndarray
 
     def to_local(self, x: np.ndarray) -> np.ndarray:
-        """(..., 3) world points -> (..., 3) float32 normalised points."""
-        y = add_rows(np.array(x, np.float64), -self.root)  # float64 like training's normalisation
+        """(..., 3) world points -> (..., 3) float32 normalised points, in float32 arithmetic (the
+        root subtracted first, so a body far from the origin loses nothing its float32 vertices
+        had): within 1e-6 m of :meth:`to_local_reference`'s float64 (tested) in a quarter of its
+        time (0.18 against 0.73 ms for 13,718 vertices)."""
+        hi = self.root.astype(np.float32)
+        lo = (self.root - hi).astype(np.float32)  # the root's float64 remainder: exact far away too
+        y = add_rows(add_rows(np.array(x, np.float32), -hi), -lo)
+        return np.matmul(y, self.rotation.astype(np.float32))
+
+    def to_local_reference(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`to_local` in float64, as training normalised before (the tests' reference)."""
+        y = np.array(x, np.float64) - self.root
         return (y @ self.rotation).astype(np.float32)
+
+    def to_world_reference(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`to_world` in float64 (the tests' reference)."""
+        return (np.asarray(x, np.float64) @ self.rotation.T + self.root).astype(np.float32)
 
     def to_world(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(..., 3) normalised points -> (..., 3) float32 world points (float32 arithmetic: the answer's
@@ -113,13 +131,13 @@ def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True)
         the :class:`Frame` (world = R @ local + root).
     """
     p = np.asarray(posed)
-    root = p[template.root_vertices].astype(np.float64).mean(0)
+    root = p[template.root_vertices].mean(0, dtype=np.float64)
     if not undo_yaw:
         return Frame(root, np.eye(3))
     up = template.up.astype(np.float64)
     left = np.cross(up, template.front.astype(np.float64))
-    hip = (p[template.left_hip_vertices].astype(np.float64).mean(0)
-           - p[template.right_hip_vertices].astype(np.float64).mean(0))
+    hip = (p[template.left_hip_vertices].mean(0, dtype=np.float64)
+           - p[template.right_hip_vertices].mean(0, dtype=np.float64))
     hip = hip - up * (hip @ up)
     if np.linalg.norm(hip) < 1e-6:  # degenerate (hips stacked vertically): keep the yaw
         return Frame(root, np.eye(3))

@@ -187,3 +187,31 @@ def test_rest_moments_give_the_same_bone_rotations_and_vtransf(anny_template):
     np.testing.assert_allclose(estimate_vtransf(posed, None, tpl, rows=rows),
                                estimate_vtransf(posed, tpl.verts.astype(np.float32), tpl, rows=rows), atol=1e-6)
     np.testing.assert_array_equal(estimate_vtransf(posed, None, tpl), estimate_vtransf(posed, tpl.verts, tpl))
+
+
+def test_float32_normalisation_matches_its_float64_twin(anny_template):
+    """Frame.to_local / to_world / add_rows (float32, column adds) against their float64 references,
+    on a body near the origin and one 500 m away, and on non-contiguous arrays."""
+    from drape.normalise import add_rows
+
+    tpl = anny_template
+    rng = np.random.default_rng(5)
+    for offset in ((0.3, -0.2, 0.0), (500.0, -250.0, 3.0)):
+        r = axis_angle_matrix(tpl.up, 1.3)
+        body = (tpl.verts @ r.T + np.array(offset)).astype(np.float32)
+        fr = body_frame(body, tpl)
+        np.testing.assert_allclose(fr.to_local(body), fr.to_local_reference(body), atol=1e-6)
+        pts = rng.normal(size=(48000, 3)).astype(np.float32)
+        tol = 1e-6 + 2e-7 * max(abs(o) for o in offset)
+        np.testing.assert_allclose(fr.to_world(pts), fr.to_world_reference(pts), atol=tol)
+        out = np.empty_like(pts)
+        assert fr.to_world(pts, out=out) is out
+    x = rng.normal(size=(7, 3)).astype(np.float32)
+    v = np.array([1.0, -2.0, 0.5])
+    want = x + v.astype(np.float32)
+    assert add_rows(x.copy(), v) is not None
+    np.testing.assert_allclose(add_rows(x.copy(), v), want, atol=1e-6)
+    strided = np.zeros((7, 6), np.float32)[:, ::2]  # not contiguous: the plain broadcast
+    strided[...] = x
+    np.testing.assert_allclose(add_rows(strided, v), want, atol=1e-6)
+    assert add_rows(np.zeros((0, 3), np.float32), v).shape == (0, 3)
