@@ -23,6 +23,11 @@ Serving the naked point only there (a generated point within 4.5 / 6 cm) took le
 over deform-only, and training would have to see the same rule; not shipped.  Counting the deformed
 garment points as a surface a leg may be behind (not only generated ones) changed nothing (4.63%).
 
+Since then the kept points are served as decoded but at most ``kept_reach`` (2 cm) from the naked
+body (:func:`limit_reach`): a softer form of the naked points above, and the same rule in the loss.
+On the 11,200-step default (276 frames): leg holes 3.8 -> 1.3 %, 10 of 11 classes at <= 2 %, CD
+6.09 -> 6.45 (docs/RESULTS.md).
+
 Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
 (the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force
 twins for the tests.
@@ -44,6 +49,7 @@ class CoverageRule:
     behind_max: float = 0.15  # "behind the garment" only counts this close to it
     depth: float = 0.005  # generated points deeper than this inside the body are dropped
     reach: float = 0.05  # ... when the nearest body point is this close
+    kept_reach: float = 0.02  # a kept body point moves at most this far from the naked body (0: any)
 
 
 DEFAULT_RULE = CoverageRule()
@@ -77,6 +83,39 @@ def uncovered_reference(cand, gen_pts, gen_nrm, rule: CoverageRule = DEFAULT_RUL
         j = int(np.argmin(d))
         behind = float((p - gen_pts[j]) @ gen_nrm[j]) < 0
         out[m] = d[j] > rule.margin and not (behind and d[j] < rule.behind_max)
+    return out
+
+
+def limit_reach(points: np.ndarray, naked: np.ndarray, reach: float = DEFAULT_RULE.kept_reach) -> np.ndarray:
+    """(M, 3) float32 kept body points moved back to within ``reach`` of their naked posed points
+    (M, 3), along their offset (0 or less: unchanged).
+
+    A region-2 body point is kept because no garment covers it: the leg has left the skirt, so it
+    is bare leg.  Its decoder was trained on points under the skirt and pulls it 3-13 cm towards the
+    garment (where most remaining leg holes were), so the leg vanished there after all.  Within
+    2 cm, 276 held-out frames through the default bundle: leg holes 3.8 -> 1.3 %, 10 of 11 motion
+    classes at <= 2 % (3 before), CD 6.09 -> 6.45 (docs/RESULTS.md)."""
+    points = np.asarray(points, np.float32)
+    if reach <= 0 or not len(points):
+        return points
+    d = points - naked
+    n = np.sqrt(np.einsum("ij,ij->i", d, d))
+    far = n > reach
+    if not far.any():
+        return points
+    out = points.copy()
+    out[far] = naked[far] + d[far] * (reach / n[far])[:, None]
+    return out
+
+
+def limit_reach_reference(points, naked, reach=DEFAULT_RULE.kept_reach) -> np.ndarray:
+    """:func:`limit_reach` one point at a time (tests)."""
+    out = np.array(points, np.float32)
+    for i in range(len(out)):
+        d = np.asarray(points[i], np.float64) - np.asarray(naked[i], np.float64)
+        n = float(np.sqrt((d * d).sum()))
+        if reach > 0 and n > reach:
+            out[i] = np.asarray(naked[i], np.float64) + d * (reach / n)
     return out
 
 

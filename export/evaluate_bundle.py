@@ -34,7 +34,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
                     num_points: int | None = -1, selection: str = "stable", coverage: bool | str = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
                     progress: bool = True, render_dir: str | Path | None = None,
-                    fixed_points: str = "surface", patches: bool = False) -> dict:
+                    fixed_points: str = "surface", patches: bool = False, kept_reach: float | None = None) -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
@@ -50,7 +50,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
 
     data = Path(data)
     b = Bundle.load(bundle)
-    engine = Engine(b, create_backend(backend, threads), coverage=coverage, fixed_points=fixed_points)
+    engine = Engine(b, create_backend(backend, threads), coverage=coverage, fixed_points=fixed_points,
+                    kept_reach=kept_reach)
     coverage = engine.coverage  # "on" / "stable" / "off" in the results
     names = engine.names
     wanted = garments or [g for g in names if (data / g / split).is_dir()]
@@ -124,7 +125,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     rows = [r for rs in per_garment.values() for r in rs]
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
-        "num_points": num_points, "coverage": coverage, "backend": backend, "fixed_points": fixed_points,
+        "num_points": num_points, "coverage": coverage, "coverage_reach": engine.kept_reach, "backend": backend,
+        "fixed_points": fixed_points,
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
                   "uniformity": "coefficient of variation of nearest-neighbour spacing",
                   "leg_holes": "share of leg vertices", "below_floor": "share of points"},

@@ -54,15 +54,32 @@ def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int
         start: candidate indices the plan keeps whatever FPS does (its start set), or None.
     """
     import fpsample
+    from scipy.spatial import cKDTree
 
     if n > positions.shape[1]:
         raise ValueError(f"a plan of {n} points needs at least as many candidates, got {positions.shape[1]}")
     x = np.ascontiguousarray(positions.mean(0), np.float32)
+    rng = np.random.default_rng(seed)
     if start is None or not len(start):
-        first = int(np.random.default_rng(seed).integers(len(x)))
+        idx = np.asarray(fpsample.bucket_fps_kdline_sampling(x, n, 7, start_idx=int(rng.integers(len(x)))), np.int64)
     else:
-        first = [int(i) for i in start]
-    idx = np.sort(np.asarray(fpsample.bucket_fps_kdline_sampling(x, n, 7, start_idx=first), np.int64))
+        # fpsample 1.0.2 cannot start from a set, so: the candidates farther from the start set than its
+        # own median spacing are the gaps, and FPS spreads the rest of the points over them
+        start = np.unique(np.asarray(start, np.int64))[:n]
+        tree = cKDTree(x[start])
+        spacing = float(np.median(tree.query(x[start], k=2)[0][:, 1])) if len(start) > 1 else 0.0
+        d = tree.query(x)[0]
+        rest = n - len(start)
+        pool = np.setdiff1d(np.flatnonzero(d > spacing), start)
+        if len(pool) < rest:  # too few gaps: every other candidate may be picked
+            pool = np.setdiff1d(np.arange(len(x)), start)
+        extra = np.zeros(0, np.int64)
+        if rest > 0:
+            h = max(1, min(7, int(np.log2(len(pool)))))
+            extra = pool[np.asarray(fpsample.bucket_fps_kdline_sampling(x[pool], rest, h,
+                                                                     start_idx=int(rng.integers(len(pool)))), np.int64)]
+        idx = np.concatenate([start, extra])
+    idx = np.sort(idx)
     order = np.lexsort((idx, cand_patch[idx]))  # by patch, then candidate order
     idx = idx[order]
     return pack(uv[idx], cand_patch[idx], K, row)

@@ -120,6 +120,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--coverage", choices=("on", "stable", "off"), default="on",
                    help="--bundle: the coverage rule as trained (on, default), the service's default (stable: "
                         "the selection's points first, then the uncovered ones), or off")
+    p.add_argument("--coverage-reach", type=float, default=None,
+                   help="--bundle: metres a coverage point may move from the naked body (default: the "
+                        "service's, drape.coverage.DEFAULT_RULE.kept_reach; 0: as decoded)")
     p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
     p.add_argument("--fixed-points", default="surface", choices=("surface", "decoder"),
                    help="--bundle: the head, hands and feet as the posed surface (the service's default) or decoded")
@@ -150,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
                               coverage="off" if args.no_coverage else args.coverage, every=args.every,
                               max_frames=args.max_frames,
                               fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
-                              render_dir=args.render, patches=args.patches)
+                              render_dir=args.render, patches=args.patches, kept_reach=args.coverage_reach)
         print_table(res)
         if args.json:
             write_json(res, args.json)

@@ -221,7 +221,7 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
     import numpy as np
     from scipy.spatial import cKDTree
 
-    from drape.coverage import uncovered
+    from drape.coverage import DEFAULT_RULE, uncovered
 
     if "gen_points" not in out or out["body_points"].shape[1] == q:
         return out
@@ -236,12 +236,19 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
         near[b] = cKDTree(g[b]).query(cand[b])[1]
     keep_t = torch.as_tensor(keep, device=bp.device)[..., None]
     near_t = torch.as_tensor(near, device=bp.device)[..., None].expand(-1, -1, 3)
+    # a kept point moves at most kept_reach from the naked body, as served (drape.coverage.limit_reach)
+    off = out["body_offsets"][:, q:]
+    kept_pts = bp[:, q:]
+    if DEFAULT_RULE.kept_reach > 0:
+        n = off.detach().norm(dim=-1, keepdim=True)
+        scale = torch.clamp(DEFAULT_RULE.kept_reach / n.clamp_min(1e-12), max=1.0)
+        kept_pts = kept_pts - off + off * scale
+        off = off * scale
     res = dict(out)
-    res["body_points"] = torch.cat([bp[:, :q], torch.where(keep_t, bp[:, q:], gp.gather(1, near_t))], 1)
+    res["body_points"] = torch.cat([bp[:, :q], torch.where(keep_t, kept_pts, gp.gather(1, near_t))], 1)
     res["body_normals"] = torch.cat([bn[:, :q], torch.where(keep_t, bn[:, q:], gn.gather(1, near_t))], 1)
     res["body_offsets"] = torch.cat([out["body_offsets"][:, :q],
-                                     torch.where(keep_t, out["body_offsets"][:, q:], torch.zeros_like(
-                                         out["body_offsets"][:, q:]))], 1)
+                                     torch.where(keep_t, off, torch.zeros_like(off))], 1)
     res["coverage_kept"] = torch.as_tensor(float(keep.mean()))
     return res
 

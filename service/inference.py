@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
-from drape.coverage import inside_body, uncovered
+from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
 from drape.normalise import Frame, body_frame, body_velocity
@@ -255,10 +255,12 @@ class Engine:
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
                  stable_cache: int = 64, concurrent: bool = False, coverage: bool | str = False,
-                 fixed_points: str = "surface"):
+                 fixed_points: str = "surface", kept_reach: float | None = None):
         if fixed_points not in FIXED_POINTS:
             raise ValueError(f"fixed_points must be one of {FIXED_POINTS}, got {fixed_points!r}")
         self.fixed_points = fixed_points
+        #: metres a coverage-kept body point may move from the naked body (drape.coverage.limit_reach)
+        self.kept_reach = DEFAULT_RULE.kept_reach if kept_reach is None else float(kept_reach)
         self.data = data
         self.coverage = coverage_mode(coverage)
         self.tpl = data.template
@@ -574,7 +576,7 @@ class Engine:
                     if ready is not None:
                         ready.wait()
                     dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings, split=False)
-                    extra[i] = (dec["points"][0], dec["normals"][0])
+                    extra[i] = (self._limit(posed[i], ids, dec["points"][0]), dec["normals"][0])
         return gen_pts, gen_nml, extra
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
@@ -652,7 +654,8 @@ class Engine:
         elif mode == "stable":
             extra = tail_extra
             if not self.gathers:
-                extra = [None if e is None else (dec["points"][i][e], dec["normals"][i][e]) for i, e in enumerate(extra)]
+                extra = [None if e is None else (self._limit(posed[i], e, dec["points"][i][e]), dec["normals"][i][e])
+                         for i, e in enumerate(extra)]
         res = [merge_served(b[0], b[1], s, gen_pts[i], gen_nml[i], extra[i], keep[i], extra_last=mode == "stable")
                for i, (b, s) in enumerate(zip(body, served))]
         dt = time.perf_counter() - t0
@@ -822,14 +825,21 @@ class Engine:
         if len(ids):
             if self.gathers:
                 dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings)
-                extra = (dec["points"][0], dec["normals"][0])
+                extra = (self._limit(posed, ids, dec["points"][0]), dec["normals"][0])
             else:
                 dec = self.sessions["shape_decoder"].run({k: v[i:i + 1] for k, v in feeds.items()})
-                extra = (dec["points"][0][ids], dec["normals"][0][ids])
+                extra = (self._limit(posed, ids, dec["points"][0][ids]), dec["normals"][0][ids])
         dt = time.perf_counter() - t0
         timings["coverage"] = timings.get("coverage", 0.0) + dt * 1e3
         self.observe("coverage", dt)
         return extra, keep
+
+    def _limit(self, posed: np.ndarray, ids: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """The coverage-kept body points ``ids`` (decoded ``points`` (E, 3)) within ``kept_reach`` of
+        the naked posed body (V, 3) (:func:`drape.coverage.limit_reach`)."""
+        if self.kept_reach <= 0:
+            return points
+        return limit_reach(points, self.tpl.points_on(posed, ids=ids), self.kept_reach)
 
     def _uncovered_ids(self, posed: np.ndarray, g: Garment, s: ServedSet, gen_pts: np.ndarray,
                        gen_nml: np.ndarray) -> np.ndarray:

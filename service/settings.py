@@ -33,6 +33,8 @@ DRAPE_MAX_BODY_BYTES        33554432                 larger request bodies (and 
 DRAPE_MAX_BATCH             8                        frames per /v1/clothe/batch or OIP request
 DRAPE_MAX_GENERATED         65536                    largest num_generated a raw garment code may ask for
 DRAPE_DEFAULT_SELECTION     stable                   stable | fps, when a request names none
+DRAPE_COVERAGE_REACH        0.02                     metres a coverage point (a bare leg's) may move
+                                                     from the naked body; 0: as decoded
 DRAPE_FIXED_POINTS          surface                  surface | decoder: the head, hands and feet (never
                                                      moved by the model) as the posed body's own points
                                                      and face normals, or decoded too
@@ -124,6 +126,9 @@ class Settings(BaseSettings):
     #: generated points inside the body dropped: indices shift); "off" serves the selection only.
     #: 1/true and 0/false read as "on" and "off".
     coverage: Literal["off", "on", "stable"] = "stable"
+    #: metres a coverage point (a bare leg's) may move from the naked body (drape.coverage.limit_reach);
+    #: 0 serves them as decoded, however far the decoder pulled them towards the garment
+    coverage_reach: float = Field(0.02, ge=0.0, le=1.0)
     #: the head, hands and feet (the parts the model never moves): "surface" serves the posed body's
     #: own points and face normals there and decodes only the rest; "decoder" decodes them too
     fixed_points: Literal["surface", "decoder"] = "surface"

@@ -100,6 +100,9 @@ def test_stable_mode_keeps_the_selection_first_and_appends_the_uncovered_points(
             rows = (np.arange(f.garment.num_generated) if s.gen_rows is None else s.gen_rows)[::COVERAGE_GEN_STRIDE]
             ids = cand[uncovered(st.tpl.points_on(posed, ids=cand), gen["points"][0][rows], gen["normals"][0][rows])]
             assert len(ids) == c.coverage_points
+            # each kept point within kept_reach of its naked posed point (drape.coverage.limit_reach)
+            naked = fr.to_world(st.tpl.points_on(posed, ids=ids))
+            assert np.linalg.norm(c.points[k:] - naked, axis=1).max() <= st.kept_reach + 1e-5
             assert st.run([f], coverage=False)[0].coverage_points == 0
 
 
@@ -131,9 +134,30 @@ def test_training_loss_sees_the_served_candidates():
     bp = res["body_points"][0].detach().numpy()
     assert res["body_points"].shape == (1, 14, 3) and float(res["coverage_kept"]) == 0.5
     np.testing.assert_allclose(bp[:6], body[:6], atol=1e-6)
-    np.testing.assert_allclose(bp[10:], outer, atol=1e-6)
+    # kept: within kept_reach of the naked body (body_points - body_offsets), along the offset
+    from drape.coverage import DEFAULT_RULE
+
+    np.testing.assert_allclose(bp[10:], outer - 1 + DEFAULT_RULE.kept_reach / np.sqrt(3), atol=1e-6)
     d = np.linalg.norm(gen[None] - bp[6:10, None], axis=-1).min(1)
     assert d.max() < 1e-6, "covered candidates become their nearest generated points"
     assert (res["body_offsets"][0, 6:10] == 0).all()
     res["body_points"].sum().backward()  # gradients reach both the kept body rows and the generator
     assert out["gen_points"].grad.abs().sum() > 0 and out["body_points"].grad[0, 10:].abs().sum() > 0
+
+
+def test_limit_reach_matches_reference_and_keeps_near_points():
+    from drape.coverage import limit_reach, limit_reach_reference
+
+    rng = np.random.default_rng(4)
+    naked = rng.normal(size=(300, 3)).astype(np.float32)
+    pts = (naked + rng.normal(scale=0.03, size=(300, 3))).astype(np.float32)
+    out = limit_reach(pts, naked, 0.02)
+    np.testing.assert_allclose(out, limit_reach_reference(pts, naked, 0.02), atol=1e-6)
+    d0, d1 = np.linalg.norm(pts - naked, axis=1), np.linalg.norm(out - naked, axis=1)
+    assert (d1 <= 0.02 + 1e-6).all() and np.array_equal(out[d0 <= 0.02], pts[d0 <= 0.02])
+    # along the offset: the direction is kept
+    far = d0 > 0.02
+    cos = ((out - naked)[far] * (pts - naked)[far]).sum(1) / (d0[far] * d1[far])
+    assert (cos > 0.9999).all()
+    assert limit_reach(pts, naked, 0.0) is not None and np.array_equal(limit_reach(pts, naked, 0.0), pts)
+    assert limit_reach(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)).shape == (0, 3)

@@ -211,3 +211,27 @@ def test_bench_model_level_times_the_plan_rows_in_pytorch_too(even_bundle):
     g = eng.garment(eng._index[r["garment"]])
     plan = b.plans[g.key[1]]
     assert _generator_rows(b, eng, g) == plan.query.shape[0] * plan.query.shape[1] + eng.K * len(b.stats_grid)
+
+
+def test_a_plan_with_a_grid_share_keeps_the_grid_points_and_fills_the_gaps():
+    """``grid_share``: the start set (the regular grid's points) is in the plan, and the rest of the
+    points go where the start set leaves gaps (farther than its median spacing from it)."""
+    from scipy.spatial import cKDTree
+
+    from export.sampling_plan import choose
+
+    lat = midpoint_lattice(48, 48)
+    C = len(lat)
+    pos = np.zeros((1, C, 3), np.float32)
+    pos[0, :, :2] = (lat + 1) / 2
+    i, j = np.divmod(np.arange(C), 48)
+    start = np.flatnonzero((pos[0, :, 0] < 0.5) & (i % 2 == 0) & (j % 2 == 0))  # the left half, every 2nd point
+    plan = choose(pos, lat, np.zeros(C, np.int64), len(start) + 200, 1, row=64, start=start)
+    uv = plan.query.reshape(-1, 2)[plan.keep]
+    where = {(float(a), float(b)): i for i, (a, b) in enumerate(lat)}
+    chosen = np.array([where[(float(a), float(b))] for a, b in uv])
+    assert set(start) <= set(chosen.tolist()) and len(chosen) == len(start) + 200
+    extra = np.setdiff1d(chosen, start)
+    spacing = np.median(cKDTree(pos[0, start]).query(pos[0, start], k=2)[0][:, 1])
+    assert (cKDTree(pos[0, start]).query(pos[0, extra])[0] > spacing).all()
+    assert (pos[0, extra, 0] >= 0.5).mean() > 0.9  # the gaps are the right half
