@@ -223,8 +223,9 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         log(f"{len(parity_frames)} parity frames from {source}")
 
         # the graphs
-        if even and K == 0:
-            raise ValueError("--even-sampling needs a model with a generator")
+        if even and (K == 0 or data is None):
+            raise ValueError("--even-sampling needs a model with a generator and --data (the plans are "
+                             "chosen on its training frames)")
         specs = graph_specs(model, even)
         modules = export_modules(model, even)
         trace = parity_frames[:2] if len(parity_frames) >= 2 else parity_frames * 2  # B = 2
@@ -269,9 +270,8 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         if even:
             generator["stats_grid"] = {"reference": int(default_m), "rows": int(stats_rows(stats)[0]),
                                        "cols": int(stats_rows(stats)[1])}
-            if data is not None:
-                generator["plans"] = write_plans(modules["generator"].gen, data, tpl, garments, code_global,
-                                                 stats, stage, plan_frames, plan_grid_share, log)
+            generator["plans"] = write_plans(modules["generator"].gen, data, tpl, garments, code_global,
+                                             stats, stage, plan_frames, plan_grid_share, log)
         ck = run / "checkpoint.pt" if (run / "checkpoint.pt").exists() else run / "weights.pt"
         training = {"preset": cfg.preset, "variant": ckpt["variant"], "data": str(data) if data else None,
                     "checkpoint": str(ck), "checkpoint_sha256": sha256_file(ck),
