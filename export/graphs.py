@@ -80,12 +80,16 @@ class FusedGenerator(nn.Module):
             self.register_buffer("b_out", torch.stack([p.out.bias for p in patches])[:, None, :].contiguous())
         self.eps = 1e-5  # models.networks.adain's default
 
-    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
-        B = posed_verts.shape[0]
+    def _adain_params(self, posed_verts, code_global, velocity=None):
+        """(B, K, 2 * sum(widths)) each patch's AdaIN parameters (its leg part's style)."""
         style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
-        params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
+        return torch.index_select(self.adain_mlp(style), 1, self.patch_part)
+
+    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
+        B = posed_verts.shape[0]
+        params = self._adain_params(posed_verts, code_global, velocity)  # (B, K, 2 * sum(widths))
         off = 0
         x = grid
         for i, w in enumerate(self.widths):
@@ -130,10 +134,7 @@ class FusedGenerator(nn.Module):
             ``r*Mq + m`` is query[r, m].
         """
         B = posed_verts.shape[0]
-        style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
-        if self.condition_on_garment:
-            style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
-        params = torch.index_select(self.adain_mlp(style), 1, self.patch_part)  # (B, K, 2 * sum(widths))
+        params = self._adain_params(posed_verts, code_global, velocity)  # (B, K, 2 * sum(widths))
         off = 0
         xs = xq = None
         last = len(self.widths) - 1

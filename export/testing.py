@@ -99,3 +99,29 @@ def make_smoke_bundle(tmp_path: Path, *, train_steps: int = 2, int8: bool = True
         shutil.rmtree(dest)
     shutil.copytree(_CACHE[key], dest)
     return dest
+
+
+def random_generator(seed: int = 0):
+    """A smoke-preset generator with random weights and non-trivial BatchNorm statistics (as after
+    training), on the toy template: (Generator in eval mode, its FusedGenerator, template, model config)."""
+    import torch
+
+    from models.config import preset
+    from models.networks import Generator
+    from models.precompute import compute_tables
+    from models.toy import make_toy_template
+
+    from .graphs import FusedGenerator
+
+    torch.manual_seed(seed)
+    cfg = preset("smoke").model
+    tpl = make_toy_template()
+    gen = Generator(cfg, compute_tables(tpl, cfg))
+    for m in gen.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    gen.eval()
+    return gen, FusedGenerator(gen).eval(), tpl, cfg

@@ -276,25 +276,10 @@ def test_generator_first_layer_closed_form_equals_the_plain_layer():
     PyTorch generator it was made from."""
     import torch
 
-    from export.graphs import FusedGenerator
-    from models.config import preset
-    from models.networks import Generator
+    from export.testing import random_generator
     from models.networks import unit_grid as torch_grid
-    from models.precompute import compute_tables
-    from models.toy import make_toy_template
 
-    torch.manual_seed(0)
-    cfg = preset("smoke").model
-    tpl = make_toy_template()
-    gen = Generator(cfg, compute_tables(tpl, cfg))
-    for m in gen.modules():  # non-trivial BatchNorm statistics, as after training
-        if isinstance(m, torch.nn.BatchNorm1d):
-            m.running_mean.uniform_(-0.5, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.uniform_(-0.2, 0.2)
-    gen.eval()
-    fg = FusedGenerator(gen).eval()
+    gen, fg, tpl, cfg = random_generator(0)
     B, K, C0 = 2, fg.K, fg.widths[0]
     mean, std = torch.randn(B, K, C0), torch.rand(B, K, C0) + 0.5
     for grid in (torch_grid(64), torch_grid(37), torch.rand(50, 2) * 2 - 1, torch.rand(1, 2)):

@@ -18,24 +18,9 @@ pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _generator():
-    import torch
+    from export.testing import random_generator
 
-    from export.graphs import FusedGenerator
-    from models.config import preset
-    from models.networks import Generator
-    from models.precompute import compute_tables
-    from models.toy import make_toy_template
-
-    torch.manual_seed(0)
-    cfg = preset("smoke").model
-    tpl = make_toy_template()
-    gen = Generator(cfg, compute_tables(tpl, cfg))
-    for m in gen.modules():  # non-trivial BatchNorm statistics, as after training
-        if isinstance(m, torch.nn.BatchNorm1d):
-            m.running_mean.uniform_(-0.5, 0.5)
-            m.running_var.uniform_(0.5, 2.0)
-    gen.eval()
-    return gen, FusedGenerator(gen).eval(), tpl, cfg
+    return random_generator(0)
 
 
 def test_plan_graph_on_the_tiled_grid_is_the_generator():
