@@ -25,8 +25,9 @@ garment points as a surface a leg may be behind (not only generated ones) change
 
 Since then the kept points are served as decoded but at most ``kept_reach`` (2 cm) from the naked
 body (:func:`limit_reach`): a softer form of the naked points above, and the same rule in the loss.
-On the 11,200-step default (276 frames): leg holes 3.8 -> 1.3 %, 10 of 11 classes at <= 2 %, CD
-6.09 -> 6.45 (docs/RESULTS.md).
+On the 11,200-step bundle (276 frames): leg holes 3.8 -> 1.3 %, 10 of 11 classes at <= 2 %, CD
+6.09 -> 6.45; the default bundle, fine-tuned with the limit in its loss: 1.4 % at CD 6.09
+(docs/RESULTS.md).
 
 Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
 (the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force
