@@ -50,16 +50,50 @@ def quiet_warp() -> None:
     wp.config.quiet = True  # older Warp releases
 
 
+#: the committed template, whose triangles are the Anny model's (``drape template`` builds it)
+SHIPPED_TEMPLATE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "anny_default.npz")
+
+
+def canonical_faces(faces: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``reference`` (F, 3) when ``faces`` (F, 3) differs from it only in how some quads are split,
+    else ``faces``.
+
+    Anny splits each quad of its mesh along the shorter diagonal, comparing two float lengths.
+    For a quad whose diagonals are equal to the last bit, the CPU decides: on an AMD EPYC 6 quads
+    of 13,710 came out split the other way than on the Intel Xeon that built the template. The
+    surface is the same, but the triangle list is not, so the rebuilt scans' visibility and every
+    face index differ. Triangles come in pairs, one quad each (rows 2k and 2k + 1); a pair that
+    covers the same 4 vertices is the same quad."""
+    faces, reference = np.asarray(faces), np.asarray(reference)
+    if faces.shape != reference.shape or np.array_equal(faces, reference):
+        return faces
+    rows = np.flatnonzero((faces != reference).any(1))
+    for q in np.unique(rows // 2):
+        a, b = faces[2 * q:2 * q + 2], reference[2 * q:2 * q + 2]
+        if len(a) != 2 or set(a.ravel()) != set(b.ravel()) or len(set(a.ravel())) != 4:
+            return faces
+    return reference.astype(faces.dtype)
+
+
 @functools.lru_cache(maxsize=4)
 def load_anny(topology: str = "anny"):
-    """The Anny model (float32, eval mode).  Cached per process."""
+    """The Anny model (float32, eval mode).  Cached per process.  The default topology's faces are
+    the committed template's where they differ only in quad splits (:func:`canonical_faces`)."""
     if "ANNY_CACHE_DIR" not in os.environ:
         os.environ["ANNY_CACHE_DIR"] = os.path.join(os.getcwd(), ".cache", "anny")
     quiet_warp()
     import anny
 
     kwargs = {} if topology == "anny" else {"topology": topology}
-    return anny.Anny(**kwargs).to(dtype=torch.float32).eval()
+    m = anny.Anny(**kwargs).to(dtype=torch.float32).eval()
+    if topology == "anny" and os.path.exists(SHIPPED_TEMPLATE):
+        with np.load(SHIPPED_TEMPLATE, allow_pickle=False) as z:
+            ref = z["faces"]
+        f = m.faces.detach().cpu().numpy()
+        fixed = canonical_faces(f, ref)
+        if fixed is not f:
+            m.faces = torch.as_tensor(np.asarray(fixed), dtype=m.faces.dtype, device=m.faces.device)
+    return m
 
 
 @dataclass

@@ -105,3 +105,22 @@ def test_surface_on_equals_points_on_and_normals_on():
         np.testing.assert_allclose(n[1], face_normals(verts[1].astype(np.float64), tpl.faces)[tpl.point_face[ids]],
                                    atol=1e-5)
         np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
+
+
+def test_canonical_faces_takes_the_reference_split_of_the_same_quads():
+    """Anny splits a quad along its shorter diagonal, so a quad with equal diagonals is split by the
+    CPU's last bit: the reference's split of the same 4 vertices is taken; any other difference
+    (another quad, another vertex) leaves the faces as they are."""
+    import numpy as np
+
+    from models.body import canonical_faces
+
+    ref = np.array([[0, 1, 2], [2, 3, 0], [4, 5, 6], [6, 7, 4]], np.int32)
+    flipped = np.array([[0, 1, 3], [3, 1, 2], [4, 5, 6], [6, 7, 4]], np.int64)
+    out = canonical_faces(flipped, ref)
+    assert np.array_equal(out, ref) and out.dtype == np.int64
+    assert canonical_faces(ref.astype(np.int64), ref) is not None
+    other = flipped.copy()
+    other[1] = [3, 1, 8]  # not the same quad
+    assert np.array_equal(canonical_faces(other, ref), other)
+    assert np.array_equal(canonical_faces(flipped[:3], ref), flipped[:3])  # another shape
