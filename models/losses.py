@@ -208,7 +208,8 @@ def apply_coverage(out: dict[str, torch.Tensor], q: int) -> dict[str, torch.Tens
 
     ``out``'s body rows ``q:`` are region-2 candidates.  Those the generated garment leaves
     uncovered (:func:`drape.coverage.uncovered`, decided without gradient) stay as deformed body
-    points; a covered one is replaced by its nearest generated point, so the prediction keeps a
+    points, at most ``kept_reach`` from the naked body (:func:`drape.coverage.limit_reach`, the
+    detached scale on the offset: the gradient still reaches it); a covered one is replaced by its nearest generated point, so the prediction keeps a
     fixed size per batch (the duplicate counts twice in the prediction-to-scan term, once in the
     other).
 
