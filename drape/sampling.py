@@ -42,6 +42,13 @@ def midpoint_lattice(rows: int, cols: int, half_u: float = 1.0, half_v: float = 
     return np.stack(np.meshgrid(u, v, indexing="ij"), -1).reshape(-1, 2).astype(np.float32)
 
 
+def stats_grid_shape(reference: int, rows: int = 16) -> tuple[int, int]:
+    """(rows, cols) of the default statistics grid for a unit grid of ``reference`` points: its
+    aspect (``drape.bundle_format.grid_shape``) at ``rows`` rows."""
+    r, c = grid_shape(reference)
+    return rows, max(1, round(rows * c / r))
+
+
 def stats_grid(reference: int, rows: int = 16, cols: int | None = None) -> np.ndarray:
     """(rows*cols, 2) float32 the statistics grid of a plan graph: a midpoint lattice with the
     statistics of :func:`drape.bundle_format.unit_grid` (``reference``) (a unit grid of r x c points
@@ -49,7 +56,7 @@ def stats_grid(reference: int, rows: int = 16, cols: int | None = None) -> np.nd
     square has nearly its moments).  On the default model, 16 x 32 against the 2,048-point
     training grid moved points by 0.2-0.3 mm on average (2 mm at most)."""
     r, c = grid_shape(reference)
-    cols = max(1, round(rows * c / r)) if cols is None else cols
+    cols = stats_grid_shape(reference, rows)[1] if cols is None else cols
     return midpoint_lattice(rows, cols, 1 + 1 / max(r - 1, 1), 1 + 1 / max(c - 1, 1))
 
 
@@ -61,22 +68,40 @@ def save(path, plans: dict[str, Plan]) -> None:
     np.savez(path, **arrays)
 
 
+def check(name: str, query: np.ndarray, query_patch: np.ndarray, keep: np.ndarray,
+          patches: int | None = None, num_generated: int | None = None) -> Plan:
+    """One garment's plan arrays checked -> :class:`Plan`; raises ValueError naming what was
+    expected.  ``patches``: the generator's K (query_patch in 0..K-1); ``num_generated``: the
+    garment's count (``keep`` must hold that many rows)."""
+    q, qp, keep = np.asarray(query), np.asarray(query_patch), np.asarray(keep)
+    if q.ndim != 3 or q.shape[2] != 2 or q.dtype != np.float32:
+        raise ValueError(f"{name}.query must be (R, Mq, 2) float32, got {q.shape} {q.dtype}")
+    if qp.shape != (q.shape[0],) or keep.ndim != 1:
+        raise ValueError(f"{name}.query_patch must be ({q.shape[0]},) (one per query row) and keep 1-D, "
+                         f"got {qp.shape} and {keep.shape}")
+    if patches is not None and len(qp) and (qp.min() < 0 or qp.max() >= patches):
+        raise ValueError(f"{name}.query_patch must be in 0..{patches - 1}")
+    if num_generated is not None and len(keep) != num_generated:
+        raise ValueError(f"{name}.keep must hold num_generated = {num_generated} rows, got {len(keep)}")
+    if len(keep) and (keep.min() < 0 or keep.max() >= q.shape[0] * q.shape[1] or np.any(np.diff(keep) <= 0)):
+        raise ValueError(f"{name}.keep must be ascending indices below {q.shape[0] * q.shape[1]}")
+    if not np.isfinite(q).all() or np.abs(q).max(initial=0) > 1:
+        raise ValueError(f"{name}.query must be finite UV points in [-1, 1]")
+    return Plan(np.ascontiguousarray(q), qp.astype(np.int64), keep.astype(np.int64))
+
+
 def load(path) -> dict[str, Plan]:
-    """:func:`save`'s file -> {garment name: Plan}, each checked for shape and range."""
+    """:func:`save`'s file -> {garment name: Plan}, each :func:`check`-ed."""
     out = {}
     with np.load(path, allow_pickle=False) as z:
         names = sorted({k.rsplit(".", 1)[0] for k in z.files})
         for name in names:
             try:
-                q, qp, keep = (z[f"{name}.{k}"] for k in ("query", "query_patch", "keep"))
+                arrays = [z[f"{name}.{k}"] for k in ("query", "query_patch", "keep")]
             except KeyError as e:
                 raise ValueError(f"{path}: garment {name!r} lacks {e.args[0]}") from None
-            if q.ndim != 3 or q.shape[2] != 2 or q.dtype != np.float32:
-                raise ValueError(f"{path}: {name}.query must be (R, Mq, 2) float32, got {q.shape} {q.dtype}")
-            if qp.shape != (q.shape[0],) or keep.ndim != 1:
-                raise ValueError(f"{path}: {name}.query_patch must be ({q.shape[0]},) and keep 1-D, "
-                                 f"got {qp.shape} and {keep.shape}")
-            if len(keep) and (keep.min() < 0 or keep.max() >= q.shape[0] * q.shape[1] or np.any(np.diff(keep) <= 0)):
-                raise ValueError(f"{path}: {name}.keep must be ascending indices below {q.shape[0] * q.shape[1]}")
-            out[name] = Plan(np.ascontiguousarray(q), qp.astype(np.int64), keep.astype(np.int64))
+            try:
+                out[name] = check(name, *arrays)
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}") from None
     return out

@@ -100,7 +100,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         row["ms"] = float(sum(out.timings_ms.values()))
         per_garment[g].append(row)
         # lattice areas need the regular grid: a garment on a sampling plan has no patch report
-        planned = getattr(engine, "_plan", lambda _g: None)(engine.garment(engine._index[g])) is not None
+        planned = engine._plan(engine.garment(engine._index[g])) is not None
         by_patch = generated_by_patch(engine, g, verts, out.frame, pf) if patches and "generator" in engine.sessions \
             and not planned \
             else None
@@ -158,9 +158,7 @@ def generated_by_patch(engine, garment: str, verts: np.ndarray, frame,
     pts, nml, _ = engine._generate(engine.tpl.verts.astype(np.float32)[None], posed[None],
                                    g.code_global[None].astype(np.float32), [g], {}, feeds=feeds)
     p = frame.to_world(pts[0])
-    patch = engine.generated_patch(g) if hasattr(engine, "generated_patch") else \
-        np.arange(len(p)) // (g.num_generated // engine.K)
-    return p, frame.dirs_to_world(nml[0]), patch
+    return p, frame.dirs_to_world(nml[0]), engine.generated_patch(g)
 
 
 def patch_report(engine, garment: str, points: np.ndarray, gt: np.ndarray, gt_n: np.ndarray) -> dict:

@@ -144,17 +144,8 @@ class FusedGenerator(nn.Module):
             scale, shift = getattr(self, f"bn_scale{i}"), getattr(self, f"bn_shift{i}")
             mean = mean * scale + shift
             std = std * scale
-            s = torch.relu(torch.matmul(mean[:, :, None, :], getattr(self, f"se1_{i}")))  # (B, K, 1, h)
-            gate = torch.sigmoid(torch.matmul(s, getattr(self, f"se2_{i}")))  # (B, K, 1, C)
             if i == 0:
-                gm = grid.mean(0, keepdim=True)  # (1, 2)
-                gc = grid - gm
-                cov = torch.matmul(gc.t(), gc) / grid.shape[0]
-                w0 = self.w0  # (K, 2, C0)
-                r = torch.rsqrt((torch.matmul(cov, w0) * w0).sum(1) + self.eps)  # (K, C0)
-                g = r * std * gate[:, :, 0, :]  # (B, K, C0)
-                wu, wv = ((w0[:, j, :] * g)[:, :, None, :] for j in (0, 1))  # (B, K, 1, C0)
-                bias = (mean * gate[:, :, 0, :])[:, :, None, :]
+                gm, gc, wu, wv, bias = self._first_layer_terms(grid, mean, std)
                 if i < last:
                     xs = torch.relu(gc[:, 0:1] * wu + gc[:, 1:2] * wv + bias)  # (B, K, S, C0)
                 qc = query - gm  # (R, Mq, 2)
@@ -162,6 +153,8 @@ class FusedGenerator(nn.Module):
                                 + qc[..., 1:2] * torch.index_select(wv, 1, query_patch)
                                 + torch.index_select(bias, 1, query_patch))  # (B, R, Mq, C0)
                 continue
+            s = torch.relu(torch.matmul(mean[:, :, None, :], getattr(self, f"se1_{i}")))  # (B, K, 1, h)
+            gate = torch.sigmoid(torch.matmul(s, getattr(self, f"se2_{i}")))  # (B, K, 1, C)
             W, b = getattr(self, f"w{i}"), getattr(self, f"b{i}")  # (K, Cin, C), (K, 1, C)
             xs = torch.matmul(xs, W) + b  # (B, K, S, C)
             mu = xs.mean(-2, keepdim=True)
@@ -191,6 +184,17 @@ class FusedGenerator(nn.Module):
 
         grid (M, 2); mean, std (B, K, C0) after the folded BatchNorm -> (B, K, M, C0).
         """
+        _, gc, wu, wv, bias = self._first_layer_terms(grid, mean, std)
+        # u * wu + v * wv as broadcast element-wise ops, not a K = 2 MatMul: OpenVINO fuses the chain
+        # (and the Cast to bf16 of the next MatMul) into one pass that writes the (B, K, M, C0) features
+        # once; a MatMul wrote them in f32 and a second pass re-read them (1.7 + 1.9 ms, one thread)
+        return torch.relu(gc[:, 0:1] * wu + gc[:, 1:2] * wv + bias)
+
+    def _first_layer_terms(self, grid, mean, std):
+        """:meth:`_first_layer`'s closed form: (the grid's mean (1, 2), the grid minus it (M, 2), the
+        per-frame weights on u and on v (B, K, 1, C0) each, the bias (B, K, 1, C0)); layer 0 of a
+        point (u, v) of any set normalised by ``grid``'s statistics is
+        ``relu(((u, v) - mean) . (wu, wv) + bias)``."""
         gm = grid.mean(0, keepdim=True)  # (1, 2)
         gc = grid - gm  # (M, 2)
         cov = torch.matmul(gc.t(), gc) / grid.shape[0]  # (2, 2)
@@ -201,10 +205,7 @@ class FusedGenerator(nn.Module):
         gate = torch.sigmoid(torch.matmul(s, self.se2_0))[:, :, 0, :]  # (B, K, C0)
         g = r * std * gate  # (B, K, C0)
         wu, wv = ((w0[:, j, :] * g)[:, :, None, :] for j in (0, 1))  # (B, K, 1, C0) each
-        # u * wu + v * wv as broadcast element-wise ops, not a K = 2 MatMul: OpenVINO fuses the chain
-        # (and the Cast to bf16 of the next MatMul) into one pass that writes the (B, K, M, C0) features
-        # once; a MatMul wrote them in f32 and a second pass re-read them (1.7 + 1.9 ms, one thread)
-        return torch.relu(gc[:, 0:1] * wu + gc[:, 1:2] * wv + (mean * gate)[:, :, None, :])
+        return gm, gc, wu, wv, (mean * gate)[:, :, None, :]
 
     def _first_layer_reference(self, grid, mean, std):
         """The plain layer 0 (what the model computes): the same arguments and result as

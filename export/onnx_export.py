@@ -239,7 +239,7 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
                 "generator": (x["cano_verts"], x["posed_verts"], x["code_global"],
                               torch.from_numpy(_grid(default_m or 1)), *vel)}
         if even:
-            from drape.sampling import stats_grid
+            from drape.sampling import stats_grid, stats_grid_shape
 
             stats = stats_grid(default_m)
             g0 = _grid(default_m)
@@ -268,8 +268,8 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
             generator = {"patches": K, "default_grid": list(grid_shape(default_m)), "points_per_patch": default_m,
                          "grid": "service.bundle.unit_grid(M) == models.networks.unit_grid(M); K*M points out"}
         if even:
-            generator["stats_grid"] = {"reference": int(default_m), "rows": int(stats_rows(stats)[0]),
-                                       "cols": int(stats_rows(stats)[1])}
+            rows, cols = stats_grid_shape(default_m)
+            generator["stats_grid"] = {"reference": int(default_m), "rows": int(rows), "cols": int(cols)}
             generator["plans"] = write_plans(modules["generator"].gen, data, tpl, garments, code_global,
                                              stats, stage, plan_frames, plan_grid_share, log)
         ck = run / "checkpoint.pt" if (run / "checkpoint.pt").exists() else run / "weights.pt"
@@ -340,11 +340,6 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
             shutil.rmtree(stage, ignore_errors=True)
 
 
-def stats_rows(stats: np.ndarray) -> tuple[int, int]:
-    """(rows, cols) of a midpoint lattice made by :func:`drape.sampling.stats_grid`."""
-    return len(np.unique(stats[:, 0])), len(np.unique(stats[:, 1]))
-
-
 def write_plans(fg, data, tpl, garments: list[dict], code_global: np.ndarray, stats: np.ndarray, stage: Path,
                 frames: int, grid_share: float, log) -> dict:
     """``plans.npz`` in ``stage``: each generated garment's plan (:func:`export.sampling_plan.build`)
@@ -352,7 +347,7 @@ def write_plans(fg, data, tpl, garments: list[dict], code_global: np.ndarray, st
     from drape.normalise import body_frame
     from drape.sampling import PLANS_FILE, save
 
-    from .sampling_plan import build
+    from .sampling_plan import CANDIDATES, ROW, build
 
     plans, counts = {}, {}
     for i, g in enumerate(garments):
@@ -371,9 +366,9 @@ def write_plans(fg, data, tpl, garments: list[dict], code_global: np.ndarray, st
         log(f"plan {g['name']}: {n} points in {len(p.query)} rows of {p.query.shape[1]}, per patch {counts[g['name']]}")
     save(stage / PLANS_FILE, plans)
     return {"file": PLANS_FILE, "sha256": sha256_file(stage / PLANS_FILE), "frames": int(frames),
-            "candidates": 128, "row": 512, "grid_share": float(grid_share), "points_per_patch": counts,
-            "rule": "export.sampling_plan: farthest point sampling of a 128 x 128 midpoint lattice per patch on its "
-                    "mean position over training frames, from the unit grid of grid_share of the points"}
+            "candidates": CANDIDATES, "row": ROW, "grid_share": float(grid_share), "points_per_patch": counts,
+            "rule": f"export.sampling_plan: farthest point sampling of a {CANDIDATES} x {CANDIDATES} midpoint lattice "
+                    "per patch on its mean position over training frames, from the unit grid of grid_share of the points"}
 
 
 def _grid(m: int) -> np.ndarray:

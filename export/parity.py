@@ -17,6 +17,7 @@ The maxima of |torch - onnx| over all of that are the parity numbers of the mani
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,16 +175,24 @@ def run_torch(model, inputs: dict[str, np.ndarray], grid: np.ndarray | None) -> 
     return out
 
 
+_FUSED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _fused(generator):
+    """The :class:`export.graphs.FusedGenerator` of a model's generator, made once per generator."""
+    from .graphs import FusedGenerator
+
+    fg = _FUSED.get(generator)
+    if fg is None:
+        fg = _FUSED[generator] = FusedGenerator(generator)
+    return fg
+
+
 @torch.no_grad()
 def run_plan(model, inputs: dict[str, np.ndarray], plan_inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The generator's reference on plan rows: (points, normals) (B, R*Mq, 3) of
     :meth:`export.graphs.FusedGenerator.forward_plan` on the model's own generator."""
-    from .graphs import FusedGenerator
-
-    fg = getattr(model, "_parity_fused_generator", None)
-    if fg is None:
-        fg = FusedGenerator(model.generator)
-        object.__setattr__(model, "_parity_fused_generator", fg)
+    fg = _fused(model.generator)
     t = {k: torch.from_numpy(np.array(v)) for k, v in {**inputs, **plan_inputs}.items()}
     gp, gn = fg.forward_plan(t["cano_verts"], t["posed_verts"], t["code_global"], t["grid"], t["query"],
                              t["query_patch"], t.get("velocity"))

@@ -17,7 +17,7 @@ A plan gives each patch as many UV points as its surface needs, where it needs t
    row with its patch's weights); a patch's last row is padded with its last point, and ``keep``
    names the real rows.
 
-The graph's instance norms then take their statistics from :func:`drape.bundle_format.stats_grid`
+The graph's instance norms then take their statistics from :func:`drape.sampling.stats_grid`
 (a 16 x 32 midpoint lattice that has the statistics of the training grid: 0.2-0.3 mm from them on
 the default model), not from the points they decode.
 """
@@ -27,6 +27,10 @@ from __future__ import annotations
 import numpy as np
 
 from drape.sampling import Plan, midpoint_lattice
+
+#: candidate lattice side per patch, and points per decoded row (the manifest records both)
+CANDIDATES, ROW = 128, 512
+
 
 def pack(uv: np.ndarray, patch: np.ndarray, K: int, row: int) -> Plan:
     """Chosen UV points (n, 2) and their patches (n,) -> a :class:`Plan` with rows of ``row`` points."""
@@ -43,7 +47,7 @@ def pack(uv: np.ndarray, patch: np.ndarray, K: int, row: int) -> Plan:
                 np.concatenate(keep).astype(np.int64))
 
 
-def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int, K: int, row: int = 512,
+def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int, K: int, row: int = ROW,
            seed: int = 0, start: np.ndarray | None = None) -> Plan:
     """The plan from candidates' positions.
 
@@ -79,14 +83,13 @@ def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int
             extra = pool[np.asarray(fpsample.bucket_fps_kdline_sampling(x[pool], rest, h,
                                                                      start_idx=int(rng.integers(len(pool)))), np.int64)]
         idx = np.concatenate([start, extra])
-    idx = np.sort(idx)
     order = np.lexsort((idx, cand_patch[idx]))  # by patch, then candidate order
     idx = idx[order]
     return pack(uv[idx], cand_patch[idx], K, row)
 
 
 def build(generator, posed: "np.ndarray", code_global: np.ndarray, n: int, stats: np.ndarray,
-          candidates: int = 128, row: int = 512, seed: int = 0, grid_share: float = 0.0) -> Plan:
+          candidates: int = CANDIDATES, row: int = ROW, seed: int = 0, grid_share: float = 0.0) -> Plan:
     """A garment's plan from an export module.
 
     Args:

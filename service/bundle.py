@@ -431,7 +431,7 @@ class Bundle:
     def _load_plans(self, gen: dict) -> None:
         """``generator.stats_grid`` ({reference, rows, cols}) and ``generator.plans`` ({file, sha256}):
         a plan per garment whose kept points are its ``num_generated``, rows decoded by patches 0..K-1."""
-        from drape.sampling import Plan, stats_grid
+        from drape.sampling import check, stats_grid
 
         sg = gen.get("stats_grid")
         if not isinstance(sg, dict) or not all(isinstance(sg.get(k), int) and sg.get(k) > 0
@@ -456,20 +456,13 @@ class Bundle:
                 continue
             if any(a is None for a in parts):
                 raise BundleError(pl["file"], f"garment {g.name}: needs query, query_patch and keep")
-            q, qp, keep = parts
-            if len(qp) != len(q):
-                raise BundleError(pl["file"], f"{g.name}.query_patch must have {len(q)} rows (one per query row), got {len(qp)}")
-            if len(qp) and (qp.min() < 0 or qp.max() >= self.num_patches):
-                raise BundleError(pl["file"], f"{g.name}.query_patch must be in 0..{self.num_patches - 1}")
-            if len(keep) != g.num_generated:
-                raise BundleError(pl["file"], f"{g.name}.keep must hold num_generated = {g.num_generated} rows, got {len(keep)}")
-            if len(keep) and (keep.min() < 0 or keep.max() >= q.shape[0] * q.shape[1] or (np.diff(keep) <= 0).any()):
-                raise BundleError(pl["file"], f"{g.name}.keep must be ascending indices below {q.shape[0] * q.shape[1]}")
-            if not np.isfinite(q).all() or np.abs(q).max(initial=0) > 1:
-                raise BundleError(pl["file"], f"{g.name}.query must be finite UV points in [-1, 1]")
-            for a in parts:
+            try:
+                plan = check(g.name, *parts, patches=self.num_patches, num_generated=g.num_generated)
+            except ValueError as e:
+                raise BundleError(pl["file"], str(e)) from None
+            for a in (plan.query, plan.query_patch, plan.keep):
                 a.setflags(write=False)
-            self.plans[g.name] = Plan(q, qp, keep)
+            self.plans[g.name] = plan
 
     def _npz(self, data: bytes, rel: str, required: dict, optional: dict | None = None) -> dict[str, np.ndarray]:
         try:
