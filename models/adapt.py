@@ -34,8 +34,8 @@ from scipy.spatial import cKDTree
 
 from drape.adapter import UNITS, UP_ROTATIONS, Adapter, faces_sha256, write_index_entry
 from drape.template import BodyTemplate
+from models import DEFAULT_TEMPLATE
 
-DEFAULT_TEMPLATE = Path(__file__).resolve().parent / "assets" / "anny_default.npz"
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
 
 

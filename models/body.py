@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from drape.template import PART, BodyTemplate, mirror_map, sample_surface_points
+from models import DEFAULT_TEMPLATE
 
 DEFAULT_NUM_POINTS = 47911
 TEMPLATE_ID = "anny-default"
@@ -48,10 +49,6 @@ def quiet_warp() -> None:
 
     wp.config.log_level = wp.LOG_WARNING
     wp.config.quiet = True  # older Warp releases
-
-
-#: the committed template, whose triangles are the Anny model's (``drape template`` builds it)
-SHIPPED_TEMPLATE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "anny_default.npz")
 
 
 def canonical_faces(faces: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -86,13 +83,13 @@ def load_anny(topology: str = "anny"):
 
     kwargs = {} if topology == "anny" else {"topology": topology}
     m = anny.Anny(**kwargs).to(dtype=torch.float32).eval()
-    if topology == "anny" and os.path.exists(SHIPPED_TEMPLATE):
-        with np.load(SHIPPED_TEMPLATE, allow_pickle=False) as z:
+    if topology == "anny" and DEFAULT_TEMPLATE.exists():
+        with np.load(DEFAULT_TEMPLATE, allow_pickle=False) as z:
             ref = z["faces"]
         f = m.faces.detach().cpu().numpy()
         fixed = canonical_faces(f, ref)
         if fixed is not f:
-            m.faces = torch.as_tensor(np.asarray(fixed), dtype=m.faces.dtype, device=m.faces.device)
+            m.faces = torch.as_tensor(fixed, dtype=m.faces.dtype, device=m.faces.device)
     return m
 
 

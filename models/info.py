@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from drape.template import BodyTemplate
+from models import DEFAULT_TEMPLATE
 
 from .config import VARIANTS, preset
 from .networks import DrapeModel, count_parameters, unit_grid
@@ -26,7 +27,6 @@ from .precompute import compute_tables
 PAPER_PARAMS = 10.83e6
 PAPER_GFLOPS = 78.82
 PAPER_DEFORMED_POINTS = 38500
-DEFAULT_TEMPLATE = Path(__file__).resolve().parent / "assets" / "anny_default.npz"
 
 
 def linear_flops(model: DrapeModel, cano, posed, vtransf, garment, point_idx, grid) -> dict[str, int]:

@@ -115,11 +115,17 @@ def patch_areas(gen_points: torch.Tensor, patches: int, rows: int, cols: int) ->
     Args:
         gen_points: (B, patches * rows * cols, 3), lattices as in :func:`expansion_loss`.
     """
+    return cell_areas(gen_points, patches, rows, cols).sum((2, 3))
+
+
+def cell_areas(gen_points: torch.Tensor, patches: int, rows: int, cols: int) -> torch.Tensor:
+    """(B, patches, rows - 1, cols - 1) each lattice cell's parallelogram area (metres^2; clamped
+    away from 0 so that its gradient stays finite)."""
     B = gen_points.shape[0]
     p = gen_points.reshape(B, patches, rows, cols, 3)
     o = p[:, :, :-1, :-1]
     cell = torch.linalg.cross(p[:, :, 1:, :-1] - o, p[:, :, :-1, 1:] - o, dim=-1)
-    return (cell * cell).sum(-1).clamp_min(1e-20).sqrt().sum((2, 3))
+    return (cell * cell).sum(-1).clamp_min(1e-20).sqrt()
 
 
 def lattice_point_weights(gen_points: torch.Tensor, patches: int, rows: int, cols: int,
@@ -134,9 +140,7 @@ def lattice_point_weights(gen_points: torch.Tensor, patches: int, rows: int, col
     """
     B = gen_points.shape[0]
     with torch.no_grad():
-        p = gen_points.detach().float().reshape(B, patches, rows, cols, 3)
-        o = p[:, :, :-1, :-1]
-        a = torch.linalg.cross(p[:, :, 1:, :-1] - o, p[:, :, :-1, 1:] - o, dim=-1).norm(dim=-1)
+        a = cell_areas(gen_points.detach().float(), patches, rows, cols)
         a = torch.cat([a, a[:, :, -1:]], 2)
         a = torch.cat([a, a[:, :, :, -1:]], 3).reshape(B, -1)  # (B, G)
         w = (a / a.mean(1, keepdim=True).clamp_min(1e-20)).clamp_max(cap)
