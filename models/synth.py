@@ -34,7 +34,7 @@ from drape.frames import skinning_vtransf
 from drape.template import BodyTemplate, face_normals, sample_surface_points, vertex_normals
 
 from .archive import (ARCHIVE_VERSION, QUALITY_KEYS, cloth_anchors, decode_cloth, encode_cloth, read_archive,
-                      sequences, write_archive)
+                      recover_anchors, sequences, write_archive)
 from .garments import GARMENTS, ClothMesh, Garment, build_cloth, get_garment, tight_top_offsets
 from .motion import FPS, HARD_MOTIONS, MOTIONS, SEATED_MOTIONS, SEGMENT_SECONDS, Segment, chain_motion
 from .scene import FLOOR_Z, Scene, Seat, ground_offsets, seat_under
@@ -299,6 +299,7 @@ def _simulate_once(spec: SequenceSpec, template: BodyTemplate, settle: float, st
     }
     active = (scene.seat_active[frames] if scene.seat_active is not None else np.zeros(len(frames), bool))
     return {"meta": meta, "frames": np.array(frames, np.int32), "P": P[frames], "label": label[frames],
+            "anchors": anchors,
             "offsets": np.array(offsets, np.float16).reshape(len(frames), len(cloth.verts), 3),
             "seat_active": active, "quality": kept_p, "rejected": rejected,
             "seconds_per_frame": meta["seconds_per_frame"]}
@@ -429,11 +430,16 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
         rest = body.rest[0]
         cloth = build_sim_cloth(g, rest, template, SimParams(**m["sim"]))
         top = tight_top_offsets(rest, template, cloth.waist_z, seed=s)
-        anchors = cloth_anchors(cloth, rest)
+        anchors = rec["anchors"] if rec["anchors"] is not None else archived_anchors(rec, body, cloth, template)
+        if len(anchors) != len(cloth.verts):
+            raise ValueError(f"{path}: {len(anchors)} anchors for a garment of {len(cloth.verts)} particles")
     for k, t in enumerate(frames):
         verts = body.verts[k]
         vt = skinning_vtransf(body.bone_poses[k], body.rest_bone_poses[k], template.skin_idx, template.skin_w)
         pos = decode_cloth(rec["cloth"][k], verts, vt, anchors)
+        if k == len(frames) // 2:  # the simulator's own figure says whether this is its cloth
+            check_rebuilt_cloth(f"{name} frame {int(t)}", pos, cloth, verts, template.faces,
+                                float(rec["quality"]["body_penetration"][k]))
         cover = Coverage(cloth, pos)
         scan_pc, scan_n = make_scan(verts, template.faces, top, cloth, pos, cover, seed=s * 1000 + int(t),
                                     total=scan_points)
@@ -458,6 +464,74 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
     marker.parent.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(record))
     return record
+
+
+def archived_anchors(rec: dict, body, cloth: ClothMesh, template: BodyTemplate, frames: int = 10) -> np.ndarray:
+    """(Nc,) int64 a format-1 record's anchors (:func:`models.archive.recover_anchors`), from up to
+    ``frames`` of its frames spread over the sequence; ``body`` is its posed Anny (``pose_bodies``)."""
+    K = len(rec["frames"])
+    pick = np.unique(np.linspace(0, K - 1, min(K, frames)).round().astype(np.int64))
+    vts = np.stack([skinning_vtransf(body.bone_poses[k], body.rest_bone_poses[k], template.skin_idx, template.skin_w)
+                    for k in pick])
+    return recover_anchors(cloth, body.rest[0], rec["cloth"][pick], body.verts[pick], vts)
+
+
+class RebuildMismatch(ValueError):
+    """A rebuilt frame's cloth is not the cloth the simulator archived."""
+
+
+def check_rebuilt_cloth(what: str, pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray,
+                        archived: float) -> float:
+    """The rebuilt cloth ``pos`` (Nc, 3) on the body ``verts`` (V, 3) against the simulator's body
+    penetration of that frame (``archived``, a share of cloth samples); returns the rebuilt share.
+
+    Raises :class:`RebuildMismatch` when they differ by more than 3 samples: the frames would not be
+    the simulated ones (a wrong anchor moves a particle to the other leg: format 1's rebuild on another
+    CPU put 1.3 % of a pencil skirt inside the body where the simulator had 0.14 %)."""
+    inside = body_samples_inside(pos, cloth, verts, faces)
+    got = float(inside.mean())
+    if abs(got - archived) > 3.0 / len(inside):
+        raise RebuildMismatch(f"{what}: the rebuilt cloth is {100 * got:.2f} % inside the body, the simulator "
+                              f"archived {100 * archived:.2f} %: the archive does not rebuild the simulated cloth")
+    return got
+
+
+def body_samples_inside(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(Nc + T,) bool the quality gate's cloth samples (particles, then triangle midpoints) inside
+    the closed body (V, 3) at any depth; the pinned waistband never counts (:func:`frame_quality`)."""
+    from .meshquery import inside_mesh
+
+    body = inside_mesh(np.concatenate([pos, pos[cloth.faces].mean(1)]), verts, faces)
+    body[cloth.waist_ring] = False
+    return body
+
+
+def upgrade_archive(archive: Path, template: BodyTemplate, log=print) -> int:
+    """Write the anchors into every format-1 sequence of ``archive`` (format 2, in place, atomic),
+    recovered from the sequence's own offsets; returns how many were upgraded."""
+    from .body import pose_bodies
+
+    done = 0
+    for path in sequences(archive):
+        rec = read_archive(path)
+        if rec["anchors"] is not None:
+            continue
+        m = rec["meta"]
+        frames = rec["frames"]
+        g = Garment(**m["garment"])
+        if len(frames):
+            body = pose_bodies(rec["P"], {k: np.full(len(frames), v, np.float32) for k, v in m["phenotype"].items()})
+            cloth = build_sim_cloth(g, body.rest[0], template, SimParams(**m["sim"]))
+            anchors = archived_anchors(rec, body, cloth, template)
+            nearest = cloth_anchors(cloth, body.rest[0])
+        else:
+            anchors = nearest = np.zeros(0, np.int64)
+        write_archive(path, {"meta": m, "frames": frames, "P": rec["P"], "label": rec["label"],
+                             "offsets": rec["cloth"], "seat_active": rec["seat_active"], "quality": rec["quality"],
+                             "anchors": anchors})
+        log(f"{path.name}: {len(anchors)} anchors, {int((anchors != nearest).sum())} not this machine's nearest vertex")
+        done += 1
+    return done
 
 
 def write_garment_info(out: Path, garments) -> None:
@@ -586,7 +660,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-sequences", type=int, default=DEFAULT_TEST_SEQUENCES, help="test sequences per garment")
     p.add_argument("--stride", type=int, default=STRIDE, help="keep every n-th frame after settling")
     p.add_argument("--scan-points", type=int, default=SCAN_POINTS)
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--upgrade-archive", type=Path, default=None, metavar="ARCHIVE",
+                   help="write the anchors into an archive's format-1 sequences (in place) and stop")
+    p.add_argument("--out", type=Path, help="dataset folder (required but with --upgrade-archive)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="parallel simulations")
     p.add_argument("--template", type=Path, default=None, help="template .npz (default: the shipped Anny one)")
@@ -618,6 +694,12 @@ def _pool_map(fn, jobs, n_jobs: int, desc: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.upgrade_archive:
+        n = upgrade_archive(args.upgrade_archive, BodyTemplate.load(args.template or default_template_path()))
+        print(f"{n} sequences of {args.upgrade_archive} upgraded to archive format {ARCHIVE_VERSION}")
+        return 0
+    if args.out is None:
+        raise SystemExit("drape synth: --out DIR is required")
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     tpl_path = args.template or default_template_path()

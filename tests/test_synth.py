@@ -95,6 +95,40 @@ def test_rebuild_reproduces_the_frames(simulated, anny_template, tmp_path):
                 np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{fa.name}:{k}")
 
 
+def test_archive_stores_the_anchors_and_format_1_rebuilds_the_same(simulated, anny_template, tmp_path):
+    """Format 2 stores the anchors the simulation encoded with; the same sequence written as format 1
+    (no anchors: recovered from its offsets) rebuilds to the same frames, and a rebuild whose cloth
+    is not the simulated one (anchors moved to other vertices) is refused."""
+    from models.archive import read_archive
+    from models.synth import RebuildMismatch, rebuild_sequence
+
+    root, path, rec, _ = simulated
+    arc = read_archive(path)
+    assert arc["meta"]["format"] == 2 and arc["anchors"] is not None and len(arc["anchors"]) == rec["cloth_particles"]
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "anchors"}
+    arrays["meta"] = np.array(json.dumps(dict(json.loads(str(arrays["meta"])), format=1)))
+    old = tmp_path / "v1" / path.parent.name / path.name
+    old.parent.mkdir(parents=True)
+    np.savez_compressed(old, **arrays)
+    rebuild_sequence(old, tmp_path / "data", anny_template, scan_points=12000)
+    a = sorted((root / "data" / "test_skirt" / "train").glob("*.npz"))
+    b = sorted((tmp_path / "data" / "test_skirt" / "train").glob("*.npz"))
+    assert [f.name for f in a] == [f.name for f in b]
+    for fa, fb in zip(a[::4], b[::4]):
+        with np.load(fa) as za, np.load(fb) as zb:
+            np.testing.assert_array_equal(za["garment_verts"], zb["garment_verts"], err_msg=fa.name)
+            np.testing.assert_array_equal(za["scan_pc"], zb["scan_pc"], err_msg=fa.name)
+    # anchors on the far side of the body: the rebuilt cloth is not what the simulator measured
+    arrays["meta"] = np.array(json.dumps(dict(json.loads(str(arrays["meta"])), format=2)))
+    arrays["anchors"] = np.asarray(arc["anchors"][::-1], np.int32)
+    bad = tmp_path / "bad" / path.parent.name / path.name
+    bad.parent.mkdir(parents=True)
+    np.savez_compressed(bad, **arrays)
+    with pytest.raises(RebuildMismatch, match="test_skirt.000 frame"):
+        rebuild_sequence(bad, tmp_path / "data-bad", anny_template, scan_points=12000)
+
+
 def test_resume_skips_finished_sequences(simulated, anny_template):
     from models.synth import simulate_sequence
 
