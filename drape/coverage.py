@@ -27,7 +27,13 @@ Since then the kept points are served as decoded but at most ``kept_reach`` (2 c
 body (:func:`limit_reach`): a softer form of the naked points above, and the same rule in the loss.
 On the 11,200-step bundle (276 frames): leg holes 3.8 -> 1.3 %, 10 of 11 classes at <= 2 %, CD
 6.09 -> 6.45; the default bundle, fine-tuned with the limit in its loss: 1.4 % at CD 6.09
-(docs/RESULTS.md).
+(docs/RESULTS.md; that rebuild's CD, 5.90 on the repaired one).
+
+The last holes came from the service testing against every 4th generated point, not every one (as
+the loss does).  Against a sparse subset, the nearest point to a leg 4-5 cm outside the skirt lies
+off to the side on the convex garment, and the leg reads as "behind" it: of the 52 hole vertices of
+a sitting frame, 42 were uncovered against every point and 6 against every 4th.  Every point (the
+service since round 12): leg holes 1.35 -> 0.42 %, worst class 2.3 -> 0.8 %, CD 5.899 -> 5.900.
 
 Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
 (the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force

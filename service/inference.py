@@ -188,9 +188,14 @@ COVERAGE = ("off", "on", "stable")
 #: KD-tree query costs ~0.9 us a point here, so the test stays at ~3 ms beside the decoder; the kept
 #: points are then ~2 cm apart on a leg (the floor dress: every 10th), under the 3 cm of the leg-hole check
 COVERAGE_CANDIDATES = 2048
-#: ... against every k-th served generated point (the garment's points are ~1 cm apart: every 4th is
-#: ~2 cm, under the rule's 3 cm margin): a quarter of the KD-tree to build each frame
-COVERAGE_GEN_STRIDE = 4
+#: ... against every k-th served generated point.  Every 4th was served until the kept points were
+#: held within 2 cm of the body; since then the test decides where a leg shows.  A sparse set's
+#: nearest point to a bare leg lies off to the side on the convex skirt, so the leg read as "behind
+#: the garment" and was dropped: of 52 hole vertices of a sitting frame, 42 were uncovered against
+#: every point and 6 against every 4th.  Every point, 276 held-out frames (docs/RESULTS.md): leg
+#: holes 1.35 -> 0.42 %, worst class 2.3 -> 0.8 %, CD 5.899 -> 5.900; the KD-tree build costs ~2.5 ms
+#: more in the generator's thread (3.5 -> 6.3 ms for the floor dress's coverage stage)
+COVERAGE_GEN_STRIDE = 1
 
 
 def coverage_mode(value) -> str:
