@@ -266,6 +266,8 @@ class Engine:
         self.fixed_points = fixed_points
         #: metres a coverage-kept body point may move from the naked body (drape.coverage.limit_reach)
         self.kept_reach = DEFAULT_RULE.kept_reach if kept_reach is None else float(kept_reach)
+        #: the generator's regular-grid inputs per grid size (:meth:`generator_inputs`)
+        self._grid_inputs: dict[int, dict[str, np.ndarray]] = {}
         self.data = data
         self.coverage = coverage_mode(coverage)
         self.tpl = data.template
@@ -528,14 +530,20 @@ class Engine:
         count) gets the regular grid as both statistics and points, which is the plain generator's
         output exactly.  A plain graph takes ``grid`` (M, 2)."""
         m = max(1, g.num_generated // self.K)
-        if not self.data.generator_plan:
-            return {"grid": unit_grid(m)}, None
-        plan = self._plan(g)
+        plan = self._plan(g) if self.data.generator_plan else None
         if plan is not None:
             return {"grid": self.data.stats_grid, "query": plan.query, "query_patch": plan.query_patch}, plan.keep
-        grid = unit_grid(m)
-        return {"grid": grid, "query": np.ascontiguousarray(np.broadcast_to(grid, (self.K, m, 2))),
-                "query_patch": np.arange(self.K, dtype=np.int64)}, None
+        inputs = self._grid_inputs.get(m)
+        if inputs is None:  # made once per grid size (read-only: every frame shares them)
+            grid = unit_grid(m)
+            inputs = {"grid": grid}
+            if self.data.generator_plan:
+                inputs.update(query=np.ascontiguousarray(np.broadcast_to(grid, (self.K, m, 2))),
+                              query_patch=np.arange(self.K, dtype=np.int64))
+            for a in inputs.values():
+                a.setflags(write=False)
+            self._grid_inputs[m] = inputs
+        return inputs, None
 
     def generated_patch(self, g: Garment) -> np.ndarray:
         """(num_generated,) int64 the patch of each generated point, in the generator's output order."""

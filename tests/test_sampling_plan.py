@@ -141,6 +141,9 @@ def test_even_bundle_passes_parity_and_serves_its_plans(even_bundle):
     raw = eng.resolve_garment({"code": b.code_global[0].tolist(), "num_generated": 2 * eng.K})
     inputs, keep = eng.generator_inputs(raw)
     assert keep is None and inputs["query"].shape == (eng.K, 2, 2) and np.array_equal(inputs["grid"], unit_grid(2))
+    # made once per grid size, read-only, not tiled again every frame
+    again, _ = eng.generator_inputs(raw)
+    assert again["query"] is inputs["query"] and not inputs["query"].flags.writeable
 
 
 def test_a_broken_plans_file_is_refused_with_its_name(even_bundle, tmp_path):
