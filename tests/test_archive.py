@@ -133,3 +133,35 @@ def test_rebuild_check_refuses_cloth_that_is_not_the_simulated_one():
     assert check_rebuilt_cloth("t", pts, cloth, box.vertices, box.faces, share) == share
     with pytest.raises(RebuildMismatch, match="the archive does not rebuild the simulated cloth"):
         check_rebuilt_cloth("t", pts, cloth, box.vertices, box.faces, 0.0)
+
+
+def test_the_committed_archive_stores_valid_anchors():
+    """Every sequence of models/archive/default is format 2 with one anchor per cloth particle."""
+    from pathlib import Path
+
+    from models.archive import sequences
+
+    paths = sequences(Path(__file__).resolve().parents[1] / "models" / "archive" / "default")
+    assert len(paths) == 64
+    for path in paths:
+        rec = read_archive(path)
+        m = rec["meta"]
+        assert m["format"] == 2 and rec["anchors"] is not None, path.name
+        if m["frames_kept"]:
+            assert rec["anchors"].shape == (m["cloth_particles"],) == rec["cloth"].shape[1:2], path.name
+            assert 0 <= rec["anchors"].min() and rec["anchors"].max() < 13718, path.name
+
+
+@pytest.mark.slow
+def test_a_repaired_sequence_rebuilds_the_simulated_cloth(anny_template, tmp_path):
+    """pencil_skirt.101, whose 20 midline anchors another CPU resolved the other way: its stored
+    anchors rebuild cloth whose penetration is the simulator's (the rebuild's own check), while the
+    nearest vertices on this machine may not."""
+    pytest.importorskip("warp")
+    from pathlib import Path
+
+    from models.synth import rebuild_sequence
+
+    path = Path(__file__).resolve().parents[1] / "models/archive/default/pencil_skirt/pencil_skirt.101.npz"
+    rec = rebuild_sequence(path, tmp_path, anny_template, scan_points=2000)  # raises RebuildMismatch if not
+    assert rec["frames_kept"] == len(list((tmp_path / "pencil_skirt" / "test").glob("*.npz"))) == 36
