@@ -327,16 +327,12 @@ def frame_quality(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: n
     particles (the waistband, moved with the body, not simulated) are not held against the body:
     at a 90 degree hip flex the skinned body folds over its own hip crease and over them.
     """
-    from .meshquery import inside_mesh
-
     finite = bool(np.isfinite(pos).all())
     if not finite:
         return {"finite": False, "penetration": 1.0, "body_penetration": 1.0, "floor_penetration": 1.0,
                 "seat_penetration": 1.0, "max_speed": float("inf")}
     samples = np.concatenate([pos, pos[cloth.faces].mean(1)])
-    body = inside_mesh(samples, verts, faces)
-    if pinned is not None:
-        body[pinned] = False
+    body = body_samples_inside(pos, cloth, verts, faces, pinned=pinned)
     floor = samples[:, 2] < FLOOR_Z - 0.001
     seat = np.zeros(len(samples), bool)
     if scene.seat is not None and scene.seat_active is not None and scene.seat_active[frame]:
@@ -496,13 +492,15 @@ def check_rebuilt_cloth(what: str, pos: np.ndarray, cloth: ClothMesh, verts: np.
     return got
 
 
-def body_samples_inside(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def body_samples_inside(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray,
+                        pinned: np.ndarray | None = None) -> np.ndarray:
     """(Nc + T,) bool the quality gate's cloth samples (particles, then triangle midpoints) inside
-    the closed body (V, 3) at any depth; the pinned waistband never counts (:func:`frame_quality`)."""
+    the closed body (V, 3) at any depth; ``pinned`` particles never count (None: the waistband,
+    as the gate has it)."""
     from .meshquery import inside_mesh
 
     body = inside_mesh(np.concatenate([pos, pos[cloth.faces].mean(1)]), verts, faces)
-    body[cloth.waist_ring] = False
+    body[cloth.waist_ring if pinned is None else pinned] = False
     return body
 
 
