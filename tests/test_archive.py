@@ -119,7 +119,7 @@ def test_rebuild_check_refuses_cloth_that_is_not_the_simulated_one():
     pytest.importorskip("warp")
     import trimesh
 
-    from models.synth import RebuildMismatch, check_rebuilt_cloth
+    from models.synth import RebuildMismatch, body_samples_inside, check_rebuilt_cloth
 
     box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     rng = np.random.default_rng(0)
@@ -127,7 +127,6 @@ def test_rebuild_check_refuses_cloth_that_is_not_the_simulated_one():
     pts[::2] *= 2.0  # outside: |x| > 0.5 for most of them
     cloth = SimpleNamespace(faces=np.array([[i, i + 1, i + 2] for i in range(0, 36, 3)], np.int32),
                             waist_ring=np.arange(2))
-    from models.synth import body_samples_inside
     share = float(body_samples_inside(pts, cloth, box.vertices, box.faces).mean())
     assert 0.2 < share < 0.9
     assert check_rebuilt_cloth("t", pts, cloth, box.vertices, box.faces, share) == share
@@ -154,9 +153,9 @@ def test_the_committed_archive_stores_valid_anchors():
 
 @pytest.mark.slow
 def test_a_repaired_sequence_rebuilds_the_simulated_cloth(anny_template, tmp_path):
-    """pencil_skirt.101, whose 20 midline anchors another CPU resolved the other way: its stored
-    anchors rebuild cloth whose penetration is the simulator's (the rebuild's own check), while the
-    nearest vertices on this machine may not."""
+    """pencil_skirt.101, 20 of whose midline anchors an AMD EPYC resolved the other way than the
+    Xeon that simulated it: its stored anchors rebuild, on whatever CPU runs this, cloth whose
+    penetration is the simulator's (the rebuild's own check raises otherwise)."""
     pytest.importorskip("warp")
     from pathlib import Path
 
