@@ -194,7 +194,8 @@ COVERAGE_CANDIDATES = 2048
 #: the garment" and was dropped: of 52 hole vertices of a sitting frame, 42 were uncovered against
 #: every point and 6 against every 4th.  Every point, 276 held-out frames (docs/RESULTS.md): leg
 #: holes 1.35 -> 0.42 %, worst class 2.3 -> 0.8 %, CD 5.899 -> 5.900; the KD-tree build costs ~2.5 ms
-#: more in the generator's thread (3.5 -> 6.3 ms for the floor dress's coverage stage)
+#: more in the generator's thread (3.5 -> 6.3 ms for the floor dress's coverage stage).  Every 2nd
+#: point: 0.81 %, worst class 1.6 %, worst frame 4.3 %: half the build, twice the holes
 COVERAGE_GEN_STRIDE = 1
 
 
