@@ -90,10 +90,11 @@ def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int
 
 def build(generator, posed: "np.ndarray", code_global: np.ndarray, n: int, stats: np.ndarray,
           candidates: int = CANDIDATES, row: int = ROW, seed: int = 0, grid_share: float = 0.0) -> Plan:
-    """A garment's plan from an export module.
+    """A garment's plan from an export module (or the model in training, ``train.plan_sampling``).
 
     Args:
-        generator: :class:`export.graphs.FusedGenerator` (eval mode).
+        generator: :class:`export.graphs.FusedGenerator` (eval mode), or anything with its ``K``,
+            ``part_encoder`` and ``forward_plan`` (:class:`models.networks.Generator`), on any device.
         posed: (R, V, 3) float32 normalised posed vertices of R training frames.
         code_global: (Cg,) float32 the garment's code.
         n: points in the plan; stats: (S, 2) the statistics grid.
@@ -113,14 +114,15 @@ def build(generator, posed: "np.ndarray", code_global: np.ndarray, n: int, stats
     uv = np.tile(per, (K, 1))
     cand_patch = np.repeat(np.arange(K, dtype=np.int64), len(per))
     start = (np.arange(K)[:, None] * len(per) + len(lat) + np.arange(m0)[None]).reshape(-1) if m0 else None
-    q = torch.from_numpy(per)[None].expand(K, -1, -1).contiguous()
-    s = torch.from_numpy(np.asarray(stats, np.float32))
-    cg = torch.from_numpy(np.asarray(code_global, np.float32))[None]
+    dev = next(iter(generator.state_dict().values())).device
+    q = torch.from_numpy(per)[None].expand(K, -1, -1).contiguous().to(dev)
+    s = torch.from_numpy(np.asarray(stats, np.float32)).to(dev)
+    cg = torch.from_numpy(np.asarray(code_global, np.float32))[None].to(dev)
     pos = []
     with torch.no_grad():
         for p in posed:
-            pt = torch.from_numpy(np.asarray(p, np.float32))[None]
+            pt = torch.from_numpy(np.asarray(p, np.float32))[None].to(dev)
             vel = (torch.zeros_like(pt),) if getattr(generator.part_encoder, "motion", False) else ()
-            pts, _ = generator.forward_plan(pt, pt, cg, s, q, torch.arange(K), *vel)
-            pos.append(pts[0].numpy())
+            pts, _ = generator.forward_plan(pt, pt, cg, s, q, torch.arange(K, device=dev), *vel)
+            pos.append(pts[0].float().cpu().numpy())
     return choose(np.stack(pos), uv, cand_patch, n, K, row, seed, start)

@@ -195,6 +195,14 @@ class TrainConfig:
     (drape/coverage.py): those the generated garment leaves uncovered join the loss, as served; 0 = off"""
     generated_points: int = 16384
     """generator points per sample in training (grid size x K)"""
+    plan_sampling: bool = False
+    """train the generator on even sampling plans (drape export --even-sampling's, rebuilt from the
+    model every ``plan_every`` steps) instead of its regular grid: the loss sees the points a plan
+    bundle serves (:meth:`models.networks.Generator.forward_plan`); BatchNorm at its running statistics"""
+    plan_every: int = 400
+    """``plan_sampling``: steps between rebuilding the plans from the model being trained"""
+    plan_grid_share: float = 0.0
+    """``plan_sampling``: the plans' ``--plan-grid-share`` (0: all even)"""
     seed: int = 42
     log_every: int = 10
     """log.csv rows average this many steps (log.jsonl has every step)"""

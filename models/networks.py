@@ -472,12 +472,35 @@ class PatchDecoder(nn.Module):
             mean, std = params[:, off:off + w], params[:, off + w:off + 2 * w]
             off += 2 * w
             x = torch.relu(se(bn(adain(lin(x), mean, std))))
+        return self._output(x)
+
+    def _output(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type in ("cpu", "cuda") and torch.is_autocast_enabled(x.device.type):  # not on "meta"
             # mixed-precision training: the absolute xyz come out of this layer, and bf16 would
             # round them to ~4 mm at 1 m, so the output layer runs in fp32
             with torch.autocast(x.device.type, enabled=False):
                 return torch.tanh(self.out(x.float()))
         return torch.tanh(self.out(x))
+
+    def forward_stats(self, grid: torch.Tensor, query: torch.Tensor, params: torch.Tensor, eps: float = 1e-5):
+        """The decoder at ``query`` (B, Q, 2) with every instance norm's statistics (and the
+        squeeze-excite mean) taken over ``grid`` (B, S, 2), BatchNorm at its running statistics:
+        one patch of :meth:`export.graphs.FusedGenerator.forward_plan`, differentiable (tested equal).
+        params (B, 2 * sum(widths)) -> (B, Q, 6) in [-1, 1]."""
+        xs, xq, off = grid, query, 0
+        for lin, bn, se, w in zip(self.linears, self.bns, self.ses, self.widths):
+            mean, std = params[:, None, off:off + w], params[:, None, off + w:off + 2 * w]
+            off += 2 * w
+            hs, hq = lin(xs), lin(xq)
+            mu = hs.mean(1, keepdim=True)
+            r = torch.rsqrt(((hs - mu) ** 2).mean(1, keepdim=True) + eps)
+            a = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            c = bn.bias - bn.running_mean * a
+            ys = ((hs - mu) * r * std + mean) * a + c
+            yq = ((hq - mu) * r * std + mean) * a + c
+            gate = torch.sigmoid(se.fc2(torch.relu(se.fc1(ys.mean(1)))))[:, None, :]
+            xs, xq = torch.relu(ys * gate), torch.relu(yq * gate)
+        return self._output(xq)
 
 
 class Generator(nn.Module):
@@ -514,15 +537,49 @@ class Generator(nn.Module):
         self.patches = nn.ModuleList([PatchDecoder(gc.widths, gc.se_reduction) for _ in range(gc.num_patches)])
         self.per_part = gc.num_patches // NUM_LEG_PARTS
 
-    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
-        B = posed_verts.shape[0]
+    @property
+    def K(self) -> int:
+        """The number of patches."""
+        return len(self.patches)
+
+    def _params(self, posed_verts, code_global, velocity):
         style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
-        params = self.adain_mlp(style)  # (B, 4, 2 * sum(widths))
+        return self.adain_mlp(style)  # (B, 4, 2 * sum(widths))
+
+    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
+        B = posed_verts.shape[0]
+        params = self._params(posed_verts, code_global, velocity)
         if grid.dim() == 2:
             grid = grid[None].expand(B, -1, -1)
         out = torch.cat([p(grid, params[:, i // self.per_part]) for i, p in enumerate(self.patches)], 1)
+        return out[..., :3], _unit(out[..., 3:])
+
+    def forward_plan(self, cano_verts, posed_verts, code_global, grid, query, query_patch, velocity=None):
+        """The generator on a sampling plan, differentiable (``train.plan_sampling``): the training
+        twin of :meth:`export.graphs.FusedGenerator.forward_plan` (same arguments and output;
+        tested equal), BatchNorm at its running statistics.
+
+        grid: (S, 2) the statistics grid; query: (R, Mq, 2) UV rows; query_patch: (R,) int64 ->
+        points, normals (B, R*Mq, 3), row ``r*Mq + m`` is query[r, m]."""
+        return self.plan_points(self._params(posed_verts, code_global, velocity), grid, query, query_patch)
+
+    def plan_points(self, params, grid, query, query_patch):
+        """:meth:`forward_plan` from the part styles' AdaIN parameters (B, 4, 2 * sum(widths))
+        (``_params``: training computes them for the whole batch, whose BatchNorm statistics they
+        need, and decodes each garment's plan for its own samples)."""
+        B = params.shape[0]
+        R, Mq, _ = query.shape
+        gs = grid[None].expand(B, -1, -1)
+        pieces, order = [], []
+        for k, p in enumerate(self.patches):
+            rows = torch.nonzero(query_patch == k).flatten()
+            if rows.numel():
+                q = query[rows].reshape(1, -1, 2).expand(B, -1, -1)
+                pieces.append(p.forward_stats(gs, q, params[:, k // self.per_part]).reshape(B, len(rows), Mq, 6))
+                order.append(rows)
+        out = torch.cat(pieces, 1)[:, torch.argsort(torch.cat(order))].reshape(B, R * Mq, 6)
         return out[..., :3], _unit(out[..., 3:])
 
 

@@ -187,6 +187,59 @@ def train_mode(model: DrapeModel, cfg: Config) -> None:
                 m.eval()
 
 
+def training_plans(model: DrapeModel, data: Path, tpl, garment_names: list[str], cfg: Config,
+                   device: torch.device, frames: int = 8) -> dict[int, tuple]:
+    """``train.plan_sampling``: each garment's even sampling plan of ``train.generated_points``
+    points, built from the model being trained as ``drape export --even-sampling`` builds it
+    (:func:`export.sampling_plan.build` on ``frames`` of its training frames, seeded), with the
+    statistics grid of the training grid -> {garment index: (query (R, Mq, 2), query_patch (R,),
+    keep (n,)) tensors on ``device``, the statistics grid (S, 2)}."""
+    from drape.normalise import body_frame
+    from drape.sampling import stats_grid
+    from export.sampling_plan import build
+
+    t = cfg.train
+    K = model.generator.K
+    stats = stats_grid(max(1, t.generated_points // K))
+    was = model.training
+    model.eval()
+    plans = {}
+    with torch.no_grad():
+        codes = model.codes(torch.arange(len(garment_names), device=device))[0].float().cpu().numpy()
+    for gi, name in enumerate(garment_names):
+        files = sorted((Path(data) / name / "train").glob("*.npz"))
+        if not files:
+            continue
+        pick = np.random.default_rng(gi).choice(len(files), min(frames, len(files)), replace=False)
+        posed = []
+        for j in sorted(pick):
+            with np.load(files[j], allow_pickle=False) as z:
+                v = z["body_verts"].astype(np.float32)
+            posed.append(body_frame(v, tpl).to_local(v).astype(np.float32))
+        p = build(model.generator, np.stack(posed), codes[gi], t.generated_points, stats,
+                  grid_share=t.plan_grid_share)
+        plans[gi] = tuple(torch.from_numpy(a).to(device) for a in (p.query, p.query_patch, p.keep))
+    model.train(was)
+    return {"plans": plans, "stats": torch.from_numpy(stats).to(device)}
+
+
+def plan_generator_outputs(model: DrapeModel, batch: dict, plans: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """``train.plan_sampling``: the generator's points and normals (B, n, 3) of a batch on its
+    garments' plans (:func:`training_plans`), one generator call per garment in the batch."""
+    garment = batch["garment"]
+    # the part styles of the whole batch at once (their BatchNorm takes the batch's statistics)
+    params = model.generator._params(batch["posed_verts"], model.codes(garment)[0], batch.get("velocity"))
+    pts = [None] * len(garment)
+    nrm = [None] * len(garment)
+    for gi in torch.unique(garment).tolist():
+        rows = torch.nonzero(garment == gi).flatten()
+        q, qp, keep = plans["plans"][gi]
+        p, n = model.generator.plan_points(params[rows], plans["stats"], q, qp)
+        for j, r in enumerate(rows.tolist()):
+            pts[r], nrm[r] = p[j, keep], n[j, keep]
+    return torch.stack(pts), torch.stack(nrm)
+
+
 def make_optimizer(model: DrapeModel, cfg: Config) -> torch.optim.Optimizer:
     """Adam with the reference's groups: deformer 3e-4, generator 5e-4, codes 5e-4 (paper preset).
 
@@ -518,6 +571,9 @@ def train(args: argparse.Namespace) -> int:
 
         rows, cols = grid_shape(len(grid))
         lattice = (cfg.model.generator.num_patches, rows, cols) if rows * cols == len(grid) else None
+    plans = None
+    if t.plan_sampling and model.generator is not None:
+        lattice = None  # the lattice terms (expansion, balance, area weights) need the regular grid
     test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames,
                                       cfg.model.motion) if t.eval_every and rank == 0 \
         else (None, [])
@@ -579,9 +635,14 @@ def train(args: argparse.Namespace) -> int:
             idx = batch["point_idx"]
             if "cand_idx" in batch:  # the coverage candidates are decoded with the other body points
                 idx = torch.cat([idx, batch["cand_idx"]], 1)
+            if t.plan_sampling and model.generator is not None and (plans is None or step % t.plan_every == 0):
+                plans = training_plans(model, Path(args.data), tpl, garment_names, cfg, device)
+                train_mode(model, cfg)
             with autocast(cfg, device):
                 out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
-                           idx, grid if model.generator is not None else None, batch.get("velocity"))
+                           idx, grid if model.generator is not None and plans is None else None, batch.get("velocity"))
+                if plans is not None:
+                    out_["gen_points"], out_["gen_normals"] = plan_generator_outputs(model, batch, plans)
             out_ = {k: v.float() for k, v in out_.items()}  # losses (nearest neighbours, sums) in fp32
             if "cand_idx" in batch:
                 out_ = apply_coverage(out_, batch["point_idx"].shape[1])

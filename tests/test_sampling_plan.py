@@ -48,6 +48,45 @@ def test_plan_graph_on_the_tiled_grid_is_the_generator():
         assert float((a[:, :3] - b).abs().max()) < 1e-6
 
 
+def test_the_training_plan_forward_is_the_exported_one_and_learns():
+    """models.networks.Generator.forward_plan (train.plan_sampling) gives FusedGenerator.forward_plan's
+    points and normals on a plan with rows of mixed patches in any order (the patch decoders'
+    BatchNorm reads its running statistics, in train mode too), and its gradient reaches every
+    patch it decodes and no other."""
+    import torch
+
+    gen, fg, tpl, cfg = _generator()
+    B, K = 2, fg.K
+    posed = torch.randn(B, tpl.num_verts, 3) * 0.3
+    code = torch.randn(B, cfg.codes.global_dim)
+    stats = torch.from_numpy(unit_grid(24))
+    q = torch.rand(5, 9, 2) * 2 - 1
+    qp = torch.tensor([3, 0, 3, K - 1, 1])
+    with torch.no_grad():
+        ref_p, ref_n = fg.forward_plan(posed, posed, code, stats, q, qp)
+    gen.eval()
+    p, n = gen.forward_plan(posed, posed, code, stats, q, qp)
+    assert p.shape == ref_p.shape == (B, 45, 3)
+    assert float((p - ref_p).abs().max()) < 1e-5 and float((n - ref_n).abs().max()) < 1e-4
+    # train mode: the part encoder's BatchNorm takes batch statistics, the patches' do not
+    gen.train()
+    for d in gen.patches:
+        d.train(False)
+    gen.part_encoder.eval()
+    p2, _ = gen.forward_plan(posed, posed, code, stats, q, qp)
+    assert float((p2 - ref_p).abs().max()) < 1e-5
+    gen.train()
+    for bn in (b for d in gen.patches for b in d.bns):
+        bn.train()
+    before = [b.running_mean.clone() for d in gen.patches for b in d.bns]
+    p, _ = gen.forward_plan(posed, posed, code, stats, q, qp)
+    assert all(torch.equal(a, b.running_mean) for a, b in zip(before, (b for d in gen.patches for b in d.bns)))
+    p.sum().backward()
+    for k in range(K):
+        g = gen.patches[k].linears[0].weight.grad
+        assert (g is not None and float(g.abs().sum()) > 0) == (k in qp.tolist()), k
+
+
 def test_stats_grid_has_the_moments_of_the_training_grid():
     """A 16 x 32 midpoint lattice on the unit grid's extended square has its per-axis variance within
     0.5 %, where a 16 x 32 unit grid is 4-6 % off."""

@@ -181,6 +181,38 @@ def test_subsampled_points_and_full_generator_output(data):
     assert out["gen_points"].shape == (2, 8 * 16, 3)  # every generated point reaches the loss
 
 
+def test_plan_sampling_trains_the_generator_on_its_plans(data, tmp_path):
+    """train.plan_sampling: each garment's plan has train.generated_points points, the batch's
+    generated points come from its garments' plans (those points exactly), and a CLI run with the
+    plans rebuilt mid-run trains and logs finite losses."""
+    cfg = preset("smoke")
+    cfg.train.generated_points = 128
+    ds = FrameDataset(data, "train", variant="hybrid", gt_points=300, body_points=200)
+    model = train_mod.build_model(cfg, ds.tpl, ds.garments, "hybrid")
+    names = [g.name for g in ds.garments]
+    plans = train_mod.training_plans(model, data, ds.tpl, names, cfg, torch.device("cpu"), frames=2)
+    assert set(plans["plans"]) == set(range(len(names)))
+    for q, qp, keep in plans["plans"].values():
+        assert len(keep) == 128 and q.shape[0] == len(qp) and int(keep.max()) < q.shape[0] * q.shape[1]
+    batch = collate([ds[0], ds[len(ds) - 1]])
+    pts, nrm = train_mod.plan_generator_outputs(model, batch, plans)
+    assert pts.shape == nrm.shape == (2, 128, 3)
+    model.eval()
+    with torch.no_grad():  # sample 0's points are its garment's plan decoded for it alone
+        gi = int(batch["garment"][0])
+        q, qp, keep = plans["plans"][gi]
+        one, _ = model.generator.forward_plan(batch["cano_verts"][:1], batch["posed_verts"][:1],
+                                              model.codes(batch["garment"][:1])[0], plans["stats"], q, qp)
+        again, _ = train_mod.plan_generator_outputs(model, batch, plans)
+    assert float((one[0, keep] - again[0]).abs().max()) < 1e-5
+    run = tmp_path / "plan"
+    assert train_cli(data, run, "--steps", "3", "--set", "train.plan_sampling=True", "--set", "train.plan_every=2",
+                     "--set", "train.generated_points=128") == 0
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3]
+    assert all(np.isfinite(r["loss"]) for r in rows if r["kind"] == "train")
+
+
 def test_bf16_autocast_step_is_finite(data):
     cfg = preset("smoke")
     cfg.train.autocast = "bf16"
