@@ -344,24 +344,17 @@ def write_plans(fg, data, tpl, garments: list[dict], code_global: np.ndarray, st
                 frames: int, grid_share: float, log) -> dict:
     """``plans.npz`` in ``stage``: each generated garment's plan (:func:`export.sampling_plan.build`)
     on ``frames`` of its training frames (seeded); returns the manifest entry."""
-    from drape.normalise import body_frame
     from drape.sampling import PLANS_FILE, save
 
-    from .sampling_plan import CANDIDATES, ROW, build
+    from .sampling_plan import CANDIDATES, ROW, build, training_poses
 
     plans, counts = {}, {}
     for i, g in enumerate(garments):
         n = int(g["num_generated"])
-        files = sorted((Path(data) / g["name"] / "train").glob("*.npz"))
-        if not n or not files:
+        posed = training_poses(data, g["name"], tpl, frames, seed=i) if n else None
+        if posed is None:
             continue
-        pick = np.random.default_rng(i).choice(len(files), min(frames, len(files)), replace=False)
-        posed = []
-        for j in sorted(pick):
-            with np.load(files[j], allow_pickle=False) as z:
-                v = z["body_verts"].astype(np.float32)
-            posed.append(body_frame(v, tpl).to_local(v).astype(np.float32))
-        plans[g["name"]] = p = build(fg, np.stack(posed), code_global[i], n, stats, grid_share=grid_share)
+        plans[g["name"]] = p = build(fg, posed, code_global[i], n, stats, grid_share=grid_share)
         counts[g["name"]] = np.bincount(p.patch, minlength=fg.K).tolist()
         log(f"plan {g['name']}: {n} points in {len(p.query)} rows of {p.query.shape[1]}, per patch {counts[g['name']]}")
     save(stage / PLANS_FILE, plans)

@@ -88,6 +88,25 @@ def choose(positions: np.ndarray, uv: np.ndarray, cand_patch: np.ndarray, n: int
     return pack(uv[idx], cand_patch[idx], K, row)
 
 
+def training_poses(data, garment: str, tpl, frames: int, seed: int) -> "np.ndarray | None":
+    """(R, V, 3) float32 the normalised posed vertices of ``frames`` of a garment's training frames
+    (drawn with ``seed``), the poses a plan is chosen on; None when the garment has none."""
+    from pathlib import Path
+
+    from drape.normalise import body_frame
+
+    files = sorted((Path(data) / garment / "train").glob("*.npz"))
+    if not files:
+        return None
+    pick = np.random.default_rng(seed).choice(len(files), min(frames, len(files)), replace=False)
+    posed = []
+    for j in sorted(pick):
+        with np.load(files[j], allow_pickle=False) as z:
+            v = z["body_verts"].astype(np.float32)
+        posed.append(body_frame(v, tpl).to_local(v).astype(np.float32))
+    return np.stack(posed)
+
+
 def build(generator, posed: "np.ndarray", code_global: np.ndarray, n: int, stats: np.ndarray,
           candidates: int = CANDIDATES, row: int = ROW, seed: int = 0, grid_share: float = 0.0) -> Plan:
     """A garment's plan from an export module (or the model in training, ``train.plan_sampling``).

@@ -194,9 +194,8 @@ def training_plans(model: DrapeModel, data: Path, tpl, garment_names: list[str],
     (:func:`export.sampling_plan.build` on ``frames`` of its training frames, seeded), with the
     statistics grid of the training grid -> {garment index: (query (R, Mq, 2), query_patch (R,),
     keep (n,)) tensors on ``device``, the statistics grid (S, 2)}."""
-    from drape.normalise import body_frame
     from drape.sampling import stats_grid
-    from export.sampling_plan import build
+    from export.sampling_plan import build, training_poses
 
     t = cfg.train
     K = model.generator.K
@@ -207,17 +206,10 @@ def training_plans(model: DrapeModel, data: Path, tpl, garment_names: list[str],
     with torch.no_grad():
         codes = model.codes(torch.arange(len(garment_names), device=device))[0].float().cpu().numpy()
     for gi, name in enumerate(garment_names):
-        files = sorted((Path(data) / name / "train").glob("*.npz"))
-        if not files:
+        posed = training_poses(data, name, tpl, frames, seed=gi)
+        if posed is None:
             continue
-        pick = np.random.default_rng(gi).choice(len(files), min(frames, len(files)), replace=False)
-        posed = []
-        for j in sorted(pick):
-            with np.load(files[j], allow_pickle=False) as z:
-                v = z["body_verts"].astype(np.float32)
-            posed.append(body_frame(v, tpl).to_local(v).astype(np.float32))
-        p = build(model.generator, np.stack(posed), codes[gi], t.generated_points, stats,
-                  grid_share=t.plan_grid_share)
+        p = build(model.generator, posed, codes[gi], t.generated_points, stats, grid_share=t.plan_grid_share)
         plans[gi] = tuple(torch.from_numpy(a).to(device) for a in (p.query, p.query_patch, p.keep))
     model.train(was)
     return {"plans": plans, "stats": torch.from_numpy(stats).to(device)}
