@@ -133,7 +133,7 @@ def build(generator, posed: "np.ndarray", code_global: np.ndarray, n: int, stats
     uv = np.tile(per, (K, 1))
     cand_patch = np.repeat(np.arange(K, dtype=np.int64), len(per))
     start = (np.arange(K)[:, None] * len(per) + len(lat) + np.arange(m0)[None]).reshape(-1) if m0 else None
-    dev = next(iter(generator.state_dict().values())).device
+    dev = next(generator.parameters(), next(generator.buffers(), torch.zeros(0))).device
     q = torch.from_numpy(per)[None].expand(K, -1, -1).contiguous().to(dev)
     s = torch.from_numpy(np.asarray(stats, np.float32)).to(dev)
     cg = torch.from_numpy(np.asarray(code_global, np.float32))[None].to(dev)

@@ -56,12 +56,15 @@ def cloth_anchors(cloth, rest: np.ndarray) -> np.ndarray:
 
 
 def tied_anchors(cloth_verts: np.ndarray, rest: np.ndarray, tie: float = ANCHOR_TIE, k: int = 4):
-    """Particles whose nearest rest vertex is not clear: (T,) int64 particle ids and their
-    candidates, a list of (c,) int64 rest vertices within ``tie`` of the nearest (nearest first)."""
+    """Particles whose nearest rest vertex is not clear: (T,) int64 particle ids, their candidates
+    (a list of (c,) int64 rest vertices within ``tie`` of the nearest, nearest first), and (Nc,)
+    int64 every particle's nearest rest vertex from the same query (:func:`cloth_anchors`' where
+    it is clear; where tied, the k-nearest query may return the other twin)."""
     d, i = cKDTree(rest).query(cloth_verts, k=min(k, len(rest)))
     d, i = d.reshape(len(cloth_verts), -1), i.reshape(len(cloth_verts), -1)
     tied = np.flatnonzero(d[:, 1] - d[:, 0] < tie) if d.shape[1] > 1 else np.zeros(0, np.int64)
-    return tied.astype(np.int64), [i[p][d[p] - d[p, 0] < tie].astype(np.int64) for p in tied]
+    return (tied.astype(np.int64), [i[p][d[p] - d[p, 0] < tie].astype(np.int64) for p in tied],
+            i[:, 0].astype(np.int64))
 
 
 def cloth_edges(faces: np.ndarray) -> np.ndarray:
@@ -84,8 +87,7 @@ def recover_anchors(cloth, rest: np.ndarray, offsets: np.ndarray, verts: np.ndar
         rest: (V, 3) the rest body.  offsets: (F, Nc, 3) the archived offsets of F frames;
         verts: (F, V, 3) and vtransf: (F, V, 3, 3) the posed body of those frames.
     """
-    anchors = cloth_anchors(cloth, rest)
-    tied, cands = tied_anchors(cloth.verts, rest, tie)
+    tied, cands, anchors = tied_anchors(cloth.verts, rest, tie)
     if not len(tied):
         return anchors
     edges = cloth_edges(cloth.faces)

@@ -403,8 +403,6 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
     and the scene (``floor_z``, ``seat`` (7,), ``seat_active``) plus the motion class (``motion``).
     Resumable: a sequence whose record exists in ``out`` is skipped.
     """
-    from .body import pose_bodies
-
     rec = read_archive(path)
     m = rec["meta"]
     g = Garment(**m["garment"])
@@ -422,9 +420,8 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
     shape = np.array([phen[k] for k in sorted(phen)], np.float32)
     seat = np.asarray(m["seat"] if m["seat"] is not None else np.zeros(7), np.float32)
     if len(frames):
-        body = pose_bodies(rec["P"], {k: np.full(len(frames), v, np.float32) for k, v in phen.items()})
+        body, cloth = archived_body_and_cloth(rec, template)
         rest = body.rest[0]
-        cloth = build_sim_cloth(g, rest, template, SimParams(**m["sim"]))
         top = tight_top_offsets(rest, template, cloth.waist_z, seed=s)
         anchors = rec["anchors"] if rec["anchors"] is not None else archived_anchors(rec, body, cloth, template)
         if len(anchors) != len(cloth.verts):
@@ -460,6 +457,16 @@ def rebuild_sequence(path: Path, out: Path, template: BodyTemplate, scan_points:
     marker.parent.mkdir(parents=True, exist_ok=True)
     marker.write_text(json.dumps(record))
     return record
+
+
+def archived_body_and_cloth(rec: dict, template: BodyTemplate):
+    """An archived sequence's posed Anny (``pose_bodies``, its phenotype on every kept frame) and its
+    garment's rest tube on that body (:func:`build_sim_cloth`, the archived simulator settings)."""
+    from .body import pose_bodies
+
+    m = rec["meta"]
+    body = pose_bodies(rec["P"], {k: np.full(len(rec["frames"]), v, np.float32) for k, v in m["phenotype"].items()})
+    return body, build_sim_cloth(Garment(**m["garment"]), body.rest[0], template, SimParams(**m["sim"]))
 
 
 def archived_anchors(rec: dict, body, cloth: ClothMesh, template: BodyTemplate, frames: int = 10) -> np.ndarray:
@@ -507,8 +514,6 @@ def body_samples_inside(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, fa
 def upgrade_archive(archive: Path, template: BodyTemplate, log=print) -> int:
     """Write the anchors into every format-1 sequence of ``archive`` (format 2, in place, atomic),
     recovered from the sequence's own offsets; returns how many were upgraded."""
-    from .body import pose_bodies
-
     done = 0
     for path in sequences(archive):
         rec = read_archive(path)
@@ -516,10 +521,8 @@ def upgrade_archive(archive: Path, template: BodyTemplate, log=print) -> int:
             continue
         m = rec["meta"]
         frames = rec["frames"]
-        g = Garment(**m["garment"])
         if len(frames):
-            body = pose_bodies(rec["P"], {k: np.full(len(frames), v, np.float32) for k, v in m["phenotype"].items()})
-            cloth = build_sim_cloth(g, body.rest[0], template, SimParams(**m["sim"]))
+            body, cloth = archived_body_and_cloth(rec, template)
             anchors = archived_anchors(rec, body, cloth, template)
             nearest = cloth_anchors(cloth, body.rest[0])
         else:

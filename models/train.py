@@ -193,7 +193,8 @@ def training_plans(model: DrapeModel, data: Path, tpl, garment_names: list[str],
     points, built from the model being trained as ``drape export --even-sampling`` builds it
     (:func:`export.sampling_plan.build` on ``frames`` of its training frames, seeded), with the
     statistics grid of the training grid -> {garment index: (query (R, Mq, 2), query_patch (R,),
-    keep (n,)) tensors on ``device``, the statistics grid (S, 2)}."""
+    keep (n,)) tensors on ``device``, the statistics grid (S, 2)}.  The model is decoded in eval
+    mode and left as :func:`train_mode` has it when it was training."""
     from drape.sampling import stats_grid
     from export.sampling_plan import build, training_poses
 
@@ -211,7 +212,8 @@ def training_plans(model: DrapeModel, data: Path, tpl, garment_names: list[str],
             continue
         p = build(model.generator, posed, codes[gi], t.generated_points, stats, grid_share=t.plan_grid_share)
         plans[gi] = tuple(torch.from_numpy(a).to(device) for a in (p.query, p.query_patch, p.keep))
-    model.train(was)
+    if was:
+        train_mode(model, cfg)
     return {"plans": plans, "stats": torch.from_numpy(stats).to(device)}
 
 
@@ -227,8 +229,9 @@ def plan_generator_outputs(model: DrapeModel, batch: dict, plans: dict) -> tuple
         rows = torch.nonzero(garment == gi).flatten()
         q, qp, keep = plans["plans"][gi]
         p, n = model.generator.plan_points(params[rows], plans["stats"], q, qp)
+        p, n = p[:, keep], n[:, keep]
         for j, r in enumerate(rows.tolist()):
-            pts[r], nrm[r] = p[j, keep], n[j, keep]
+            pts[r], nrm[r] = p[j], n[j]
     return torch.stack(pts), torch.stack(nrm)
 
 
@@ -629,7 +632,6 @@ def train(args: argparse.Namespace) -> int:
                 idx = torch.cat([idx, batch["cand_idx"]], 1)
             if t.plan_sampling and model.generator is not None and (plans is None or step % t.plan_every == 0):
                 plans = training_plans(model, Path(args.data), tpl, garment_names, cfg, device)
-                train_mode(model, cfg)
             with autocast(cfg, device):
                 out_ = net(batch["cano_verts"], batch["posed_verts"], batch["vtransf"], batch["garment"],
                            idx, grid if model.generator is not None and plans is None else None, batch.get("velocity"))

@@ -54,11 +54,15 @@ def _frames(rest, cloth, n=4):
 
 def test_mirror_twins_are_found_as_ties():
     rest, cloth = _scene()
-    tied, cands = tied_anchors(cloth.verts, rest)
+    tied, cands, nearest = tied_anchors(cloth.verts, rest)
     # the particles at multiples of 45 degrees on every ring; no other particle is tied
     ang = np.degrees(np.arctan2(cloth.verts[tied, 1], cloth.verts[tied, 0])) % 360
     assert len(tied) == C_BODY * RINGS and set(np.round(ang).astype(int)) == set(range(0, 360, 45))
     assert all(len(c) == 2 for c in cands)
+    # the nearest vertex, from the same query: the KD tree's own where clear, one of the twins where tied
+    untied = np.setdiff1d(np.arange(len(cloth.verts)), tied)
+    np.testing.assert_array_equal(nearest[untied], cloth_anchors(cloth, rest)[untied])
+    assert all(nearest[p] in c for p, c in zip(tied, cands))
     assert len(cloth_edges(cloth.faces)) == RINGS * C_CLOTH + 2 * (RINGS - 1) * C_CLOTH  # rings, columns, diagonals
 
 
@@ -68,7 +72,7 @@ def test_recover_anchors_finds_the_twin_another_machine_chose():
     recovered anchors."""
     rest, cloth = _scene()
     verts, vts, pos = _frames(rest, cloth)
-    tied, cands = tied_anchors(cloth.verts, rest)
+    tied, cands, nearest = tied_anchors(cloth.verts, rest)
     theirs = cloth_anchors(cloth, rest)
     for p, c in zip(tied, cands):
         theirs[p] = c[c != theirs[p]][0]
