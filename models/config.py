@@ -150,6 +150,11 @@ class LossConfig:
     w_balance: float = 0.0
     """generator: patch balance (the variance of the log patch areas across a sample's patches,
     ``models.losses.balance_loss``): equal areas are equal densities; 0 = off (the reference has none)"""
+    w_spacing: float = 0.0
+    """generator: repulsion of crowded generated points (``models.losses.spacing_loss``: each point
+    nearer its nearest generated neighbour than the sample's mean spacing, squared shortfall
+    relative to that mean), over all patches -- the only term that sees patches crowding one
+    another; 0 = off (the reference has none)"""
     area_weighted: bool = False
     """generator: weight each generated point's prediction -> scan term by the lattice area it stands
     for (``models.losses.lattice_point_weights``), as if the garment were sampled evenly over its

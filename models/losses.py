@@ -201,6 +201,74 @@ def balance_loss_reference(gen_points, patches, rows, cols):
     return total / B
 
 
+def spacing_loss(gen_points: torch.Tensor, chunk: int = 4096, method: str = "auto") -> torch.Tensor:
+    """Repulsion of crowded generated points (:attr:`models.config.LossConfig.w_spacing`).
+
+    Each point's nearest other generated point of its sample, over all patches (found without
+    gradient, :func:`_self_nearest`); its distance d_i counts against the sample's mean
+    nearest-neighbour distance m (detached):
+
+        loss = mean_b mean_i relu(1 - d_i / m_b)^2
+
+    A point nearer its neighbour than the sample's mean spacing is pushed away from it; the points
+    of an even garment cost nothing, and the term does not depend on the garment's scale.  It is
+    the lower tail of the spacing CV that ``drape eval --bundle`` reports
+    (:func:`drape.metrics.spacing_cv`), where crowding is what the Chamfer loss rewards.
+
+    Args:
+        gen_points: (B, N, 3) generated points, N >= 2.
+        method: nearest-neighbour search, as :func:`_self_nearest`.
+    Returns:
+        () tensor.
+    """
+    nn = _self_nearest(gen_points, chunk, method)
+    d = ((gen_points - batch_gather(gen_points, nn)) ** 2).sum(-1).add(1e-12).sqrt()  # (B, N)
+    m = d.detach().mean(1, keepdim=True).clamp_min(1e-9)
+    return (torch.relu(1.0 - d / m) ** 2).mean()
+
+
+def _self_nearest(points: torch.Tensor, chunk: int = 4096, method: str = "auto") -> torch.Tensor:
+    """(B, N) int64 index of each point's nearest OTHER point of its sample: a KD-tree
+    (``"kdtree"``, the ``"auto"`` choice on CPU) or chunked cdist with the diagonal masked
+    (``"cdist"``, elsewhere)."""
+    pts = points.detach()
+    if method == "auto":
+        method = "kdtree" if pts.device.type == "cpu" else "cdist"
+    if method == "kdtree":
+        import numpy as np
+        from scipy.spatial import cKDTree
+
+        arr = pts.float().numpy()
+        out = np.empty(arr.shape[:2], np.int64)
+        own = np.arange(arr.shape[1])
+        for b in range(len(arr)):
+            _, j = cKDTree(arr[b]).query(arr[b], k=2)
+            # a point with a duplicate may come second to it: take whichever of the two is not itself
+            out[b] = np.where(j[:, 1] == own, j[:, 0], j[:, 1])
+        return torch.from_numpy(out)
+    n = pts.shape[1]
+    out = torch.empty(pts.shape[:2], dtype=torch.long, device=pts.device)
+    for s in range(0, n, chunk):
+        dist = torch.cdist(pts[:, s:s + chunk], pts)
+        r = torch.arange(s, min(n, s + chunk), device=pts.device)
+        dist[:, r - s, r] = float("inf")
+        out[:, s:s + chunk] = dist.argmin(2)
+    return out
+
+
+def spacing_loss_reference(gen_points: torch.Tensor) -> torch.Tensor:
+    """Loop twin of :func:`spacing_loss`: a full distance matrix per sample, the diagonal excluded."""
+    total = gen_points.new_zeros(())
+    for b in range(gen_points.shape[0]):
+        p = gen_points[b]
+        d2 = ((p[:, None] - p[None]) ** 2).sum(-1)
+        d2 = d2 + torch.diag(torch.full((len(p),), float("inf"), dtype=p.dtype))
+        d = (d2.min(1).values + 1e-12).sqrt()
+        m = d.detach().mean().clamp_min(1e-9)
+        total = total + (torch.relu(1.0 - d / m) ** 2).mean()
+    return total / gen_points.shape[0]
+
+
 def normal_weight(cfg: LossConfig, progress: float) -> float:
     """Weight of the normal term at ``progress`` (fraction of the total steps done): ``w_nml`` from
     ``nml_start`` on, ``w_nml * nml_pre_factor`` before (the reference switches it on late)."""
@@ -293,6 +361,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         terms["expansion"] = expansion_loss(out["gen_points"], *lattice, factor=cfg.expansion_factor)
     if "gen_points" in out and cfg.w_balance > 0 and lattice is not None:
         terms["balance"] = balance_loss(out["gen_points"], *lattice)
+    if "gen_points" in out and cfg.w_spacing > 0:
+        terms["spacing"] = spacing_loss(out["gen_points"], cfg.nn_chunk)
     nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
@@ -300,6 +370,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         loss = loss + cfg.w_expansion * terms["expansion"]
     if "balance" in terms:
         loss = loss + cfg.w_balance * terms["balance"]
+    if "spacing" in terms:
+        loss = loss + cfg.w_spacing * terms["spacing"]
     logs = {k: float(v.detach()) for k, v in terms.items()}
     logs["loss"] = float(loss.detach())
     if "coverage_kept" in out:

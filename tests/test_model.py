@@ -10,7 +10,8 @@ from drape.template import LEG_PARTS, PART, UNCLOTHED_PARTS, mirror_part_ids
 from models.config import from_dict, preset, to_dict
 from models.data import FrameDataset, collate, flip_sample, normalise, read_frame
 from models.losses import (balance_loss, balance_loss_reference, chamfer_terms, collision_loss, expansion_loss,
-                           expansion_loss_reference, patch_areas, total_loss)
+                           expansion_loss_reference, patch_areas, spacing_loss, spacing_loss_reference, total_loss,
+                           _self_nearest)
 from models.networks import (
     DrapeModel,
     adain,
@@ -263,6 +264,37 @@ def test_balance_loss_matches_the_cell_loop_and_evens_patch_areas():
     assert uneven.grad[0, 15, 0] < 0 and uneven.grad[0, 35, 0] > 0
 
 
+def test_spacing_loss_matches_the_matrix_twin_and_pushes_crowded_points_apart():
+    """The repulsion term equals its full-matrix twin on both neighbour searches (KD-tree and the
+    masked cdist the GPU takes), with gradients; an even lattice costs nothing; a duplicate is found
+    as its twin's neighbour; descending pushes a crowded pair apart."""
+    g = torch.randn(3, 200, 3, dtype=torch.float64)
+    ref_in = g.clone().requires_grad_(True)
+    ref = spacing_loss_reference(ref_in)
+    ref.backward()
+    for method in ("kdtree", "cdist"):
+        x = g.clone().requires_grad_(True)
+        loss = spacing_loss(x, chunk=64, method=method)
+        torch.testing.assert_close(loss, ref)
+        loss.backward()
+        torch.testing.assert_close(x.grad, ref_in.grad)
+    dup = g.clone()
+    dup[1, 7] = dup[1, 8]  # an exact duplicate: each is the other's neighbour, on both searches
+    for method in ("kdtree", "cdist"):
+        nn = _self_nearest(dup, chunk=64, method=method)
+        assert int(nn[1, 7]) == 8 and int(nn[1, 8]) == 7
+    torch.testing.assert_close(spacing_loss(dup), spacing_loss_reference(dup))
+    r, c = torch.meshgrid(torch.arange(6.0), torch.arange(6.0), indexing="ij")
+    even = torch.stack([r, c, torch.zeros_like(r)], -1).reshape(1, 36, 3) * 0.01
+    assert float(spacing_loss(even)) == 0.0
+    crowded = even.clone()
+    crowded[0, 14] = crowded[0, 15] + torch.tensor([-0.002, 0.0, 0.0])  # 2 mm from its neighbour
+    crowded.requires_grad_(True)
+    loss = spacing_loss(crowded)
+    assert float(loss) > 0
+    loss.backward()
+    assert crowded.grad[0, 14, 0] > 0 and crowded.grad[0, 15, 0] < 0  # descending moves them apart
+
 def test_patch_areas_equal_the_numpy_twin():
     """The training term's areas (torch) and the evaluation's (drape.metrics.lattice_areas) agree."""
     from drape.metrics import lattice_areas
@@ -281,10 +313,12 @@ def test_total_loss_terms(tpl, tables, data):
     cfg = preset("smoke").loss
     cfg.w_expansion = 10.0
     cfg.w_balance = 1.0
+    cfg.w_spacing = 1.0
     loss, logs = total_loss(out, batch, cfg, progress=0.0, lattice=(model.generator.num_patches if hasattr(
         model.generator, "num_patches") else len(model.generator.patches), 4, 4))
     assert torch.isfinite(loss)
-    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion", "balance"}
+    assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion", "balance",
+                         "spacing"}
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
