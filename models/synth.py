@@ -331,8 +331,8 @@ def frame_quality(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: n
     if not finite:
         return {"finite": False, "penetration": 1.0, "body_penetration": 1.0, "floor_penetration": 1.0,
                 "seat_penetration": 1.0, "max_speed": float("inf")}
-    samples = np.concatenate([pos, pos[cloth.faces].mean(1)])
-    body = body_samples_inside(pos, cloth, verts, faces, pinned=pinned)
+    samples = cloth_samples(pos, cloth)
+    body = body_samples_inside(pos, cloth, verts, faces, pinned=pinned, samples=samples)
     floor = samples[:, 2] < FLOOR_Z - 0.001
     seat = np.zeros(len(samples), bool)
     if scene.seat is not None and scene.seat_active is not None and scene.seat_active[frame]:
@@ -499,14 +499,19 @@ def check_rebuilt_cloth(what: str, pos: np.ndarray, cloth: ClothMesh, verts: np.
     return got
 
 
+def cloth_samples(pos: np.ndarray, cloth: ClothMesh) -> np.ndarray:
+    """(Nc + T, 3) the quality gate's cloth samples: the particles (Nc, 3), then the triangle midpoints."""
+    return np.concatenate([pos, pos[cloth.faces].mean(1)])
+
+
 def body_samples_inside(pos: np.ndarray, cloth: ClothMesh, verts: np.ndarray, faces: np.ndarray,
-                        pinned: np.ndarray | None = None) -> np.ndarray:
-    """(Nc + T,) bool the quality gate's cloth samples (particles, then triangle midpoints) inside
-    the closed body (V, 3) at any depth; ``pinned`` particles never count (None: the waistband,
-    as the gate has it)."""
+                        pinned: np.ndarray | None = None, samples: np.ndarray | None = None) -> np.ndarray:
+    """(Nc + T,) bool the quality gate's cloth samples (:func:`cloth_samples`, or ``samples`` when
+    the caller has them) inside the closed body (V, 3) at any depth; ``pinned`` particles never
+    count (None: the waistband, as the gate has it)."""
     from .meshquery import inside_mesh
 
-    body = inside_mesh(np.concatenate([pos, pos[cloth.faces].mean(1)]), verts, faces)
+    body = inside_mesh(cloth_samples(pos, cloth) if samples is None else samples, verts, faces)
     body[cloth.waist_ring if pinned is None else pinned] = False
     return body
 

@@ -861,13 +861,15 @@ class Engine:
         :data:`COVERAGE_CANDIDATES` candidates) that the served generated points (every
         :data:`COVERAGE_GEN_STRIDE`-th of ``gen_pts`` (G, 3) + normals) do not cover
         (:func:`drape.coverage.uncovered`, on the naked posed body (V, 3))."""
-        rows = np.arange(len(gen_pts)) if s.gen_rows is None else s.gen_rows
-        rows = rows[::COVERAGE_GEN_STRIDE]
+        if s.gen_rows is None:  # every served generated point (a view: no copy)
+            pts, nml = gen_pts[::COVERAGE_GEN_STRIDE], gen_nml[::COVERAGE_GEN_STRIDE]
+        else:
+            rows = s.gen_rows[::COVERAGE_GEN_STRIDE]
+            pts, nml = np.take(gen_pts, rows, axis=0), np.take(gen_nml, rows, axis=0)
         cand = self._candidates(g, s, COVERAGE_CANDIDATES)
         # one thread: the other core is decoding by now, and scipy starts new threads for every
         # query with workers > 1 (no faster here: 2.07 vs 2.06 ms alone)
-        return cand[uncovered(self.tpl.points_on(posed, ids=cand), np.take(gen_pts, rows, axis=0),
-                              np.take(gen_nml, rows, axis=0), workers=1)]
+        return cand[uncovered(self.tpl.points_on(posed, ids=cand), pts, nml, workers=1)]
 
     def _candidates(self, g: Garment, s: ServedSet, limit: int | None = None) -> np.ndarray:
         """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached):
