@@ -155,6 +155,12 @@ class LossConfig:
     nearer its nearest generated neighbour than the sample's mean spacing, squared shortfall
     relative to that mean), over all patches -- the only term that sees patches crowding one
     another; 0 = off (the reference has none)"""
+    w_far: float = 0.0
+    """generator: a Euclidean hinge on generated points farther than ``far_margin`` from the scan
+    (``models.losses.far_loss``, m^2 like the chamfer terms); the prediction-to-scan term is
+    point-to-plane, so without it a point pushed past the hem costs little; 0 = off (the reference
+    has none)"""
+    far_margin: float = 0.015
     area_weighted: bool = False
     """generator: weight each generated point's prediction -> scan term by the lattice area it stands
     for (``models.losses.lattice_point_weights``), as if the garment were sampled evenly over its

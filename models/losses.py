@@ -269,6 +269,34 @@ def spacing_loss_reference(gen_points: torch.Tensor) -> torch.Tensor:
     return total / gen_points.shape[0]
 
 
+def far_loss(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015, chunk: int = 4096) -> torch.Tensor:
+    """Generated points farther than ``margin`` from every scan point
+    (:attr:`models.config.LossConfig.w_far`): mean_b mean_i relu(|p_i - x_NN(i)| - margin)^2.
+
+    The prediction-to-scan term is point-to-plane: a point pushed along the garment past its hem
+    pays only its offset across the hem's tangent plane.  This Euclidean hinge holds such points
+    (the repulsion of :func:`spacing_loss` pushes the crowded ones outwards) within ``margin`` of the
+    scan, and costs nothing closer in (the scan's own spacing is ~1 cm).
+
+    Args:
+        gen_points: (B, N, 3) generated points; scan: (B, M, 3) scan points.
+    Returns:
+        () tensor (m^2).
+    """
+    nn = nearest_one_way(gen_points, scan, chunk=chunk)
+    d = ((gen_points - batch_gather(scan, nn)) ** 2).sum(-1).add(1e-12).sqrt()
+    return (torch.relu(d - margin) ** 2).mean()
+
+
+def far_loss_reference(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015) -> torch.Tensor:
+    """Loop twin of :func:`far_loss`: a full distance matrix per sample."""
+    total = gen_points.new_zeros(())
+    for b in range(gen_points.shape[0]):
+        d = ((gen_points[b][:, None] - scan[b][None]) ** 2).sum(-1).min(1).values.add(1e-12).sqrt()
+        total = total + (torch.relu(d - margin) ** 2).mean()
+    return total / gen_points.shape[0]
+
+
 def normal_weight(cfg: LossConfig, progress: float) -> float:
     """Weight of the normal term at ``progress`` (fraction of the total steps done): ``w_nml`` from
     ``nml_start`` on, ``w_nml * nml_pre_factor`` before (the reference switches it on late)."""
@@ -363,6 +391,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         terms["balance"] = balance_loss(out["gen_points"], *lattice)
     if "gen_points" in out and cfg.w_spacing > 0:
         terms["spacing"] = spacing_loss(out["gen_points"], cfg.nn_chunk)
+    if "gen_points" in out and cfg.w_far > 0:
+        terms["far"] = far_loss(out["gen_points"], batch["scan_pc"], cfg.far_margin, cfg.nn_chunk)
     nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])
@@ -372,6 +402,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         loss = loss + cfg.w_balance * terms["balance"]
     if "spacing" in terms:
         loss = loss + cfg.w_spacing * terms["spacing"]
+    if "far" in terms:
+        loss = loss + cfg.w_far * terms["far"]
     logs = {k: float(v.detach()) for k, v in terms.items()}
     logs["loss"] = float(loss.detach())
     if "coverage_kept" in out:

@@ -10,8 +10,8 @@ from drape.template import LEG_PARTS, PART, UNCLOTHED_PARTS, mirror_part_ids
 from models.config import from_dict, preset, to_dict
 from models.data import FrameDataset, collate, flip_sample, normalise, read_frame
 from models.losses import (balance_loss, balance_loss_reference, chamfer_terms, collision_loss, expansion_loss,
-                           expansion_loss_reference, patch_areas, spacing_loss, spacing_loss_reference, total_loss,
-                           _self_nearest)
+                           expansion_loss_reference, far_loss, far_loss_reference, patch_areas, spacing_loss,
+                           spacing_loss_reference, total_loss, _self_nearest)
 from models.networks import (
     DrapeModel,
     adain,
@@ -295,6 +295,26 @@ def test_spacing_loss_matches_the_matrix_twin_and_pushes_crowded_points_apart():
     loss.backward()
     assert crowded.grad[0, 14, 0] > 0 and crowded.grad[0, 15, 0] < 0  # descending moves them apart
 
+def test_far_loss_matches_the_matrix_twin_and_pulls_escaped_points_back():
+    """The far-point hinge equals its full-matrix twin (values and gradients), is zero within the
+    margin, and pulls a point beyond it back towards the scan."""
+    g = 0.1 * torch.randn(2, 150, 3, dtype=torch.float64)
+    scan = 0.1 * torch.randn(2, 120, 3, dtype=torch.float64)
+    a, b = g.clone().requires_grad_(True), g.clone().requires_grad_(True)
+    la, lb = far_loss(a, scan, margin=0.02, chunk=50), far_loss_reference(b, scan, margin=0.02)
+    torch.testing.assert_close(la, lb)
+    la.backward()
+    lb.backward()
+    torch.testing.assert_close(a.grad, b.grad)
+    scan1 = torch.zeros(1, 1, 3)
+    near = torch.tensor([[[0.01, 0.0, 0.0]]])
+    assert float(far_loss(near, scan1, margin=0.015)) == 0.0
+    far = torch.tensor([[[0.05, 0.0, 0.0]]], requires_grad=True)
+    loss = far_loss(far, scan1, margin=0.015)
+    torch.testing.assert_close(loss, torch.tensor(0.035 ** 2))
+    loss.backward()
+    assert far.grad[0, 0, 0] > 0
+
 def test_patch_areas_equal_the_numpy_twin():
     """The training term's areas (torch) and the evaluation's (drape.metrics.lattice_areas) agree."""
     from drape.metrics import lattice_areas
@@ -314,11 +334,12 @@ def test_total_loss_terms(tpl, tables, data):
     cfg.w_expansion = 10.0
     cfg.w_balance = 1.0
     cfg.w_spacing = 1.0
+    cfg.w_far = 1e4
     loss, logs = total_loss(out, batch, cfg, progress=0.0, lattice=(model.generator.num_patches if hasattr(
         model.generator, "num_patches") else len(model.generator.patches), 4, 4))
     assert torch.isfinite(loss)
     assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion", "balance",
-                         "spacing"}
+                         "spacing", "far"}
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
