@@ -157,9 +157,9 @@ class LossConfig:
     another; 0 = off (the reference has none)"""
     w_far: float = 0.0
     """generator: a Euclidean hinge on generated points farther than ``far_margin`` from the scan
-    (``models.losses.far_loss``, m^2 like the chamfer terms); the prediction-to-scan term is
-    point-to-plane, so without it a point pushed past the hem costs little; 0 = off (the reference
-    has none)"""
+    (``models.losses.far_loss``, m^2 like the chamfer terms): a far point pays its whole excess
+    whichever way it is off, where the point-to-plane term charges a point past the hem little;
+    0 = off (the reference has none)"""
     far_margin: float = 0.015
     area_weighted: bool = False
     """generator: weight each generated point's prediction -> scan term by the lattice area it stands

@@ -273,10 +273,10 @@ def far_loss(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015
     """Generated points farther than ``margin`` from every scan point
     (:attr:`models.config.LossConfig.w_far`): mean_b mean_i relu(|p_i - x_NN(i)| - margin)^2.
 
-    The prediction-to-scan term is point-to-plane: a point pushed along the garment past its hem
-    pays only its offset across the hem's tangent plane.  This Euclidean hinge holds such points
-    (the repulsion of :func:`spacing_loss` pushes the crowded ones outwards) within ``margin`` of the
-    scan, and costs nothing closer in (the scan's own spacing is ~1 cm).
+    A far point pays its whole excess, squared, whichever way it is off; the point-to-plane
+    prediction-to-scan term charges a point past the hem only its offset across the hem's tangent
+    plane, and the repulsion of :func:`spacing_loss` pushes points outwards.  Nothing is charged
+    within ``margin`` (the scan's own spacing is ~1 cm).
 
     Args:
         gen_points: (B, N, 3) generated points; scan: (B, M, 3) scan points.
