@@ -17,7 +17,8 @@ from .ops import batch_gather, nearest_neighbours, nearest_one_way
 
 def chamfer_terms(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt_n: torch.Tensor,
                   bidirectional_normals: bool = True, chunk: int = 4096,
-                  weights: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                  weights: torch.Tensor | None = None,
+                  matches: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """POP / FreeCloth point and normal terms.
 
     m2s = mean_p ((x_NN(p) - p) . n_NN(p))^2   (squared point-to-plane, prediction -> GT)
@@ -29,10 +30,11 @@ def chamfer_terms(pred: torch.Tensor, pred_n: torch.Tensor, gt: torch.Tensor, gt
         pred, pred_n: (B, N, 3) predicted points and unit normals.
         gt, gt_n: (B, M, 3) GT scan points and unit normals.
         weights: (B, N) float32 per predicted point weights of m2s (mean 1), or None (all 1).
+        matches: ``nearest_neighbours(pred, gt)`` when the caller has it, or None (found here).
     Returns:
         dict of scalar tensors m2s, s2m, nml (means over points and batch).
     """
-    p2g, g2p = nearest_neighbours(pred, gt, chunk=chunk)
+    p2g, g2p = nearest_neighbours(pred, gt, chunk=chunk) if matches is None else matches
     g = batch_gather(gt, p2g)
     gn = batch_gather(gt_n, p2g)
     e = ((g - pred) * gn).sum(-1) ** 2  # (B, N)
@@ -269,7 +271,8 @@ def spacing_loss_reference(gen_points: torch.Tensor) -> torch.Tensor:
     return total / gen_points.shape[0]
 
 
-def far_loss(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015, chunk: int = 4096) -> torch.Tensor:
+def far_loss(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015, chunk: int = 4096,
+             nearest: torch.Tensor | None = None) -> torch.Tensor:
     """Generated points farther than ``margin`` from every scan point
     (:attr:`models.config.LossConfig.w_far`): mean_b mean_i relu(|p_i - x_NN(i)| - margin)^2.
 
@@ -280,10 +283,12 @@ def far_loss(gen_points: torch.Tensor, scan: torch.Tensor, margin: float = 0.015
 
     Args:
         gen_points: (B, N, 3) generated points; scan: (B, M, 3) scan points.
+        nearest: (B, N) int64 each generated point's nearest scan point when the caller has it
+            (the chamfer terms' own match), or None (found here).
     Returns:
         () tensor (m^2).
     """
-    nn = nearest_one_way(gen_points, scan, chunk=chunk)
+    nn = nearest_one_way(gen_points, scan, chunk=chunk) if nearest is None else nearest
     d = ((gen_points - batch_gather(scan, nn)) ** 2).sum(-1).add(1e-12).sqrt()
     return (torch.relu(d - margin) ** 2).mean()
 
@@ -375,8 +380,10 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
         nb = out["body_points"].shape[1]
         gw = lattice_point_weights(out["gen_points"], *lattice)
         weights = torch.cat([torch.ones(gw.shape[0], nb, device=gw.device), gw.to(pred.device)], 1)
+    # one nearest-neighbour search for the chamfer terms and the far hinge (the generated rows' matches)
+    matches = nearest_neighbours(pred, batch["scan_pc"], chunk=cfg.nn_chunk)
     terms = chamfer_terms(pred, pred_n, batch["scan_pc"], batch["scan_n"], cfg.nml_bidirectional, cfg.nn_chunk,
-                          weights)
+                          weights, matches)
     terms["cd"] = terms["m2s"] + terms["s2m"]
     terms["reg"] = (out["body_offsets"] ** 2).mean()  # global frame, already x0.01, region 0 = 0
     terms["latent"] = out["code_reg"]
@@ -392,7 +399,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg
     if "gen_points" in out and cfg.w_spacing > 0:
         terms["spacing"] = spacing_loss(out["gen_points"], cfg.nn_chunk)
     if "gen_points" in out and cfg.w_far > 0:
-        terms["far"] = far_loss(out["gen_points"], batch["scan_pc"], cfg.far_margin, cfg.nn_chunk)
+        terms["far"] = far_loss(out["gen_points"], batch["scan_pc"], cfg.far_margin, cfg.nn_chunk,
+                                nearest=matches[0][:, out["body_points"].shape[1]:])
     nml_w = normal_weight(cfg, progress)
     loss = (cfg.w_cd * terms["cd"] + nml_w * terms["nml"] + cfg.w_reg * terms["reg"]
             + cfg.w_latent * terms["latent"] + cfg.w_collision * terms["collision"])

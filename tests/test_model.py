@@ -340,6 +340,8 @@ def test_total_loss_terms(tpl, tables, data):
     assert torch.isfinite(loss)
     assert set(logs) >= {"loss", "cd", "m2s", "s2m", "nml", "reg", "latent", "collision", "expansion", "balance",
                          "spacing", "far"}
+    # the far hinge on the chamfer terms' own matches equals the hinge finding its matches itself
+    assert logs["far"] > 0 and logs["far"] == pytest.approx(float(far_loss(out["gen_points"], batch["scan_pc"], cfg.far_margin)), rel=1e-6)
     loss.backward()
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
 
