@@ -20,6 +20,12 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
 * :func:`split_corner_sums` -- the decoder's barycentric interpolations and the pose encoder's
   3-nearest-neighbour feature propagations (gather the 3Q corners, reshape, multiply, ReduceSum over
   the middle axis) as three gathers and a weighted sum; same values up to the order of the sum.
+* :func:`global_code_bias` -- the garment's global code, broadcast to every decoded point and
+  concatenated to its features, becomes a per-sample bias ``code @ W_code + b`` of each layer that
+  reads it (the first and the skip layer): one (B, D) product instead of Q of them, and no (B, Q, D)
+  broadcast.  Float32 rounding only.
+* :func:`split_skip_concat` -- the skip layer's ``MatMul(Concat(X, H), W)`` as ``H @ W_h + X @ W_x``,
+  without writing the concatenation.  Float32 rounding only.
 * :func:`rewrite_generator` = :func:`drop_se_means` (a squeeze-excite mean of an AdaIN output
   ``N * S + T`` is ``T``: the instance-normalised ``N`` has mean 0) + :func:`affine_instance_norm`
   (the first layer is affine in the (M, 2) grid, so its instance norm comes from the grid's 2 x 2
@@ -31,7 +37,8 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
 * :func:`bf16_matmuls` -- the generator's per-patch MLP MatMuls cast to bfloat16 around the op
   (the norms stay float32); the OpenVINO backend applies it at load time under ``bf16``.
 
-``export.rewrite`` applies gather_points, split_corner_sums and rewrite_generator to a bundle.
+``export.rewrite`` applies gather_points, split_corner_sums, global_code_bias, split_skip_concat and
+rewrite_generator to a bundle.
 """
 
 from __future__ import annotations
@@ -865,3 +872,184 @@ def split_corner_sums(model):
         drop_dead_nodes(model)
         onnx.checker.check_model(model)
     return model, done
+
+
+def global_code_bias(model, code: str = "code_global"):
+    """The shape decoder's per-garment code as a bias of its layers (in place); returns (model, n).
+
+    The exported decoder broadcasts ``code`` (B, D) to every point, ``Expand(Unsqueeze(code, 1))``
+    (B, Q, D), concatenates it to the per-point features and multiplies the whole by each layer's
+    weights (the first layer and the skip layer read the input).  The code's rows of a weight matrix
+    give the same term for every point: ``[X, code] @ [[Wx], [Wc]] + b = X @ Wx + (code @ Wc + b)``,
+    one (B, D) @ (D, C) product instead of Q of them.  Each Concat that holds the broadcast (also
+    through a Concat of it) loses it; each MatMul reading one loses the code's rows of its weights,
+    and its bias Add takes ``Unsqueeze(code @ Wc + b, 1)`` (B, 1, C).  For the default decoder that
+    is 2 x 32 x 64 of its ~28k multiply-adds a point.  Same values up to float32 rounding (the sum's
+    order).  Finds nothing (n = 0, the graph untouched) where the broadcast feeds anything else than
+    Concats and constant-weight MatMuls (an int8 graph), or where a width is not static.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    prod = _producer(g)
+    uses = _uses(g)
+    shapes = _static_shapes(model)
+
+    def width(t):
+        s = shapes.get(t)
+        return s[-1] if s and isinstance(s[-1], int) else None
+
+    def concat_axis(n):
+        return next((a.i for a in n.attribute if a.name == "axis"), None)
+
+    for exp in g.node:
+        if exp.op_type != "Expand":
+            continue
+        un = prod.get(exp.input[0])
+        if un is None or un.op_type != "Unsqueeze" or un.input[0] != code:
+            continue
+        ax = [int(v) for v in np.asarray(consts.get(un.input[1], [])).reshape(-1)] if len(un.input) > 1 else \
+            next((list(a.ints) for a in un.attribute if a.name == "axes"), [])
+        D = width(exp.output[0])
+        if ax != [1] or D is None:
+            continue
+        # walk the Concats that hold the broadcast: {tensor: (first column, D)}, and the MatMuls reading them
+        spans, matmuls, concats, todo = {exp.output[0]: 0}, [], [], [exp.output[0]]
+        ok = True
+        while todo and ok:
+            t = todo.pop()
+            for n in uses.get(t, []):
+                if n.op_type == "Concat" and concat_axis(n) in (-1, len(shapes.get(t, [])) - 1):
+                    ws = [width(x) for x in n.input]
+                    if any(w is None for w in ws) or n.output[0] in spans:
+                        ok = False  # a width shape inference left open, or the broadcast twice
+                        continue
+                    k = list(n.input).index(t)
+                    spans[n.output[0]] = sum(ws[:k]) + spans[t]
+                    concats.append(n)
+                    todo.append(n.output[0])
+                elif n.op_type == "MatMul" and n.input[0] == t and n.input[1] in consts and t != exp.output[0]:
+                    matmuls.append(n)
+                else:
+                    ok = False
+        if not ok or not matmuls:
+            continue
+        new = {}  # old concat output -> the concat without the broadcast
+        nodes = []
+        for c in concats:
+            ins = [new.get(x, x) for x in c.input if x != exp.output[0]]
+            new[c.output[0]] = f"{c.output[0]}_nocode"
+            nodes.append(helper.make_node("Concat", ins, [new[c.output[0]]], axis=concat_axis(c), name=f"{c.name}_nocode"))
+        inits = []
+        one = "rw_code_axis1"
+        inits.append(numpy_helper.from_array(np.array([1], np.int64), one))
+        for i, mm in enumerate(matmuls):
+            W = consts[mm.input[1]]
+            s = spans[mm.input[0]]
+            rows = np.r_[0:s, s + D:W.shape[0]]
+            p = f"{mm.name}_code"
+            inits += [numpy_helper.from_array(np.ascontiguousarray(W[rows]), f"{p}_wx"),
+                      numpy_helper.from_array(np.ascontiguousarray(W[s:s + D]), f"{p}_wc")]
+            nodes.append(helper.make_node("MatMul", [new[mm.input[0]], f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"))
+            nodes.append(helper.make_node("MatMul", [code, f"{p}_wc"], [f"{p}_c"], name=f"{p}_c"))
+            after = uses.get(mm.output[0], [])
+            add = after[0] if len(after) == 1 and after[0].op_type == "Add" else None
+            bias = None if add is None else next((x for x in add.input if x != mm.output[0] and x in consts), None)
+            if bias is not None and np.shape(consts[bias]) == (W.shape[1],):
+                nodes += [helper.make_node("Add", [f"{p}_c", bias], [f"{p}_cb"], name=f"{p}_cb"),
+                          helper.make_node("Unsqueeze", [f"{p}_cb", one], [f"{p}_b"], name=f"{p}_b"),
+                          helper.make_node("Add", [f"{p}_x", f"{p}_b"], [add.output[0]], name=f"{p}_add")]
+                dead = add
+            else:
+                nodes += [helper.make_node("Unsqueeze", [f"{p}_c", one], [f"{p}_b"], name=f"{p}_b"),
+                          helper.make_node("Add", [f"{p}_x", f"{p}_b"], [mm.output[0]], name=f"{p}_add")]
+                dead = mm
+            # the replaced node's outputs are now made by the new nodes: drop it
+            at = list(g.node).index(dead)
+            old = list(g.node)
+            del g.node[:]
+            g.node.extend(old[:at] + old[at + 1:])
+            if dead is add:
+                at = list(g.node).index(mm)
+                old = list(g.node)
+                del g.node[:]
+                g.node.extend(old[:at] + old[at + 1:])
+        g.initializer.extend(inits)
+        _insert_topologically(g, nodes)
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+        return model, len(matmuls)
+    return model, 0
+
+
+def _insert_topologically(g, nodes: list) -> None:
+    """Add ``nodes`` to ``g`` and re-sort all nodes so each comes after what it reads."""
+    allnodes = list(g.node) + list(nodes)
+    made = {i.name for i in g.input} | {i.name for i in g.initializer} | {""}
+    out, left = [], allnodes
+    while left:
+        rest = []
+        for n in left:
+            if all(x in made for x in n.input):
+                out.append(n)
+                made.update(n.output)
+            else:
+                rest.append(n)
+        if len(rest) == len(left):
+            raise ValueError(f"graph has a cycle or a missing input at {rest[0].name}")
+        left = rest
+    del g.node[:]
+    g.node.extend(out)
+
+
+def split_skip_concat(model):
+    """A skip layer's Concat as two products (in place); returns (model, n).
+
+    ``MatMul(Concat(X, H), W)`` with ``X`` a tensor that another MatMul also reads (the decoder's
+    input, which the skip layer sees again beside the trunk's output ``H``) becomes
+    ``MatMul(H, W_h) + MatMul(X, W_x)``: the same sum without writing the (B, Q, |X| + |H|)
+    concatenation (a copy pass that OpenVINO runs as a reference kernel).  Same values up to float32
+    rounding.  The Concat must be read by that MatMul alone and its weights be constant.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    shapes = _static_shapes(model)
+    done = 0
+    for mm in list(g.node):
+        prod, uses = _producer(g), _uses(g)
+        if mm.op_type != "MatMul" or mm.input[1] not in consts:
+            continue
+        cat = prod.get(mm.input[0])
+        if cat is None or cat.op_type != "Concat" or len(cat.input) != 2 or len(uses.get(cat.output[0], [])) != 1:
+            continue
+        rank = len(shapes.get(cat.output[0]) or [])
+        if next((a.i for a in cat.attribute if a.name == "axis"), None) not in (-1, rank - 1):
+            continue
+        X, H = cat.input
+        if not any(n.op_type == "MatMul" and n is not mm and n.input[0] == X for n in uses.get(X, [])):
+            continue
+        wx = (shapes.get(X) or [None])[-1]
+        W = consts[mm.input[1]]
+        if not isinstance(wx, int) or not 0 < wx < W.shape[0]:
+            continue
+        p = f"{mm.name}_split"
+        g.initializer.extend([numpy_helper.from_array(np.ascontiguousarray(W[:wx]), f"{p}_wx"),
+                              numpy_helper.from_array(np.ascontiguousarray(W[wx:]), f"{p}_wh")])
+        nodes = [helper.make_node("MatMul", [X, f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"),
+                 helper.make_node("MatMul", [H, f"{p}_wh"], [f"{p}_h"], name=f"{p}_h"),
+                 helper.make_node("Add", [f"{p}_h", f"{p}_x"], [mm.output[0]], name=f"{p}_add")]
+        keep = [n for n in g.node if n is not mm]
+        del g.node[:]
+        g.node.extend(keep)
+        _insert_topologically(g, nodes)
+        done += 1
+    if done:
+        drop_dead_nodes(model)
+        onnx.checker.check_model(model)
+    return model, done
+

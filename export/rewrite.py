@@ -2,7 +2,10 @@
 keeping the weights, and update the manifest's specs and checksums:
 
 * shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
-  barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`);
+  barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`), the
+  garment's global code as a per-sample bias of the layers that read it instead of a column block
+  of every point (:func:`drape.graph_rewrite.global_code_bias`), and the skip layer's Concat as two
+  products (:func:`drape.graph_rewrite.split_skip_concat`);
 * pose encoder: its 3-nearest-neighbour feature propagations as three gathers
   (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums), and its last
   propagation only at the vertices asked for (:func:`drape.graph_rewrite.gather_vertices`);
@@ -22,7 +25,8 @@ import json
 from pathlib import Path
 
 from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, fuse_softplus, gather_points,  # noqa: F401
-                                 gather_vertices, rewrite_generator, split_corner_sums)
+                                 gather_vertices, global_code_bias, rewrite_generator, split_corner_sums,
+                                 split_skip_concat)
 
 
 # ------------------------------------------------------------------------------------ the bundle
@@ -58,6 +62,11 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         _, n = split_corner_sums(m)
         if n:
             steps["split_corner_sums"] = n
+        # after the corner sums: both read the Concat those feed (an int8 graph has neither to do)
+        for name, fn in (("global_code_bias", global_code_bias), ("split_skip_concat", split_skip_concat)):
+            _, n = fn(m)
+            if n:
+                steps[name] = n
         return steps
 
     def generator(m):

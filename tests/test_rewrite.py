@@ -15,7 +15,7 @@ ort = pytest.importorskip("onnxruntime")
 from drape.merge import merge, merge_served, served_set  # noqa: E402
 from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, affine_instance_norm, drop_se_means,  # noqa: E402
                                  fuse_softplus, _static_shapes, gather_points, gather_vertices,
-                                 rewrite_generator, split_corner_sums)
+                                 global_code_bias, rewrite_generator, split_corner_sums, split_skip_concat)
 from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
@@ -136,7 +136,9 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
                          "int8/pose_encoder.onnx"}
     assert done["pose_encoder.onnx"]["rewrites"]["split_corner_sums"] >= 1  # its feature propagations
     assert done["pose_encoder.onnx"]["rewrites"]["gather_vertices"] == 1
-    assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
+    assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5, "global_code_bias": 2,
+                                                      "split_skip_concat": 1}
+    assert done["int8/shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
     assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
     assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
     # both with the default fixed_points="surface": the full decoder's engine overwrites the same rows
@@ -284,6 +286,66 @@ def test_split_corner_sums_on_the_default_decoder_is_exact_on_ort():
     feeds[POINT_IDX] = np.sort(rng.choice(47911, 3000, replace=False)).astype(np.int64)
     for a, b in zip(ref.run(None, feeds), s.run(None, feeds)):
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def _gathered(path):
+    return split_corner_sums(gather_points(onnx.load(str(path))))[0]
+
+
+def test_global_code_bias_and_split_skip_equal_the_gathered_decoder(smoke):
+    src = _gathered(smoke / "shape_decoder.onnx")
+    ref = _session(src)
+    new, n = global_code_bias(_gathered(smoke / "shape_decoder.onnx"))
+    assert n == 2  # the first layer and the skip layer read the input
+    ops = [x.op_type for x in new.graph.node]
+    assert "Expand" not in ops  # the code is no longer broadcast to every point
+    both, m = split_skip_concat(global_code_bias(_gathered(smoke / "shape_decoder.onnx"))[0])
+    assert m == 1
+    assert [x.op_type for x in both.graph.node].count("Concat") < ops.count("Concat")
+    rng = np.random.default_rng(6)
+    feeds = _decoder_feeds(ref, rng)
+    for idx in (np.arange(60), np.array([9, 2, 2, 0])):
+        f = {**feeds, POINT_IDX: idx.astype(np.int64)}
+        want = ref.run(None, f)
+        for g in (new, both):
+            for a, b in zip(want, _session(g).run(None, f)):
+                assert a.shape == b.shape
+                np.testing.assert_allclose(b, a, atol=1e-5)
+    # another garment code per sample moves the points as the broadcast form did
+    f = {**feeds, POINT_IDX: np.arange(60, dtype=np.int64), "code_global": feeds["code_global"][::-1].copy()}
+    for a, b in zip(ref.run(None, f), _session(both).run(None, f)):
+        np.testing.assert_allclose(b, a, atol=1e-5)
+    assert global_code_bias(both)[1] == 0 and split_skip_concat(both)[1] == 0  # nothing left to do
+
+
+def test_global_code_bias_leaves_an_int8_decoder_alone(smoke):
+    src = _gathered(smoke / "int8" / "shape_decoder.onnx")
+    before = src.SerializeToString()
+    assert global_code_bias(src)[1] == 0
+    assert split_skip_concat(src)[1] == 0
+    assert src.SerializeToString() == before
+
+
+def test_global_code_bias_on_the_default_decoder_is_within_float_rounding():
+    m = onnx.load(str(DEFAULT / "shape_decoder.onnx"))
+    if not any(i.name == POINT_IDX for i in m.graph.input):
+        pytest.skip("the default bundle's decoder is not gathered")
+    new = split_skip_concat(global_code_bias(onnx.load(str(DEFAULT / "shape_decoder.onnx")))[0])[0]
+    if any(n.op_type == "Expand" for n in m.graph.node):
+        ref = m
+    else:  # already rewritten (python -m export.rewrite): the manifest says so, and the graph has no broadcast
+        import json
+
+        man = json.loads((DEFAULT / "manifest.json").read_text())
+        steps = man["rewrites"]["shape_decoder"]["files"]["shape_decoder.onnx"]["rewrites"]
+        assert steps["global_code_bias"] == 2 and steps["split_skip_concat"] == 1
+        return
+    r, s = _session(ref), _session(new)
+    rng = np.random.default_rng(7)
+    feeds = _decoder_feeds(r, rng, B=1)
+    feeds[POINT_IDX] = np.sort(rng.choice(47911, 3000, replace=False)).astype(np.int64)
+    for a, b in zip(r.run(None, feeds), s.run(None, feeds)):
+        np.testing.assert_allclose(b, a, atol=1e-5)
 
 
 @pytest.mark.parametrize("variant", ["hybrid", "no-cutmap", "deform-only"])
