@@ -72,7 +72,10 @@ def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
         return np.ones(len(cand), bool)
     # only neighbours nearer than behind_max matter: the search stops there (d = inf beyond, which
     # is uncovered either way), several times faster for the candidates far from the garment
-    tree = cKDTree(gen_pts, balanced_tree=False, compact_nodes=False)  # built per frame: the faster build
+    # built per frame: the faster build (sliding midpoint, no shrinking), and leaves of 64 points:
+    # the default bundle's floor dress (24,576 points, 2,048 candidates) 4.4 -> 3.8 ms build + query
+    # against leaves of 16 (the same neighbours: the search is exact at any leaf size)
+    tree = cKDTree(gen_pts, leafsize=64, balanced_tree=False, compact_nodes=False)
     d, i = tree.query(cand, k=1, workers=workers, distance_upper_bound=rule.behind_max)
     near = np.flatnonzero(np.isfinite(d))
     behind = np.zeros(len(cand), bool)
