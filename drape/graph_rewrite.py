@@ -915,7 +915,7 @@ def global_code_bias(model, code: str = "code_global"):
         D = width(exp.output[0])
         if ax != [1] or D is None:
             continue
-        # walk the Concats that hold the broadcast: {tensor: (first column, D)}, and the MatMuls reading them
+        # walk the Concats that hold the broadcast ({tensor: its first column there}) and the MatMuls reading them
         spans, matmuls, concats, todo = {exp.output[0]: 0}, [], [], [exp.output[0]]
         ok = True
         while todo and ok:
@@ -942,10 +942,10 @@ def global_code_bias(model, code: str = "code_global"):
             ins = [new.get(x, x) for x in c.input if x != exp.output[0]]
             new[c.output[0]] = f"{c.output[0]}_nocode"
             nodes.append(helper.make_node("Concat", ins, [new[c.output[0]]], axis=concat_axis(c), name=f"{c.name}_nocode"))
-        inits = []
         one = "rw_code_axis1"
-        inits.append(numpy_helper.from_array(np.array([1], np.int64), one))
-        for i, mm in enumerate(matmuls):
+        inits = [numpy_helper.from_array(np.array([1], np.int64), one)]
+        replaced = []  # the nodes whose outputs the new nodes make
+        for mm in matmuls:
             W = consts[mm.input[1]]
             s = spans[mm.input[0]]
             rows = np.r_[0:s, s + D:W.shape[0]]
@@ -961,21 +961,14 @@ def global_code_bias(model, code: str = "code_global"):
                 nodes += [helper.make_node("Add", [f"{p}_c", bias], [f"{p}_cb"], name=f"{p}_cb"),
                           helper.make_node("Unsqueeze", [f"{p}_cb", one], [f"{p}_b"], name=f"{p}_b"),
                           helper.make_node("Add", [f"{p}_x", f"{p}_b"], [add.output[0]], name=f"{p}_add")]
-                dead = add
+                replaced += [mm, add]
             else:
                 nodes += [helper.make_node("Unsqueeze", [f"{p}_c", one], [f"{p}_b"], name=f"{p}_b"),
                           helper.make_node("Add", [f"{p}_x", f"{p}_b"], [mm.output[0]], name=f"{p}_add")]
-                dead = mm
-            # the replaced node's outputs are now made by the new nodes: drop it
-            at = list(g.node).index(dead)
-            old = list(g.node)
-            del g.node[:]
-            g.node.extend(old[:at] + old[at + 1:])
-            if dead is add:
-                at = list(g.node).index(mm)
-                old = list(g.node)
-                del g.node[:]
-                g.node.extend(old[:at] + old[at + 1:])
+                replaced.append(mm)
+        keep = [n for n in g.node if not any(n is r for r in replaced)]
+        del g.node[:]
+        g.node.extend(keep)
         g.initializer.extend(inits)
         _insert_topologically(g, nodes)
         drop_dead_nodes(model)
