@@ -316,6 +316,12 @@ def test_global_code_bias_and_split_skip_equal_the_gathered_decoder(smoke):
     for a, b in zip(ref.run(None, f), _session(both).run(None, f)):
         np.testing.assert_allclose(b, a, atol=1e-5)
     assert global_code_bias(both)[1] == 0 and split_skip_concat(both)[1] == 0  # nothing left to do
+    # the OpenVINO backend's softplus fusion still finds all 9 chains (the smoke decoder keeps softplus)
+    fused, k = fuse_softplus(onnx.load_from_string(both.SerializeToString()))
+    assert k == 9
+    f = {**feeds, POINT_IDX: np.arange(60, dtype=np.int64)}
+    for a, b in zip(ref.run(None, f), _session(fused).run(None, f)):
+        np.testing.assert_allclose(b, a, atol=1e-5)
 
 
 def test_global_code_bias_leaves_an_int8_decoder_alone(smoke):
