@@ -977,24 +977,33 @@ def global_code_bias(model, code: str = "code_global"):
     return model, 0
 
 
-def _insert_topologically(g, nodes: list) -> None:
-    """Add ``nodes`` to ``g`` and re-sort all nodes so each comes after what it reads."""
-    allnodes = list(g.node) + list(nodes)
-    made = {i.name for i in g.input} | {i.name for i in g.initializer} | {""}
-    out, left = [], allnodes
-    while left:
+def topological_sort(graph) -> None:
+    """Reorder ``graph.node`` so that every node comes after the producers of its inputs (stable)."""
+    available = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
+    pending = list(graph.node)
+    ordered = []
+    while pending:
         rest = []
-        for n in left:
-            if all(x in made for x in n.input):
-                out.append(n)
-                made.update(n.output)
+        for n in pending:
+            if all(i in available for i in n.input):
+                ordered.append(n)
+                available.update(n.output)
             else:
                 rest.append(n)
-        if len(rest) == len(left):
-            raise ValueError(f"graph has a cycle or a missing input at {rest[0].name}")
-        left = rest
-    del g.node[:]
-    g.node.extend(out)
+        if len(rest) == len(pending):
+            raise ValueError(f"graph has a cycle or dangling inputs at node {rest[0].name!r}")
+        pending = rest
+    copies = [type(n)() for n in ordered]
+    for c, n in zip(copies, ordered):
+        c.CopyFrom(n)
+    del graph.node[:]
+    graph.node.extend(copies)
+
+
+def _insert_topologically(g, nodes: list) -> None:
+    """Add ``nodes`` to ``g`` and re-sort all nodes so each comes after what it reads."""
+    g.node.extend(nodes)
+    topological_sort(g)
 
 
 def split_skip_concat(model):

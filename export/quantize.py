@@ -145,29 +145,6 @@ def convert_fp16(src: Path, dst: Path) -> dict:
     return {"fp16_matmuls": count}
 
 
-def topological_sort(graph) -> None:
-    """Reorder ``graph.node`` so that every node comes after the producers of its inputs (stable)."""
-    available = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
-    pending = list(graph.node)
-    ordered = []
-    while pending:
-        rest = []
-        for n in pending:
-            if all(i in available for i in n.input):
-                ordered.append(n)
-                available.update(n.output)
-            else:
-                rest.append(n)
-        if len(rest) == len(pending):
-            raise ValueError(f"graph has a cycle or dangling inputs at node {rest[0].name!r}")
-        pending = rest
-    copies = [type(n)() for n in ordered]
-    for c, n in zip(copies, ordered):
-        c.CopyFrom(n)
-    del graph.node[:]
-    graph.node.extend(copies)
-
-
 # ----------------------------------------------------------------------------- measurements
 
 
