@@ -280,12 +280,17 @@ def test_split_corner_sums_on_the_default_decoder_is_exact_on_ort():
         man = json.loads((DEFAULT / "manifest.json").read_text())
         assert man["rewrites"]["shape_decoder"]["files"]["shape_decoder.onnx"]["rewrites"]["split_corner_sums"] == 5
         return
-    ref, s = _session(m), _session(new)
-    rng = np.random.default_rng(5)
+    _same_on_default_points(m, new, seed=5, atol=1e-6)
+
+
+def _same_on_default_points(ref_model, new_model, seed: int, atol: float) -> None:
+    """Two forms of the default decoder give the same outputs on 3,000 of its body points."""
+    ref, s = _session(ref_model), _session(new_model)
+    rng = np.random.default_rng(seed)
     feeds = _decoder_feeds(ref, rng, B=1)
     feeds[POINT_IDX] = np.sort(rng.choice(47911, 3000, replace=False)).astype(np.int64)
     for a, b in zip(ref.run(None, feeds), s.run(None, feeds)):
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        np.testing.assert_allclose(b, a, atol=atol)
 
 
 def _gathered(path):
@@ -346,12 +351,7 @@ def test_global_code_bias_on_the_default_decoder_is_within_float_rounding():
         steps = man["rewrites"]["shape_decoder"]["files"]["shape_decoder.onnx"]["rewrites"]
         assert steps["global_code_bias"] == 2 and steps["split_skip_concat"] == 1
         return
-    r, s = _session(ref), _session(new)
-    rng = np.random.default_rng(7)
-    feeds = _decoder_feeds(r, rng, B=1)
-    feeds[POINT_IDX] = np.sort(rng.choice(47911, 3000, replace=False)).astype(np.int64)
-    for a, b in zip(r.run(None, feeds), s.run(None, feeds)):
-        np.testing.assert_allclose(b, a, atol=1e-5)
+    _same_on_default_points(ref, new, seed=7, atol=1e-5)
 
 
 @pytest.mark.parametrize("variant", ["hybrid", "no-cutmap", "deform-only"])
