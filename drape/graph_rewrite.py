@@ -888,11 +888,11 @@ def global_code_bias(model, code: str = "code_global"):
     order).  Finds nothing (n = 0, the graph untouched) where the broadcast feeds anything else than
     Concats and constant-weight MatMuls (an int8 graph), or where a width is not static.
     """
-    import onnx
     from onnx import helper, numpy_helper
 
     g = model.graph
     consts = _const_arrays(g)
+    held = list(g.node)  # the ids below stay those of these wrappers while this list lives
     prod = _producer(g)
     uses = _uses(g)
     shapes = _static_shapes(model)
@@ -904,7 +904,7 @@ def global_code_bias(model, code: str = "code_global"):
     def concat_axis(n):
         return next((a.i for a in n.attribute if a.name == "axis"), None)
 
-    for exp in g.node:
+    for exp in held:
         if exp.op_type != "Expand":
             continue
         un = prod.get(exp.input[0])
@@ -937,14 +937,14 @@ def global_code_bias(model, code: str = "code_global"):
         if not ok or not matmuls:
             continue
         new = {}  # old concat output -> the concat without the broadcast
-        nodes = []
+        replace: dict[int, list] = {}  # id(old node) -> the nodes in its place
         for c in concats:
             ins = [new.get(x, x) for x in c.input if x != exp.output[0]]
             new[c.output[0]] = f"{c.output[0]}_nocode"
-            nodes.append(helper.make_node("Concat", ins, [new[c.output[0]]], axis=concat_axis(c), name=f"{c.name}_nocode"))
+            replace[id(c)] = [helper.make_node("Concat", ins, [new[c.output[0]]], axis=concat_axis(c),
+                                               name=f"{c.name}_nocode")]
         one = "rw_code_axis1"
         inits = [numpy_helper.from_array(np.array([1], np.int64), one)]
-        replaced = []  # the nodes whose outputs the new nodes make
         for mm in matmuls:
             W = consts[mm.input[1]]
             s = spans[mm.input[0]]
@@ -952,58 +952,26 @@ def global_code_bias(model, code: str = "code_global"):
             p = f"{mm.name}_code"
             inits += [numpy_helper.from_array(np.ascontiguousarray(W[rows]), f"{p}_wx"),
                       numpy_helper.from_array(np.ascontiguousarray(W[s:s + D]), f"{p}_wc")]
-            nodes.append(helper.make_node("MatMul", [new[mm.input[0]], f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"))
-            nodes.append(helper.make_node("MatMul", [code, f"{p}_wc"], [f"{p}_c"], name=f"{p}_c"))
+            nodes = [helper.make_node("MatMul", [new[mm.input[0]], f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"),
+                     helper.make_node("MatMul", [code, f"{p}_wc"], [f"{p}_c"], name=f"{p}_c")]
             after = uses.get(mm.output[0], [])
             add = after[0] if len(after) == 1 and after[0].op_type == "Add" else None
             bias = None if add is None else next((x for x in add.input if x != mm.output[0] and x in consts), None)
             if bias is not None and np.shape(consts[bias]) == (W.shape[1],):
-                nodes += [helper.make_node("Add", [f"{p}_c", bias], [f"{p}_cb"], name=f"{p}_cb"),
-                          helper.make_node("Unsqueeze", [f"{p}_cb", one], [f"{p}_b"], name=f"{p}_b"),
-                          helper.make_node("Add", [f"{p}_x", f"{p}_b"], [add.output[0]], name=f"{p}_add")]
-                replaced += [mm, add]
+                # in the bias Add's place (right after the MatMul): the new Concat is made before both
+                replace[id(mm)] = []
+                replace[id(add)] = nodes + [
+                    helper.make_node("Add", [f"{p}_c", bias], [f"{p}_cb"], name=f"{p}_cb"),
+                    helper.make_node("Unsqueeze", [f"{p}_cb", one], [f"{p}_b"], name=f"{p}_b"),
+                    helper.make_node("Add", [f"{p}_x", f"{p}_b"], [add.output[0]], name=f"{p}_add")]
             else:
-                nodes += [helper.make_node("Unsqueeze", [f"{p}_c", one], [f"{p}_b"], name=f"{p}_b"),
-                          helper.make_node("Add", [f"{p}_x", f"{p}_b"], [mm.output[0]], name=f"{p}_add")]
-                replaced.append(mm)
-        keep = [n for n in g.node if not any(n is r for r in replaced)]
-        del g.node[:]
-        g.node.extend(keep)
+                replace[id(mm)] = nodes + [
+                    helper.make_node("Unsqueeze", [f"{p}_c", one], [f"{p}_b"], name=f"{p}_b"),
+                    helper.make_node("Add", [f"{p}_x", f"{p}_b"], [mm.output[0]], name=f"{p}_add")]
         g.initializer.extend(inits)
-        _insert_topologically(g, nodes)
-        drop_dead_nodes(model)
-        onnx.checker.check_model(model)
+        _replace_nodes(model, held, replace)
         return model, len(matmuls)
     return model, 0
-
-
-def topological_sort(graph) -> None:
-    """Reorder ``graph.node`` so that every node comes after the producers of its inputs (stable)."""
-    available = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
-    pending = list(graph.node)
-    ordered = []
-    while pending:
-        rest = []
-        for n in pending:
-            if all(i in available for i in n.input):
-                ordered.append(n)
-                available.update(n.output)
-            else:
-                rest.append(n)
-        if len(rest) == len(pending):
-            raise ValueError(f"graph has a cycle or dangling inputs at node {rest[0].name!r}")
-        pending = rest
-    copies = [type(n)() for n in ordered]
-    for c, n in zip(copies, ordered):
-        c.CopyFrom(n)
-    del graph.node[:]
-    graph.node.extend(copies)
-
-
-def _insert_topologically(g, nodes: list) -> None:
-    """Add ``nodes`` to ``g`` and re-sort all nodes so each comes after what it reads."""
-    g.node.extend(nodes)
-    topological_sort(g)
 
 
 def split_skip_concat(model):
@@ -1015,15 +983,15 @@ def split_skip_concat(model):
     concatenation (a copy pass that OpenVINO runs as a reference kernel).  Same values up to float32
     rounding.  The Concat must be read by that MatMul alone and its weights be constant.
     """
-    import onnx
     from onnx import helper, numpy_helper
 
     g = model.graph
     consts = _const_arrays(g)
     shapes = _static_shapes(model)
-    done = 0
-    for mm in list(g.node):
-        prod, uses = _producer(g), _uses(g)
+    held = list(g.node)  # the ids below stay those of these wrappers while this list lives
+    prod, uses = _producer(g), _uses(g)
+    replace: dict[int, list] = {}  # id(skip MatMul) -> the two products and their sum
+    for mm in held:
         if mm.op_type != "MatMul" or mm.input[1] not in consts:
             continue
         cat = prod.get(mm.input[0])
@@ -1042,16 +1010,10 @@ def split_skip_concat(model):
         p = f"{mm.name}_split"
         g.initializer.extend([numpy_helper.from_array(np.ascontiguousarray(W[:wx]), f"{p}_wx"),
                               numpy_helper.from_array(np.ascontiguousarray(W[wx:]), f"{p}_wh")])
-        nodes = [helper.make_node("MatMul", [X, f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"),
-                 helper.make_node("MatMul", [H, f"{p}_wh"], [f"{p}_h"], name=f"{p}_h"),
-                 helper.make_node("Add", [f"{p}_h", f"{p}_x"], [mm.output[0]], name=f"{p}_add")]
-        keep = [n for n in g.node if n is not mm]
-        del g.node[:]
-        g.node.extend(keep)
-        _insert_topologically(g, nodes)
-        done += 1
-    if done:
-        drop_dead_nodes(model)
-        onnx.checker.check_model(model)
-    return model, done
+        replace[id(mm)] = [helper.make_node("MatMul", [X, f"{p}_wx"], [f"{p}_x"], name=f"{p}_x"),
+                           helper.make_node("MatMul", [H, f"{p}_wh"], [f"{p}_h"], name=f"{p}_h"),
+                           helper.make_node("Add", [f"{p}_h", f"{p}_x"], [mm.output[0]], name=f"{p}_add")]
+    if replace:  # the Concats nothing reads any more go with drop_dead_nodes
+        _replace_nodes(model, held, replace)
+    return model, len(replace)
 

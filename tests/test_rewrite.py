@@ -341,17 +341,16 @@ def test_global_code_bias_on_the_default_decoder_is_within_float_rounding():
     m = onnx.load(str(DEFAULT / "shape_decoder.onnx"))
     if not any(i.name == POINT_IDX for i in m.graph.input):
         pytest.skip("the default bundle's decoder is not gathered")
-    new = split_skip_concat(global_code_bias(onnx.load(str(DEFAULT / "shape_decoder.onnx")))[0])[0]
-    if any(n.op_type == "Expand" for n in m.graph.node):
-        ref = m
-    else:  # already rewritten (python -m export.rewrite): the manifest says so, and the graph has no broadcast
+    if not any(n.op_type == "Expand" for n in m.graph.node):
+        # already rewritten (python -m export.rewrite): the manifest says so, and the graph has no broadcast
         import json
 
         man = json.loads((DEFAULT / "manifest.json").read_text())
         steps = man["rewrites"]["shape_decoder"]["files"]["shape_decoder.onnx"]["rewrites"]
         assert steps["global_code_bias"] == 2 and steps["split_skip_concat"] == 1
         return
-    _same_on_default_points(ref, new, seed=7, atol=1e-5)
+    new = split_skip_concat(global_code_bias(onnx.load(str(DEFAULT / "shape_decoder.onnx")))[0])[0]
+    _same_on_default_points(m, new, seed=7, atol=1e-5)
 
 
 @pytest.mark.parametrize("variant", ["hybrid", "no-cutmap", "deform-only"])
