@@ -22,7 +22,7 @@ env: $(VENV)/.installed
 SERVING_TESTS = $(wildcard tests/test_service_*.py) tests/test_deploy.py tests/test_docker.py tests/test_viewer.py \
 	tests/test_bundle.py tests/test_bundle_manifest.py tests/test_merge.py tests/test_conftest_skips.py \
 	tests/test_eval_bundle.py tests/test_coverage.py tests/test_render.py tests/test_rewrite.py tests/test_bench.py \
-	tests/test_triton.py tests/test_sampling_plan.py
+	tests/test_triton.py tests/test_sampling_plan.py tests/test_vertex_decode.py
 test: $(VENV)/.installed
 	scripts/install-system-deps.sh
 	$(VENV)/bin/python -m pytest -q $(SERVING_TESTS)

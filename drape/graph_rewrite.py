@@ -34,11 +34,15 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   ``X * A + C`` with ``A``, ``C`` per channel); about 1e-6 of the generator's points, its own
   float32 noise level.  The last two take the default generator from ~31-39 to ~24-25 ms on ONNX
   Runtime, one thread; OpenVINO already fuses those chains (no change there).
+* :func:`vertex_points` -- the gathered shape decoder's point tables get one row per mesh vertex
+  after the P body points (row ``P + v``: vertex ``v`` as one corner of an incident face), so the
+  decoder can be asked for its outputs at the vertices (:mod:`drape.vertex_decode`).  Rows below P
+  are unchanged, so ``point_idx < P`` decodes exactly as before.
 * :func:`bf16_matmuls` -- the generator's per-patch MLP MatMuls cast to bfloat16 around the op
   (the norms stay float32); the OpenVINO backend applies it at load time under ``bf16``.
 
-``export.rewrite`` applies gather_points, split_corner_sums, global_code_bias, split_skip_concat and
-rewrite_generator to a bundle.
+``export.rewrite`` applies gather_points, split_corner_sums, global_code_bias, split_skip_concat,
+vertex_points and rewrite_generator to a bundle.
 """
 
 from __future__ import annotations
@@ -1017,3 +1021,89 @@ def split_skip_concat(model):
         _replace_nodes(model, held, replace)
     return model, len(replace)
 
+
+
+def vertex_points(model, tri: np.ndarray, bary: np.ndarray, point_tri: np.ndarray, point_bary: np.ndarray):
+    """Append one pseudo body point per mesh vertex to a gathered shape decoder's per-point tables
+    (in place); returns (model, V appended, or 0 when the tables already hold P + V rows).
+
+    ``tri`` (V, 3) int64 and ``bary`` (V, 3) float32 are each vertex's face and one-hot corner
+    (:func:`drape.vertex_decode.vertex_tables`); ``point_tri`` (P, 3) and ``point_bary`` (P, 3) are
+    the body points' own (the template's), which identify each table: the exporter keeps them as
+    ``point_tri`` / ``point_bary`` / ``point_free`` or folds them into reshaped copies (flat corner
+    ids, (1, P, 3, 1) weights, ``point_free * offset_scale`` as (1, P, 1)).  A table equal to the
+    corner ids gets ``tri``, one equal to the weights gets ``bary``, a one-column table of values in
+    {0, c} gets c (the offset decoded); anything else is refused.  Rows below P are untouched: the
+    decoder's outputs there are bit-identical.  Raises ValueError on a graph without ``point_idx``
+    (:func:`gather_points` first) or with a per-point table it does not recognise.
+    """
+    from onnx import numpy_helper
+
+    g = model.graph
+    if not any(i.name == POINT_IDX for i in g.input):
+        raise ValueError(f"vertex_points needs a gathered shape decoder (an input {POINT_IDX!r}); run gather_points first")
+    tri = np.asarray(tri, np.int64)
+    bary = np.asarray(bary, np.float32)
+    point_tri = np.asarray(point_tri, np.int64)
+    V, P = len(tri), len(point_tri)
+    if tri.shape != (V, 3) or bary.shape != (V, 3) or point_tri.shape != (P, 3) or np.shape(point_bary) != (P, 3):
+        raise ValueError(f"vertex and point tables must be (V, 3) and (P, 3), got {tri.shape}, {bary.shape}, "
+                         f"{point_tri.shape}, {np.shape(point_bary)}")
+
+    def rows_axis(a: np.ndarray, n: int):
+        if n in a.shape:
+            return a.shape.index(n)
+        if a.ndim == 1 and a.size % n == 0 and 1 < a.size // n <= 9:
+            return -1  # flat row-major (n, k)
+        return None
+
+    tables = []
+    for t in g.initializer:
+        a = numpy_helper.to_array(t)
+        if a.ndim == 0:
+            continue
+        if rows_axis(a, P + V) is not None and rows_axis(a, P) is None:
+            tables.append((t, a, None))  # already appended
+            continue
+        ax = rows_axis(a, P)
+        if ax is None:
+            continue
+        rows = a.reshape(P, -1) if ax == -1 else np.moveaxis(a, ax, 0).reshape(P, -1)
+        if rows.shape[1] == 3 and a.dtype.kind in "iu" and np.array_equal(rows, point_tri):
+            new = tri
+        elif rows.shape[1] == 3 and a.dtype.kind == "f" and np.allclose(rows, point_bary, atol=1e-6):
+            new = bary
+        elif rows.shape[1] == 1 and a.dtype.kind == "f" and len(np.setdiff1d(np.unique(rows), [0.0, rows.max()])) == 0:
+            new = np.full((V, 1), rows.max())
+        else:
+            raise ValueError(f"vertex_points: per-point table {t.name!r} {list(a.shape)} is neither the corner ids, "
+                             f"the barycentric weights nor a 0/c mask")
+        tables.append((t, a, (ax, new)))
+    if not tables:
+        raise ValueError(f"not a gathered shape decoder: no per-point tables of {P} rows")
+    todo = [x for x in tables if x[2] is not None]
+    if not todo:
+        return model, 0
+    if len(todo) != len(tables):
+        raise ValueError("vertex_points: some per-point tables have the vertex rows and some do not")
+    for t, a, (ax, new) in todo:
+        if ax == -1:
+            out = np.concatenate([a, new.astype(a.dtype).ravel()])
+        else:
+            moved = np.moveaxis(a, ax, 0)
+            add = new.astype(a.dtype).reshape((V,) + moved.shape[1:])
+            out = np.moveaxis(np.concatenate([moved, add]), 0, ax)
+        t.CopyFrom(numpy_helper.from_array(np.ascontiguousarray(out), t.name))
+    # a flat table is gathered as (P, k) rows (gather_points' Reshape): now (P + V, k)
+    flat = {t.name for t, _, (ax, _) in todo if ax == -1}
+    consts = _const_arrays(g)
+    for n in g.node:
+        if n.op_type == "Reshape" and n.input[0] in flat:
+            a = consts.get(n.input[1])
+            if a is not None and a.ndim == 1 and len(a) == 2 and a[0] == P:
+                name = f"{n.input[1]}_vertex_rows"
+                if name not in consts:
+                    g.initializer.append(numpy_helper.from_array(np.array([P + V, a[1]], np.int64), name))
+                    consts[name] = None
+                n.input[1] = name
+    return model, V

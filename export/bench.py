@@ -49,6 +49,9 @@ DEFAULT_BUNDLE = ROOT / "models" / "bundles" / "default"
 #: model-level paths: name -> (backend kind, precision) for the service Engine; torch ones are separate
 ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
                 "openvino_fp32": ("openvino", "fp32"), "openvino_bf16": ("openvino", "bf16")}
+#: the same paths decoding at the mesh's vertices (the service's default, drape.vertex_decode), where
+#: the bundle's decoder has the vertex rows; PyTorch gets the same rows as ``torch_vertex``
+VERTEX_PATHS = {f"{name}_vertex": kp for name, kp in ENGINE_PATHS.items() if kp[1] != "int8"}
 STAGES = ("pose_encoder", "shape_decoder", "generator")
 
 
@@ -294,12 +297,30 @@ def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None
     return res if raw else {s: _stats(v) for s, v in res.items()}
 
 
+def _vertex_tables_into(model, tpl) -> None:
+    """Give a PyTorch DrapeModel's decoder the vertex rows of the exported graph
+    (:func:`drape.graph_rewrite.vertex_points`): rows P + v of its point tables (in place, once)."""
+    import torch
+
+    from drape.vertex_decode import vertex_tables
+
+    dec = model.decoder
+    if dec.point_tri.shape[0] != tpl.num_points:
+        return
+    tri, bary = vertex_tables(tpl.verts, tpl.faces)
+    dec.point_tri = torch.cat([dec.point_tri, torch.from_numpy(tri).to(dec.point_tri.dtype)])
+    dec.point_bary = torch.cat([dec.point_bary, torch.from_numpy(bary).to(dec.point_bary.dtype)])
+    dec.point_free = torch.cat([dec.point_free, torch.ones(len(tri), dtype=dec.point_free.dtype)])
+
+
 # ------------------------------------------------------------------------------------ engine paths
-def make_engine(bundle, kind: str, precision: str, threads: int, concurrent: bool = False):
+def make_engine(bundle, kind: str, precision: str, threads: int, concurrent: bool = False, vertex=None):
+    """``vertex``: a :class:`drape.vertex_decode.VertexRule` (None: every served point decoded)."""
     from service.backends import create_backend
     from service.inference import Engine
 
-    return Engine(bundle, create_backend(kind, threads, precision), precision, concurrent=concurrent)
+    return Engine(bundle, create_backend(kind, threads, precision), precision, concurrent=concurrent,
+                  vertex_decode=vertex)
 
 
 def time_engine(engine, frames: list, garment, repeats: int, warmup: bool = True, raw: bool = False,
@@ -407,6 +428,15 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         if prec not in ("fp32", "bf16") and prec not in bundle.variants:
             continue
         engines[name] = make_engine(bundle, kind, prec, threads)
+    from drape.vertex_decode import DEFAULT_RULE, VertexRule
+
+    rule = DEFAULT_RULE or VertexRule()
+    for name, (kind, prec) in VERTEX_PATHS.items():
+        if name.removesuffix("_vertex") in engines:
+            e = make_engine(bundle, kind, prec, threads, vertex=rule)
+            if e.vertex_rule is None:  # no vertex rows in this bundle's decoder
+                break
+            engines[name] = e
     g = engines["ort_fp32"].garment(0)
     served = engines["ort_fp32"].served(
         engines["ort_fp32"].validate_frame(__import__("service.inference", fromlist=["PreparedFrame"]).PreparedFrame(
@@ -437,12 +467,33 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     for name, e in engines.items():
         log(f"{label}: {name}: compiling")
         clouds(e, frames[:1], g)  # compile / warm every shape first
+    vrows_torch = None
+    if "ort_fp32_vertex" in engines:
+        # the rows the vertex path decodes on the first frame (its vertices, then its rough faces'
+        # points), for PyTorch to decode as many: same FLOPs (tm's tables get the vertex rows)
+        e = engines["ort_fp32_vertex"]
+        clouds(e, frames[:1], g)
+        n_verts, n_exact, _n = e.vertex_stats[-1]
+        plan_v = e.vertex_plan(rows)
+        vrows_torch = np.concatenate([bundle.template.num_points + plan_v.verts, rows[:n_exact]])
+        _vertex_tables_into(tm, bundle.template)
+        out["vertex_decode"] = {"rule": {"spread_m": e.vertex_rule.spread, "normal_cos": e.vertex_rule.normal_cos},
+                                "decoded_vertices": int(n_verts), "exact_points": int(n_exact),
+                                "points": int(len(rows)), "decoder_rows": int(n_verts + n_exact)}
+        fl_v = dict(fl, shape_decoder=decoder_flops(tm, len(vrows_torch)))
+        fl_v["model"] = sum(v for k, v in fl_v.items() if k != "model")
+        out["gflops_vertex"] = {k: round(v / 1e9, 3) for k, v in fl_v.items()}
     # the paths take turns, one timed frame each per round (the order rotating from round to round):
     # a neighbour's burst on a shared machine then slows every path a little, not one path a lot
     runners = {"torch": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, False, threads, warmup=w, raw=True,
                                                 plan=plan),
                "torch_bf16": lambda w, i: time_torch(tm, x, rows, vrows, m_grid, 1, True, threads, warmup=w, raw=True,
                                                      plan=plan),
+               **({"torch_vertex": lambda w, i: time_torch(tm, x, vrows_torch, vrows, m_grid, 1, False, threads,
+                                                          warmup=w, raw=True, plan=plan),
+                   "torch_bf16_vertex": lambda w, i: time_torch(tm, x, vrows_torch, vrows, m_grid, 1, True, threads,
+                                                               warmup=w, raw=True, plan=plan)}
+                  if vrows_torch is not None else {}),
                **{name: (lambda e: lambda w, i: time_engine(e, frames, g, 1, warmup=w, raw=True, start=i))(e)
                   for name, e in engines.items()}}
     log(f"{label}: {', '.join(runners)}: {repeats} rounds, interleaved")
@@ -459,16 +510,30 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     fastest = "openvino_bf16" if "openvino_bf16" in engines else "ort_fp32"
     if threads >= 2:
         kind, prec = ENGINE_PATHS[fastest]
-        conc = make_engine(bundle, kind, prec, max(1, threads // 2), concurrent=True)
-        log(f"{label}: {fastest} concurrent")
-        clouds(conc, frames[:1], g)
-        c = time_engine(conc, frames, g, repeats)
-        out["concurrent"] = {"path": fastest, "threads_per_graph": max(1, threads // 2),
+        tpg = max(1, threads // 2)
+        # as the service runs it (its vertex rule where the bundle has the rows), and every point decoded
+        conc = {"service": make_engine(bundle, kind, prec, tpg, concurrent=True, vertex=DEFAULT_RULE),
+                "exact": make_engine(bundle, kind, prec, tpg, concurrent=True)}
+        log(f"{label}: {fastest} concurrent, {' and '.join(conc)}, interleaved")
+        raw_c: dict = {k: {} for k in conc}
+        for k, e in conc.items():
+            clouds(e, frames[:1], g)
+            time_engine(e, frames, g, 1)  # warm
+        for r in range(repeats):
+            for k, e in (list(conc.items()) if r % 2 == 0 else list(conc.items())[::-1]):
+                for stage, xs in time_engine(e, frames, g, 1, warmup=False, raw=True, start=r).items():
+                    raw_c[k].setdefault(stage, []).extend(xs)
+        c, cx = ({s: _stats(v) for s, v in raw_c[k].items()} for k in ("service", "exact"))
+        out["concurrent"] = {"path": fastest, "threads_per_graph": tpg,
+                             "vertex_decode": conc["service"].vertex_rule is not None,
                              "frame_ms": c["frame"]["median"], "frame_iqr_ms": c["frame"]["iqr"],
+                             "exact_frame_ms": cx["frame"]["median"],
                              "sequential_frame_ms": per[fastest]["frame"]["median"],
                              "speedup": round(per[fastest]["frame"]["median"] / c["frame"]["median"], 2),
-                             "stages_ms": {k: v["median"] for k, v in c.items()}}
-        conc._pool.shutdown()
+                             "stages_ms": {k: v["median"] for k, v in c.items()},
+                             "exact_stages_ms": {k: v["median"] for k, v in cx.items()}}
+        for e in conc.values():
+            e._pool.shutdown()
     for name, r in per.items():
         out[f"{name}_ms"] = r["model"]["median"]
         if "frame" in r:
@@ -478,10 +543,21 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     out["frame_stages_ms"] = {name: {k: v["median"] for k, v in r.items()} for name, r in per.items() if "frame" in r}
     out["achieved_gflops"] = {name: {s: round(fl[s] / (r[s]["median"] / 1e3) / 1e9, 1) for s in (*STAGES, "model")
                                      if s in r and r[s]["median"] > 0} for name, r in per.items()}
-    best = min((n for n in per if not n.startswith("torch")), key=lambda n: per[n]["model"]["median"])
+    # the same work on both sides: every served point decoded, or (vertex) the vertex path's rows
+    exact = [n for n in per if not n.startswith("torch") and not n.endswith("_vertex")]
+    best = min(exact, key=lambda n: per[n]["model"]["median"])
     out["best"] = best
     out["speedup_vs_torch"] = round(per["torch"]["model"]["median"] / per[best]["model"]["median"], 2)
     out["speedup_vs_torch_bf16"] = round(per["torch_bf16"]["model"]["median"] / per[best]["model"]["median"], 2)
+    vert = [n for n in per if not n.startswith("torch") and n.endswith("_vertex")]
+    if vert and "torch_vertex" in per:
+        bv = min(vert, key=lambda n: per[n]["model"]["median"])
+        out["best_vertex"] = bv
+        out["speedup_vs_torch_vertex"] = round(per["torch_vertex"]["model"]["median"] / per[bv]["model"]["median"], 2)
+        out["speedup_vs_torch_bf16_vertex"] = round(per["torch_bf16_vertex"]["model"]["median"]
+                                                    / per[bv]["model"]["median"], 2)
+        # the service's frame against PyTorch doing all of its rows (every served point decoded)
+        out["speedup_vertex_vs_torch_exact"] = round(per["torch"]["model"]["median"] / per[bv]["model"]["median"], 2)
     if acc_frames:
         log(f"{label}: accuracy on {len(acc_frames)} frames")
         model_cd = ((bundle.manifest.get("training") or {}).get("metrics") or {}).get("overall", {}).get("cd")

@@ -34,7 +34,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
                     num_points: int | None = -1, selection: str = "stable", coverage: bool | str = True,
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
                     progress: bool = True, render_dir: str | Path | None = None,
-                    fixed_points: str = "surface", patches: bool = False, kept_reach: float | None = None) -> dict:
+                    fixed_points: str = "surface", patches: bool = False, kept_reach: float | None = None,
+                    vertex_decode: str | None = None) -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
@@ -43,6 +44,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     (:data:`models.motion.HARD_MOTIONS`) in the split: its middle frame, the answer beside the GT
     scan, front and side (:func:`render_picks` chooses the frames).
     ``patches``: also the generator's patches (``patches`` in the results, :func:`patch_report`).
+    ``vertex_decode``: ``"SPREAD,COS"``, ``"off"`` or None (the service's default,
+    :data:`drape.vertex_decode.DEFAULT_RULE`; :func:`drape.vertex_decode.parse_rule`).
     """
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -50,8 +53,11 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
 
     data = Path(data)
     b = Bundle.load(bundle)
+    from drape.vertex_decode import parse_rule
+
+    rule = parse_rule(vertex_decode)
     engine = Engine(b, create_backend(backend, threads), coverage=coverage, fixed_points=fixed_points,
-                    kept_reach=kept_reach)
+                    kept_reach=kept_reach, vertex_decode=rule)
     coverage = engine.coverage  # "on" / "stable" / "off" in the results
     names = engine.names
     wanted = garments or [g for g in names if (data / g / split).is_dir()]
@@ -127,6 +133,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
         "num_points": num_points, "coverage": coverage, "coverage_reach": engine.kept_reach, "backend": backend,
         "fixed_points": fixed_points,
+        "vertex_decode": None if engine.vertex_rule is None else {"spread": engine.vertex_rule.spread,
+                                                                  "normal_cos": engine.vertex_rule.normal_cos},
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",
                   "uniformity": "coefficient of variation of nearest-neighbour spacing",
                   "leg_holes": "share of leg vertices", "below_floor": "share of points"},

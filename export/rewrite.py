@@ -4,8 +4,10 @@ keeping the weights, and update the manifest's specs and checksums:
 * shape decoder: decode only the points it is asked for (:func:`drape.graph_rewrite.gather_points`),
   barycentric corner sums as three gathers (:func:`drape.graph_rewrite.split_corner_sums`), the
   garment's global code as a per-sample bias of the layers that read it instead of a column block
-  of every point (:func:`drape.graph_rewrite.global_code_bias`), and the skip layer's Concat as two
-  products (:func:`drape.graph_rewrite.split_skip_concat`);
+  of every point (:func:`drape.graph_rewrite.global_code_bias`), the skip layer's Concat as two
+  products (:func:`drape.graph_rewrite.split_skip_concat`), and one pseudo point per mesh vertex
+  after the body points (:func:`drape.graph_rewrite.vertex_points`; the manifest's
+  ``vertex_points``), so the engine can decode at the vertices (:mod:`drape.vertex_decode`);
 * pose encoder: its 3-nearest-neighbour feature propagations as three gathers
   (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums), and its last
   propagation only at the vertices asked for (:func:`drape.graph_rewrite.gather_vertices`);
@@ -26,7 +28,7 @@ from pathlib import Path
 
 from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, fuse_softplus, gather_points,  # noqa: F401
                                  gather_vertices, global_code_bias, rewrite_generator, split_corner_sums,
-                                 split_skip_concat)
+                                 split_skip_concat, vertex_points)
 
 
 # ------------------------------------------------------------------------------------ the bundle
@@ -46,6 +48,12 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
     done = {}
     P = int(man["template"]["num_points"])
     V = int(man["template"]["num_verts"])
+    from drape.template import BodyTemplate
+    from drape.vertex_decode import vertex_digest, vertex_faces, vertex_tables
+
+    tpl = BodyTemplate.load(bundle / man["template"]["file"])
+    vtri, vbary = vertex_tables(tpl.verts, tpl.faces)
+    vdigest = vertex_digest(*vertex_faces(tpl.verts, tpl.faces))
 
     def entries(name):
         out = [man["graphs"][name]] if name in man["graphs"] else []
@@ -67,6 +75,9 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
             _, n = fn(m)
             if n:
                 steps[name] = n
+        _, n = vertex_points(m, vtri, vbary, tpl.faces[tpl.point_face], tpl.point_bary)
+        if n:
+            steps["vertex_points"] = n
         return steps
 
     def generator(m):
@@ -109,10 +120,16 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         enc["inputs"].append({"name": VERTEX_IDX, "shape": ["N"], "dtype": "int64"})
     for t in enc["outputs"]:
         t["shape"] = [t["shape"][0], "N", *t["shape"][2:]]
+    # rows P .. P + V - 1 of every decoder's point tables are the mesh's vertices (vertex_points)
+    man["vertex_points"] = {"first_row": P, "rows": V, "digest": vdigest,
+                            "what": "point_idx P + v decodes at vertex v (one corner of the incident face whose rest "
+                                    "normal is nearest the vertex normal): drape.vertex_decode"}
     rw = man.setdefault("rewrites", {})
-    whats = {"shape_decoder": ("export.rewrite.gather_points, drape.graph_rewrite.split_corner_sums",
+    whats = {"shape_decoder": ("drape.graph_rewrite.gather_points, split_corner_sums, global_code_bias, "
+                               "split_skip_concat, vertex_points",
                                "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3); "
-                               "barycentric corner sums as three gathers"),
+                               "barycentric corner sums as three gathers; the global code as a per-sample bias; the "
+                               "skip Concat as two products; the mesh's vertices as point rows P .. P + V - 1"),
              "pose_encoder": ("drape.graph_rewrite.split_corner_sums, drape.graph_rewrite.gather_vertices",
                               "the 3-nearest-neighbour feature propagations as three gathers and a weighted sum; "
                               "vertex_idx (N,) selects the vertices whose code the last propagation computes; "

@@ -126,6 +126,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", default="stable", choices=("stable", "fps"), help="--bundle: point selection")
     p.add_argument("--fixed-points", default="surface", choices=("surface", "decoder"),
                    help="--bundle: the head, hands and feet as the posed surface (the service's default) or decoded")
+    p.add_argument("--vertex-decode", default=None, metavar="SPREAD,COS | off",
+                   help="--bundle: decode at the mesh vertices and blend the smooth faces (drape.vertex_decode; "
+                        "a face is decoded exactly when a corner's offset is SPREAD metres from the corners' mean "
+                        "or a corner normal's cosine to their mean is below COS); default: the service's")
     p.add_argument("--patches", action="store_true",
                    help="--bundle: also each generator patch's area, spacing, error and share of the scan")
     p.add_argument("--data", required=True, help="dataset folder")
@@ -153,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
                               coverage="off" if args.no_coverage else args.coverage, every=args.every,
                               max_frames=args.max_frames,
                               fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
-                              render_dir=args.render, patches=args.patches, kept_reach=args.coverage_reach)
+                              render_dir=args.render, patches=args.patches, kept_reach=args.coverage_reach,
+                              vertex_decode=args.vertex_decode)
         print_table(res)
         if args.json:
             write_json(res, args.json)

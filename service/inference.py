@@ -33,6 +33,7 @@ import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, wait
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -44,6 +45,7 @@ from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_se
                          served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
+from drape.vertex_decode import VertexPlan, VertexRule, vertex_digest, vertex_faces
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
@@ -261,7 +263,8 @@ class Engine:
     def __init__(self, data, backend, precision: str = "fp32",
                  observe: Callable[[str, float], None] | None = None, max_generated: int = 65536,
                  stable_cache: int = 64, concurrent: bool = False, coverage: bool | str = False,
-                 fixed_points: str = "surface", kept_reach: float | None = None):
+                 fixed_points: str = "surface", kept_reach: float | None = None,
+                 vertex_decode: VertexRule | None = None):
         if fixed_points not in FIXED_POINTS:
             raise ValueError(f"fixed_points must be one of {FIXED_POINTS}, got {fixed_points!r}")
         self.fixed_points = fixed_points
@@ -329,6 +332,24 @@ class Engine:
         self.min_split = 1024
         self.decode_chunks = 4
         self._served: dict = {}
+        #: decode at the mesh vertices and blend where the faces are smooth (drape.vertex_decode): a
+        #: bundle whose decoder has the vertex rows (export.rewrite, the manifest's vertex_points), in
+        #: "surface" mode; None decodes every served point
+        vp = data.manifest.get("vertex_points") or {}
+        self.vertex_rows = self.gathers and vp.get("first_row") == self.P and vp.get("rows") == self.V
+        self._vertex_face = None
+        if self.vertex_rows and vertex_decode is not None and fixed_points == "surface":
+            vface, vcorner = vertex_faces(self.tpl.verts, self.tpl.faces)
+            # the rows were made with the same choice of faces (else: every point decoded)
+            self.vertex_rows = vp.get("digest") == vertex_digest(vface, vcorner)
+            self._vertex_face = vface
+        self.vertex_rule = vertex_decode if self.vertex_rows and self._vertex_face is not None else None
+        #: decode at the vertices only where they are at most this share of the points (a body
+        #: sampled more sparsely than its mesh decodes its points)
+        self.vertex_max_share = 0.5
+        #: (vertices decoded, points decoded exactly, points) of the last vertex-path decodes
+        self.vertex_stats: deque = deque(maxlen=256)
+        self._vplans: OrderedDict = OrderedDict()
 
     # -------------------------------------------------------------- garments
     def garment(self, index: int) -> Garment:
@@ -720,7 +741,8 @@ class Engine:
         moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
         if not len(moved):
             return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
-        dec = self._decode_graph(feeds, idx[moved], timings, after, split)
+        dec = (self._decode_vertices if split and self.vertex_rule is not None else self._decode_graph)(
+            feeds, idx[moved], timings, after, split)
         surf = self._surface(posed, idx[at], timings)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
@@ -728,6 +750,46 @@ class Engine:
         order[np.concatenate([moved, at])] = np.arange(len(idx))
         return {k: np.take(np.concatenate([dec[k], sv], axis=1), order, axis=1)
                 for k, sv in zip(("points", "normals"), surf)}
+
+    def vertex_plan(self, idx: np.ndarray) -> VertexPlan:
+        """The (cached) :class:`drape.vertex_decode.VertexPlan` of the body points ``idx`` (Q,)."""
+        key = (len(idx), hashlib.blake2b(np.ascontiguousarray(idx).view(np.uint8), digest_size=16).digest())
+        with self._lock:
+            plan = self._vplans.get(key)
+            if plan is not None:
+                self._vplans.move_to_end(key)
+                return plan
+        plan = VertexPlan(self.tpl.faces, self.tpl.point_face, self.tpl.point_bary, idx, self._vertex_face)
+        with self._lock:
+            self._vplans[key] = plan
+            while len(self._vplans) > self.stable.capacity:
+                self._vplans.popitem(last=False)
+        return plan
+
+    def _decode_vertices(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
+        """As :meth:`_decode_graph` on the body points ``idx``, the decoder run at the vertices under
+        them and blended over the smooth faces; the points on rough faces (``vertex_rule``) decoded
+        exactly in a second call (:mod:`drape.vertex_decode`).  Blending is timed as ``vertex_blend``."""
+        plan = self.vertex_plan(idx)
+        if len(plan.verts) > self.vertex_max_share * len(idx):
+            return self._decode_graph(feeds, idx, timings, after, split)
+        # neither call is cut into chunks for the pool thread: it is busy with the generator, the
+        # longer path, until they are done, and each chunk size would be one more compiled shape
+        at_v = self._decode_graph(feeds, self.P + plan.verts, timings, after, split=False)
+        t0 = time.perf_counter()
+        rough = plan.rough(at_v["points"], at_v["normals"], feeds["posed_verts"], self.vertex_rule)  # (B, Q)
+        pts, nml = plan.interpolate(at_v["points"], at_v["normals"], feeds["cano_verts"], feeds["vtransf"])
+        dt = time.perf_counter() - t0
+        union = np.flatnonzero(rough.any(0))  # one call for the batch; each sample takes its own rows
+        if len(union):
+            ex = self._decode_graph(feeds, idx[union], timings, after, split=False)
+            for b in range(len(pts)):
+                own = rough[b, union]
+                pts[b, union[own]], nml[b, union[own]] = ex["points"][b, own], ex["normals"][b, own]
+        timings["vertex_blend"] = timings.get("vertex_blend", 0.0) + dt * 1e3
+        self.vertex_stats.append((len(plan.verts), len(union), len(idx)))
+        self.observe("vertex_blend", dt)
+        return {"points": pts, "normals": nml}
 
     def _surface(self, posed: np.ndarray, ids: np.ndarray, timings: dict) -> tuple[np.ndarray, np.ndarray]:
         """The posed surface (points, face normals) (B, M, 3) at the fixed body points ``ids`` (M,),
@@ -988,4 +1050,6 @@ class Engine:
                            for (n, s), p in zip(self.sessions.items(), self.graph_files.values())},
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
                 "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
-                "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion}
+                "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion,
+                "vertex_decode": None if self.vertex_rule is None else {"spread_m": self.vertex_rule.spread,
+                                                                        "normal_cos": self.vertex_rule.normal_cos}}

@@ -38,6 +38,10 @@ DRAPE_COVERAGE_REACH        0.02                     metres a coverage point (a 
 DRAPE_FIXED_POINTS          surface                  surface | decoder: the head, hands and feet (never
                                                      moved by the model) as the posed body's own points
                                                      and face normals, or decoded too
+DRAPE_VERTEX_DECODE         default                  default | off | SPREAD,COS: decode the body at the
+                                                     mesh's vertices and blend the smooth faces, the
+                                                     rough ones decoded exactly (drape/vertex_decode.py;
+                                                     default: its DEFAULT_RULE; off: every point)
 DRAPE_API_KEY               (none)                   if set, every route except the health probes and
                                                      the viewer's page and static files needs
                                                      ``Authorization: Bearer <key>`` (SECURITY.md)
@@ -132,6 +136,9 @@ class Settings(BaseSettings):
     #: the head, hands and feet (the parts the model never moves): "surface" serves the posed body's
     #: own points and face normals there and decodes only the rest; "decoder" decodes them too
     fixed_points: Literal["surface", "decoder"] = "surface"
+    #: decode at the mesh's vertices where the faces are smooth (drape.vertex_decode): "default" (its
+    #: DEFAULT_RULE), "off" (every served point decoded) or "SPREAD,COS" (metres, cosine)
+    vertex_decode: str = "default"
     api_key: SecretStr | None = None
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
@@ -161,6 +168,19 @@ class Settings(BaseSettings):
             return "on" if v.strip().lower() in ("1", "true", "yes") else "off"
         return v.strip().lower() if isinstance(v, str) else v
 
+    @field_validator("vertex_decode", mode="before")
+    @classmethod
+    def _vertex_rule(cls, v):
+        from drape.vertex_decode import parse_rule
+
+        t = str(v).strip().lower()
+        if t != "default":
+            try:
+                parse_rule(t)
+            except ValueError as e:
+                raise ValueError(f"DRAPE_VERTEX_DECODE must be default, off or SPREAD,COS: {e}") from None
+        return t
+
     @field_validator("log_level", mode="before")
     @classmethod
     def _lower(cls, v):
@@ -183,6 +203,13 @@ class Settings(BaseSettings):
         if self.threads:
             return self.threads
         return max(1, available_cpus() // (self.workers * self.lanes))
+
+    @property
+    def vertex_rule(self):
+        """DRAPE_VERTEX_DECODE as a :class:`drape.vertex_decode.VertexRule` (None: off)."""
+        from drape.vertex_decode import parse_rule
+
+        return parse_rule(None if self.vertex_decode == "default" else self.vertex_decode)
 
     @property
     def concurrent_graphs(self) -> bool:

@@ -136,7 +136,7 @@ def load(state: ServiceState) -> None:
 
     engine = Engine(bundle, backend, backend.precision, observe=observe, max_generated=s.max_generated,
                     stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs,
-                    fixed_points=s.fixed_points, kept_reach=s.coverage_reach)
+                    fixed_points=s.fixed_points, kept_reach=s.coverage_reach, vertex_decode=s.vertex_rule)
     for name, sess in engine.sessions.items():
         m.session_load.labels(name).set(sess.load_seconds)
     try:

@@ -136,9 +136,10 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
                          "int8/pose_encoder.onnx"}
     assert done["pose_encoder.onnx"]["rewrites"]["split_corner_sums"] >= 1  # its feature propagations
     assert done["pose_encoder.onnx"]["rewrites"]["gather_vertices"] == 1
+    V = Bundle.load(smoke).template.num_verts
     assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5, "global_code_bias": 2,
-                                                      "split_skip_concat": 1}
-    assert done["int8/shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5}
+                                                      "split_skip_concat": 1, "vertex_points": V}
+    assert done["int8/shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5, "vertex_points": V}
     assert rewrite_bundle(dst, log=lambda m: None) == {}  # nothing left to do the second time
     assert Bundle.load(dst).manifest["rewrites"]["generator"]["files"]["generator.onnx"]["rewrites"]
     # both with the default fixed_points="surface": the full decoder's engine overwrites the same rows

@@ -1,0 +1,275 @@
+"""Decode the shape decoder at the mesh's vertices and interpolate over each triangle, where that is exact enough.
+
+The shape decoder is an MLP evaluated at every served body point. Its inputs are barycentric
+interpolations of per-vertex features (pose code, rest position, local code), plus the rest face's
+normal. The floor dress decodes 17,214 points, which lie on 4,556 faces with only 2,637 corner
+vertices. Decoded at those vertices, the outputs can be interpolated barycentrically over each face
+at about a sixth of the MLP work.
+
+The interpolation is only a first-order fit of the MLP over one face, and it is wrong where the
+decoded field bends inside a face (a wrinkle, the cloth bridging the legs). Each frame therefore
+tests every face on its own decoded corners. A face is **rough** when a corner's offset lies more
+than ``spread`` from the corners' mean, or when a corner's normal is farther than ``normal_cos``
+from their mean direction. The points on rough faces are decoded exactly, in a second call. The
+rest are interpolated.
+
+The exact per-point decoder is the reference. ``tests/test_vertex_decode.py`` compares the two
+through the engine.
+
+The decoder graph reads the vertices through pseudo body points that ``export.rewrite`` appends to
+its point tables (:func:`drape.graph_rewrite.vertex_points`):
+
+- Row ``P + v`` is vertex ``v``, given as one corner (barycentric one-hot) of one incident face:
+  the face whose rest normal is nearest the vertex's area-weighted normal (:func:`vertex_faces`).
+- The graph then computes the same posed point, vtransf, codes and rest position as at the vertex.
+  Only the rest-normal input is that of one face, not of whichever face a point lies on.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from drape.template import face_normals, vertex_normals
+
+
+@dataclass(frozen=True)
+class VertexRule:
+    """When a face's points are interpolated from its decoded corners rather than decoded.
+
+    A face is interpolated unless a corner's (world-frame) offset lies more than ``spread`` metres
+    from the corners' mean offset, or a corner's unit normal has a cosine below ``normal_cos``
+    against the corners' mean direction.  ``spread`` 0 decodes every point (the exact decoder, in
+    two calls); ``inf`` and ``normal_cos`` -1 interpolate every face."""
+
+    spread: float = 0.008
+    normal_cos: float = -1.0
+
+    def __post_init__(self):
+        if not self.spread >= 0:
+            raise ValueError(f"vertex decode spread must be >= 0 metres, got {self.spread!r}")
+        if not -1.0 <= self.normal_cos <= 1.0:
+            raise ValueError(f"vertex decode normal_cos must be in [-1, 1], got {self.normal_cos!r}")
+
+
+#: the service's rule (None: every served point decoded), chosen on the 276 held-out frames of
+#: docs/PERFORMANCE.md (round 16): CD unchanged, NML +0.5 %, a third of the decoder's rows
+DEFAULT_RULE: VertexRule | None = VertexRule()
+
+
+def parse_rule(text: str | None) -> VertexRule | None:
+    """``"SPREAD,COS"`` (metres, cosine), ``"SPREAD"`` (no normal test), ``"off"`` -> a rule or None;
+    None -> :data:`DEFAULT_RULE`."""
+    if text is None:
+        return DEFAULT_RULE
+    t = str(text).strip().lower()
+    if t in ("off", "none", "exact", ""):
+        return None
+    parts = t.split(",")
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        vals = []
+    if len(vals) not in (1, 2):
+        raise ValueError(f"vertex decode must be 'off', 'SPREAD' or 'SPREAD,COS' (metres, cosine), got {text!r}")
+    return VertexRule(vals[0], vals[1] if len(vals) == 2 else -1.0)
+
+
+def vertex_faces(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex, one incident face and the vertex's corner in it: the face whose unit normal is
+    nearest (largest cosine) the vertex's area-weighted normal.  verts (V, 3), faces (F, 3) ->
+    (vertex_face (V,) int64, vertex_corner (V,) int64); a vertex on no face gets face 0, corner 0
+    (never read: no body point lies on its faces)."""
+    verts = np.asarray(verts, np.float64)
+    faces = np.asarray(faces, np.int64)
+    V = len(verts)
+    vn = vertex_normals(verts, faces)
+    fu = face_normals(verts, faces)
+    vid = faces.T.reshape(-1)  # (3F,) the vertex at corner k of face f, k-major
+    fid = np.tile(np.arange(len(faces)), 3)
+    cid = np.repeat(np.arange(3), len(faces))
+    cos = (fu[fid] * vn[vid]).sum(1)
+    order = np.lexsort((-cos, vid))  # per vertex, its best face first
+    first = order[np.r_[True, vid[order][1:] != vid[order][:-1]]]
+    vface = np.zeros(V, np.int64)
+    vcorner = np.zeros(V, np.int64)
+    vface[vid[first]], vcorner[vid[first]] = fid[first], cid[first]
+    return vface, vcorner
+
+
+def vertex_tables(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The V rows :func:`drape.graph_rewrite.vertex_points` appends to the decoder's point tables:
+    (tri (V, 3) int64: each vertex's face, bary (V, 3) float32: one-hot at its corner)."""
+    vface, vcorner = vertex_faces(verts, faces)
+    bary = np.zeros((len(vface), 3), np.float32)
+    bary[np.arange(len(vface)), vcorner] = 1.0
+    return np.asarray(faces, np.int64)[vface], bary
+
+
+def vertex_digest(vface: np.ndarray, vcorner: np.ndarray) -> str:
+    """A digest of :func:`vertex_faces`' answer: the manifest records the one the decoder's vertex
+    rows were made with, and the engine decodes at the vertices only where its own agrees."""
+    import hashlib
+
+    return hashlib.sha256(np.stack([vface, vcorner]).astype("<i8").tobytes()).hexdigest()[:16]
+
+
+class VertexPlan:
+    """The interpolation of the body points ``idx`` (Q,) from the vertices under them.
+
+    Attributes:
+        idx: (Q,) int64 body points.
+        verts: (Qv,) int64 the distinct corner vertices of their faces (the rows to decode).
+        corner: (Q, 3) int64 each point's corners as rows of ``verts``.
+        weight: (Q, 3) float32 each point's barycentric weights.
+        face_of: (Q,) int64 each point's face as a row of ``faces``.
+        faces: (Fq, 3) int64 the distinct faces' vertex ids; ``face_corner`` the same as rows of ``verts``.
+        vert_faces: (Qv, 3) int64 the vertex ids of the face each of ``verts`` is decoded on
+            (:func:`vertex_faces`).
+
+    The decoder's normal follows the rest-face normal it is given nearly one to one.  A vertex is
+    decoded with one face's normal, so the blend of the corner normals leans towards those faces.
+    :meth:`interpolate` adds back the difference: the point's own rest-face normal minus the blend of
+    its corners' decoding faces' normals, rotated by the blended ``vtransf``.  On the default bundle
+    that takes the blended normals from ~4.2 to ~1.0 degrees off the exact decoder's.
+    """
+
+    def __init__(self, faces: np.ndarray, point_face: np.ndarray, point_bary: np.ndarray, idx: np.ndarray,
+                 vertex_face: np.ndarray):
+        faces = np.asarray(faces, np.int64)
+        self.idx = np.asarray(idx, np.int64)
+        pf = np.asarray(point_face, np.int64)[self.idx]
+        ufaces, self.face_of = np.unique(pf, return_inverse=True)
+        self.faces = faces[ufaces]  # (Fq, 3) vertex ids
+        self.verts, inv = np.unique(self.faces, return_inverse=True)
+        self.face_corner = inv.reshape(self.faces.shape)
+        self.corner = self.face_corner[self.face_of]
+        self.weight = np.asarray(point_bary, np.float32)[self.idx]
+        self.vert_faces = faces[np.asarray(vertex_face, np.int64)[self.verts]]
+        for a in (self.idx, self.verts, self.face_corner, self.corner, self.weight, self.face_of, self.faces,
+                  self.vert_faces):
+            a.setflags(write=False)
+        self._blend = None  # the (Q, Qv) sparse blend, made on first use
+        self._deltas: dict = {}  # rest body digest -> rest_delta
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def rough(self, points: np.ndarray, normals: np.ndarray, posed: np.ndarray, rule: VertexRule) -> np.ndarray:
+        """(B, Q) bool: each sample's points on rough faces (:class:`VertexRule`).
+
+        points, normals: (B, Qv, 3) float32 the decoder's outputs at ``verts``; posed: (B, V, 3) the
+        posed vertices (offset = point - posed vertex)."""
+        fc = [np.ascontiguousarray(self.face_corner[:, k]) for k in range(3)]
+        out = np.zeros((len(points), len(self.idx)), bool)
+        s2 = np.float32(rule.spread) ** 2
+        for b in range(len(points)):
+            bad = np.zeros(len(self.face_corner), bool)
+            off = points[b] - posed[b][self.verts]  # (Qv, 3)
+            o = [off[c] for c in fc]  # (Fq, 3) each
+            m = (o[0] + o[1] + o[2]) / np.float32(3)
+            for ok in o:
+                d = ok - m
+                bad |= _sq(d) > s2
+            if rule.normal_cos > -1.0:
+                n = [normals[b][c] for c in fc]
+                mn = n[0] + n[1] + n[2]
+                mn /= np.sqrt(np.maximum(_sq(mn), 1e-24))[:, None]
+                for nk in n:
+                    bad |= _dot(nk, mn) < rule.normal_cos
+            out[b] = bad[self.face_of]
+        return out
+
+    def _blend_matrix(self):
+        if self._blend is None:  # a race makes it twice, the same
+
+            from scipy.sparse import csr_matrix
+
+            Q, Qv = len(self.idx), len(self.verts)
+            self._blend = csr_matrix((self.weight.ravel(), self.corner.ravel(), np.arange(0, 3 * Q + 1, 3)),
+                                     shape=(Q, Qv))
+        return self._blend
+
+    def interpolate(self, points: np.ndarray, normals: np.ndarray, cano: np.ndarray,
+                    vtransf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The decoder's outputs at ``verts`` (B, Qv, 3) each -> (points, unit normals) (B, Q, 3).
+
+        Points: the barycentric blend of each point's corners (a point's posed surface position is
+        the same blend of the posed corners, so blending the decoded points blends the offsets).
+        Normals: the blend, corrected for the rest-face normals (the class docstring); ``cano``
+        (B, V, 3) the rest vertices and ``vtransf`` (B, V, 3, 3) the rotations the decoder read.
+        One sparse (Q, Qv) product per sample; :meth:`interpolate_reference` is the plain form."""
+        W = self._blend_matrix()
+        out_p = np.empty((len(points), len(self.idx), 3), np.float32)
+        out_n = np.empty_like(out_p)
+        for b in range(len(points)):
+            d = self.rest_delta(cano[b])
+            vt = vtransf[b][self.verts].reshape(-1, 9)
+            y = W @ np.concatenate([points[b], normals[b], vt], axis=1)  # (Q, 15)
+            out_p[b] = y[:, :3]
+            T = y[:, 6:]
+            n = y[:, 3:6] + np.stack([T[:, 3 * i] * d[:, 0] + T[:, 3 * i + 1] * d[:, 1] + T[:, 3 * i + 2] * d[:, 2]
+                                      for i in range(3)], axis=1)
+            out_n[b] = _unit_rows(n)
+        return out_p, out_n
+
+    def rest_delta(self, cano: np.ndarray) -> np.ndarray:
+        """(Q, 3) float32: each point's rest-face unit normal minus the blend of its corners'
+        decoding-face normals, on the rest body ``cano`` (V, 3); the last few bodies are cached."""
+        import hashlib
+
+        key = hashlib.blake2b(np.ascontiguousarray(cano, np.float32).view(np.uint8), digest_size=16).digest()
+        with self._lock:
+            d = self._deltas.get(key)
+        if d is None:
+            own = _unit_rows(_tri_normals(cano, self.faces))[self.face_of]
+            dec = _unit_rows(_tri_normals(cano, self.vert_faces))
+            d = (own - self._blend_matrix() @ dec).astype(np.float32)
+            d.setflags(write=False)
+            with self._lock:
+                if len(self._deltas) >= 8:
+                    self._deltas.pop(next(iter(self._deltas)))
+                self._deltas[key] = d
+        return d
+
+    def interpolate_reference(self, points: np.ndarray, normals: np.ndarray, cano: np.ndarray,
+                              vtransf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`interpolate` as plain weighted sums of gathered corners."""
+        w = self.weight[None, :, :, None]
+        p = (points[:, self.corner] * w).sum(2)
+        n = (normals[:, self.corner] * w).sum(2)
+        tri = cano[:, self.faces]  # (B, Fq, 3, 3)
+        own = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+        own = (own / np.linalg.norm(own, axis=-1, keepdims=True))[:, self.face_of]
+        vt_ = cano[:, self.vert_faces]
+        dec = np.cross(vt_[:, :, 1] - vt_[:, :, 0], vt_[:, :, 2] - vt_[:, :, 0])
+        dec /= np.linalg.norm(dec, axis=-1, keepdims=True)
+        d = own - (dec[:, self.corner] * w).sum(2)
+        T = (vtransf[:, self.verts][:, self.corner] * w[..., None]).sum(2)  # (B, Q, 3, 3)
+        n = n + np.einsum("bqij,bqj->bqi", T, d)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        return p.astype(np.float32), n.astype(np.float32)
+
+
+def _tri_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(N, 3) un-normalised normals of the triangles ``tris`` (N, 3) of ``verts`` (V, 3)."""
+    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    u, v = b - a, c - a
+    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
+
+
+def _unit_rows(a: np.ndarray) -> np.ndarray:
+    return a / np.sqrt(np.maximum(_sq(a), 1e-24))[:, None]
+
+
+def _sq(a: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N,) squared norms (three element-wise products: faster than a reduction over 3)."""
+    return a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
