@@ -468,11 +468,15 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         log(f"{label}: {name}: compiling")
         clouds(e, frames[:1], g)  # compile / warm every shape first
     vrows_torch = None
+    if "ort_fp32_vertex" in engines and not engines["ort_fp32_vertex"].vertex_stats:
+        # the engine decoded every point (more vertices under them than vertex_max_share of the points)
+        for name in VERTEX_PATHS:
+            engines.pop(name, None)
+        out["vertex_decode"] = {"skipped": "fewer decoded points than vertices under them: every point decoded"}
     if "ort_fp32_vertex" in engines:
-        # the rows the vertex path decodes on the first frame (its vertices, then its rough faces'
+        # the rows the vertex path decoded on the first frame (its vertices, then its rough faces'
         # points), for PyTorch to decode as many: same FLOPs (tm's tables get the vertex rows)
         e = engines["ort_fp32_vertex"]
-        clouds(e, frames[:1], g)
         n_verts, n_exact, _n = e.vertex_stats[-1]
         plan_v = e.vertex_plan(rows)
         vrows_torch = np.concatenate([bundle.template.num_points + plan_v.verts, rows[:n_exact]])
