@@ -152,29 +152,37 @@ class VertexPlan:
                   self.vert_faces):
             a.setflags(write=False)
         self._blend = None  # the (Q, Qv) sparse blend, made on first use
+        self._spread = None  # the (3 Fq, Qv) corner-minus-mean matrix of rough()
         self._deltas: dict = {}  # rest body digest -> rest_delta
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.idx)
 
+    def rough_reference(self, points: np.ndarray, posed: np.ndarray, rule: VertexRule) -> np.ndarray:
+        """:meth:`rough` (its offset test) one face at a time."""
+        out = np.zeros((len(points), len(self.idx)), bool)
+        for b in range(len(points)):
+            off = points[b] - posed[b][self.verts]
+            bad = np.array([np.linalg.norm(off[c] - off[c].mean(0), axis=1).max() > rule.spread
+                            for c in self.face_corner])
+            out[b] = bad[self.face_of]
+        return out
+
     def rough(self, points: np.ndarray, normals: np.ndarray, posed: np.ndarray, rule: VertexRule) -> np.ndarray:
         """(B, Q) bool: each sample's points on rough faces (:class:`VertexRule`).
 
         points, normals: (B, Qv, 3) float32 the decoder's outputs at ``verts``; posed: (B, V, 3) the
         posed vertices (offset = point - posed vertex)."""
-        fc = [np.ascontiguousarray(self.face_corner[:, k]) for k in range(3)]
+        D = self._spread_matrix()
+        Fq = len(self.face_corner)
         out = np.zeros((len(points), len(self.idx)), bool)
         s2 = np.float32(rule.spread) ** 2
         for b in range(len(points)):
-            bad = np.zeros(len(self.face_corner), bool)
-            off = points[b] - posed[b][self.verts]  # (Qv, 3)
-            o = [off[c] for c in fc]  # (Fq, 3) each
-            m = (o[0] + o[1] + o[2]) / np.float32(3)
-            for ok in o:
-                d = ok - m
-                bad |= _sq(d) > s2
+            dev = D @ (points[b] - posed[b][self.verts])  # (3 Fq, 3): each corner's offset minus its face's mean
+            bad = (_sq(dev) > s2).reshape(3, Fq).any(0)
             if rule.normal_cos > -1.0:
+                fc = [self.face_corner[:, k] for k in range(3)]
                 n = [normals[b][c] for c in fc]
                 mn = n[0] + n[1] + n[2]
                 mn /= np.sqrt(np.maximum(_sq(mn), 1e-24))[:, None]
@@ -182,6 +190,19 @@ class VertexPlan:
                     bad |= _dot(nk, mn) < rule.normal_cos
             out[b] = bad[self.face_of]
         return out
+
+    def _spread_matrix(self):
+        """(3 Fq, Qv) sparse: row k * Fq + f is corner k of face f minus the mean of its three corners."""
+        if self._spread is None:  # a race makes it twice, the same
+            from scipy.sparse import csr_matrix
+
+            Fq, Qv = len(self.face_corner), len(self.verts)
+            cols = np.concatenate([np.stack([self.face_corner[:, k], *(self.face_corner[:, j] for j in range(3))], 1)
+                                   for k in range(3)])  # (3 Fq, 4): the corner, then the three
+            vals = np.tile(np.float32([1.0, -1 / 3, -1 / 3, -1 / 3]), (3 * Fq, 1))
+            self._spread = csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 12 * Fq + 1, 4)), shape=(3 * Fq, Qv))
+            self._spread.sum_duplicates()
+        return self._spread
 
     def _blend_matrix(self):
         if self._blend is None:  # a race makes it twice, the same

@@ -134,6 +134,14 @@ def test_rough_faces_by_the_rule():
     nml2[0, 1] = [0, 1, 0]  # one normal turned 90 degrees
     r = plan.rough(posed[:, plan.verts], nml2, posed, VertexRule(1.0, 0.97))[0]
     assert (r == (plan.corner == 1).any(1)).all()
+    # the sparse corner-minus-mean product against the face-by-face reference
+    pts = posed[:, plan.verts] + rng.normal(0, 0.006, (1, len(plan.verts), 3)).astype(np.float32)
+    share = []
+    for sp in (0.002, 0.008, 0.02):
+        got = plan.rough(pts, nml, posed, VertexRule(sp, -1.0))
+        assert (got == plan.rough_reference(pts, posed, VertexRule(sp, -1.0))).all()
+        share.append(got.mean())
+    assert share[0] > share[1] > share[2] and 0 < share[1] < 1
     with pytest.raises(ValueError, match="spread"):
         VertexRule(-1.0)
     assert parse_rule("off") is None and parse_rule("0.008,0.97") == VertexRule(0.008, 0.97)
