@@ -353,3 +353,27 @@ def test_setting_selects_the_rule(monkeypatch):
     monkeypatch.setenv("DRAPE_VERTEX_DECODE", "fast")
     with pytest.raises(ValidationError, match="DRAPE_VERTEX_DECODE must be default, off or SPREAD,COS"):
         Settings(_env_file=None)
+
+
+@pytest.mark.skipif(not (DEFAULT / "manifest.json").exists(), reason="no default bundle")
+def test_service_serves_the_vertex_path_by_default_and_the_exact_one_when_off():
+    """Through the app (DRAPE_VERTEX_DECODE): /v1/model reports the rule, and a frame's answer is
+    within millimetres of the exact decoder's, with the same labels and count."""
+    from tests.service_fixtures import make_client
+
+    ex = np.load(DEFAULT / "examples.npz")
+    body = {"vertices": ex["vertices"][0].tolist()}  # the default count: the bundle's own subset
+    outs = {}
+    for mode in ("default", "off"):
+        with make_client(DEFAULT, backend="cpu", vertex_decode=mode) as c:
+            engine = c.get("/v1/model").json()["engine"]
+            assert (engine["vertex_decode"] is None) == (mode == "off")
+            if mode == "default":
+                assert engine["vertex_decode"] == {"spread_m": DEFAULT_RULE.spread, "normal_cos": DEFAULT_RULE.normal_cos}
+            r = c.post("/v1/clothe", json=body)
+            assert r.status_code == 200, r.text
+            outs[mode] = r.json()
+    a, b = (np.asarray(outs[m]["points"]) for m in ("default", "off"))
+    assert a.shape == b.shape and outs["default"]["labels"] == outs["off"]["labels"]
+    d = np.linalg.norm(a - b, axis=1)
+    assert 0 < d.max() < 0.03 and d.mean() < 1e-3
