@@ -210,6 +210,14 @@ def coverage_mode(value) -> str:
     return str(value)
 
 
+#: sizes per power of two that a decoder call's rows are rounded up to on a static-shape backend:
+#: the served points (fixed per garment and count), and the point sets that change every frame (the
+#: rough faces' points, the coverage points; coarser, so a stream alternating garments reuses a few
+#: compiled shapes instead of compiling one every few frames: docs/PERFORMANCE.md, round 16)
+ROW_STEPS = 8
+PER_FRAME_ROW_STEPS = 2
+
+
 def row_bucket(n: int, steps: int = 8) -> int:
     """``n`` rounded up to one of ``steps`` sizes per power of two (at most 1 / steps more rows): the
     decoder's row counts on a backend that compiles every new shape (OpenVINO), so varying point
@@ -610,7 +618,7 @@ class Engine:
                 elif len(ids):
                     if ready is not None:
                         ready.wait()
-                    dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings, split=False)
+                    dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings, per_frame=True)
                     extra[i] = (self._limit(posed[i], ids, dec["points"][0]), dec["normals"][0])
         return gen_pts, gen_nml, extra
 
@@ -729,20 +737,28 @@ class Engine:
         out[:, self._vt_rows] = code
         return out
 
-    def _decode(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
+    def _decode(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True,
+                per_frame: bool = False) -> dict:
         """The body points ``idx`` (Q,) -> {points, normals} (B, Q, 3): the shape decoder on the
         points it moves, the posed surface (points and face normals) on the fixed ones
         (``fixed_points="surface"``, the class docstring; timed as the ``surface`` stage).
-        ``after``, ``split``: :meth:`_decode_graph`'s."""
+        ``after``, ``split``: :meth:`_decode_graph`'s.  ``per_frame``: a point set that changes
+        every frame (the coverage points): decoded per point, not split, its row count rounded to
+        the coarse :data:`PER_FRAME_ROW_STEPS` (fewer compiled shapes on OpenVINO)."""
+        if per_frame:
+            split = False
+        steps = PER_FRAME_ROW_STEPS if per_frame else ROW_STEPS
         fixed = self._fixed[idx] if self.fixed_points == "surface" else None
         if fixed is None or not fixed.any():
-            return self._decode_graph(feeds, idx, timings, after, split)
+            return self._decode_graph(feeds, idx, timings, after, split, steps)
         posed = feeds["posed_verts"]
         moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
         if not len(moved):
             return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
-        dec = (self._decode_vertices if split and self.vertex_rule is not None else self._decode_graph)(
-            feeds, idx[moved], timings, after, split)
+        if split and self.vertex_rule is not None:
+            dec = self._decode_vertices(feeds, idx[moved], timings, after, split)
+        else:
+            dec = self._decode_graph(feeds, idx[moved], timings, after, split, steps)
         surf = self._surface(posed, idx[at], timings)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
@@ -782,7 +798,7 @@ class Engine:
         dt = time.perf_counter() - t0
         union = np.flatnonzero(rough.any(0))  # one call for the batch; each sample takes its own rows
         if len(union):
-            ex = self._decode_graph(feeds, idx[union], timings, after, split=False)
+            ex = self._decode_graph(feeds, idx[union], timings, after, split=False, steps=PER_FRAME_ROW_STEPS)
             for b in range(len(pts)):
                 own = rough[b, union]
                 pts[b, union[own]], nml[b, union[own]] = ex["points"][b, own], ex["normals"][b, own]
@@ -813,7 +829,8 @@ class Engine:
         p, n = self._surface(posed, idx[at], timings)
         out[0][at], out[1][at] = p[0], n[0]
 
-    def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
+    def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True,
+                      steps: int = 8) -> dict:
         """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
 
         On a concurrent engine (``split``, at least ``2 * min_split`` points) the points are cut into
@@ -825,7 +842,7 @@ class Engine:
         ``split=False``: it must not wait for a pool thread itself."""
         run = self.sessions["shape_decoder"].run
         if getattr(self.backend, "static_shapes", False):
-            run = self._padded(run)
+            run = self._padded(run, steps)
         if self._pool is None or not self.split_decoder or not split or len(idx) < 2 * self.min_split:
             return self._timed(timings, "shape_decoder", run, {**feeds, "point_idx": idx})
         n = max(2, min(self.decode_chunks, len(idx) // self.min_split))
@@ -867,13 +884,14 @@ class Engine:
         return self._timed(timings, "shape_decoder", chunks)
 
     @staticmethod
-    def _padded(run):
-        """``run`` of the gathered decoder with ``point_idx`` padded to :func:`row_bucket` rows (the
-        last index repeated) and the outputs cut back: the same rows (each row is its own arithmetic)."""
+    def _padded(run, steps: int = 8):
+        """``run`` of the gathered decoder with ``point_idx`` padded to :func:`row_bucket` rows
+        (``steps`` sizes per power of two; the last index repeated) and the outputs cut back: the
+        same rows (each row is its own arithmetic)."""
         def padded(feeds: dict) -> dict:
             idx = feeds["point_idx"]
             n = len(idx)
-            m = row_bucket(n)
+            m = row_bucket(n, steps)
             if m == n or n == 0:
                 return run(feeds)
             out = run({**feeds, "point_idx": np.concatenate([idx, np.repeat(idx[-1:], m - n)])})
@@ -900,7 +918,7 @@ class Engine:
         extra = None
         if len(ids):
             if self.gathers:
-                dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings)
+                dec = self._decode({k: v[i:i + 1] for k, v in feeds.items()}, ids, timings, per_frame=True)
                 extra = (self._limit(posed, ids, dec["points"][0]), dec["normals"][0])
             else:
                 dec = self.sessions["shape_decoder"].run({k: v[i:i + 1] for k, v in feeds.items()})

@@ -377,3 +377,39 @@ def test_service_serves_the_vertex_path_by_default_and_the_exact_one_when_off():
     assert a.shape == b.shape and outs["default"]["labels"] == outs["off"]["labels"]
     d = np.linalg.norm(a - b, axis=1)
     assert 0 < d.max() < 0.03 and d.mean() < 1e-3
+
+
+@pytest.mark.skipif(not (DEFAULT / "manifest.json").exists(), reason="no default bundle")
+def test_a_stream_alternating_garments_stops_compiling_on_openvino():
+    """OpenVINO compiles one model per input shape (an LRU of 16 per graph).  The point sets that
+    change every frame (rough faces, coverage points) round to coarse row buckets, so a client that
+    alternates the four garments of the default bundle over a walk reuses its shapes after the first
+    laps instead of recompiling every few frames (139 compiles in 240 frames with the fine buckets)."""
+    from service import backends
+
+    if not backends.openvino_installed():
+        pytest.skip("no openvino")
+    from export.bench import walk_frames
+    from service.bundle import Bundle
+    from service.inference import Engine
+
+    b = Bundle.load(DEFAULT)
+    be = backends.create_backend("openvino", 1, "fp32")
+    count = {"n": 0}
+    compile_model = be.core.compile_model
+
+    def counted(*a, **kw):
+        count["n"] += 1
+        return compile_model(*a, **kw)
+
+    be.core.compile_model = counted
+    eng = Engine(b, be, "fp32", concurrent=True, coverage="stable", vertex_decode=DEFAULT_RULE)
+    frames = walk_frames(b, 30)
+    n = len(eng.names)
+    seen = []
+    for half in range(2):  # each garment in turn, a frame each, over the walk: 120 frames
+        for k in range(60 * half, 60 * half + 60):
+            _serve(eng, frames[(k // n) % len(frames)], eng.garment(k % n))
+        seen.append(count["n"])
+    eng._pool.shutdown()
+    assert seen[1] - seen[0] <= 2, seen  # the second half: (almost) nothing new to compile
