@@ -11,7 +11,8 @@ decoded field bends inside a face (a wrinkle, the cloth bridging the legs). Each
 tests every face on its own decoded corners. A face is **rough** when a corner's offset lies more
 than ``spread`` from the corners' mean, or when a corner's normal is farther than ``normal_cos``
 from their mean direction. The points on rough faces are decoded exactly, in a second call. The
-rest are interpolated.
+rest are interpolated, their normals corrected for the rest-face normal the decoder reads
+(:class:`VertexPlan`).
 
 The exact per-point decoder is the reference. ``tests/test_vertex_decode.py`` compares the two
 through the engine.
@@ -55,7 +56,7 @@ class VertexRule:
 
 
 #: the service's rule (None: every served point decoded), chosen on the 276 held-out frames of
-#: docs/PERFORMANCE.md (round 16): CD unchanged, NML +0.5 %, a third of the decoder's rows
+#: docs/PERFORMANCE.md (round 16): CD unchanged, NML +0.5 %, a quarter of the decoder's rows (no normal test)
 DEFAULT_RULE: VertexRule | None = VertexRule()
 
 

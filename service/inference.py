@@ -748,17 +748,19 @@ class Engine:
         if per_frame:
             split = False
         steps = PER_FRAME_ROW_STEPS if per_frame else ROW_STEPS
+        def decode(ids):  # the served points at the vertices where the engine does that
+            if split and self.vertex_rule is not None:
+                return self._decode_vertices(feeds, ids, timings, after, split)
+            return self._decode_graph(feeds, ids, timings, after, split, steps)
+
         fixed = self._fixed[idx] if self.fixed_points == "surface" else None
         if fixed is None or not fixed.any():
-            return self._decode_graph(feeds, idx, timings, after, split, steps)
+            return decode(idx)
         posed = feeds["posed_verts"]
         moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
         if not len(moved):
             return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
-        if split and self.vertex_rule is not None:
-            dec = self._decode_vertices(feeds, idx[moved], timings, after, split)
-        else:
-            dec = self._decode_graph(feeds, idx[moved], timings, after, split, steps)
+        dec = decode(idx[moved])
         surf = self._surface(posed, idx[at], timings)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
@@ -830,7 +832,7 @@ class Engine:
         out[0][at], out[1][at] = p[0], n[0]
 
     def _decode_graph(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True,
-                      steps: int = 8) -> dict:
+                      steps: int = ROW_STEPS) -> dict:
         """The gathered shape decoder on the body points ``idx`` (Q,) -> {points, normals} (B, Q, 3).
 
         On a concurrent engine (``split``, at least ``2 * min_split`` points) the points are cut into
@@ -884,7 +886,7 @@ class Engine:
         return self._timed(timings, "shape_decoder", chunks)
 
     @staticmethod
-    def _padded(run, steps: int = 8):
+    def _padded(run, steps: int = ROW_STEPS):
         """``run`` of the gathered decoder with ``point_idx`` padded to :func:`row_bucket` rows
         (``steps`` sizes per power of two; the last index repeated) and the outputs cut back: the
         same rows (each row is its own arithmetic)."""
