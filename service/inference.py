@@ -1051,15 +1051,24 @@ class Engine:
         return outs
 
     def warm_up(self) -> float:
-        """One inference per garment on the default body (fills the stable cache); seconds."""
+        """One inference per garment on the default body (fills the stable cache); seconds.
+
+        On a backend that compiles each input shape (OpenVINO), also each of the bundle's posed
+        example bodies per garment: their rough faces and coverage points bring the per-frame row
+        sizes a stream will ask for, so its first frames do not stop for ~120 ms compiles (the
+        default bundle: 3.9 s instead of 1.5, and none of the 3 compiles the four garments' walks
+        met after the plain warm-up; docs/PERFORMANCE.md, round 16)."""
         t0 = time.perf_counter()
-        body = self._canon_default
+        bodies = [self._canon_default]
+        if getattr(self.backend, "static_shapes", False):
+            bodies += [np.asarray(v, np.float32) for v in examples_of(self.data).values()]
         for i in range(max(1, len(self.names))):
             g = self.garment(i) if self.names else None
             if g is None:
                 break
-            f = self.validate_frame(PreparedFrame(body.copy(), g, num_points=-1, selection="stable"))
-            self.run([f])
+            for body in bodies:
+                f = self.validate_frame(PreparedFrame(body.copy(), g, num_points=-1, selection="stable"))
+                self.run([f])
         self.ready.set()
         return time.perf_counter() - t0
 

@@ -383,8 +383,9 @@ def test_service_serves_the_vertex_path_by_default_and_the_exact_one_when_off():
 def test_a_stream_alternating_garments_stops_compiling_on_openvino():
     """OpenVINO compiles one model per input shape (an LRU of 16 per graph).  The point sets that
     change every frame (rough faces, coverage points) round to coarse row buckets, so a client that
-    alternates the four garments of the default bundle over a walk reuses its shapes after the first
-    laps instead of recompiling every few frames (139 compiles in 240 frames with the fine buckets)."""
+    alternates the four garments of the default bundle over a walk reuses its shapes instead of
+    recompiling every few frames (139 compiles in 240 frames with the fine buckets); and the
+    warm-up (the posed examples too) has compiled those shapes before the first frame."""
     from service import backends
 
     if not backends.openvino_installed():
@@ -404,6 +405,8 @@ def test_a_stream_alternating_garments_stops_compiling_on_openvino():
 
     be.core.compile_model = counted
     eng = Engine(b, be, "fp32", concurrent=True, coverage="stable", vertex_decode=DEFAULT_RULE)
+    eng.warm_up()  # the default body and the bundle's posed examples, each garment
+    warm = count["n"]
     frames = walk_frames(b, 30)
     n = len(eng.names)
     seen = []
@@ -413,3 +416,4 @@ def test_a_stream_alternating_garments_stops_compiling_on_openvino():
         seen.append(count["n"])
     eng._pool.shutdown()
     assert seen[1] - seen[0] <= 2, seen  # the second half: (almost) nothing new to compile
+    assert seen[1] - warm <= 2, (warm, seen)  # the warm-up compiled (almost) every shape the walk needs
