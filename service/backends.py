@@ -235,8 +235,9 @@ class OpenVinoBackend(Backend):
     name = "openvino"
     static_shapes = True
     #: compiled shapes kept per graph (least recently used out): a client asking for a new point count
-    #: every request must cost compiles, not memory
-    max_shapes = 16
+    #: every request must cost compiles, not memory (~7 MB a compiled shape of the default decoder,
+    #: which a stream alternating its four garments needs ~13 of: docs/PERFORMANCE.md, round 16)
+    max_shapes = 24
 
     def __init__(self, threads: int = 1, precision: str = "fp32", device: str = "CPU", fuse: bool = True,
                  pin: bool = False, f32_graphs: tuple[str, ...] = ("generator",), bf16_mlp: bool = True):
