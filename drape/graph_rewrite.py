@@ -92,17 +92,14 @@ def gather_points(model, num_points: int | None = None):
             a = consts.get(name)
             if a is not None and a.dtype == np.int64 and a.ndim == 1 and a.size <= 8 and (a == P).any():
                 pvec.add(name)
-    # per-point tables: an axis of length P (point_tri / point_bary / point_free, or their
-    # constant-folded reshapes), or a flat row-major (P, k) table of P * k entries (k <= 9)
+    # per-point tables (point_tri / point_bary / point_free, or their constant-folded reshapes)
     tables = {}
     for name, t in inits.items():
         if name in pvec:
             continue
-        dims = list(t.dims)
-        if P in dims:
-            tables[name] = ("axis", dims.index(P))
-        elif len(dims) == 1 and dims[0] % P == 0 and 1 < dims[0] // P <= 9:
-            tables[name] = ("flat", dims[0] // P)
+        layout = _row_layout(list(t.dims), P)
+        if layout is not None:
+            tables[name] = layout
     if not tables:
         raise ValueError(f"not a shape decoder graph: no per-point tables of {P} rows")
     new_nodes, repl = _gather_tables(g, tables, P, POINT_IDX, "point_idx_count", "q", "rw")
@@ -117,6 +114,16 @@ def gather_points(model, num_points: int | None = None):
     del g.node[:]
     g.node.extend(new_nodes + old)
     return _add_index_input(model, POINT_IDX, P, "Q")
+
+
+def _row_layout(dims: list, rows: int) -> tuple[str, int] | None:
+    """How a constant of shape ``dims`` holds one row per point of ``rows`` points: ("axis", i) for an
+    axis of that length, ("flat", k) for a flat row-major (rows, k) table (1 < k <= 9), else None."""
+    if rows in dims:
+        return "axis", dims.index(rows)
+    if len(dims) == 1 and dims[0] % rows == 0 and 1 < dims[0] // rows <= 9:
+        return "flat", dims[0] // rows
+    return None
 
 
 def _gather_tables(g, tables: dict, size: int, idx: str, count: str, suffix: str, tag: str) -> tuple[list, dict]:
@@ -1050,24 +1057,18 @@ def vertex_points(model, tri: np.ndarray, bary: np.ndarray, point_tri: np.ndarra
         raise ValueError(f"vertex and point tables must be (V, 3) and (P, 3), got {tri.shape}, {bary.shape}, "
                          f"{point_tri.shape}, {np.shape(point_bary)}")
 
-    def rows_axis(a: np.ndarray, n: int):
-        if n in a.shape:
-            return a.shape.index(n)
-        if a.ndim == 1 and a.size % n == 0 and 1 < a.size // n <= 9:
-            return -1  # flat row-major (n, k)
-        return None
-
     tables = []
     for t in g.initializer:
+        dims = list(t.dims)
+        if not dims:
+            continue
+        layout = _row_layout(dims, P)
+        if layout is None:
+            if _row_layout(dims, P + V) is not None:
+                tables.append((t, None, None))  # already appended
+            continue
         a = numpy_helper.to_array(t)
-        if a.ndim == 0:
-            continue
-        if rows_axis(a, P + V) is not None and rows_axis(a, P) is None:
-            tables.append((t, a, None))  # already appended
-            continue
-        ax = rows_axis(a, P)
-        if ax is None:
-            continue
+        ax = layout[1] if layout[0] == "axis" else -1  # -1: flat row-major (P, k)
         rows = a.reshape(P, -1) if ax == -1 else np.moveaxis(a, ax, 0).reshape(P, -1)
         if rows.shape[1] == 3 and a.dtype.kind in "iu" and np.array_equal(rows, point_tri):
             new = tri

@@ -207,7 +207,6 @@ class VertexPlan:
 
     def _blend_matrix(self):
         if self._blend is None:  # a race makes it twice, the same
-
             from scipy.sparse import csr_matrix
 
             Q, Qv = len(self.idx), len(self.verts)
@@ -247,8 +246,8 @@ class VertexPlan:
         with self._lock:
             d = self._deltas.get(key)
         if d is None:
-            own = _unit_rows(_tri_normals(cano, self.faces))[self.face_of]
-            dec = _unit_rows(_tri_normals(cano, self.vert_faces))
+            own = face_normals(cano, self.faces)[self.face_of]
+            dec = face_normals(cano, self.vert_faces)
             d = (own - self._blend_matrix() @ dec).astype(np.float32)
             d.setflags(write=False)
             with self._lock:
@@ -263,25 +262,13 @@ class VertexPlan:
         w = self.weight[None, :, :, None]
         p = (points[:, self.corner] * w).sum(2)
         n = (normals[:, self.corner] * w).sum(2)
-        tri = cano[:, self.faces]  # (B, Fq, 3, 3)
-        own = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
-        own = (own / np.linalg.norm(own, axis=-1, keepdims=True))[:, self.face_of]
-        vt_ = cano[:, self.vert_faces]
-        dec = np.cross(vt_[:, :, 1] - vt_[:, :, 0], vt_[:, :, 2] - vt_[:, :, 0])
-        dec /= np.linalg.norm(dec, axis=-1, keepdims=True)
+        own = face_normals(cano, self.faces)[:, self.face_of]
+        dec = face_normals(cano, self.vert_faces)
         d = own - (dec[:, self.corner] * w).sum(2)
         T = (vtransf[:, self.verts][:, self.corner] * w[..., None]).sum(2)  # (B, Q, 3, 3)
         n = n + np.einsum("bqij,bqj->bqi", T, d)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
         return p.astype(np.float32), n.astype(np.float32)
-
-
-def _tri_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """(N, 3) un-normalised normals of the triangles ``tris`` (N, 3) of ``verts`` (V, 3)."""
-    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-    u, v = b - a, c - a
-    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
-                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
 
 
 def _unit_rows(a: np.ndarray) -> np.ndarray:
