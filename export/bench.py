@@ -17,8 +17,10 @@ CPUs are shared (absolute times are not):
 * **accuracy** of every fast path against ONNX Runtime fp32 on held-out frames (the bundle's
   example bodies and a walk of its rig): mean / max displacement of same-index points and the
   chamfer distance between the clouds, relative to the model's own test CD.
-* **service level**: a real server on loopback, JSON / binary / WebSocket, p50 / p95 and frames per
-  second at concurrency 1, 2, 4; the share of the frame spent outside the model.
+* **service level**: a real server on loopback, JSON / binary / WebSocket / TCP, p50 / p95 and frames
+  per second at concurrency 1, 2, 4; the share of the frame spent outside the model.  ``binary`` is
+  the project's client (``DrapeClient.clothe``, its frames over ``http.client``); ``binary_httpx``
+  the same frames through httpx, ``binary_raw_client`` through a bare socket.
 * **temporal coherence** on a walk measured in the body's own frame (root and yaw removed), stable
   vs fps selection.
 
@@ -89,7 +91,7 @@ def _clients(worker, conc: int, lat: list[float]) -> dict:
 
 class RawBinaryClient:
     """A keep-alive HTTP/1.1 client on a bare socket for the binary route, no HTTP library: what a
-    native game client costs, next to the Python client (httpx) the other figures use.
+    native game client costs, next to the project's Python client (``binary``) and httpx.
 
     ``post(body)`` sends one frame (raw float32 vertices) and returns (headers lower-cased, the
     answer's bytes as a memoryview of the client's buffer, valid until the next call)."""
@@ -676,7 +678,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
     from drape.normalise import body_frame
     from service.bench import _free_port, _server_total, start_server
     from service import formats as fm
-    from service.client import TcpStream
+    from service.client import DrapeClient, TcpStream
     from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
 
     tcp_port = _free_port()
@@ -704,7 +706,11 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             for name, ms in parse_server_timing(headers.get("server-timing")).items():
                 server_stage.setdefault(name, []).append(ms)
 
-        def binary(c):
+        def binary(c):  # the project's client (service.client.DrapeClient: its frames over http.client)
+            cloud = c.clothe(v)
+            stages({"server-timing": cloud.info["server_timing"]})
+
+        def binary_httpx(c):  # the same frame through httpx (what DrapeClient used before round 17)
             r = c.post("/v1/clothe", content=raw, headers={"Content-Type": "application/octet-stream",
                                                            "Accept": "application/octet-stream"})
             r.raise_for_status()
@@ -723,7 +729,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             lock = threading.Lock()
 
             def worker(ready):
-                with httpx.Client(base_url=url, timeout=300) as c:
+                with (DrapeClient(url, timeout=300) if fn is binary else httpx.Client(base_url=url, timeout=300)) as c:
                     fn(c)  # warm the connection
                     ready()
                     for _ in range(n):
@@ -733,8 +739,8 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                             lat.append((time.perf_counter() - t) * 1e3)
             return _clients(worker, conc, lat)
 
-        for name, fn in (("binary", binary), ("json", js)):
-            for conc in concurrency:
+        for name, fn in (("binary", binary), ("binary_httpx", binary_httpx), ("json", js)):
+            for conc in (concurrency if name != "binary_httpx" else (1,)):
                 log(f"service {backend}/{precision}: {name} x{conc}")
                 server_stage.clear()
                 out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats if name == "json" else fast)
@@ -839,6 +845,10 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["ws_fps"] = out["websocket"]["1"]["fps"] if isinstance(out["websocket"], dict) else None
         out["model_ms"] = round(model_ms, 2)
         out["outside_model_share"] = round(1 - model_ms / wall, 3) if wall else None
+        hx_wall = out["binary_httpx"]["1"]["p50_ms"]
+        out["binary_httpx_fps"] = out["binary_httpx"]["1"]["fps"]
+        out["outside_model_share_httpx"] = round(1 - model_of(out["binary_httpx_server_stages_ms"]) / hx_wall, 3) \
+            if hx_wall else None
         raw_wall = out["binary_raw_client"]["1"]["p50_ms"]
         out["binary_raw_client_fps"] = out["binary_raw_client"]["1"]["fps"]
         raw_model = model_of(out["binary_raw_client_server_stages_ms"])  # the same frames' server timings

@@ -17,13 +17,25 @@
 
 Binary transport (raw float32 in, planar float32/uint8 out) is the default; ``binary=False`` sends
 and receives JSON (needed for ``canonical_vertices``, ``vtransf`` and ``pose``).
+
+The binary frame routes (``clothe``, ``clothe_batch``) go over a keep-alive connection of the
+standard library's ``http.client`` (:class:`FrameConnection`, one per thread), everything else over
+httpx.  httpx spent ~3.5 ms of the client's CPU on each 1.2 MB answer here, ``http.client`` ~0.4 ms
+(docs/PERFORMANCE.md, round 17): on a machine whose cores the server needs too, that was a third of
+the gap between this client and a bare socket.  ``frames="httpx"`` (or a custom ``transport``, or a
+proxy in the environment) sends them through httpx too.
 """
 
 from __future__ import annotations
 
+import http.client
 import json
+import socket
 import sys
+import threading
+import urllib.request
 from dataclasses import dataclass, field
+from urllib.parse import urlencode, urlsplit
 
 import httpx
 import numpy as np
@@ -61,13 +73,130 @@ class PointCloud:
         return len(self.points) - self.coverage_points
 
 
-def _raise_for(r: httpx.Response) -> None:
+@dataclass
+class Reply:
+    """A :class:`FrameConnection` answer, with the parts of ``httpx.Response`` the client reads:
+    ``status_code``, ``reason_phrase``, ``headers`` (case-insensitive), ``content`` (a bytearray, so
+    the arrays decoded from it are writable without a copy), ``json()``, ``text``."""
+
+    status_code: int
+    reason_phrase: str
+    headers: httpx.Headers
+    content: bytearray
+
+    def json(self):
+        return json.loads(bytes(self.content))
+
+    @property
+    def text(self) -> str:
+        return bytes(self.content).decode("utf-8", "replace")
+
+
+class FrameConnection:
+    """A keep-alive HTTP/1.1 connection per thread (``http.client``) for the per-frame POSTs.
+
+    Args: base_url (``http://`` or ``https://``, a path prefix is kept); headers sent with every
+    request (the bearer token); timeout (s).  ``post`` returns a :class:`Reply`.  A connection the
+    server has closed meanwhile (its keep-alive timeout) is opened again and the request sent once
+    more: a frame is a pure function of its body, so sending it twice is safe.  Network errors and
+    timeouts raise httpx's exceptions (``httpx.ConnectError``, ``httpx.ReadError``,
+    ``httpx.TimeoutException``), as the rest of the client does.
+    """
+
+    def __init__(self, base_url: str, headers: dict, timeout: float):
+        u = urlsplit(base_url)
+        if u.scheme not in ("http", "https") or not u.hostname:
+            raise ValueError(f"base_url must be http://host[:port] or https://..., got {base_url!r}")
+        self.https = u.scheme == "https"
+        self.host, self.port = u.hostname, u.port or (443 if self.https else 80)
+        self.prefix = u.path.rstrip("/")
+        self.headers, self.timeout = dict(headers), timeout
+        self._local = threading.local()
+
+    def _connection(self) -> tuple[http.client.HTTPConnection, bool]:
+        c = getattr(self._local, "conn", None)
+        if c is not None:
+            return c, True
+        cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
+        c = cls(self.host, self.port, timeout=self.timeout)
+        c.connect()
+        c.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._local.conn = c
+        return c, False
+
+    def _drop(self) -> None:
+        c = getattr(self._local, "conn", None)
+        self._local.conn = None
+        if c is not None:
+            c.close()
+
+    def post(self, path: str, params: dict, content: bytes, headers: dict) -> Reply:
+        url = self.prefix + path + ("?" + urlencode(params) if params else "")
+        hdrs = {**self.headers, **headers}
+        while True:
+            try:
+                c, reused = self._connection()
+            except TimeoutError as e:
+                raise httpx.ConnectTimeout(f"{self.host}:{self.port}: {e}") from e
+            except OSError as e:
+                raise httpx.ConnectError(f"{self.host}:{self.port}: {e}") from e
+            try:
+                c.request("POST", url, body=content, headers=hdrs)
+                r = c.getresponse()
+                n = r.getheader("Content-Length")
+                if n is not None:  # read straight into one buffer (the answers are ~1.2 MB)
+                    body = bytearray(int(n))
+                    mv, got = memoryview(body), 0
+                    while got < len(body):
+                        k = r.readinto(mv[got:])
+                        if not k:
+                            raise http.client.IncompleteRead(bytes(body[:got]), len(body) - got)
+                        got += k
+                else:
+                    body = bytearray(r.read())
+                reply = Reply(r.status, r.reason, httpx.Headers(r.getheaders()), body)
+                if r.will_close:
+                    self._drop()
+                return reply
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError) as e:
+                self._drop()
+                if not reused:  # a fresh connection failed: the server, not a stale keep-alive
+                    raise httpx.ReadError(f"{self.host}:{self.port}: {e}") from e
+            except TimeoutError as e:
+                self._drop()
+                raise httpx.ReadTimeout(f"{self.host}:{self.port}: {e}") from e
+            except (OSError, http.client.HTTPException) as e:
+                self._drop()
+                raise httpx.ReadError(f"{self.host}:{self.port}: {e!r}") from e
+
+    def close(self) -> None:
+        """Closes this thread's connection (other threads' close when they end)."""
+        self._drop()
+
+
+def _proxied(base_url: str) -> bool:
+    """Whether the environment's proxy settings (which httpx honours) apply to ``base_url``."""
+    u = urlsplit(base_url)
+    proxies = urllib.request.getproxies()
+    return bool(proxies.get(u.scheme) or proxies.get("all")) and not urllib.request.proxy_bypass(u.hostname or "")
+
+
+def _raise_for(r) -> None:
     if r.status_code >= 400:
         try:
             d = r.json()
             raise DrapeError(r.status_code, str(d.get("error")), str(d.get("detail", "")))
         except (ValueError, AttributeError):
             raise DrapeError(r.status_code, r.reason_phrase, r.text[:200]) from None
+
+
+def _arrays(content, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A binary answer's points, normals and labels, writable: views of ``content`` when it is a
+    writable buffer (:class:`Reply`'s bytearray), copies when it is not (httpx's bytes)."""
+    p, q, lab = fm.decode_octet(content, n)
+    if not p.flags.writeable:
+        p, q, lab = p.copy(), q.copy(), lab.copy()
+    return p, q, lab
 
 
 def _garment_param(garment) -> str | None:
@@ -77,16 +206,31 @@ def _garment_param(garment) -> str | None:
 
 
 class DrapeClient:
-    """Synchronous client.  Args: base_url; api_key (bearer token); timeout (s)."""
+    """Synchronous client.  Args: base_url; api_key (bearer token); timeout (s); transport (httpx's);
+    frames: ``"auto"`` sends the binary frame routes over :class:`FrameConnection` (unless a
+    ``transport`` is given or a proxy applies), ``"httpx"`` over httpx like the rest."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, timeout: float = 60.0,
-                 transport: httpx.BaseTransport | None = None):
+                 transport: httpx.BaseTransport | None = None, frames: str = "auto"):
+        if frames not in ("auto", "httpx"):
+            raise ValueError(f"frames must be 'auto' or 'httpx', got {frames!r}")
         self.base_url = base_url.rstrip("/")
         self.api_key, self.timeout = api_key, timeout
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
+        self.frames: FrameConnection | None = None
+        if frames == "auto" and transport is None and not _proxied(self.base_url):
+            self.frames = FrameConnection(self.base_url, headers, timeout)
+
+    def _post_frames(self, path: str, params: dict, content: bytes, headers: dict):
+        """POST a binary frame request: over :attr:`frames` when there is one, else httpx."""
+        if self.frames is not None:
+            return self.frames.post(path, params, content, headers)
+        return self.http.post(path, params=params, content=content, headers=headers)
 
     def close(self) -> None:
+        if self.frames is not None:
+            self.frames.close()
         self.http.close()
 
     def __enter__(self) -> "DrapeClient":
@@ -136,13 +280,13 @@ class DrapeClient:
             if previous_vertices is not None:  # the body, then the body a frame before
                 params.update(previous="true", dt=dt)
                 content += np.ascontiguousarray(previous_vertices, "<f4").tobytes()
-            r = self.http.post("/v1/clothe", params={k: v for k, v in params.items() if v is not None},
-                               content=content, headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
+            r = self._post_frames("/v1/clothe", {k: v for k, v in params.items() if v is not None}, content,
+                                  {"Content-Type": fm.OCTET, "Accept": fm.OCTET})
             _raise_for(r)
             n = int(r.headers["X-Drape-Points"])
-            p, q, lab = fm.decode_octet(r.content, n)
-            return PointCloud(p.copy(), q.copy(), lab.copy(), info={"garment": r.headers.get("X-Drape-Garment"),
-                                                                    "server_timing": r.headers.get("Server-Timing")},
+            p, q, lab = _arrays(r.content, n)
+            return PointCloud(p, q, lab, info={"garment": r.headers.get("X-Drape-Garment"),
+                                               "server_timing": r.headers.get("Server-Timing")},
                               coverage_points=int(r.headers.get("X-Drape-Coverage-Points", 0)))
         body = self._frame_json(vertices, garment, num_points, selection, canonical_vertices, vtransf, pose)
         if previous_vertices is not None:
@@ -185,15 +329,16 @@ class DrapeClient:
             params = {"garment": _garment_param(garment), "selection": selection,
                       "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}
             body = b"".join(np.ascontiguousarray(f, "<f4").tobytes() for f in frames)
-            r = self.http.post("/v1/clothe/batch", params={k: v for k, v in params.items() if v is not None},
-                               content=body, headers={"Content-Type": fm.OCTET, "Accept": fm.OCTET})
+            r = self._post_frames("/v1/clothe/batch", {k: v for k, v in params.items() if v is not None}, body,
+                                  {"Content-Type": fm.OCTET, "Accept": fm.OCTET})
             _raise_for(r)
             out, off = [], 0
             counts = [int(x) for x in r.headers["X-Drape-Points"].split(",")]
             tails = [int(x) for x in r.headers.get("X-Drape-Coverage-Points", ",".join("0" * len(counts))).split(",")]
+            content = memoryview(r.content)
             for n, tail in zip(counts, tails):
-                p, q, lab = fm.decode_octet(r.content[off:off + 25 * n], n)
-                out.append(PointCloud(p.copy(), q.copy(), lab.copy(), coverage_points=tail))
+                p, q, lab = _arrays(content[off:off + 25 * n], n)
+                out.append(PointCloud(p, q, lab, coverage_points=tail))
                 off += 25 * n
             return out
         body = {"frames": [self._frame_json(f, None, "default", None) for f in frames],
