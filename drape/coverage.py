@@ -35,9 +35,9 @@ off to the side on the convex garment, and the leg reads as "behind" it: of the 
 a sitting frame, 42 were uncovered against every point and 6 against every 4th.  Every point (the
 service since round 12): leg holes 1.35 -> 0.42 %, worst class 2.3 -> 0.8 %, CD 5.899 -> 5.900.
 
-Both tests are one cKDTree query each (a few ms per frame).  The same functions serve training
-(the loss sees what will be served), evaluation and the service.  ``*_reference`` are brute-force
-twins for the tests.
+Both tests are one exact nearest-neighbour query each (:func:`nearest_within`, a few ms per frame).
+The same functions serve training (the loss sees what will be served), evaluation and the
+service.  ``*_reference`` are brute-force twins for the tests.
 """
 
 from __future__ import annotations
@@ -46,6 +46,55 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+try:  # the faster exact KD-tree (float32, a serving dependency); scipy's when it is not installed
+    from pykdtree.kdtree import KDTree as _PyKDTree
+except ImportError:  # pragma: no cover - pykdtree is in the project's dependencies
+    _PyKDTree = None
+
+_OMP = []  # pykdtree's OpenMP runtime (threadpoolctl's controller), found on first use
+
+
+def _one_openmp_thread() -> None:
+    """pykdtree's queries run as an OpenMP team over the query points.  In the service the other core
+    is decoding meanwhile, so a second thread would only contend (and spin after the query): the
+    team is limited to the calling thread.  ``omp_set_num_threads`` is per thread (~1 us a call)."""
+    if not _OMP:
+        from threadpoolctl import ThreadpoolController
+
+        libs = ThreadpoolController().select(user_api="openmp").lib_controllers
+        _OMP.append([c for c in libs if "pykdtree" in c.filepath] or libs)
+    for c in _OMP[0]:
+        c.set_num_threads(1)
+
+
+def nearest_within(points: np.ndarray, queries: np.ndarray, bound: float,
+                   backend: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """The nearest of ``points`` (G, 3) to each of ``queries`` (M, 3), searched only within ``bound``:
+    (M,) distances (inf where none is that near) and (M,) int64 indices (meaningful where the
+    distance is finite).  Exact either way; ``backend``: "auto" (pykdtree when installed), "pykdtree"
+    or "scipy" (the tests compare them).
+
+    The tree is built per frame, so its build counts as much as its query.  The floor dress's
+    coverage test (20,519 served generated points, 1,911 candidates) took 2.35 + 2.25 ms with scipy's
+    cKDTree (the faster sliding-midpoint build, leaves of 64) and 1.23 + 1.28 ms with pykdtree (leaves
+    of 32) on one thread, with the same neighbours (docs/PERFORMANCE.md, round 17)."""
+    if backend not in ("auto", "pykdtree", "scipy"):
+        raise ValueError(f"backend must be auto, pykdtree or scipy, got {backend!r}")
+    if backend == "pykdtree" and _PyKDTree is None:
+        raise ImportError("pykdtree is not installed")
+    if len(points) == 0:
+        return np.full(len(queries), np.inf), np.zeros(len(queries), np.int64)
+    if _PyKDTree is not None and backend != "scipy":
+        _one_openmp_thread()
+        tree = _PyKDTree(np.ascontiguousarray(points, np.float32), leafsize=32)
+        d, i = tree.query(np.ascontiguousarray(queries, np.float32), k=1, distance_upper_bound=bound)
+        return d, i.astype(np.int64)
+    # the faster build (sliding midpoint, no shrinking), and leaves of 64 points: the default
+    # bundle's floor dress (24,576 points, 2,048 candidates) 4.4 -> 3.8 ms build + query against
+    # leaves of 16 (the same neighbours: the search is exact at any leaf size)
+    tree = cKDTree(points, leafsize=64, balanced_tree=False, compact_nodes=False)
+    return tree.query(queries, k=1, workers=1, distance_upper_bound=bound)
 
 
 @dataclass(frozen=True)
@@ -63,20 +112,15 @@ DEFAULT_RULE = CoverageRule()
 
 
 def uncovered(cand: np.ndarray, gen_pts: np.ndarray, gen_nrm: np.ndarray,
-              rule: CoverageRule = DEFAULT_RULE, workers: int = 1) -> np.ndarray:
-    """(M,) bool: candidate body points (M, 3) the generated garment (G, 3) + normals does not cover
-    (``workers``: threads of the KD-tree query)."""
+              rule: CoverageRule = DEFAULT_RULE) -> np.ndarray:
+    """(M,) bool: candidate body points (M, 3) the generated garment (G, 3) + normals does not cover."""
     if len(cand) == 0:
         return np.zeros(0, bool)
     if len(gen_pts) == 0:
         return np.ones(len(cand), bool)
     # only neighbours nearer than behind_max matter: the search stops there (d = inf beyond, which
     # is uncovered either way), several times faster for the candidates far from the garment
-    # built per frame: the faster build (sliding midpoint, no shrinking), and leaves of 64 points:
-    # the default bundle's floor dress (24,576 points, 2,048 candidates) 4.4 -> 3.8 ms build + query
-    # against leaves of 16 (the same neighbours: the search is exact at any leaf size)
-    tree = cKDTree(gen_pts, leafsize=64, balanced_tree=False, compact_nodes=False)
-    d, i = tree.query(cand, k=1, workers=workers, distance_upper_bound=rule.behind_max)
+    d, i = nearest_within(gen_pts, cand, rule.behind_max)
     near = np.flatnonzero(np.isfinite(d))
     behind = np.zeros(len(cand), bool)
     behind[near] = np.einsum("ij,ij->i", cand[near] - gen_pts[i[near]], gen_nrm[i[near]]) < 0
@@ -134,7 +178,7 @@ def inside_body(gen_pts: np.ndarray, body_pts: np.ndarray, body_nrm: np.ndarray,
     """(G,) bool: generated points deeper than ``rule.depth`` behind the nearest body point's surface."""
     if len(gen_pts) == 0 or len(body_pts) == 0:
         return np.zeros(len(gen_pts), bool)
-    d, i = cKDTree(body_pts).query(gen_pts, k=1, workers=1, distance_upper_bound=rule.reach)  # inf beyond
+    d, i = nearest_within(body_pts, gen_pts, rule.reach)  # inf beyond
     near = np.flatnonzero(np.isfinite(d))
     out = np.zeros(len(gen_pts), bool)
     out[near] = np.einsum("ij,ij->i", gen_pts[near] - body_pts[i[near]], body_nrm[i[near]]) < -rule.depth

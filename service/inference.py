@@ -949,9 +949,8 @@ class Engine:
             rows = s.gen_rows[::COVERAGE_GEN_STRIDE]
             pts, nml = np.take(gen_pts, rows, axis=0), np.take(gen_nml, rows, axis=0)
         cand = self._candidates(g, s, COVERAGE_CANDIDATES)
-        # one thread: the other core is decoding by now, and scipy starts new threads for every
-        # query with workers > 1 (no faster here: 2.07 vs 2.06 ms alone)
-        return cand[uncovered(self.tpl.points_on(posed, ids=cand), pts, nml, workers=1)]
+        # one thread (drape.coverage.nearest_within): the other core is decoding by now
+        return cand[uncovered(self.tpl.points_on(posed, ids=cand), pts, nml)]
 
     def _candidates(self, g: Garment, s: ServedSet, limit: int | None = None) -> np.ndarray:
         """(M,) int64 region-2 body points tested by the coverage rule for a served set (cached):

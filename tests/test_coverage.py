@@ -161,3 +161,39 @@ def test_limit_reach_matches_reference_and_keeps_near_points():
     assert (cos > 0.9999).all()
     assert limit_reach(pts, naked, 0.0) is not None and np.array_equal(limit_reach(pts, naked, 0.0), pts)
     assert limit_reach(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)).shape == (0, 3)
+
+
+def test_nearest_within_backends_agree_with_brute_force():
+    """pykdtree (served) and scipy's cKDTree (the fallback) give the brute-force nearest point within
+    the bound, and inf beyond it; the query adds no OpenMP worker threads."""
+    import os
+    import threading
+
+    from drape.coverage import nearest_within
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(0, 0.3, (5000, 3)).astype(np.float32)
+    q = rng.normal(0, 0.4, (700, 3)).astype(np.float32)
+    full = np.linalg.norm(q[:, None, :].astype(np.float64) - pts[None].astype(np.float64), axis=2)
+    want_i, want_d = full.argmin(1), full.min(1)
+    for backend in ("pykdtree", "scipy"):
+        d, i = nearest_within(pts, q, 0.05, backend=backend)
+        near = want_d < 0.05
+        np.testing.assert_array_equal(np.isfinite(d), near)
+        np.testing.assert_array_equal(i[near], want_i[near])
+        np.testing.assert_allclose(d[near], want_d[near], rtol=1e-5, atol=1e-7)
+        assert i.dtype == np.int64
+        d0, _ = nearest_within(pts[:0], q, 0.05, backend=backend)
+        assert np.isinf(d0).all()
+    if not os.path.isdir("/proc/self/task"):
+        return
+    counts = []
+
+    def query():  # a fresh thread, as the engine's pool thread: its query is a team of one
+        counts.append(len(os.listdir("/proc/self/task")))
+        nearest_within(pts, q, 0.05)
+        counts.append(len(os.listdir("/proc/self/task")))
+    t = threading.Thread(target=query)
+    t.start()
+    t.join()
+    assert counts[1] == counts[0]
