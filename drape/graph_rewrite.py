@@ -38,11 +38,14 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   after the P body points (row ``P + v``: vertex ``v`` as one corner of an incident face), so the
   decoder can be asked for its outputs at the vertices (:mod:`drape.vertex_decode`).  Rows below P
   are unchanged, so ``point_idx < P`` decodes exactly as before.
+* :func:`matmul_before_gather` -- a layer that reads gathered rows (the pose encoder's groupings and
+  propagations) multiplies the table before the gather: ``Gather(F, I) @ W = Gather(F @ W, I)``,
+  one product per Concat input instead of the product of the concatenation.  Float32 rounding only.
 * :func:`bf16_matmuls` -- the generator's per-patch MLP MatMuls cast to bfloat16 around the op
   (the norms stay float32); the OpenVINO backend applies it at load time under ``bf16``.
 
 ``export.rewrite`` applies gather_points, split_corner_sums, global_code_bias, split_skip_concat,
-vertex_points and rewrite_generator to a bundle.
+vertex_points, rewrite_generator, gather_vertices and matmul_before_gather to a bundle.
 """
 
 from __future__ import annotations
@@ -1028,6 +1031,149 @@ def split_skip_concat(model):
         _replace_nodes(model, held, replace)
     return model, len(replace)
 
+
+
+def _axis(n, default: int = 0) -> int:
+    return next((a.i for a in n.attribute if a.name == "axis"), default)
+
+
+def _gathered_part(P: str, prod: dict, consts: dict, shapes: dict):
+    """How a Concat input ``P`` was gathered, if it was: ("rows", F, I, reshape node) for
+    ``Reshape(Gather(F, I, axis=1), (B, S, K, C))`` (a set abstraction's grouped features), or
+    ("corners", X, [(index, weight)] * 3) for ``sum_j Gather(X, i_j, axis=1) * w_j`` with per-row
+    weights (a feature propagation after :func:`split_corner_sums`); None otherwise."""
+    n = prod.get(P)
+    if n is None:
+        return None
+    if n.op_type == "Reshape":
+        ga = prod.get(n.input[0])
+        if ga is None or ga.op_type != "Gather" or _axis(ga) != 1:
+            return None
+        F, I = ga.input
+        fs, gs, rs = shapes.get(F), shapes.get(ga.output[0]), shapes.get(P)
+        if not fs or not gs or not rs or len(fs) != 3 or len(gs) != 3 or len(rs) != 4:
+            return None
+        target = _reshape_target(n, consts, prod, 4)
+        if not all(isinstance(d, int) for d in target[1:]) or target[3] != fs[2]:
+            return None
+        if not (isinstance(fs[1], int) and isinstance(gs[1], int) and fs[1] < gs[1] == target[1] * target[2]):
+            return None  # only worth it when the table has fewer rows than the grouped tensor
+        return "rows", F, I, target
+    if n.op_type != "Add":
+        return None
+    terms, todo = [], [n]
+    while todo and len(terms) <= 3:
+        a = todo.pop()
+        for x in a.input:
+            m = prod.get(x)
+            if m is not None and m.op_type == "Add":
+                todo.append(m)
+            elif m is not None and m.op_type == "Mul":
+                terms.append(m)
+            else:
+                return None
+    if len(terms) != 3:
+        return None
+    X, pairs = None, []
+    for t in terms:
+        for gx, w in ((t.input[0], t.input[1]), (t.input[1], t.input[0])):
+            ga = prod.get(gx)
+            ws = shapes.get(w) or (list(np.shape(consts[w])) if w in consts else None)
+            if ga is not None and ga.op_type == "Gather" and _axis(ga) == 1 and ws and ws[-1] == 1:
+                break
+        else:
+            return None
+        if X is not None and ga.input[0] != X:
+            return None
+        X = ga.input[0]
+        pairs.append((ga.input[1], w))
+    xs, ps = shapes.get(X), shapes.get(P)
+    if not xs or not ps or len(xs) != 3 or not isinstance(xs[1], int):
+        return None
+    if isinstance(ps[1], int) and ps[1] <= xs[1]:
+        return None  # as many rows out as in: nothing saved
+    return "corners", X, pairs
+
+
+def matmul_before_gather(model):
+    """A layer that reads gathered rows multiplies the rows before they are gathered (in place);
+    returns (model, n).
+
+    The pose encoder's set abstractions group each centroid's K neighbours (``Gather`` of the previous
+    level's N features into S x K rows) and concatenate their relative positions before the first
+    layer; its feature propagations interpolate the coarse level's features at the finer points (three
+    gathers and a weighted sum, :func:`split_corner_sums`) and concatenate the finer level's own. In
+    both, ``MatMul(Concat(A, B, ..), W)`` reads rows that were gathered from a smaller table, and a
+    row's product does not depend on where it is gathered to: ``Gather(F, I) @ W_F = Gather(F @ W_F,
+    I)``, and for the interpolation ``(sum_j w_j Gather(X, i_j)) @ W_X = sum_j w_j Gather(X @ W_X,
+    i_j)``. So the layer becomes one product per Concat input, each gathered input's on its table
+    (N rows instead of S x K, the coarse rows instead of the fine ones), summed; the Concat is not
+    written (OpenVINO runs it as a reference kernel).  On the default pose encoder that is 57 M of
+    its 267 M multiply-adds.  Same values up to float32 rounding.  Only Concats that a single MatMul
+    with constant weights reads are changed, and only when at least one input was gathered from a
+    table with fewer rows.
+    """
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    consts = _const_arrays(g)
+    shapes = _static_shapes(model)
+    held = list(g.node)
+    prod, uses = _producer(g), _uses(g)
+    replace: dict[int, list] = {}
+    for mm in held:
+        if mm.op_type != "MatMul" or mm.input[1] not in consts:
+            continue
+        cat = prod.get(mm.input[0])
+        if cat is None or cat.op_type != "Concat" or len(uses.get(cat.output[0], [])) != 1:
+            continue
+        rank = len(shapes.get(cat.output[0]) or [])
+        if _axis(cat, None) not in (-1, rank - 1):
+            continue
+        widths = [(shapes.get(x) or [None])[-1] for x in cat.input]
+        W = consts[mm.input[1]]
+        if W.ndim != 2 or not all(isinstance(w, int) and w > 0 for w in widths) or sum(widths) != W.shape[0]:
+            continue
+        parts = [_gathered_part(x, prod, consts, shapes) for x in cat.input]
+        if not any(parts):
+            continue
+        p = f"{mm.name}_mbg"
+        nodes, terms, row = [], [], 0
+        for k, (x, w, part) in enumerate(zip(cat.input, widths, parts)):
+            wk = f"{p}_w{k}"
+            g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(W[row:row + w]), wk))
+            row += w
+            out = f"{p}_t{k}"
+            if part is None:
+                nodes.append(helper.make_node("MatMul", [x, wk], [out], name=out))
+            elif part[0] == "rows":
+                _, F, I, target = part
+                shp = f"{p}_shape{k}"
+                g.initializer.append(numpy_helper.from_array(
+                    np.array([0, target[1], target[2], W.shape[1]], np.int64), shp))  # 0: the batch as it is
+                nodes += [helper.make_node("MatMul", [F, wk], [f"{out}_f"], name=f"{out}_f"),
+                          helper.make_node("Gather", [f"{out}_f", I], [f"{out}_g"], axis=1, name=f"{out}_g"),
+                          helper.make_node("Reshape", [f"{out}_g", shp], [out], name=out)]
+            else:
+                _, X, pairs = part
+                nodes.append(helper.make_node("MatMul", [X, wk], [f"{out}_x"], name=f"{out}_x"))
+                ts = []
+                for j, (i, wt) in enumerate(pairs):
+                    nodes += [helper.make_node("Gather", [f"{out}_x", i], [f"{out}_g{j}"], axis=1, name=f"{out}_g{j}"),
+                              helper.make_node("Mul", [f"{out}_g{j}", wt], [f"{out}_m{j}"], name=f"{out}_m{j}")]
+                    ts.append(f"{out}_m{j}")
+                nodes += [helper.make_node("Add", [ts[0], ts[1]], [f"{out}_s"], name=f"{out}_s"),
+                          helper.make_node("Add", [f"{out}_s", ts[2]], [out], name=out)]
+            terms.append(out)
+        acc = terms[0]
+        for k, t in enumerate(terms[1:], 1):
+            dst = mm.output[0] if k == len(terms) - 1 else f"{p}_sum{k}"
+            nodes.append(helper.make_node("Add", [acc, t], [dst], name=f"{p}_sum{k}"))
+            acc = dst
+        replace[id(mm)] = nodes
+    if replace:  # the Concats and gathers nothing reads any more go with drop_dead_nodes
+        _replace_nodes(model, held, replace)
+    return model, len(replace)
 
 
 def vertex_points(model, tri: np.ndarray, bary: np.ndarray, point_tri: np.ndarray, point_bary: np.ndarray):

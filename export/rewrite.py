@@ -9,8 +9,10 @@ keeping the weights, and update the manifest's specs and checksums:
   after the body points (:func:`drape.graph_rewrite.vertex_points`; the manifest's
   ``vertex_points``), so the engine can decode at the vertices (:mod:`drape.vertex_decode`);
 * pose encoder: its 3-nearest-neighbour feature propagations as three gathers
-  (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums), and its last
-  propagation only at the vertices asked for (:func:`drape.graph_rewrite.gather_vertices`);
+  (:func:`drape.graph_rewrite.split_corner_sums`, as the decoder's corner sums), its last
+  propagation only at the vertices asked for (:func:`drape.graph_rewrite.gather_vertices`), and
+  the first layer of each grouping and propagation multiplied before the rows are gathered
+  (:func:`drape.graph_rewrite.matmul_before_gather`);
 * generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
   grid's covariance, the other norms' variances from the second moment, per-channel affine chains
   as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`).
@@ -27,8 +29,8 @@ import json
 from pathlib import Path
 
 from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, fuse_softplus, gather_points,  # noqa: F401
-                                 gather_vertices, global_code_bias, rewrite_generator, split_corner_sums,
-                                 split_skip_concat, vertex_points)
+                                 gather_vertices, global_code_bias, matmul_before_gather, rewrite_generator,
+                                 split_corner_sums, split_skip_concat, vertex_points)
 
 
 # ------------------------------------------------------------------------------------ the bundle
@@ -94,6 +96,9 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
         if not any(i.name == VERTEX_IDX for i in m.graph.input):
             gather_vertices(m, V)
             steps["gather_vertices"] = 1
+        _, n = matmul_before_gather(m)  # last: it reads the gathers the two above write
+        if n:
+            steps["matmul_before_gather"] = n
         return steps
 
     for name, fn in (("shape_decoder", decoder), ("generator", generator), ("pose_encoder", pose_encoder)):
@@ -130,10 +135,12 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
                                "point_idx (Q,) selects the body points to decode before the MLP; outputs (B, Q, 3); "
                                "barycentric corner sums as three gathers; the global code as a per-sample bias; the "
                                "skip Concat as two products; the mesh's vertices as point rows P .. P + V - 1"),
-             "pose_encoder": ("drape.graph_rewrite.split_corner_sums, drape.graph_rewrite.gather_vertices",
+             "pose_encoder": ("drape.graph_rewrite.split_corner_sums, drape.graph_rewrite.gather_vertices, "
+                              "drape.graph_rewrite.matmul_before_gather",
                               "the 3-nearest-neighbour feature propagations as three gathers and a weighted sum; "
                               "vertex_idx (N,) selects the vertices whose code the last propagation computes; "
-                              "output (B, N, C)"),
+                              "output (B, N, C); each grouping's and propagation's first layer multiplies the "
+                              "rows before they are gathered"),
              "generator": ("drape.graph_rewrite.rewrite_generator",
                            "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
                            "grid's covariance; the other norms' variances as mean(X^2) - mean(X)^2 (their bias "

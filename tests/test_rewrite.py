@@ -15,7 +15,8 @@ ort = pytest.importorskip("onnxruntime")
 from drape.merge import merge, merge_served, served_set  # noqa: E402
 from drape.graph_rewrite import (POINT_IDX, VERTEX_IDX, affine_instance_norm, drop_se_means,  # noqa: E402
                                  fuse_softplus, _static_shapes, gather_points, gather_vertices,
-                                 global_code_bias, rewrite_generator, split_corner_sums, split_skip_concat)
+                                 global_code_bias, matmul_before_gather, rewrite_generator, split_corner_sums,
+                                 split_skip_concat)
 from export.rewrite import rewrite_bundle  # noqa: E402
 from export.testing import make_smoke_bundle  # noqa: E402
 
@@ -136,6 +137,7 @@ def test_rewritten_bundle_serves_the_same_clouds(smoke, tmp_path):
                          "int8/pose_encoder.onnx"}
     assert done["pose_encoder.onnx"]["rewrites"]["split_corner_sums"] >= 1  # its feature propagations
     assert done["pose_encoder.onnx"]["rewrites"]["gather_vertices"] == 1
+    assert done["pose_encoder.onnx"]["rewrites"]["matmul_before_gather"] >= 1
     V = Bundle.load(smoke).template.num_verts
     assert done["shape_decoder.onnx"]["rewrites"] == {"gather_points": 1, "split_corner_sums": 5, "global_code_bias": 2,
                                                       "split_skip_concat": 1, "vertex_points": V}
@@ -439,3 +441,28 @@ def test_split_corner_sums_equals_the_pose_encoder(smoke, variant):
     a, b = _session(src).run(None, feeds)[0], _session(new).run(None, feeds)[0]
     np.testing.assert_allclose(b, a, atol=1e-5 * max(1.0, np.abs(a).max()))
     assert split_corner_sums(new)[1] == 0
+
+
+def test_matmul_before_gather_equals_the_pose_encoder(smoke):
+    """matmul_before_gather after split_corner_sums and gather_vertices (as export.rewrite applies
+    them): the same pose codes within float32 rounding, no Concat left before a first layer, a
+    second pass changes nothing; the committed default encoder is rewritten so already."""
+    src = gather_vertices(split_corner_sums(onnx.load(str(smoke / "pose_encoder.onnx")))[0])
+    new, n = matmul_before_gather(onnx.load_from_string(src.SerializeToString()))
+    assert n >= 1
+    assert [x.op_type for x in new.graph.node].count("Concat") < [x.op_type for x in src.graph.node].count("Concat")
+    V = [d.dim_value for d in onnx.load(str(smoke / "pose_encoder.onnx")).graph.output[0].type.tensor_type.shape.dim][1]
+    rng = np.random.default_rng(4)
+    a, b = _session(src), _session(new)
+    for B in (1, 2):
+        feeds = {i.name: rng.normal(0, 0.3, [B if isinstance(d, str) or d is None else d for d in i.shape]
+                                    ).astype(np.float32) for i in a.get_inputs() if i.name != VERTEX_IDX}
+        for idx in (np.arange(V), np.array([3, 0, 3])):
+            ra = a.run(None, {**feeds, VERTEX_IDX: idx.astype(np.int64)})[0]
+            rb = b.run(None, {**feeds, VERTEX_IDX: idx.astype(np.int64)})[0]
+            np.testing.assert_allclose(rb, ra, atol=1e-5 * max(1.0, np.abs(ra).max()))
+    assert matmul_before_gather(new)[1] == 0
+    # the int8 encoder's MatMuls are quantised: nothing to do
+    assert matmul_before_gather(gather_vertices(split_corner_sums(
+        onnx.load(str(smoke / "int8/pose_encoder.onnx")))[0]))[1] == 0
+    assert matmul_before_gather(onnx.load(str(DEFAULT / "pose_encoder.onnx")))[1] == 0
