@@ -1108,10 +1108,13 @@ def matmul_before_gather(model):
     I)``, and for the interpolation ``(sum_j w_j Gather(X, i_j)) @ W_X = sum_j w_j Gather(X @ W_X,
     i_j)``. So the layer becomes one product per Concat input, each gathered input's on its table
     (N rows instead of S x K, the coarse rows instead of the fine ones), summed; the Concat is not
-    written (OpenVINO runs it as a reference kernel).  On the default pose encoder that is 57 M of
-    its 267 M multiply-adds.  Same values up to float32 rounding.  Only Concats that a single MatMul
-    with constant weights reads are changed, and only when at least one input was gathered from a
-    table with fewer rows.
+    written (OpenVINO runs it as a reference kernel).  On the default pose encoder that is ~55 M of
+    its 267 M multiply-adds.  The generator's part encoder groups its features without a Concat
+    (``MatMul(Reshape(Gather(F, I)), W)``): the same, one product.  Same values up to float32
+    rounding.  Only inputs that a single MatMul with constant weights reads are changed, and only
+    when at least one was gathered from a table with fewer rows and is no narrower than the layer
+    (a table multiplied first is gathered at the layer's width).  OpenVINO, one thread, interleaved:
+    the default pose encoder 9.18 -> 7.81 ms (7 layers), the generator 17.52 -> 17.19 (3).
     """
     from onnx import helper, numpy_helper
 
@@ -1125,21 +1128,30 @@ def matmul_before_gather(model):
         if mm.op_type != "MatMul" or mm.input[1] not in consts:
             continue
         cat = prod.get(mm.input[0])
-        if cat is None or cat.op_type != "Concat" or len(uses.get(cat.output[0], [])) != 1:
+        if cat is None or len(uses.get(cat.output[0], [])) != 1:
             continue
-        rank = len(shapes.get(cat.output[0]) or [])
-        if _axis(cat, None) not in (-1, rank - 1):
+        if cat.op_type == "Concat":
+            rank = len(shapes.get(cat.output[0]) or [])
+            if _axis(cat, None) not in (-1, rank - 1):
+                continue
+            inputs = list(cat.input)
+        elif cat.op_type == "Reshape":  # grouped rows read without a Concat (the part encoder's levels)
+            inputs = [mm.input[0]]
+        else:
             continue
-        widths = [(shapes.get(x) or [None])[-1] for x in cat.input]
+        widths = [(shapes.get(x) or [None])[-1] for x in inputs]
         W = consts[mm.input[1]]
         if W.ndim != 2 or not all(isinstance(w, int) and w > 0 for w in widths) or sum(widths) != W.shape[0]:
             continue
-        parts = [_gathered_part(x, prod, consts, shapes) for x in cat.input]
+        # a table multiplied first is gathered at the layer's width: only where that is no wider than
+        # its own (the 6 input channels of a first grouping would be gathered as 32: slower)
+        parts = [part if part is not None and W.shape[1] <= w else None
+                 for part, w in zip((_gathered_part(x, prod, consts, shapes) for x in inputs), widths)]
         if not any(parts):
             continue
         p = f"{mm.name}_mbg"
         nodes, terms, row = [], [], 0
-        for k, (x, w, part) in enumerate(zip(cat.input, widths, parts)):
+        for k, (x, w, part) in enumerate(zip(inputs, widths, parts)):
             wk = f"{p}_w{k}"
             g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(W[row:row + w]), wk))
             row += w
@@ -1165,6 +1177,8 @@ def matmul_before_gather(model):
                 nodes += [helper.make_node("Add", [ts[0], ts[1]], [f"{out}_s"], name=f"{out}_s"),
                           helper.make_node("Add", [f"{out}_s", ts[2]], [out], name=out)]
             terms.append(out)
+        if len(terms) == 1:  # the one product is the output
+            nodes[-1].output[0] = mm.output[0]
         acc = terms[0]
         for k, t in enumerate(terms[1:], 1):
             dst = mm.output[0] if k == len(terms) - 1 else f"{p}_sum{k}"

@@ -15,7 +15,8 @@ keeping the weights, and update the manifest's specs and checksums:
   (:func:`drape.graph_rewrite.matmul_before_gather`);
 * generator: squeeze-excite means read the AdaIN shift, the first layer's instance norm from the
   grid's covariance, the other norms' variances from the second moment, per-channel affine chains
-  as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`).
+  as one ``X * A + C`` (:func:`drape.graph_rewrite.rewrite_generator`), and the part encoder's
+  grouped layers multiplied before the gather (:func:`drape.graph_rewrite.matmul_before_gather`).
 
 Each is checked against the graph it starts from in ``tests/test_rewrite.py``; running it again
 changes nothing.  Used on the committed default bundle, whose checkpoint is not committed (a fresh
@@ -88,6 +89,7 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
             # patterns, made for the grid graph, would match across its statistics and query branches
             return {}
         _, counts = rewrite_generator(m)
+        _, counts["matmul_before_gather"] = matmul_before_gather(m)  # the part encoder's groupings
         return {k: v for k, v in counts.items() if v}
 
     def pose_encoder(m):
@@ -141,10 +143,11 @@ def rewrite_bundle(bundle: str | Path, log=print) -> dict:
                               "vertex_idx (N,) selects the vertices whose code the last propagation computes; "
                               "output (B, N, C); each grouping's and propagation's first layer multiplies the "
                               "rows before they are gathered"),
-             "generator": ("drape.graph_rewrite.rewrite_generator",
+             "generator": ("drape.graph_rewrite.rewrite_generator, drape.graph_rewrite.matmul_before_gather",
                            "squeeze-excite means read the AdaIN shift; the first layer's instance norm from the "
                            "grid's covariance; the other norms' variances as mean(X^2) - mean(X)^2 (their bias "
-                           "dropped); per-channel affine chains as X * A + C")}
+                           "dropped); per-channel affine chains as X * A + C; the part encoder's grouped layers "
+                           "multiply the rows before they are gathered")}
     for name, (fn_name, what) in whats.items():
         files = {f: d for f, d in done.items() if any(f == e["file"] for e in entries(name))}
         if not files and name not in rw:

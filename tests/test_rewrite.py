@@ -466,3 +466,17 @@ def test_matmul_before_gather_equals_the_pose_encoder(smoke):
     assert matmul_before_gather(gather_vertices(split_corner_sums(
         onnx.load(str(smoke / "int8/pose_encoder.onnx")))[0]))[1] == 0
     assert matmul_before_gather(onnx.load(str(DEFAULT / "pose_encoder.onnx")))[1] == 0
+
+
+def test_matmul_before_gather_equals_the_generator(smoke):
+    """The generator's part encoder (its groupings read without a Concat): the same points and normals
+    after matmul_before_gather as before, and a second pass changes nothing."""
+    src = rewrite_generator(onnx.load(str(smoke / "generator.onnx")))[0]
+    new, n = matmul_before_gather(onnx.load_from_string(src.SerializeToString()))
+    assert n >= 1
+    a, b = _session(src), _session(new)
+    rng = np.random.default_rng(5)
+    feeds = _generator_feeds(a, rng, B=2, M=64)
+    for x, y in zip(a.run(None, feeds), b.run(None, feeds)):
+        np.testing.assert_allclose(y, x, atol=1e-5 * max(1.0, np.abs(x).max()))
+    assert matmul_before_gather(new)[1] == 0
