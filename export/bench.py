@@ -678,7 +678,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
     from drape.normalise import body_frame
     from service.bench import _free_port, _server_total, start_server
     from service import formats as fm
-    from service.client import DrapeClient, TcpStream
+    from service.client import RECV_BUFSIZE, DrapeClient, TcpStream
     from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
 
     tcp_port = _free_port()
@@ -776,7 +776,8 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 lock = threading.Lock()
 
                 def worker(ready):
-                    with connect(url.replace("http", "ws") + "/v1/stream", max_size=None) as ws:
+                    with connect(url.replace("http", "ws") + "/v1/stream", max_size=None, compression=None) as ws:
+                        ws.recv_bufsize = RECV_BUFSIZE  # as the project's client reads (service.client.Stream)
                         for i in range(fast + 1):
                             if i == 1:
                                 ready()  # the first frame warms the stream, untimed

@@ -367,6 +367,10 @@ class DrapeClient:
                          selection, smoothing, fps, api_key=self.api_key, timeout=self.timeout, layout=layout)
 
 
+#: bytes the WebSocket stream's reader asks the socket for at a time
+RECV_BUFSIZE = 1 << 20
+
+
 class Stream:
     """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
 
@@ -396,6 +400,9 @@ class Stream:
 
         self._cm = connect(self.url, max_size=None, compression=None)
         self.ws = self._cm.__enter__()
+        # the answers are ~1.2 MB: read them 1 MB at a time, not websockets' 64 KB (its reader thread
+        # spent ~2.0 ms of CPU a frame here, ~1.5 ms so)
+        self.ws.recv_bufsize = RECV_BUFSIZE
         try:
             self.config = self._text()
         except BaseException:
