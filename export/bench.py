@@ -665,12 +665,138 @@ def paper_bundle(tmp: Path, bundle, log) -> Path:
 
 
 # ------------------------------------------------------------------------------------ service level
+#: rounds of the interleaved concurrency-1 phase (each transport ``fast / C1_BLOCKS`` frames a round)
+C1_BLOCKS = 5
+
+
+def c1_transports(url: str, tcp_port: int, v: np.ndarray, answer_bytes: dict) -> dict:
+    """The service's transports at concurrency 1, as {name: opener}: an opener connects and returns
+    (one frame -> (latency ms, the server's stage ms or {}), close).  ``binary`` is the project's
+    client (``DrapeClient.clothe``), ``binary_httpx`` the same frame through httpx,
+    ``binary_raw_client`` through a bare socket; ``websocket``, ``tcp`` and ``tcp_compact`` are the
+    streams (the TCP answers' sizes go to ``answer_bytes``)."""
+    import httpx
+
+    from service import formats as fm
+    from service.client import RECV_BUFSIZE, DrapeClient, TcpStream
+    from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
+
+    raw = np.ascontiguousarray(v, "<f4").tobytes()
+    octet = {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"}
+
+    def timed(fn):
+        t = time.perf_counter()
+        st = fn()
+        return (time.perf_counter() - t) * 1e3, st
+
+    def binary():
+        c = DrapeClient(url, timeout=300)
+        return (lambda: timed(lambda: parse_server_timing(c.clothe(v).info["server_timing"])), c.close)
+
+    def binary_httpx():
+        c = httpx.Client(base_url=url, timeout=300)
+
+        def one():
+            r = c.post("/v1/clothe", content=raw, headers=octet)
+            r.raise_for_status()
+            decode_octet(r.content, int(r.headers["x-drape-points"]))
+            return parse_server_timing(r.headers.get("server-timing"))
+        return (lambda: timed(one)), c.close
+
+    def raw_client():
+        rc = RawBinaryClient(url)
+
+        def one():
+            h, b = rc.post(raw)
+            decode_octet(b, int(h["x-drape-points"]))
+            return parse_server_timing(h.get("server-timing"))
+        return (lambda: timed(one)), rc.close
+
+    def websocket():
+        from websockets.sync.client import connect
+
+        cm = connect(url.replace("http", "ws") + "/v1/stream", max_size=None, compression=None)
+        ws = cm.__enter__()
+        ws.recv_bufsize = RECV_BUFSIZE  # as the project's client reads (service.client.Stream)
+        ids = iter(range(1 << 30))
+
+        def one():
+            ws.send(ws_encode_request(next(ids), v))
+            while not isinstance(msg := ws.recv(), bytes):
+                pass
+            ws_decode_response(msg)
+            return {}
+        return (lambda: timed(one)), (lambda: cm.__exit__(None, None, None))
+
+    def tcp(layout):
+        def opener():
+            s = TcpStream("127.0.0.1", tcp_port, timings=True, layout=layout).__enter__()
+            ids = iter(range(1 << 30))
+
+            def one():
+                t = time.perf_counter()
+                s.send_message(fm.TCP_BINARY, ws_encode_request(next(ids), v))
+                while (m := s.recv())[0] != fm.TCP_BINARY:
+                    pass
+                ws_decode_response(m[1])
+                dt = (time.perf_counter() - t) * 1e3
+                answer_bytes[layout] = len(m[1])
+                return dt, json.loads(bytes(s.recv()[1]))["ms"]  # the frame's timings, after the answer
+            return one, s.close
+        return opener
+
+    out = {"binary": binary, "binary_httpx": binary_httpx, "binary_raw_client": raw_client}
+    try:
+        import websockets  # noqa: F401
+
+        out["websocket"] = websocket
+    except ImportError:
+        pass
+    out["tcp"], out["tcp_compact"] = tcp("float32"), tcp("compact")
+    return out
+
+
+def interleaved_c1(transports: dict, frames: int, blocks: int = C1_BLOCKS) -> tuple[dict, dict]:
+    """Each transport of :func:`c1_transports` opened and warmed by one frame, then ``blocks`` rounds in
+    which each in turn sends ``frames / blocks`` frames, one at a time -> ({name: p50 / p95 ms, FPS,
+    frames}, {name: the server's median stage ms}).  FPS: a transport's frames over its rounds' time."""
+    blocks = max(1, min(blocks, frames))
+    per = max(1, -(-frames // blocks))
+    opened = {}
+    try:
+        for name, opener in transports.items():
+            opened[name] = opener()
+            opened[name][0]()  # the first frame warms the connection, untimed
+        lat = {n: [] for n in opened}
+        wall = dict.fromkeys(opened, 0.0)
+        st: dict = {n: {} for n in opened}
+        for _ in range(blocks):
+            for name, (one, _close) in opened.items():
+                t0 = time.perf_counter()
+                for _ in range(per):
+                    ms, stages = one()
+                    lat[name].append(ms)
+                    for k, x in stages.items():
+                        st[name].setdefault(k, []).append(x)
+                wall[name] += time.perf_counter() - t0
+    finally:
+        for _one, close in opened.values():
+            close()
+    res = {}
+    for name, x in lat.items():
+        s = _stats(x)
+        res[name] = {"p50_ms": s["median"], "p95_ms": s["p95"], "fps": round(len(x) / wall[name], 2), "n": len(x)}
+    return res, {n: {k: round(statistics.median(x), 2) for k, x in d.items()} for n, d in st.items()}
+
+
 def service_level(bundle_path: str, backend: str, precision: str, threads: int, repeats: int,
                   concurrency: tuple, frames: list, log, fast_repeats: int | None = None) -> dict:
     """Service-level latency and throughput from real clients on loopback: ``repeats`` frames per
-    client of JSON, ``fast_repeats`` (default ``repeats``) of binary, the bare socket and the
-    WebSocket -- a second of frames or more at concurrency 1, so that a neighbour's burst on a
-    shared machine is a part of the median, not all of it."""
+    client of JSON, ``fast_repeats`` (default ``repeats``) of the others -- a second of frames or
+    more at concurrency 1, so that a neighbour's burst on a shared machine is a part of the median,
+    not all of it.  At concurrency 1 the binary clients (the project's, httpx, a bare socket), the
+    WebSocket and the TCP stream take turns (:func:`interleaved_c1`), so their ratios compare the
+    same machine state; concurrency 2 and 4 run one transport after another."""
     fast = fast_repeats or repeats
     import httpx
 
@@ -698,7 +824,6 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["concurrent"] = (info.get("engine") or {}).get("concurrent")
         out["coverage"] = (info.get("engine") or {}).get("coverage")  # DRAPE_COVERAGE (default stable)
         v = frames[0]
-        raw = np.ascontiguousarray(v, "<f4").tobytes()
         jbody = json.dumps({"vertices": v.tolist()}).encode()
         server_stage: dict[str, list] = {}
 
@@ -709,13 +834,6 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         def binary(c):  # the project's client (service.client.DrapeClient: its frames over http.client)
             cloud = c.clothe(v)
             stages({"server-timing": cloud.info["server_timing"]})
-
-        def binary_httpx(c):  # the same frame through httpx (what DrapeClient used before round 17)
-            r = c.post("/v1/clothe", content=raw, headers={"Content-Type": "application/octet-stream",
-                                                           "Accept": "application/octet-stream"})
-            r.raise_for_status()
-            decode_octet(r.content, int(r.headers["x-drape-points"]))
-            stages(r.headers)
 
         def js(c):
             r = c.post("/v1/clothe", content=jbody, headers={"Content-Type": "application/json"})
@@ -739,39 +857,30 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                             lat.append((time.perf_counter() - t) * 1e3)
             return _clients(worker, conc, lat)
 
-        for name, fn in (("binary", binary), ("binary_httpx", binary_httpx), ("json", js)):
-            for conc in (concurrency if name != "binary_httpx" else (1,)):
+        # concurrency 1, every transport in turn (interleaved_c1): on a shared machine a busy minute
+        # then weighs on all of them alike; before, one phase after the other, it fell on one only
+        log(f"service {backend}/{precision}: every transport at concurrency 1, interleaved")
+        answer_bytes: dict = {}
+        one, one_stages = interleaved_c1(c1_transports(url, tcp_port, v, answer_bytes), fast, blocks=C1_BLOCKS)
+        for name, res in one.items():
+            out.setdefault(name, {})["1"] = res
+            if one_stages.get(name):
+                out[f"{name}_server_stages_ms"] = one_stages[name]
+        out["interleaved_c1"] = {"blocks": C1_BLOCKS, "transports": list(one)}
+
+        for name, fn in (("binary", binary), ("json", js)):
+            for conc in (c for c in concurrency if name == "json" or c > 1):
                 log(f"service {backend}/{precision}: {name} x{conc}")
                 server_stage.clear()
                 out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats if name == "json" else fast)
                 if conc == 1:
                     out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
-        log(f"service {backend}/{precision}: binary x1, bare-socket client")
-        raw_lat: list[float] = []
-        server_stage.clear()  # the stages of the bare client's own frames
-
-        def raw_worker(ready):
-            rc = RawBinaryClient(url)
-            try:
-                h, b = rc.post(raw)  # warm the connection
-                decode_octet(b, int(h["x-drape-points"]))
-                ready()
-                for _ in range(fast):
-                    t = time.perf_counter()
-                    h, b = rc.post(raw)
-                    decode_octet(b, int(h["x-drape-points"]))
-                    raw_lat.append((time.perf_counter() - t) * 1e3)
-                    stages(h)
-            finally:
-                rc.close()
-        out["binary_raw_client"] = {"1": _clients(raw_worker, 1, raw_lat)}
-        out["binary_raw_client_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
         try:
             from websockets.sync.client import connect
 
             log(f"service {backend}/{precision}: websocket")
-            ws_res = {}
-            for conc in concurrency:
+            ws_res = out.get("websocket") or {}
+            for conc in (c for c in concurrency if c > 1):
                 lat: list[float] = []
                 lock = threading.Lock()
 
@@ -796,37 +905,28 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         except ImportError:
             out["websocket"] = "websockets not installed"
         log(f"service {backend}/{precision}: TCP stream")
-        answer_bytes: dict = {}
-        for layout, concs in (("float32", concurrency), ("compact", (1,))):
-            for conc in concs:
-                lat = []
-                lock = threading.Lock()
-                tcp_stage: dict[str, list] = {}
+        for conc in (c for c in concurrency if c > 1):
+            lat = []
+            lock = threading.Lock()
 
-                def tcp_worker(ready):
-                    with TcpStream("127.0.0.1", tcp_port, timings=True, layout=layout) as s:
-                        for i in range(fast + 1):
-                            if i == 1:
-                                ready()  # the first frame warms the stream, untimed
-                            t = time.perf_counter()
-                            s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
-                            while (m := s.recv())[0] != fm.TCP_BINARY:
-                                pass
-                            ws_decode_response(m[1])
-                            dt = (time.perf_counter() - t) * 1e3
-                            answer_bytes[layout] = len(m[1])
-                            ms = json.loads(bytes(s.recv()[1]))["ms"]  # the frame's timings, after the answer
-                            if i:
-                                with lock:
-                                    lat.append(dt)
-                                    for k, x in ms.items():
-                                        tcp_stage.setdefault(k, []).append(x)
-                res = _clients(tcp_worker, conc, lat)
-                del res["n"]
-                key = "tcp" if layout == "float32" else "tcp_compact"
-                out.setdefault(key, {})[str(conc)] = res
-                if conc == 1:
-                    out[f"{key}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in tcp_stage.items()}
+            def tcp_worker(ready):
+                with TcpStream("127.0.0.1", tcp_port, timings=True) as s:
+                    for i in range(fast + 1):
+                        if i == 1:
+                            ready()  # the first frame warms the stream, untimed
+                        t = time.perf_counter()
+                        s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
+                        while (m := s.recv())[0] != fm.TCP_BINARY:
+                            pass
+                        ws_decode_response(m[1])
+                        dt = (time.perf_counter() - t) * 1e3
+                        s.recv()  # the frame's timings, after the answer
+                        if i:
+                            with lock:
+                                lat.append(dt)
+            res = _clients(tcp_worker, conc, lat)
+            del res["n"]
+            out.setdefault("tcp", {})[str(conc)] = res
         out["tcp_answer_bytes"] = answer_bytes
         st = out.get("binary_server_stages_ms", {})
 
