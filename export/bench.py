@@ -674,7 +674,8 @@ def c1_transports(url: str, tcp_port: int, v: np.ndarray, answer_bytes: dict) ->
     (one frame -> (latency ms, the server's stage ms or {}), close).  ``binary`` is the project's
     client (``DrapeClient.clothe``), ``binary_httpx`` the same frame through httpx,
     ``binary_raw_client`` through a bare socket; ``websocket``, ``tcp`` and ``tcp_compact`` are the
-    streams (the TCP answers' sizes go to ``answer_bytes``)."""
+    streams (the TCP answers' sizes go to ``answer_bytes``); ``websocket_pipelined`` submits each frame
+    before reading the previous one's answer (its "latency" is the time between two answers)."""
     import httpx
 
     from service import formats as fm
@@ -728,6 +729,23 @@ def c1_transports(url: str, tcp_port: int, v: np.ndarray, answer_bytes: dict) ->
             return {}
         return (lambda: timed(one)), (lambda: cm.__exit__(None, None, None))
 
+    def websocket_pipelined():  # the project's stream client one frame ahead (Stream.submit / receive)
+        c = DrapeClient(url, timeout=300)
+        st = c.stream().__enter__()
+        st.submit(v)
+
+        def one():
+            st.submit(v)
+            st.receive()
+            return {}
+
+        def close():
+            while st.inflight:
+                st.receive()
+            st.__exit__(None, None, None)
+            c.close()
+        return (lambda: timed(one)), close
+
     def tcp(layout):
         def opener():
             s = TcpStream("127.0.0.1", tcp_port, timings=True, layout=layout).__enter__()
@@ -750,6 +768,7 @@ def c1_transports(url: str, tcp_port: int, v: np.ndarray, answer_bytes: dict) ->
         import websockets  # noqa: F401
 
         out["websocket"] = websocket
+        out["websocket_pipelined"] = websocket_pipelined
     except ImportError:
         pass
     out["tcp"], out["tcp_compact"] = tcp("float32"), tcp("compact")
@@ -944,6 +963,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["binary_fps"] = out["binary"]["1"]["fps"]
         out["json_fps"] = out["json"]["1"]["fps"]
         out["ws_fps"] = out["websocket"]["1"]["fps"] if isinstance(out["websocket"], dict) else None
+        out["ws_pipelined_fps"] = out["websocket_pipelined"]["1"]["fps"] if "websocket_pipelined" in out else None
         out["model_ms"] = round(model_ms, 2)
         out["outside_model_share"] = round(1 - model_ms / wall, 3) if wall else None
         hx_wall = out["binary_httpx"]["1"]["p50_ms"]

@@ -12,6 +12,12 @@
         with c.stream(garment="knee_skirt") as s:                 # WebSocket, stable points per frame
             for i, v in enumerate(motion):
                 cloud = s.send(v)                                 # returns frame i's cloud
+        with c.stream(garment="knee_skirt") as s:                 # pipelined: one frame ahead
+            s.submit(motion[0])
+            for v in motion[1:]:
+                s.submit(v)
+                cloud = s.receive()                               # the previous frame's cloud
+            cloud = s.receive()
         with c.tcp_stream(9000, garment="knee_skirt") as s:       # the same over plain TCP (DRAPE_TCP_PORT)
             cloud = s.send(body)
 
@@ -34,6 +40,7 @@ import socket
 import sys
 import threading
 import urllib.request
+from collections import deque
 from dataclasses import dataclass, field
 from urllib.parse import urlencode, urlsplit
 
@@ -372,7 +379,15 @@ RECV_BUFSIZE = 1 << 20
 
 
 class Stream:
-    """One WebSocket connection to /v1/stream (synchronous, one frame in flight)."""
+    """One WebSocket connection to /v1/stream.
+
+    ``send(vertices)`` sends a frame and waits for its cloud.  ``submit`` / ``receive`` pipeline: a
+    frame submitted before the previous one's answer is read lets the server start it while this
+    client reads the last answer (one frame of latency for the server's whole frame rate; ``drape
+    bench``'s ``websocket_pipelined``).  The server keeps one frame waiting beside the one it runs:
+    a newer frame replaces the waiting one ("latest frame wins"), whose id then goes to
+    :attr:`dropped`, so keep at most one frame ahead.
+    """
 
     def __init__(self, client: DrapeClient, garment, num_points, selection: str, smoothing: float,
                  fps: float | None = None, layout: str = "float32"):
@@ -394,6 +409,8 @@ class Stream:
         self.ws = None
         self.config: dict = {}
         self.next_id = 0
+        self.inflight: deque[int] = deque()  # submitted frame ids without an answer yet, oldest first
+        self.dropped: list[int] = []  # ids the server replaced by newer frames (never answered)
 
     def __enter__(self) -> "Stream":
         from websockets.sync.client import connect
@@ -429,18 +446,48 @@ class Stream:
         return self.config
 
     def send(self, vertices: np.ndarray, frame_id: int | None = None) -> PointCloud:
+        """Send one frame and return its cloud (the answers of frames submitted before it are
+        read and discarded)."""
+        fid = self.submit(vertices, frame_id)
+        while True:
+            cloud = self.receive()
+            if cloud.frame_id == fid:
+                return cloud
+
+    def submit(self, vertices: np.ndarray, frame_id: int | None = None) -> int:
+        """Send one frame without waiting for its answer; returns its id (:meth:`receive` reads it)."""
         fid = self.next_id if frame_id is None else frame_id
         self.next_id = fid + 1
         self.ws.send(fm.ws_encode_request(fid, np.asarray(vertices, np.float32)))
+        self.inflight.append(fid)
+        return fid
+
+    def receive(self) -> PointCloud:
+        """The next answer, in the order the frames were submitted: the cloud of the oldest frame in
+        flight that the server did not drop (dropped ids go to :attr:`dropped`).  A frame's error
+        raises :class:`DrapeError` (so does a stream-wide one)."""
+        if not self.inflight:
+            raise RuntimeError("receive() with no frame in flight: submit() one first")
         while True:
             msg = self.ws.recv()
             if isinstance(msg, (bytes, bytearray)):
                 rid, p, q, lab, flags = fm.ws_decode_response(bytes(msg))
-                if rid == fid:
-                    return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid, coverage_points=flags >> 8)
-                continue
+                if rid not in self.inflight:
+                    continue  # not one of ours (a frame id reused before its answer came)
+                while self.inflight and self.inflight[0] != rid:
+                    self.dropped.append(self.inflight.popleft())  # older ones got no answer
+                self.inflight.popleft()
+                return PointCloud(p.copy(), q.copy(), lab.copy(), frame_id=rid, coverage_points=flags >> 8)
             d = json.loads(msg)
-            if d.get("type") == "error" and d.get("frame_id") in (fid, None):
+            fid = d.get("frame_id")
+            if d.get("type") == "dropped" and fid in self.inflight:
+                self.inflight.remove(fid)
+                self.dropped.append(fid)
+                if not self.inflight:
+                    raise DrapeError(409, "dropped", f"frame {fid} was replaced by a newer frame; none left in flight")
+            elif d.get("type") == "error" and (fid is None or fid in self.inflight):
+                if fid is not None:
+                    self.inflight.remove(fid)
                 raise DrapeError(422, d.get("error", ""), d.get("detail", ""))
 
 

@@ -34,6 +34,7 @@ def test_bench_smoke_writes_the_documented_json(tmp_path):
     assert s["binary_fps"] > 0 and s["json_fps"] > 0 and "temporal" in s
     assert s["binary_raw_client_fps"] > 0 and s["outside_model_share_raw_client"] < 1  # the bare-socket client
     assert s["binary_httpx_fps"] > 0 and s["outside_model_share_httpx"] < 1  # the same frames through httpx
+    assert s["ws_pipelined_fps"] > 0 and s["interleaved_c1"]["transports"][0] == "binary"
     assert s["tcp_fps"] > 0 and s["outside_model_share_tcp"] < 1  # the TCP stream, its stages from the engine
     assert s["tcp_server_stages_ms"]["total"] > 0
     assert s["tcp_compact_fps"] > 0 and s["tcp_answer_bytes"]["compact"] < s["tcp_answer_bytes"]["float32"] / 2

@@ -137,3 +137,35 @@ def test_frames_follow_httpx_under_a_proxy(monkeypatch):
         assert c.frames is None  # a custom transport carries every request
     with pytest.raises(ValueError, match="frames must be"):
         DrapeClient(frames="fast")
+
+
+def test_stream_pipelined_answers_every_frame_in_order(server):
+    """submit / receive one frame ahead: every frame answered, in order, the same clouds as send();
+    three at once: answers in order, and every id either answered or listed as dropped."""
+    with DrapeClient(server, api_key="k3y") as c:
+        v = c.example(c.examples()[0])
+        shifts = [np.float32([0.05 * k, 0, 0]) for k in range(6)]
+        with c.stream(num_points=80) as s:
+            want = [s.send(v + d).points for d in shifts]
+            s.submit(v + shifts[0])
+            got = []
+            for d in shifts[1:]:
+                s.submit(v + d)
+                got.append(s.receive())
+            got.append(s.receive())
+            assert [x.frame_id for x in got] == list(range(6, 12)) and not s.dropped and not s.inflight
+            for a, b in zip(got, want):
+                np.testing.assert_allclose(a.points, b, atol=1e-5)
+            ids = [s.submit(v + d) for d in shifts[:3]]
+            answered = []
+            while s.inflight:
+                answered.append(s.receive().frame_id)
+            assert answered == sorted(answered) and answered[-1] == ids[-1]  # the newest is never dropped
+            assert sorted(answered + s.dropped) == ids
+            with pytest.raises(RuntimeError, match="no frame in flight"):
+                s.receive()
+            with pytest.raises(DrapeError) as e:  # a bad frame: its error, and the stream goes on
+                s.submit(v[:10])
+                s.receive()
+            assert e.value.status == 422 and not s.inflight
+            assert len(s.send(v)) == 80
