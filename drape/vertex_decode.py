@@ -117,6 +117,16 @@ def vertex_digest(vface: np.ndarray, vcorner: np.ndarray) -> str:
     return hashlib.sha256(np.stack([vface, vcorner]).astype("<i8").tobytes()).hexdigest()[:16]
 
 
+def sample_key(a: np.ndarray, samples: int = 16) -> tuple:
+    """A cache key from ``a``'s shape, dtype and ``samples`` of its rows spread evenly: cheap to make
+    every frame (an array of the same key may still differ elsewhere, so a cache confirms a hit by
+    comparing the whole array, ``np.array_equal``)."""
+    a = np.asarray(a)
+    n = len(a)
+    rows = np.linspace(0, n - 1, min(samples, n)).astype(np.int64) if n else np.zeros(0, np.int64)
+    return a.shape, a.dtype.str, np.ascontiguousarray(a[rows]).tobytes()
+
+
 class VertexPlan:
     """The interpolation of the body points ``idx`` (Q,) from the vertices under them.
 
@@ -154,7 +164,7 @@ class VertexPlan:
             a.setflags(write=False)
         self._blend = None  # the (Q, Qv) sparse blend, made on first use
         self._spread = None  # the (3 Fq, Qv) corner-minus-mean matrix of rough()
-        self._deltas: dict = {}  # rest body digest -> rest_delta
+        self._deltas: dict = {}  # sample_key(rest body) -> (the body, rest_delta)
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -239,21 +249,25 @@ class VertexPlan:
 
     def rest_delta(self, cano: np.ndarray) -> np.ndarray:
         """(Q, 3) float32: each point's rest-face unit normal minus the blend of its corners'
-        decoding-face normals, on the rest body ``cano`` (V, 3); the last few bodies are cached."""
-        import hashlib
-
-        key = hashlib.blake2b(np.ascontiguousarray(cano, np.float32).view(np.uint8), digest_size=16).digest()
+        decoding-face normals, on the rest body ``cano`` (V, 3); the last few bodies are cached
+        (found by a sample of the body's values, confirmed by comparing all of them: ~0.03 ms where
+        hashing the body took 0.42)."""
+        cano = np.asarray(cano, np.float32)
+        key = sample_key(cano)
         with self._lock:
-            d = self._deltas.get(key)
-        if d is None:
-            own = face_normals(cano, self.faces)[self.face_of]
-            dec = face_normals(cano, self.vert_faces)
-            d = (own - self._blend_matrix() @ dec).astype(np.float32)
-            d.setflags(write=False)
-            with self._lock:
-                if len(self._deltas) >= 8:
-                    self._deltas.pop(next(iter(self._deltas)))
-                self._deltas[key] = d
+            hit = self._deltas.get(key)
+        if hit is not None and np.array_equal(hit[0], cano):
+            return hit[1]
+        own = face_normals(cano, self.faces)[self.face_of]
+        dec = face_normals(cano, self.vert_faces)
+        d = (own - self._blend_matrix() @ dec).astype(np.float32)
+        d.setflags(write=False)
+        body = cano.copy()
+        body.setflags(write=False)
+        with self._lock:
+            if len(self._deltas) >= 8 and key not in self._deltas:
+                self._deltas.pop(next(iter(self._deltas)))
+            self._deltas[key] = (body, d)
         return d
 
     def interpolate_reference(self, points: np.ndarray, normals: np.ndarray, cano: np.ndarray,

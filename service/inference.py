@@ -41,6 +41,7 @@ import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
+from drape.vertex_decode import sample_key
 from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
                          served_set)
 from drape.normalise import Frame, body_frame, body_velocity
@@ -770,16 +771,20 @@ class Engine:
                 for k, sv in zip(("points", "normals"), surf)}
 
     def vertex_plan(self, idx: np.ndarray) -> VertexPlan:
-        """The (cached) :class:`drape.vertex_decode.VertexPlan` of the body points ``idx`` (Q,)."""
-        key = (len(idx), hashlib.blake2b(np.ascontiguousarray(idx).view(np.uint8), digest_size=16).digest())
+        """The (cached) :class:`drape.vertex_decode.VertexPlan` of the body points ``idx`` (Q,).
+
+        Looked up by a few of its ids and confirmed by comparing all of them (~0.03 ms for the floor
+        dress's 17,214), not by hashing them every frame (blake2b: 0.34 ms)."""
+        key = sample_key(idx)
         with self._lock:
             plan = self._vplans.get(key)
-            if plan is not None:
+            if plan is not None and np.array_equal(plan.idx, idx):
                 self._vplans.move_to_end(key)
                 return plan
         plan = VertexPlan(self.tpl.faces, self.tpl.point_face, self.tpl.point_bary, idx, self._vertex_face)
         with self._lock:
-            self._vplans[key] = plan
+            self._vplans[key] = plan  # a different set with the same sample replaces it (both stay exact)
+            self._vplans.move_to_end(key)
             while len(self._vplans) > self.stable.capacity:
                 self._vplans.popitem(last=False)
         return plan

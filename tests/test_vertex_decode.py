@@ -226,6 +226,29 @@ def smoke_vertex(smoke, tmp_path_factory):
     return out
 
 
+def test_rest_delta_cache_is_exact_for_bodies_sharing_its_sample():
+    """rest_delta is cached by a sample of the body's rows (drape.vertex_decode.sample_key) and a
+    full comparison: a body that differs off the sampled rows gets its own deltas, the same body
+    again (a new array) the cached ones."""
+    from drape.vertex_decode import sample_key
+
+    verts, faces = _grid_mesh(8)
+    rng = np.random.default_rng(5)
+    plan, *_ = _plan(verts, faces, rng)
+    body = verts.astype(np.float32)
+    other = body.copy()
+    free = np.setdiff1d(np.arange(len(body)), np.linspace(0, len(body) - 1, 16).astype(np.int64))
+    other[free] += rng.normal(0, 0.05, (len(free), 3)).astype(np.float32)
+    assert sample_key(other) == sample_key(body)
+    d1 = plan.rest_delta(body)
+    assert plan.rest_delta(body.copy()) is d1  # found again
+    d2 = plan.rest_delta(other)  # the same key: not taken for body's
+    assert not np.allclose(d1, d2)
+    np.testing.assert_array_equal(plan.rest_delta(body), d1)
+    fresh, *_ = _plan(verts, faces, np.random.default_rng(5))  # the same plan, no cache
+    np.testing.assert_array_equal(fresh.rest_delta(other), d2)
+
+
 def _engines(bundle, rule, share=None):
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -295,6 +318,25 @@ def test_engine_vertex_path_blends_the_vertex_decodes(smoke_vertex):
     vx.vertex_max_share = 0.5
     _serve(vx, _frames(smoke_vertex)[0], g)
     assert not any((c >= P).any() for c in calls)
+
+
+def test_engine_vertex_plans_are_found_again_and_told_apart(smoke_vertex):
+    """Engine.vertex_plan: an equal set of points (another array) finds its plan; a set that differs
+    off the sampled ids gets a plan of its own."""
+    from drape.vertex_decode import sample_key
+
+    _, vx = _engines(smoke_vertex, DEFAULT_RULE)
+    P = vx.tpl.num_points
+    a = np.arange(0, P, 2, dtype=np.int64)
+    b = a.copy()
+    rows = np.linspace(0, len(a) - 1, 16).astype(np.int64)
+    k = next(i for i in range(len(a)) if i not in set(rows) and a[i] + 1 < P and (i + 1 >= len(a) or a[i + 1] > a[i] + 1))
+    b[k] += 1  # still ascending, still unique, the same sample
+    assert sample_key(a) == sample_key(b)
+    pa = vx.vertex_plan(a)
+    assert vx.vertex_plan(a.copy()) is pa
+    pb = vx.vertex_plan(b)
+    assert pb is not pa and np.array_equal(pb.idx, b) and np.array_equal(vx.vertex_plan(a).idx, a)
 
 
 def test_engine_without_vertex_rows_decodes_every_point(smoke):
