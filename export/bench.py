@@ -953,7 +953,10 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             if out.get("concurrent"):
                 # the graphs overlap each other and the vtransf estimate: the model's wall time is the
                 # server's total less the stages that run alone (normalise, merge, select, restore)
-                return st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore"))
+                # (restore_overlap, the restore the calling thread does beside the coverage test, counts
+                # as outside too: when that thread is the longer one it is on the frame's path)
+                return st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore",
+                                                                           "restore_overlap"))
             return sum(st.get(s, 0.0) for s in STAGES)
 
         model_ms = model_of(st)

@@ -42,8 +42,8 @@ import numpy as np
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
 from drape.vertex_decode import sample_key
-from drape.merge import (SELECTIONS, Merged, ServedSet, StableSelector, merge_served, merged_count, select_fps,
-                         served_set)
+from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, SELECTIONS, Merged, ServedSet, StableSelector,
+                         merge_served, merged_count, select_fps, served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.vertex_decode import VertexPlan, VertexRule, vertex_digest, vertex_faces
@@ -181,6 +181,29 @@ class FrameOutput:
     #: the last ``coverage_points`` points are the ``stable`` coverage mode's (label deformed); the
     #: ones before them are the selection, in its order
     coverage_points: int = 0
+
+
+class _Generated(threading.Event):
+    """Set by the generator's thread once its points exist: ``points`` = (points, normals) per frame."""
+
+    points: tuple | None = None
+
+
+@dataclass
+class WorldBlock:
+    """A frame whose served points (body, then generated) are already in the world frame, made by the
+    calling thread while the generator's thread ran the coverage test (:meth:`Engine._forward` with
+    ``world``): points, normals (K, 3) float32 world, labels (K,) uint8; ``extra``: the coverage
+    points (points, normals) (E, 3) in the normalised frame, or None.  The answer is the block, then
+    ``extra`` restored: what ``merge_served(..., extra_last=True)`` followed by the restore gives."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    labels: np.ndarray
+    extra: tuple | None = None
+
+    def __len__(self) -> int:
+        return len(self.points) + (0 if self.extra is None else len(self.extra[0]))
 
 
 #: how the engine serves the never-clothed body points (Engine's ``fixed_points``)
@@ -584,7 +607,19 @@ class Engine:
         return np.arange(g.num_generated, dtype=np.int64) // max(1, g.num_generated // self.K)
 
     def _generate(self, cano, posed, cg, garments, timings, served: list | None = None,
-                  feeds: dict | None = None, ready: threading.Event | None = None) -> tuple[list, list, list]:
+                  feeds: dict | None = None, ready: threading.Event | None = None,
+                  generated: threading.Event | None = None) -> tuple[list, list, list]:
+        """See :meth:`_generate_points`.  ``generated`` (a :class:`_Generated`) is set once the
+        generator's points are in its ``points``, before the coverage test, or when the call failed
+        (``points`` None)."""
+        try:
+            return self._generate_points(cano, posed, cg, garments, timings, served, feeds, ready, generated)
+        finally:
+            if generated is not None:
+                generated.set()
+
+    def _generate_points(self, cano, posed, cg, garments, timings, served, feeds, ready,
+                         generated: threading.Event | None) -> tuple[list, list, list]:
         """The generator's points and normals per frame, and with ``served`` (the ``stable``
         coverage mode) each frame's extra points: the uncovered region-2 body points
         (:meth:`_uncovered_ids`), tested here in the generator's thread as soon as its points
@@ -609,6 +644,9 @@ class Engine:
                 for j, i in enumerate(rows):
                     p, n = out["points"][j], out["normals"][j]
                     gen_pts[i], gen_nml[i] = (p, n) if keep is None else (p[keep], n[keep])
+        if generated is not None:
+            generated.points = (gen_pts, gen_nml)  # read by the calling thread once it is set
+            generated.set()
         if served is not None:
             for i, (g, s) in enumerate(zip(garments, served)):
                 if gen_pts[i] is None:
@@ -625,7 +663,7 @@ class Engine:
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
                  served: list[ServedSet], timings: dict, coverage: bool = True,
-                 vel: np.ndarray | None = None) -> list[Merged]:
+                 vel: np.ndarray | None = None, world: list | None = None) -> list:
         """Normalised batch (B, V, 3) / (B, V, 3, 3) -> the served clouds in the normalised frame.
 
         ``vel``: (B, V, 3) float32 m/s, a motion bundle's velocity input (None: zeros where the
@@ -641,7 +679,15 @@ class Engine:
         graph on two cores slowed the generator, the longer path, more than it saved (default
         bundle, OpenVINO bf16: 25.8 -> 21.8 ms a frame).  ``coverage`` applies the per-frame
         coverage rule (when the engine has it on); the stable subset is chosen on the rule-free
-        merged order, so its rest cloud is made without it."""
+        merged order, so its rest cloud is made without it.
+
+        ``world``: the frames' :class:`drape.normalise.Frame` s.  On a concurrent engine in the
+        ``stable`` coverage mode, the calling thread, done with its decoding before the generator's
+        thread is done with the coverage test, then restores the body and generated points to the
+        world frame meanwhile: those frames come back as :class:`WorldBlock` (the coverage points,
+        which exist only after the test, still in the normalised frame), the others as
+        :class:`drape.merge.Merged` in the normalised frame.  That takes the merge and most of the
+        restore (~1 ms) off the end of the frame (docs/PERFORMANCE.md, round 17)."""
         cg = np.stack([g.code_global for g in garments]).astype(np.float32)
         cl = np.stack([g.code_local for g in garments]).astype(np.float32)
         gen_timings: dict = {}
@@ -654,9 +700,12 @@ class Engine:
         tail = served if mode == "stable" else None
         ready = threading.Event()  # feeds has pose_code and vtransf (set in any case: no waiting forever)
         job = pose_job = None
+        generated = (_Generated() if world is not None and self._pool is not None and tail is not None and self.gathers
+                     and "generator" in self.sessions and self.variant != "deform-only" else None)
         try:
             if self._pool is not None:
-                job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready)
+                job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready,
+                                        generated)
                 if "generator" not in self.sessions or self.variant == "deform-only":  # a core to spare
                     pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
             feeds["vtransf"] = vt() if callable(vt) else vt
@@ -682,12 +731,25 @@ class Engine:
             for i, s in enumerate(served):
                 body[i] = (dec["points"][i][s.body_idx], dec["normals"][i][s.body_idx])
                 self._surface_rows(feeds["posed_verts"][i:i + 1], s.body_idx, body[i], timings)
+        blocks = None
+        if generated is not None:
+            generated.wait()  # the generator's points, while its thread runs the coverage test
+            if generated.points is not None:
+                t0 = time.perf_counter()
+                blocks = self._world_blocks(body, *generated.points, served, world)
+                dt = time.perf_counter() - t0
+                timings["restore_overlap"] = dt * 1e3  # beside the coverage test: not outside the model
+                self.observe("restore_overlap", dt)
         if job is not None:
             gen_pts, gen_nml, tail_extra = job.result()
         else:
             gen_pts, gen_nml, tail_extra = self._generate(cano, posed, cg, garments, gen_timings, tail, feeds)
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
+        if blocks is not None:  # stable mode: the coverage points follow the block (merge_served, extra_last)
+            for b, e in zip(blocks, tail_extra):
+                b.extra = e if e is not None and len(e[0]) else None
+            return blocks
         t0 = time.perf_counter()
         extra: list = [None] * len(garments)
         keep: list = [None] * len(garments)
@@ -706,6 +768,32 @@ class Engine:
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def _world_blocks(self, body: list, gen_pts: list, gen_nml: list, served: list[ServedSet],
+                      world: list) -> list[WorldBlock]:
+        """Each frame's served body points (Q, 3), then its served generated rows, restored to the
+        world frame by ``world[i]`` into one (Q + G, 3) block: the order and values of
+        ``merge_served`` (stable mode: no generated point dropped) followed by the restore."""
+        out = []
+        for i, ((bp, bn), s, fr) in enumerate(zip(body, served, world)):
+            gp, gn = gen_pts[i], gen_nml[i]
+            if s.num_generated and gp is not None:
+                if s.gen_rows is not None:
+                    gp, gn = np.take(gp, s.gen_rows, axis=0), np.take(gn, s.gen_rows, axis=0)
+            else:
+                gp = gn = np.zeros((0, 3), np.float32)
+            Q, G = len(bp), len(gp)
+            pts = np.empty((Q + G, 3), np.float32)
+            nml = np.empty((Q + G, 3), np.float32)
+            fr.to_world(bp, out=pts[:Q])
+            fr.to_world(gp, out=pts[Q:])
+            fr.dirs_to_world(bn, out=nml[:Q])
+            fr.dirs_to_world(gn, out=nml[Q:])
+            lab = np.empty(Q + G, np.uint8)
+            lab[:Q] = s.body_labels
+            lab[Q:] = LABEL_GENERATED
+            out.append(WorldBlock(pts, nml, lab))
+        return out
 
     def _coverage_mode(self, coverage: bool) -> str:
         """The coverage mode a call runs: the engine's, unless the call asks for none (``coverage``
@@ -1025,23 +1113,33 @@ class Engine:
         t0 = time.perf_counter()
         served = [self.served(f) for f in frames]  # stable subsets: cached after the first frame
         t_sel = time.perf_counter() - t0
+        fps_any = any(f.num_points is not None and f.selection == "fps" for f in frames)  # selects normalised points
         merged = self._forward(posed, cano, vtransf, [f.garment for f in frames], served, timings, coverage=coverage,
-                               vel=vel)
+                               vel=vel, world=None if fps_any else fr)
         stable_tail = self._coverage_mode(coverage) == "stable"  # the served set, then its coverage points
         outs = []
         t_rest = 0.0
         for r, f, m, s in zip(fr, frames, merged, served):
             t0 = time.perf_counter()
             n_merged = self.merged_count(f.garment)
-            tail = len(m.points) - len(s) if stable_tail else 0
+            tail = len(m) - len(s) if stable_tail else 0
             if f.num_points is not None and f.selection == "fps":
                 m = m.take(select_fps(m.points, f.num_points))  # from every point, the coverage ones too
                 tail = 0
             t1 = time.perf_counter()
-            pts, nml, lab = answer_block(len(m.points))  # the octet answer's own buffer (octet_body)
-            r.to_world(m.points, out=pts)
-            r.dirs_to_world(m.normals, out=nml)
-            lab[...] = m.labels
+            if isinstance(m, WorldBlock):  # restored already but for the coverage points
+                k = len(m.points)
+                pts, nml, lab = answer_block(len(m))
+                pts[:k], nml[:k], lab[:k] = m.points, m.normals, m.labels
+                if m.extra is not None:
+                    r.to_world(m.extra[0], out=pts[k:])
+                    r.dirs_to_world(m.extra[1], out=nml[k:])
+                    lab[k:] = LABEL_DEFORMED
+            else:
+                pts, nml, lab = answer_block(len(m.points))  # the octet answer's own buffer (octet_body)
+                r.to_world(m.points, out=pts)
+                r.dirs_to_world(m.normals, out=nml)
+                lab[...] = m.labels
             t2 = time.perf_counter()
             t_sel += t1 - t0
             t_rest += t2 - t1

@@ -106,6 +106,38 @@ def test_stable_mode_keeps_the_selection_first_and_appends_the_uncovered_points(
             assert st.run([f], coverage=False)[0].coverage_points == 0
 
 
+def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch):
+    """The concurrent engine in the stable mode restores the body and generated points to the world
+    frame while the generator's thread runs the coverage test (Engine._world_blocks; the frame's
+    timings carry restore_overlap): bit for bit the answers of merging, then restoring, alone and in
+    a batch of two garments (the default bundle: a decoder of the points asked for, as served)."""
+    from pathlib import Path
+
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
+    eng = Engine(b, create_backend("cpu", 1), coverage="stable", concurrent=True)
+    vs = [b.examples["vertices"][i].astype(np.float32) for i in range(2)]
+
+    def frames():
+        return [eng.validate_frame(PreparedFrame(v.copy(), eng.garment(i % len(eng.names)), num_points=n))
+                for i, (v, n) in enumerate(zip(vs, (None, 300)))]
+    batch = eng.run(frames())
+    alone = [eng.run([f])[0] for f in frames()]
+    assert all("restore_overlap" in o.timings_ms for o in batch + alone)
+    plain = Engine._forward
+    monkeypatch.setattr(Engine, "_forward", lambda self, *a, **kw: plain(self, *a, **{**kw, "world": None}))
+    ref = [eng.run([f])[0] for f in frames()]
+    assert not any("restore_overlap" in o.timings_ms for o in ref)
+    for x, y, z in zip(batch, alone, ref):
+        assert x.coverage_points == y.coverage_points == z.coverage_points
+        for a in ("points", "normals", "labels"):
+            np.testing.assert_array_equal(getattr(y, a), getattr(z, a))
+            np.testing.assert_array_equal(getattr(x, a), getattr(z, a))
+
+
 def test_coverage_setting_reads_modes_and_booleans(monkeypatch):
     from service.settings import Settings
 
