@@ -345,7 +345,8 @@ def time_engine(engine, frames: list, garment, repeats: int, warmup: bool = True
                 res.setdefault(k, []).append(val)
             res.setdefault("frame", []).append(wall)
             res.setdefault("model", []).append(sum(o.timings_ms.get(s, 0.0) for s in STAGES))
-            res.setdefault("merge_select", []).append(o.timings_ms.get("merge", 0.0) + o.timings_ms.get("select", 0.0))
+            res.setdefault("merge_select", []).append(sum(o.timings_ms.get(s, 0.0) for s in ("merge", "select",
+                                                                                             "restore_overlap")))
     return res if raw else {k: _stats(v) for k, v in res.items()}
 
 
@@ -983,7 +984,8 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["tcp_compact_fps"] = out["tcp_compact"]["1"]["fps"]
         out["outside_model_share_tcp_compact"] = round(
             1 - model_of(out["tcp_compact_server_stages_ms"]) / out["tcp_compact"]["1"]["p50_ms"], 3)
-        out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0), 2)
+        # the concurrent stable engine merges while it restores, beside the coverage test (restore_overlap)
+        out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0) + st.get("restore_overlap", 0.0), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")
         tpl_b = __import__("service.bundle", fromlist=["Bundle"]).Bundle.load(bundle_path)
