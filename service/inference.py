@@ -41,12 +41,11 @@ import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
-from drape.vertex_decode import sample_key
 from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, SELECTIONS, Merged, ServedSet, StableSelector,
                          merge_served, merged_count, select_fps, served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
-from drape.vertex_decode import VertexPlan, VertexRule, vertex_digest, vertex_faces
+from drape.vertex_decode import VertexPlan, VertexRule, sample_key, vertex_digest, vertex_faces
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
@@ -738,7 +737,7 @@ class Engine:
                 t0 = time.perf_counter()
                 blocks = self._world_blocks(body, *generated.points, served, world)
                 dt = time.perf_counter() - t0
-                timings["restore_overlap"] = dt * 1e3  # beside the coverage test: not outside the model
+                timings["restore_overlap"] = dt * 1e3  # beside the coverage test (drape bench counts it as outside)
                 self.observe("restore_overlap", dt)
         if job is not None:
             gen_pts, gen_nml, tail_extra = job.result()
