@@ -124,8 +124,11 @@ def _bone_order(parents: np.ndarray) -> list[int]:
     hit = _BONE_ORDERS.get(key)
     if hit is None:
         hit = _BONE_ORDERS[key] = _bone_order_uncached(parents)
-        if len(_BONE_ORDERS) > 16:
-            _BONE_ORDERS.pop(next(iter(_BONE_ORDERS)))
+        if len(_BONE_ORDERS) > 16:  # (never with one template) drop the oldest; another thread may race
+            try:
+                _BONE_ORDERS.pop(next(iter(_BONE_ORDERS)), None)
+            except RuntimeError:
+                pass
     return hit
 
 
