@@ -167,9 +167,16 @@ class BodyTemplate:
         Returns:
             points (B, M, 3), unit normals (B, M, 3), float32.
         """
-        tri = self.faces[self.point_face[ids]]
-        bary = self.point_bary[ids].astype(np.float32, copy=False)
-        B, M = verts.shape[0], len(ids)
+        return self.surface_at(verts, *self.surface_tables(ids))
+
+    def surface_tables(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) int corner vertices and (M, 3) float32 barycentric weights of the body points ``ids``:
+        what :meth:`surface_at` reads (a caller serving the same points every frame keeps them)."""
+        return self.faces[self.point_face[ids]], self.point_bary[ids].astype(np.float32, copy=False)
+
+    def surface_at(self, verts: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`surface_on` from :meth:`surface_tables`: points and unit face normals (B, M, 3)."""
+        B, M = verts.shape[0], len(tri)
         pts = np.empty((B, M, 3), np.float32)
         nrm = np.empty((B, M, 3), np.float32)
         for b in range(B):

@@ -182,6 +182,17 @@ class FrameOutput:
     coverage_points: int = 0
 
 
+@dataclass(frozen=True)
+class _FixedSplit:
+    """A point set's decoded part ``moved`` (ids), its fixed part ``at`` (ids), the gather ``order``
+    that puts [decoded; fixed] back in the set's order, and the fixed part's surface tables."""
+
+    moved: np.ndarray
+    at: np.ndarray
+    order: np.ndarray
+    tables: tuple
+
+
 class _Generated(threading.Event):
     """Set by the generator's thread once its points exist: ``points`` = (points, normals) per frame."""
 
@@ -381,6 +392,7 @@ class Engine:
         #: (vertices decoded, points decoded exactly, points) of the last vertex-path decodes
         self.vertex_stats: deque = deque(maxlen=256)
         self._vplans: OrderedDict = OrderedDict()
+        self._splits: OrderedDict = OrderedDict()  # sample_key(served ids) -> (ids, _FixedSplit)
 
     # -------------------------------------------------------------- garments
     def garment(self, index: int) -> Garment:
@@ -841,21 +853,53 @@ class Engine:
                 return self._decode_vertices(feeds, ids, timings, after, split)
             return self._decode_graph(feeds, ids, timings, after, split, steps)
 
-        fixed = self._fixed[idx] if self.fixed_points == "surface" else None
-        if fixed is None or not fixed.any():
+        if self.fixed_points != "surface":
+            return decode(idx)
+        sp = self._fixed_split(idx, cache=not per_frame)
+        if sp is None:
             return decode(idx)
         posed = feeds["posed_verts"]
-        moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
-        if not len(moved):
-            return dict(zip(("points", "normals"), self._surface(posed, idx[at], timings)))
-        dec = decode(idx[moved])
-        surf = self._surface(posed, idx[at], timings)
+        if not len(sp.moved):
+            return dict(zip(("points", "normals"), self._surface(posed, sp.at, timings, sp.tables)))
+        dec = decode(sp.moved)
+        surf = self._surface(posed, sp.at, timings, sp.tables)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
-        order = np.empty(len(idx), np.int64)
-        order[np.concatenate([moved, at])] = np.arange(len(idx))
-        return {k: np.take(np.concatenate([dec[k], sv], axis=1), order, axis=1)
+        return {k: np.take(np.concatenate([dec[k], sv], axis=1), sp.order, axis=1)
                 for k, sv in zip(("points", "normals"), surf)}
+
+    def _fixed_split(self, idx: np.ndarray, cache: bool = True) -> "_FixedSplit | None":
+        """The body points ``idx`` (Q,) split into those the decoder moves and the fixed ones served
+        as the posed surface (None: no fixed point), with the gather that puts them back in ``idx``'s
+        order and the fixed points' surface tables.  Cached per point set (a served set is the same
+        every frame: ~0.4 ms of index work and table gathers a frame otherwise); ``cache`` False for
+        the per-frame coverage points."""
+        key = sample_key(idx) if cache else None
+        if cache:
+            with self._lock:
+                hit = self._splits.get(key)
+            if hit is not None and np.array_equal(hit[0], idx):
+                return hit[1]
+        fixed = self._fixed[idx]
+        if not fixed.any():
+            sp = None
+        else:
+            moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+            order = np.empty(len(idx), np.int64)
+            order[np.concatenate([moved, at])] = np.arange(len(idx))
+            parts = (idx[moved], idx[at], order, *self.tpl.surface_tables(idx[at]))
+            for a in parts:
+                a.setflags(write=False)
+            sp = _FixedSplit(*parts[:3], parts[3:])
+        if cache:
+            ids = np.array(idx, copy=True)
+            ids.setflags(write=False)
+            with self._lock:
+                self._splits[key] = (ids, sp)
+                self._splits.move_to_end(key)
+                while len(self._splits) > self.stable.capacity:
+                    self._splits.popitem(last=False)
+        return sp
 
     def vertex_plan(self, idx: np.ndarray) -> VertexPlan:
         """The (cached) :class:`drape.vertex_decode.VertexPlan` of the body points ``idx`` (Q,).
@@ -901,11 +945,12 @@ class Engine:
         self.observe("vertex_blend", dt)
         return {"points": pts, "normals": nml}
 
-    def _surface(self, posed: np.ndarray, ids: np.ndarray, timings: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _surface(self, posed: np.ndarray, ids: np.ndarray, timings: dict,
+                 tables: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The posed surface (points, face normals) (B, M, 3) at the fixed body points ``ids`` (M,),
-        timed as the ``surface`` stage."""
+        timed as the ``surface`` stage (``tables``: their ``BodyTemplate.surface_tables``, kept)."""
         t0 = time.perf_counter()
-        p, n = self.tpl.surface_on(posed, ids)
+        p, n = self.tpl.surface_at(posed, *tables) if tables is not None else self.tpl.surface_on(posed, ids)
         dt = time.perf_counter() - t0
         timings["surface"] = timings.get("surface", 0.0) + dt * 1e3
         self.observe("surface", dt)

@@ -321,8 +321,8 @@ def test_engine_vertex_path_blends_the_vertex_decodes(smoke_vertex):
 
 
 def test_engine_vertex_plans_are_found_again_and_told_apart(smoke_vertex):
-    """Engine.vertex_plan: an equal set of points (another array) finds its plan; a set that differs
-    off the sampled ids gets a plan of its own."""
+    """Engine.vertex_plan and Engine._fixed_split: an equal set of points (another array) finds its
+    entry; a set that differs off the sampled ids gets its own."""
     from drape.vertex_decode import sample_key
 
     _, vx = _engines(smoke_vertex, DEFAULT_RULE)
@@ -337,6 +337,18 @@ def test_engine_vertex_plans_are_found_again_and_told_apart(smoke_vertex):
     assert vx.vertex_plan(a.copy()) is pa
     pb = vx.vertex_plan(b)
     assert pb is not pa and np.array_equal(pb.idx, b) and np.array_equal(vx.vertex_plan(a).idx, a)
+    # the split into decoded and fixed points (Engine._fixed_split), cached the same way
+    vx._fixed = np.zeros(P, bool)
+    vx._fixed[::3] = True
+    sa = vx._fixed_split(a)
+    assert vx._fixed_split(a.copy()) is sa
+    for ids, sp in ((a, sa), (b, vx._fixed_split(b))):
+        fixed = vx._fixed[ids]
+        np.testing.assert_array_equal(sp.moved, ids[~fixed])
+        np.testing.assert_array_equal(sp.at, ids[fixed])
+        np.testing.assert_array_equal(np.concatenate([sp.moved, sp.at])[sp.order], ids)
+        np.testing.assert_array_equal(sp.tables[0], vx.tpl.faces[vx.tpl.point_face[ids[fixed]]])
+    assert vx._fixed_split(b) is not sa and vx._fixed_split(a, cache=False) is not sa
 
 
 def test_engine_without_vertex_rows_decodes_every_point(smoke):
