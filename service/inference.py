@@ -41,7 +41,7 @@ import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
-from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, SELECTIONS, Merged, ServedSet, StableSelector,
+from drape.merge import (LABEL_DEFORMED, SELECTIONS, Merged, ServedSet, StableSelector,
                          merge_served, merged_count, select_fps, served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
@@ -782,28 +782,12 @@ class Engine:
 
     def _world_blocks(self, body: list, gen_pts: list, gen_nml: list, served: list[ServedSet],
                       world: list) -> list[WorldBlock]:
-        """Each frame's served body points (Q, 3), then its served generated rows, restored to the
-        world frame by ``world[i]`` into one (Q + G, 3) block: the order and values of
-        ``merge_served`` (stable mode: no generated point dropped) followed by the restore."""
+        """Each frame's served body points, then its served generated rows (``merge_served`` without
+        the coverage points, which follow the block), restored to the world frame by ``world[i]``."""
         out = []
         for i, ((bp, bn), s, fr) in enumerate(zip(body, served, world)):
-            gp, gn = gen_pts[i], gen_nml[i]
-            if s.num_generated and gp is not None:
-                if s.gen_rows is not None:
-                    gp, gn = np.take(gp, s.gen_rows, axis=0), np.take(gn, s.gen_rows, axis=0)
-            else:
-                gp = gn = np.zeros((0, 3), np.float32)
-            Q, G = len(bp), len(gp)
-            pts = np.empty((Q + G, 3), np.float32)
-            nml = np.empty((Q + G, 3), np.float32)
-            fr.to_world(bp, out=pts[:Q])
-            fr.to_world(gp, out=pts[Q:])
-            fr.dirs_to_world(bn, out=nml[:Q])
-            fr.dirs_to_world(gn, out=nml[Q:])
-            lab = np.empty(Q + G, np.uint8)
-            lab[:Q] = s.body_labels
-            lab[Q:] = LABEL_GENERATED
-            out.append(WorldBlock(pts, nml, lab))
+            m = merge_served(bp, bn, s, gen_pts[i], gen_nml[i])
+            out.append(WorldBlock(fr.to_world(m.points), fr.dirs_to_world(m.normals), m.labels))
         return out
 
     def _coverage_mode(self, coverage: bool) -> str:
