@@ -29,6 +29,7 @@ its point tables (:func:`drape.graph_rewrite.vertex_points`):
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,6 +128,39 @@ def sample_key(a: np.ndarray, samples: int = 16) -> tuple:
     return a.shape, a.dtype.str, np.ascontiguousarray(a[rows]).tobytes()
 
 
+class ArrayCache:
+    """A bounded least-recently-used cache whose keys are arrays, made per frame by its callers: an
+    entry is found by :func:`sample_key` and confirmed by comparing the whole array (a cached copy),
+    so two arrays that share the sample stay apart (the newer replaces the older).  Thread-safe;
+    ``make`` runs outside the lock (two threads may both make a missing entry, the same)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self._items: OrderedDict = OrderedDict()  # sample_key -> (the array, its value)
+        self._lock = threading.Lock()
+
+    def get(self, a: np.ndarray, make):
+        """The value cached for ``a``, else ``make()`` (cached)."""
+        key = sample_key(a)
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None and np.array_equal(hit[0], a):
+                self._items.move_to_end(key)
+                return hit[1]
+        value = make()
+        kept = np.array(a, copy=True)
+        kept.setflags(write=False)
+        with self._lock:
+            self._items[key] = (kept, value)
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 class VertexPlan:
     """The interpolation of the body points ``idx`` (Q,) from the vertices under them.
 
@@ -164,7 +198,7 @@ class VertexPlan:
             a.setflags(write=False)
         self._blend = None  # the (Q, Qv) sparse blend, made on first use
         self._spread = None  # the (3 Fq, Qv) corner-minus-mean matrix of rough()
-        self._deltas: dict = {}  # sample_key(rest body) -> (the body, rest_delta)
+        self._deltas = ArrayCache(8)  # rest body -> rest_delta
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -253,22 +287,14 @@ class VertexPlan:
         (found by a sample of the body's values, confirmed by comparing all of them: ~0.03 ms where
         hashing the body took 0.42)."""
         cano = np.asarray(cano, np.float32)
-        key = sample_key(cano)
-        with self._lock:
-            hit = self._deltas.get(key)
-        if hit is not None and np.array_equal(hit[0], cano):
-            return hit[1]
-        own = face_normals(cano, self.faces)[self.face_of]
-        dec = face_normals(cano, self.vert_faces)
-        d = (own - self._blend_matrix() @ dec).astype(np.float32)
-        d.setflags(write=False)
-        body = cano.copy()
-        body.setflags(write=False)
-        with self._lock:
-            if len(self._deltas) >= 8 and key not in self._deltas:
-                self._deltas.pop(next(iter(self._deltas)))
-            self._deltas[key] = (body, d)
-        return d
+
+        def make():
+            own = face_normals(cano, self.faces)[self.face_of]
+            dec = face_normals(cano, self.vert_faces)
+            d = (own - self._blend_matrix() @ dec).astype(np.float32)
+            d.setflags(write=False)
+            return d
+        return self._deltas.get(cano, make)
 
     def interpolate_reference(self, points: np.ndarray, normals: np.ndarray, cano: np.ndarray,
                               vtransf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

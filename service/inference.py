@@ -33,7 +33,7 @@ import math
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, wait
-from collections import OrderedDict, deque
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -45,7 +45,7 @@ from drape.merge import (LABEL_DEFORMED, SELECTIONS, Merged, ServedSet, StableSe
                          merge_served, merged_count, select_fps, served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
-from drape.vertex_decode import VertexPlan, VertexRule, sample_key, vertex_digest, vertex_faces
+from drape.vertex_decode import ArrayCache, VertexPlan, VertexRule, vertex_digest, vertex_faces
 from drape.bundle_format import GRAPH_NAMES, unit_grid
 
 from .errors import ApiError, bad
@@ -391,8 +391,8 @@ class Engine:
         self.vertex_max_share = 0.5
         #: (vertices decoded, points decoded exactly, points) of the last vertex-path decodes
         self.vertex_stats: deque = deque(maxlen=256)
-        self._vplans: OrderedDict = OrderedDict()
-        self._splits: OrderedDict = OrderedDict()  # sample_key(served ids) -> (ids, _FixedSplit)
+        self._vplans = ArrayCache(self.stable.capacity)  # served ids -> VertexPlan
+        self._splits = ArrayCache(self.stable.capacity)  # served ids -> _FixedSplit or None
 
     # -------------------------------------------------------------- garments
     def garment(self, index: int) -> Garment:
@@ -858,51 +858,26 @@ class Engine:
         order and the fixed points' surface tables.  Cached per point set (a served set is the same
         every frame: ~0.4 ms of index work and table gathers a frame otherwise); ``cache`` False for
         the per-frame coverage points."""
-        key = sample_key(idx) if cache else None
         if cache:
-            with self._lock:
-                hit = self._splits.get(key)
-            if hit is not None and np.array_equal(hit[0], idx):
-                return hit[1]
+            return self._splits.get(idx, lambda: self._fixed_split(idx, cache=False))
         fixed = self._fixed[idx]
         if not fixed.any():
-            sp = None
-        else:
-            moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
-            order = np.empty(len(idx), np.int64)
-            order[np.concatenate([moved, at])] = np.arange(len(idx))
-            parts = (idx[moved], idx[at], order, *self.tpl.surface_tables(idx[at]))
-            for a in parts:
-                a.setflags(write=False)
-            sp = _FixedSplit(*parts[:3], parts[3:])
-        if cache:
-            ids = np.array(idx, copy=True)
-            ids.setflags(write=False)
-            with self._lock:
-                self._splits[key] = (ids, sp)
-                self._splits.move_to_end(key)
-                while len(self._splits) > self.stable.capacity:
-                    self._splits.popitem(last=False)
-        return sp
+            return None
+        moved, at = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+        order = np.empty(len(idx), np.int64)
+        order[np.concatenate([moved, at])] = np.arange(len(idx))
+        parts = (idx[moved], idx[at], order, *self.tpl.surface_tables(idx[at]))
+        for a in parts:
+            a.setflags(write=False)
+        return _FixedSplit(*parts[:3], parts[3:])
 
     def vertex_plan(self, idx: np.ndarray) -> VertexPlan:
         """The (cached) :class:`drape.vertex_decode.VertexPlan` of the body points ``idx`` (Q,).
 
         Looked up by a few of its ids and confirmed by comparing all of them (~0.03 ms for the floor
         dress's 17,214), not by hashing them every frame (blake2b: 0.34 ms)."""
-        key = sample_key(idx)
-        with self._lock:
-            plan = self._vplans.get(key)
-            if plan is not None and np.array_equal(plan.idx, idx):
-                self._vplans.move_to_end(key)
-                return plan
-        plan = VertexPlan(self.tpl.faces, self.tpl.point_face, self.tpl.point_bary, idx, self._vertex_face)
-        with self._lock:
-            self._vplans[key] = plan  # a different set with the same sample replaces it (both stay exact)
-            self._vplans.move_to_end(key)
-            while len(self._vplans) > self.stable.capacity:
-                self._vplans.popitem(last=False)
-        return plan
+        return self._vplans.get(idx, lambda: VertexPlan(self.tpl.faces, self.tpl.point_face, self.tpl.point_bary,
+                                                        idx, self._vertex_face))
 
     def _decode_vertices(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True) -> dict:
         """As :meth:`_decode_graph` on the body points ``idx``, the decoder run at the vertices under
