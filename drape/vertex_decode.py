@@ -199,7 +199,6 @@ class VertexPlan:
         self._blend = None  # the (Q, Qv) sparse blend, made on first use
         self._spread = None  # the (3 Fq, Qv) corner-minus-mean matrix of rough()
         self._deltas = ArrayCache(8)  # rest body -> rest_delta
-        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.idx)
