@@ -823,9 +823,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
     from drape.merge import frame_jitter
     from drape.normalise import body_frame
     from service.bench import _free_port, _server_total, start_server
-    from service import formats as fm
-    from service.client import RECV_BUFSIZE, DrapeClient, TcpStream
-    from service.formats import decode_octet, parse_server_timing, ws_decode_response, ws_encode_request
+    from service.formats import decode_octet, parse_server_timing
 
     tcp_port = _free_port()
     proc, url = start_server(bundle_path, threads, backend, precision, max_in_flight=16, tcp_port=tcp_port)
@@ -851,10 +849,6 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             for name, ms in parse_server_timing(headers.get("server-timing")).items():
                 server_stage.setdefault(name, []).append(ms)
 
-        def binary(c):  # the project's client (service.client.DrapeClient: its frames over http.client)
-            cloud = c.clothe(v)
-            stages({"server-timing": cloud.info["server_timing"]})
-
         def js(c):
             r = c.post("/v1/clothe", content=jbody, headers={"Content-Type": "application/json"})
             r.raise_for_status()
@@ -867,7 +861,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             lock = threading.Lock()
 
             def worker(ready):
-                with (DrapeClient(url, timeout=300) if fn is binary else httpx.Client(base_url=url, timeout=300)) as c:
+                with httpx.Client(base_url=url, timeout=300) as c:
                     fn(c)  # warm the connection
                     ready()
                     for _ in range(n):
@@ -877,76 +871,50 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                             lat.append((time.perf_counter() - t) * 1e3)
             return _clients(worker, conc, lat)
 
+        def load_transport(opener, conc, n):  # ``conc`` clients of one c1_transports transport at once
+            lat: list[float] = []
+            lock = threading.Lock()
+
+            def worker(ready):
+                one, close = opener()
+                try:
+                    one()  # the first frame warms the connection, untimed
+                    ready()
+                    for _ in range(n):
+                        ms, _stages = one()
+                        with lock:
+                            lat.append(ms)
+                finally:
+                    close()
+            return _clients(worker, conc, lat)
+
         # concurrency 1, every transport in turn (interleaved_c1): on a shared machine a busy minute
         # then weighs on all of them alike; before, one phase after the other, it fell on one only
         log(f"service {backend}/{precision}: every transport at concurrency 1, interleaved")
         answer_bytes: dict = {}
-        one, one_stages = interleaved_c1(c1_transports(url, tcp_port, v, answer_bytes), fast, blocks=C1_BLOCKS)
+        transports = c1_transports(url, tcp_port, v, answer_bytes)
+        one, one_stages = interleaved_c1(transports, fast, blocks=C1_BLOCKS)
         for name, res in one.items():
             out.setdefault(name, {})["1"] = res
             if one_stages.get(name):
                 out[f"{name}_server_stages_ms"] = one_stages[name]
         out["interleaved_c1"] = {"blocks": C1_BLOCKS, "transports": list(one)}
-
-        for name, fn in (("binary", binary), ("json", js)):
-            for conc in (c for c in concurrency if name == "json" or c > 1):
+        # the same transports with more clients at once, one transport after another
+        for name in ("binary", "websocket", "tcp"):
+            for conc in (c for c in concurrency if c > 1 and name in transports):
                 log(f"service {backend}/{precision}: {name} x{conc}")
-                server_stage.clear()
-                out.setdefault(name, {})[str(conc)] = load(fn, conc, repeats if name == "json" else fast)
-                if conc == 1:
-                    out[f"{name}_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
-        try:
-            from websockets.sync.client import connect
-
-            log(f"service {backend}/{precision}: websocket")
-            ws_res = out.get("websocket") or {}
-            for conc in (c for c in concurrency if c > 1):
-                lat: list[float] = []
-                lock = threading.Lock()
-
-                def worker(ready):
-                    with connect(url.replace("http", "ws") + "/v1/stream", max_size=None, compression=None) as ws:
-                        ws.recv_bufsize = RECV_BUFSIZE  # as the project's client reads (service.client.Stream)
-                        for i in range(fast + 1):
-                            if i == 1:
-                                ready()  # the first frame warms the stream, untimed
-                            t = time.perf_counter()
-                            ws.send(ws_encode_request(i, v))
-                            while not isinstance(msg := ws.recv(), bytes):
-                                pass
-                            ws_decode_response(msg)
-                            if i:
-                                with lock:
-                                    lat.append((time.perf_counter() - t) * 1e3)
-                res = _clients(worker, conc, lat)
-                del res["n"]
-                ws_res[str(conc)] = res
-            out["websocket"] = ws_res
-        except ImportError:
+                res = load_transport(transports[name], conc, fast)
+                if name != "binary":
+                    del res["n"]
+                out.setdefault(name, {})[str(conc)] = res
+        if "websocket" not in transports:
             out["websocket"] = "websockets not installed"
-        log(f"service {backend}/{precision}: TCP stream")
-        for conc in (c for c in concurrency if c > 1):
-            lat = []
-            lock = threading.Lock()
-
-            def tcp_worker(ready):
-                with TcpStream("127.0.0.1", tcp_port, timings=True) as s:
-                    for i in range(fast + 1):
-                        if i == 1:
-                            ready()  # the first frame warms the stream, untimed
-                        t = time.perf_counter()
-                        s.send_message(fm.TCP_BINARY, ws_encode_request(i, v))
-                        while (m := s.recv())[0] != fm.TCP_BINARY:
-                            pass
-                        ws_decode_response(m[1])
-                        dt = (time.perf_counter() - t) * 1e3
-                        s.recv()  # the frame's timings, after the answer
-                        if i:
-                            with lock:
-                                lat.append(dt)
-            res = _clients(tcp_worker, conc, lat)
-            del res["n"]
-            out.setdefault("tcp", {})[str(conc)] = res
+        for conc in concurrency:
+            log(f"service {backend}/{precision}: json x{conc}")
+            server_stage.clear()
+            out.setdefault("json", {})[str(conc)] = load(js, conc, repeats)
+            if conc == 1:
+                out["json_server_stages_ms"] = {k: round(statistics.median(x), 2) for k, x in server_stage.items()}
         out["tcp_answer_bytes"] = answer_bytes
         st = out.get("binary_server_stages_ms", {})
 

@@ -41,7 +41,7 @@ import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
-from drape.merge import (LABEL_DEFORMED, SELECTIONS, Merged, ServedSet, StableSelector,
+from drape.merge import (LABEL_DEFORMED, SELECTIONS, ServedSet, StableSelector,
                          merge_served, merged_count, select_fps, served_set)
 from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
