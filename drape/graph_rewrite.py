@@ -382,6 +382,11 @@ def _reduce_axes(n, consts) -> list[int] | None:
     return None
 
 
+def _axis(n, default: int | None = 0) -> int | None:
+    """A node's ``axis`` attribute (``default`` when it has none)."""
+    return next((a.i for a in n.attribute if a.name == "axis"), default)
+
+
 def _keepdims(n) -> int:
     return next((a.i for a in n.attribute if a.name == "keepdims"), 1)
 
@@ -842,7 +847,7 @@ def split_corner_sums(model):
             if rs is None or rs.op_type != "Reshape":
                 continue
             ga = prod.get(rs.input[0])
-            if ga is None or ga.op_type != "Gather" or next((x.i for x in ga.attribute if x.name == "axis"), 0) != 1:
+            if ga is None or ga.op_type != "Gather" or _axis(ga) != 1:
                 continue
             gs, rs_s, ws = shapes.get(ga.output[0]), shapes.get(rs.output[0]), shapes.get(w)
             if ws is None and w in consts:
@@ -915,9 +920,6 @@ def global_code_bias(model, code: str = "code_global"):
         s = shapes.get(t)
         return s[-1] if s and isinstance(s[-1], int) else None
 
-    def concat_axis(n):
-        return next((a.i for a in n.attribute if a.name == "axis"), None)
-
     for exp in held:
         if exp.op_type != "Expand":
             continue
@@ -935,7 +937,7 @@ def global_code_bias(model, code: str = "code_global"):
         while todo and ok:
             t = todo.pop()
             for n in uses.get(t, []):
-                if n.op_type == "Concat" and concat_axis(n) in (-1, len(shapes.get(t, [])) - 1):
+                if n.op_type == "Concat" and _axis(n, None) in (-1, len(shapes.get(t, [])) - 1):
                     ws = [width(x) for x in n.input]
                     if any(w is None for w in ws) or n.output[0] in spans:
                         ok = False  # a width shape inference left open, or the broadcast twice
@@ -955,7 +957,7 @@ def global_code_bias(model, code: str = "code_global"):
         for c in concats:
             ins = [new.get(x, x) for x in c.input if x != exp.output[0]]
             new[c.output[0]] = f"{c.output[0]}_nocode"
-            replace[id(c)] = [helper.make_node("Concat", ins, [new[c.output[0]]], axis=concat_axis(c),
+            replace[id(c)] = [helper.make_node("Concat", ins, [new[c.output[0]]], axis=_axis(c, None),
                                                name=f"{c.name}_nocode")]
         one = "rw_code_axis1"
         inits = [numpy_helper.from_array(np.array([1], np.int64), one)]
@@ -1012,7 +1014,7 @@ def split_skip_concat(model):
         if cat is None or cat.op_type != "Concat" or len(cat.input) != 2 or len(uses.get(cat.output[0], [])) != 1:
             continue
         rank = len(shapes.get(cat.output[0]) or [])
-        if next((a.i for a in cat.attribute if a.name == "axis"), None) not in (-1, rank - 1):
+        if _axis(cat, None) not in (-1, rank - 1):
             continue
         X, H = cat.input
         if not any(n.op_type == "MatMul" and n is not mm and n.input[0] == X for n in uses.get(X, [])):
@@ -1032,9 +1034,6 @@ def split_skip_concat(model):
     return model, len(replace)
 
 
-
-def _axis(n, default: int = 0) -> int:
-    return next((a.i for a in n.attribute if a.name == "axis"), default)
 
 
 def _gathered_part(P: str, prod: dict, consts: dict, shapes: dict):
