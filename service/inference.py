@@ -641,7 +641,7 @@ class Engine:
         gen_pts: list = [None] * B
         gen_nml: list = [None] * B
         extra: list = [None] * B
-        if "generator" in self.sessions and self.variant != "deform-only":
+        if self._generates:
             by_m: dict[tuple, list[int]] = {}
             for i, g in enumerate(garments):
                 by_m.setdefault(self._generator_key(g), []).append(i)
@@ -712,12 +712,12 @@ class Engine:
         ready = threading.Event()  # feeds has pose_code and vtransf (set in any case: no waiting forever)
         job = pose_job = None
         generated = (_Generated() if world is not None and self._pool is not None and tail is not None and self.gathers
-                     and "generator" in self.sessions and self.variant != "deform-only" else None)
+                     and self._generates else None)
         try:
             if self._pool is not None:
                 job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready,
                                         generated)
-                if "generator" not in self.sessions or self.variant == "deform-only":  # a core to spare
+                if not self._generates:  # a core to spare
                     pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
             feeds["vtransf"] = vt() if callable(vt) else vt
             if pose_job is not None:
@@ -789,6 +789,11 @@ class Engine:
             m = merge_served(bp, bn, s, gen_pts[i], gen_nml[i])
             out.append(WorldBlock(fr.to_world(m.points), fr.dirs_to_world(m.normals), m.labels))
         return out
+
+    @property
+    def _generates(self) -> bool:
+        """Whether a frame runs the generator (a generator graph, a variant that uses it)."""
+        return "generator" in self.sessions and self.variant != "deform-only"
 
     def _coverage_mode(self, coverage: bool) -> str:
         """The coverage mode a call runs: the engine's, unless the call asks for none (``coverage``
