@@ -14,6 +14,8 @@ Two estimators:
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,22 +116,15 @@ def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
     return polar_rotation(h.T)
 
 
-_BONE_ORDERS: dict[bytes, list[int]] = {}  # parents' bytes -> order (a template has one; the service asks per frame)
-
-
-def _bone_order(parents: np.ndarray) -> list[int]:
+def _bone_order(parents: np.ndarray) -> tuple[int, ...]:
     """Bones ordered so that every parent comes before its children (cached per parents array:
     0.076 ms of recursion for Anny's 104 bones on every estimate otherwise, 0.002 so)."""
-    key = np.ascontiguousarray(parents, np.int64).tobytes()
-    hit = _BONE_ORDERS.get(key)
-    if hit is None:
-        hit = _BONE_ORDERS[key] = _bone_order_uncached(parents)
-        if len(_BONE_ORDERS) > 16:  # (never with one template) drop the oldest; another thread may race
-            try:
-                _BONE_ORDERS.pop(next(iter(_BONE_ORDERS)), None)
-            except RuntimeError:
-                pass
-    return hit
+    return _bone_order_of(np.ascontiguousarray(parents, np.int64).tobytes())
+
+
+@functools.lru_cache(maxsize=16)
+def _bone_order_of(parents: bytes) -> tuple[int, ...]:
+    return tuple(_bone_order_uncached(np.frombuffer(parents, np.int64)))
 
 
 def _bone_order_uncached(parents: np.ndarray) -> list[int]:
