@@ -42,6 +42,7 @@ service.  ``*_reference`` are brute-force twins for the tests.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,19 +53,20 @@ try:  # the faster exact KD-tree (float32, a serving dependency); scipy's when i
 except ImportError:  # pragma: no cover - pykdtree is in the project's dependencies
     _PyKDTree = None
 
-_OMP = []  # pykdtree's OpenMP runtime (threadpoolctl's controller), found on first use
+@functools.lru_cache(maxsize=1)
+def _pykdtree_openmp() -> tuple:
+    """pykdtree's OpenMP runtime (threadpoolctl's controllers), found once."""
+    from threadpoolctl import ThreadpoolController
+
+    libs = ThreadpoolController().select(user_api="openmp").lib_controllers
+    return tuple([c for c in libs if "pykdtree" in c.filepath] or libs)
 
 
 def _one_openmp_thread() -> None:
     """pykdtree's queries run as an OpenMP team over the query points.  In the service the other core
     is decoding meanwhile, so a second thread would only contend (and spin after the query): the
     team is limited to the calling thread.  ``omp_set_num_threads`` is per thread (~1 us a call)."""
-    if not _OMP:
-        from threadpoolctl import ThreadpoolController
-
-        libs = ThreadpoolController().select(user_api="openmp").lib_controllers
-        _OMP.append([c for c in libs if "pykdtree" in c.filepath] or libs)
-    for c in _OMP[0]:
+    for c in _pykdtree_openmp():
         c.set_num_threads(1)
 
 
