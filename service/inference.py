@@ -32,7 +32,7 @@ import itertools
 import math
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -369,6 +369,12 @@ class Engine:
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
         self.concurrent = bool(concurrent)
         self._pool = ThreadPoolExecutor(2, thread_name_prefix="drape-graph") if self.concurrent else None
+        #: where a concurrent engine runs the vtransf estimate: "auto" moves it to the generator's
+        #: thread, ahead of the generator, while that thread's work is measured shorter than the
+        #: calling thread's by more than the estimate takes (a narrow generator); "caller" / "pool" pin it
+        self.vtransf_thread = "auto"
+        self._lane_slack: float | None = None  # EWMA ms: calling thread's work - the generator thread's
+        self._lane_vt: float | None = None  # EWMA ms: the vtransf estimate
         #: concurrent engines decode the body points in chunks shared with a pool thread (_decode_graph)
         self.split_decoder = True
         self.min_split = 1024
@@ -672,6 +678,33 @@ class Engine:
                     extra[i] = (self._limit(posed[i], ids, dec["points"][0]), dec["normals"][0])
         return gen_pts, gen_nml, extra
 
+    def _vtransf_then_generate(self, vt, box: Future, *args) -> tuple[list, list, list]:
+        """The generator's thread when the estimate runs there (:meth:`_vtransf_beside`): the vtransf
+        estimate into ``box`` first (the calling thread waits for it after the pose encoder), then
+        :meth:`_generate` with ``args``."""
+        try:
+            box.set_result(vt())
+        except BaseException as e:
+            box.set_exception(e)
+            if args[-1] is not None:  # the _Generated event: nobody waits on a generator that never ran
+                args[-1].set()
+            raise
+        return self._generate(*args)
+
+    def _vtransf_beside(self) -> bool:
+        """Whether this frame's vtransf estimate runs in the generator's thread: pinned by
+        :attr:`vtransf_thread`, else while the measured slack (the calling thread's work less the
+        generator thread's, both without the estimate) exceeds what the estimate takes."""
+        if self.vtransf_thread != "auto":
+            return self.vtransf_thread == "pool"
+        return self._lane_slack is not None and self._lane_slack > self._lane_vt
+
+    def _observe_lanes(self, caller_ms: float, pool_ms: float, vt_ms: float, alpha: float = 0.2) -> None:
+        """Fold one frame's work per thread (ms, without the estimate) into :meth:`_vtransf_beside`'s EWMAs."""
+        slack = caller_ms - pool_ms
+        self._lane_slack = slack if self._lane_slack is None else (1 - alpha) * self._lane_slack + alpha * slack
+        self._lane_vt = vt_ms if self._lane_vt is None else (1 - alpha) * self._lane_vt + alpha * vt_ms
+
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
                  served: list[ServedSet], timings: dict, coverage: bool = True,
                  vel: np.ndarray | None = None, world: list | None = None) -> list:
@@ -710,20 +743,33 @@ class Engine:
         # the stable mode's test and its points' decoding beside the served points' decoding
         tail = served if mode == "stable" else None
         ready = threading.Event()  # feeds has pose_code and vtransf (set in any case: no waiting forever)
-        job = pose_job = None
+        job = pose_job = vt_box = None
         generated = (_Generated() if world is not None and self._pool is not None and tail is not None and self.gathers
                      and self._generates else None)
+        lanes = callable(vt) and self._pool is not None and self._generates  # two threads to balance
+        t_start = time.perf_counter()
+        vt_wait = 0.0
         try:
             if self._pool is not None:
-                job = self._pool.submit(self._generate, cano, posed, cg, garments, gen_timings, tail, feeds, ready,
-                                        generated)
+                args = (cano, posed, cg, garments, gen_timings, tail, feeds, ready, generated)
+                if lanes and self._vtransf_beside():  # the estimate ahead of the generator, in its thread
+                    vt_box = Future()
+                    job = self._pool.submit(self._vtransf_then_generate, vt, vt_box, *args)
+                else:
+                    job = self._pool.submit(self._generate, *args)
                 if not self._generates:  # a core to spare
                     pose_job = self._pool.submit(self._timed, pose_timings, "pose_encoder", self._encode, dict(feeds))
-            feeds["vtransf"] = vt() if callable(vt) else vt
-            if pose_job is not None:
-                feeds["pose_code"] = pose_job.result()
-            else:
+            if vt_box is not None:  # the pose encoder needs no vtransf; the decoder does
                 feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", self._encode, feeds)
+                t0 = time.perf_counter()
+                feeds["vtransf"] = vt_box.result()
+                vt_wait = time.perf_counter() - t0
+            else:
+                feeds["vtransf"] = vt() if callable(vt) else vt
+                if pose_job is not None:
+                    feeds["pose_code"] = pose_job.result()
+                else:
+                    feeds["pose_code"] = self._timed(pose_timings, "pose_encoder", self._encode, feeds)
         finally:
             ready.set()
         timings.update(pose_timings)
@@ -742,6 +788,7 @@ class Engine:
             for i, s in enumerate(served):
                 body[i] = (dec["points"][i][s.body_idx], dec["normals"][i][s.body_idx])
                 self._surface_rows(feeds["posed_verts"][i:i + 1], s.body_idx, body[i], timings)
+        t_caller = time.perf_counter() - t_start - vt_wait  # the calling thread's work, the estimate's too if here
         blocks = None
         if generated is not None:
             generated.wait()  # the generator's points, while its thread runs the coverage test
@@ -755,6 +802,9 @@ class Engine:
             gen_pts, gen_nml, tail_extra = job.result()
         else:
             gen_pts, gen_nml, tail_extra = self._generate(cano, posed, cg, garments, gen_timings, tail, feeds)
+        if lanes:
+            vt_ms = timings.get("vtransf", 0.0)
+            self._observe_lanes(t_caller * 1e3 - (0.0 if vt_box is not None else vt_ms), sum(gen_timings.values()), vt_ms)
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
         if blocks is not None:  # stable mode: the coverage points follow the block (merge_served, extra_last)
@@ -1190,5 +1240,7 @@ class Engine:
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
                 "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
                 "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion,
+                "vtransf_thread": (self.vtransf_thread if self.vtransf_thread != "auto" or not self.concurrent
+                                   else f"auto: {'pool' if self._vtransf_beside() else 'caller'}"),
                 "vertex_decode": None if self.vertex_rule is None else {"spread_m": self.vertex_rule.spread,
                                                                         "normal_cos": self.vertex_rule.normal_cos}}

@@ -118,3 +118,71 @@ def test_drape_concurrent_setting(fake_bundle_dir, threads, setting, on, per_gra
 
     s = Settings(bundle=fake_bundle_dir, threads=threads, concurrent=setting)
     assert (s.concurrent_graphs, s.graph_threads) == (on, per_graph)
+
+
+def test_vtransf_estimate_moves_to_the_generator_thread_when_that_thread_is_shorter(monkeypatch):
+    """The estimate runs where the frame's two threads balance: pinned to either thread the answers
+    are bit-identical; on "auto" it goes to the generator's thread only while that thread's measured
+    work (here: a slow pose encoder on the calling thread) leaves room for it, and comes back when
+    the generator is the longer path (here: a slow generator)."""
+    import threading
+    import time
+    from pathlib import Path
+
+    import service.inference as inf
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
+    con = Engine(b, create_backend("cpu", 1), concurrent=True, coverage="stable")
+    v = b.examples["vertices"][1].astype(np.float32)
+
+    def frame():
+        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))]
+
+    con.run(frame())  # the stable subset first
+    where = []
+    real = inf.estimate_vtransf
+
+    def traced(*a, **kw):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real(*a, **kw)
+
+    monkeypatch.setattr(inf, "estimate_vtransf", traced)
+    out = {}
+    for pin in ("caller", "pool"):
+        con.vtransf_thread = pin
+        where.clear()
+        out[pin] = con.run(frame())[0]
+        assert where == [pin == "caller"], (pin, where)
+    for k in ("points", "normals", "labels"):
+        np.testing.assert_array_equal(getattr(out["pool"], k), getattr(out["caller"], k))
+
+    def slowed(name, seconds):
+        sess = con.sessions[name]
+        run = sess.run
+
+        def slow(feeds):
+            time.sleep(seconds)
+            return run(feeds)
+
+        monkeypatch.setattr(sess, "run", slow)
+        return lambda: monkeypatch.setattr(sess, "run", run)
+
+    con.vtransf_thread = "auto"
+    con._lane_slack = con._lane_vt = None  # nothing measured yet: the calling thread
+    restore = slowed("pose_encoder", 0.15)  # the calling thread is the longer one
+    where.clear()
+    for _ in range(4):
+        con.run(frame())
+    assert where[0] is True and where[-1] is False, where  # measured first, then moved
+    assert con.describe()["vtransf_thread"] == "auto: pool"
+    restore()
+    slowed("generator", 0.15)  # now the generator's thread is the longer one
+    where.clear()
+    for _ in range(12):
+        con.run(frame())
+    assert where[-1] is True, where
+    assert con.describe()["vtransf_thread"] == "auto: caller"
+    con._pool.shutdown()
