@@ -523,7 +523,12 @@ def train(args: argparse.Namespace) -> int:
                   "velocity columns (the model starts as the pose-only one); Adam's moments start afresh",
                   file=sys.stderr)
         if "optimizer" in resume and not padded:
-            optimizer.load_state_dict(resume["optimizer"])
+            try:
+                optimizer.load_state_dict(resume["optimizer"])
+            except ValueError as e:  # another optimiser's state (drape distill's, over the generator only)
+                if rank == 0:
+                    print(f"drape train: the checkpoint's optimiser state does not fit this model's groups ({e}); "
+                          "Adam's moments start afresh", file=sys.stderr)
         elif rank == 0 and not padded:  # (a padded model said so above)
             print(f"drape train: resuming from {out / WEIGHTS} (weights only): Adam's moments start afresh",
                   file=sys.stderr)

@@ -103,6 +103,15 @@ def test_distill_run_learns_resumes_and_exports(tmp_path):
     for k, v in ts.items():
         if not (k.startswith("generator.patches.") or k.startswith("generator.adain_mlp.")):
             torch.testing.assert_close(ss[k], v, rtol=0, atol=0)
+    # the scans' own loss continues from there (drape train --resume; the distillation's Adam is not its)
+    from models import train as train_mod
+
+    p = argparse.ArgumentParser()
+    train_mod.add_arguments(p)
+    assert train_mod.run(p.parse_args(["--data", str(data), "--out", str(out), "--resume", "--quiet",
+                                       "--threads", "1", "--steps", str(ckpt["step"] + 1)])) == 0
+    tuned, ck2 = load_run(out)
+    assert ck2["step"] == ckpt["step"] + 1 and tuple(tuned.generator.patches[0].widths) == tuple(info["widths"])
     bundle = export_bundle(out, tmp_path / "bundle", data=data, int8=False, name="student", frames=1, examples=1,
                            exporter="torchscript", threads=1, timing_runs=1, log=lambda msg: None)
     man = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
