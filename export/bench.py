@@ -228,7 +228,8 @@ def encoder_flops(model, last_rows: int | None = None) -> float:
 
 # ------------------------------------------------------------------------------------ torch
 def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
-    """A random-weight DrapeModel of ``preset`` on the bundle's template and cut maps (eval mode);
+    """A random-weight DrapeModel of ``preset`` on the bundle's template and cut maps (eval mode), with
+    the bundle's own architecture where its manifest records one (``training.model``) for that preset;
     ``motion`` (default: the bundle's): it takes the velocity too (``model.motion``)."""
     import torch
 
@@ -237,8 +238,15 @@ def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
     from models.networks import DrapeModel
     from models.precompute import load_or_compute
 
+    from models.config import ModelConfig, from_dict
+
     torch.manual_seed(seed)
     cfg = PRESETS[preset]()
+    training = bundle.manifest.get("training") or {}
+    if training.get("model") and training.get("preset") == preset:
+        # the bundle's own architecture (the exporter records it): a distilled generator is narrower
+        # than its preset's (drape distill), and the comparison is with the same model
+        cfg.model = from_dict(training["model"], ModelConfig)
     cfg.model.motion = bool(getattr(bundle, "motion", False)) if motion is None else motion
     tpl = bundle.template
     cache = Path(tempfile.gettempdir()) / f"drape-bench-tables-{preset}-{tpl.num_verts}-{tpl.num_points}.npz"

@@ -190,6 +190,7 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         ExportError: parity or a check failed (nothing written to ``out``).
         FileExistsError: ``out`` exists and ``force`` is off.
     """
+    from models.config import to_dict
     from models.precompute import template_digest
     from models.train import load_run
 
@@ -276,6 +277,9 @@ def export_bundle(run: str | Path, out: str | Path, *, data: str | Path | None =
         training = {"preset": cfg.preset, "variant": ckpt["variant"], "data": str(data) if data else None,
                     "checkpoint": str(ck), "checkpoint_sha256": sha256_file(ck),
                     "step": int(ckpt["step"]), "garments": names,
+                    # the architecture (a distilled generator's widths differ from the preset's): what
+                    # drape bench rebuilds in PyTorch to compare like for like
+                    "model": to_dict(cfg)["model"],
                     "metrics": _metrics(Path(eval_json) if eval_json else run / "eval.json", ckpt["step"])}
         extra = {
             "normalisation": {"function": "drape.normalise.body_frame", "undo_yaw": True,

@@ -38,3 +38,28 @@ def test_bench_smoke_writes_the_documented_json(tmp_path):
     assert s["tcp_fps"] > 0 and s["outside_model_share_tcp"] < 1  # the TCP stream, its stages from the engine
     assert s["tcp_server_stages_ms"]["total"] > 0
     assert s["tcp_compact_fps"] > 0 and s["tcp_answer_bytes"]["compact"] < s["tcp_answer_bytes"]["float32"] / 2
+
+
+def test_the_pytorch_model_is_the_bundles_architecture(tmp_path):
+    """The exporter records the model's architecture, and drape bench's PyTorch model takes it: a
+    distilled bundle's narrower generator is compared with the same generator, not its preset's."""
+    import copy
+
+    from export.bench import torch_model
+    from models.config import PRESETS
+    from service.bundle import Bundle
+
+    b = Bundle.load(make_smoke_bundle(tmp_path / "b"))
+    rec = b.manifest["training"]["model"]
+    assert tuple(rec["generator"]["widths"]) == PRESETS["smoke"]().model.generator.widths
+    m, cfg = torch_model("smoke", b)
+    assert tuple(m.generator.patches[0].widths) == tuple(rec["generator"]["widths"])
+    narrow = copy.deepcopy(b.manifest)
+    narrow["training"]["model"]["generator"]["widths"] = [max(1, w // 2) for w in rec["generator"]["widths"]]
+    b.manifest = narrow
+    m, cfg = torch_model("smoke", b)
+    assert list(m.generator.patches[0].widths) == narrow["training"]["model"]["generator"]["widths"]
+    assert cfg.model.generator.widths == tuple(narrow["training"]["model"]["generator"]["widths"])
+    del narrow["training"]["model"]  # a bundle exported before the record: its preset's model
+    m, _ = torch_model("smoke", b)
+    assert tuple(m.generator.patches[0].widths) == PRESETS["smoke"]().model.generator.widths
