@@ -317,11 +317,11 @@ def run(args: argparse.Namespace) -> int:
         raise RuntimeError(f"drape distill: the student lacks {[k for k in missing if not k.startswith('generator.')]}")
     rng = np.random.default_rng(args.seed)
     if resume:
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        st = torch.load(state_path, map_location="cpu", weights_only=True)
         student_model.load_state_dict(torch.load(out / "checkpoint.pt", map_location="cpu",
                                                  weights_only=True)["model"])
         step = int(st["step"])
-        rng.bit_generator.state = st["rng"]
+        rng.bit_generator.state = json.loads(st["rng"])
     else:
         # prune on a few training frames of every garment, at the garment's served grid
         picks = np.linspace(0, len(ds) - 1, 16).round().astype(int)
@@ -368,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
         # step lives in distill_state.pt and distill.json
         save_checkpoint(out / "checkpoint.pt", student_model, opt, int(ckpt["step"]), int(ckpt["epoch"]), scfg,
                         garments, tpl, int(ckpt.get("batch_in_epoch", 0)))
-        torch.save({"step": step, "optimizer": opt.state_dict(), "rng": rng.bit_generator.state},
+        torch.save({"step": step, "optimizer": opt.state_dict(), "rng": json.dumps(rng.bit_generator.state)},
                    state_path.with_suffix(".tmp"))
         state_path.with_suffix(".tmp").replace(state_path)
         (out / "distill.json").write_text(json.dumps({**info, "done_steps": step}, indent=1) + "\n")

@@ -250,6 +250,11 @@ def coverage_mode(value) -> str:
 #: compiled shapes instead of compiling one every few frames: docs/PERFORMANCE.md, round 16)
 ROW_STEPS = 8
 PER_FRAME_ROW_STEPS = 2
+#: a gathered decoder call on a backend that compiles each shape gets at least this many rows (a
+#: per-frame set of 1-15 points would otherwise be a shape of its own)
+MIN_ROWS = 16
+#: the warm-up compiles every per-frame row bucket up to this many rows (Engine.warm_up)
+WARM_PER_FRAME_ROWS = 512
 
 
 def row_bucket(n: int, steps: int = 8) -> int:
@@ -1044,7 +1049,7 @@ class Engine:
         def padded(feeds: dict) -> dict:
             idx = feeds["point_idx"]
             n = len(idx)
-            m = row_bucket(n, steps)
+            m = max(row_bucket(n, steps), MIN_ROWS)
             if m == n or n == 0:
                 return run(feeds)
             out = run({**feeds, "point_idx": np.concatenate([idx, np.repeat(idx[-1:], m - n)])})
@@ -1229,8 +1234,29 @@ class Engine:
             for body in bodies:
                 f = self.validate_frame(PreparedFrame(body.copy(), g, num_points=-1, selection="stable"))
                 self.run([f])
+        if getattr(self.backend, "static_shapes", False) and self.gathers and self.names:
+            self._warm_per_frame_rows()
         self.ready.set()
         return time.perf_counter() - t0
+
+    def _warm_per_frame_rows(self, upto: int = WARM_PER_FRAME_ROWS) -> None:
+        """Compile the decoder at every per-frame row bucket (:data:`PER_FRAME_ROW_STEPS`) from
+        :data:`MIN_ROWS` to ``upto``: the coverage points and the rough faces' points of a frame are
+        tens to hundreds of rows, whichever the pose brings (the posed examples bring some of them;
+        a walk of the default bundle asked for 4 more), so a stream does not stop for a compile in
+        its first frames.  The values do not matter: the rest body, identity frames."""
+        g = self.garment(0)
+        posed = body_frame(self._canon_default, self.tpl, self.undo_yaw).to_local(self._canon_default)[None]
+        feeds = {"cano_verts": self._canon_default[None], "posed_verts": np.ascontiguousarray(posed, np.float32),
+                 "code_global": g.code_global[None].astype(np.float32),
+                 "code_local": g.code_local[None].astype(np.float32),
+                 "vtransf": np.ascontiguousarray(np.broadcast_to(np.eye(3, dtype=np.float32), (1, self.V, 3, 3)))}
+        if self.motion:
+            feeds["velocity"] = np.zeros_like(feeds["posed_verts"])
+        feeds["pose_code"] = self._encode(feeds)
+        ids = np.flatnonzero(~self._fixed).astype(np.int64)
+        for m in sorted({row_bucket(n, PER_FRAME_ROW_STEPS) for n in range(MIN_ROWS, min(upto, len(ids)) + 1)}):
+            self._decode_graph(feeds, ids[:m], {}, split=False, steps=PER_FRAME_ROW_STEPS)
 
     def describe(self) -> dict:
         return {"graphs": {n: {"file": str(p.relative_to(self.data.path)) if p.is_relative_to(self.data.path) else str(p),
