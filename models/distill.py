@@ -272,7 +272,11 @@ def run(args: argparse.Namespace) -> int:
     from .train import WEIGHTS, build_model, load_run, save_checkpoint
 
     out, teacher_dir = Path(args.out), Path(args.teacher)
-    widths = parse_widths(args.widths)
+    try:
+        widths = parse_widths(args.widths)
+    except ValueError as e:
+        print(f"drape distill: --widths: {e}", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -281,6 +285,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"drape distill: {teacher_dir} is a {teacher.variant} run: it has no generator", file=sys.stderr)
         return 2
     cfg, tpl = ckpt["cfg"], ckpt["template"]
+    tw = tuple(cfg.model.generator.widths)
+    if len(widths) != len(tw) or any(w > t for w, t in zip(widths, tw)):
+        print(f"drape distill: --widths must have {len(tw)} layers, each at most the teacher's {tw}, got {widths}",
+              file=sys.stderr)
+        return 2
     scfg = copy.deepcopy(cfg)
     scfg.model.generator = dataclasses.replace(cfg.model.generator, widths=widths)
     labels = ckpt["model"]["cut_labels"].numpy()

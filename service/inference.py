@@ -723,7 +723,10 @@ class Engine:
         estimate overlaps it.  A concurrent engine keeps two threads busy, one per core: the
         generator (then the stable coverage test and its points' decoding) in a pool thread, the
         vtransf estimate, the pose encoder and the decoder in the calling thread; the pool thread
-        joins the decoder once the generator's work is done (:meth:`_decode_graph`).  The pose
+        joins the decoder once the generator's work is done (:meth:`_decode_graph`).  The estimate
+        moves to the pool thread, ahead of the generator, while that thread is measured the shorter
+        one by more than the estimate takes (:meth:`_vtransf_beside`; the pose encoder does not read
+        it, the decoder waits for it).  The pose
         encoder runs beside the estimate only when there is no generator (deform-only): a third
         graph on two cores slowed the generator, the longer path, more than it saved (default
         bundle, OpenVINO bf16: 25.8 -> 21.8 ms a frame).  ``coverage`` applies the per-frame

@@ -85,6 +85,10 @@ def test_distill_run_learns_resumes_and_exports(tmp_path):
     w = ",".join(str(max(1, t // 2)) for t in tw)
     common = dict(teacher=run, data=data, out=out, widths=w, batch=2, lr=3e-3, threads=1, eval_every=20,
                   eval_frames=2, checkpoint_every=10, quiet=True)
+    bad = dict(common, widths=",".join(str(t + 1) for t in tw))
+    assert distill.run(_args(steps=1, **bad)) == 2  # wider than the teacher: a message, not a traceback
+    assert distill.run(_args(steps=1, **dict(common, widths="8,x"))) == 2
+    assert not out.exists()
     assert distill.run(_args(steps=20, **common)) == 0
     assert distill.run(_args(steps=20, **common)) == 2  # a run is there: --resume or another --out
     assert distill.run(_args(steps=40, resume=True, **common)) == 0
