@@ -5,8 +5,9 @@ Four presets (:data:`PRESETS`):
 * ``paper`` -- the numbers of FreeCloth's released code (10.83 M parameters without codes when
   ``generator.condition_on_garment`` is off; see ``drape info --preset paper``);
 * ``cpu``   -- sized for a 2-core CPU: trains one variant in about 15 minutes, bundle < 30 MB;
-* ``realtime`` -- ``cpu`` cut down to serve 30 frames a second on 2 CPU cores (the default
-  bundle's; 0.69 M parameters, trained at 16,384 generated points a sample);
+* ``realtime`` -- ``cpu`` cut down to serve 30 frames a second on 2 CPU cores (0.69 M parameters,
+  trained at 16,384 generated points a sample); the default bundle is this preset with its patch
+  decoders distilled to 64/32/32 (``drape distill``, 0.59 M; docs/TRAINING.md);
 * ``smoke`` -- tiny, a few steps, for tests (works on the toy template of ``models/toy.py``).
 
 A :class:`Config` round-trips through a plain dict (:func:`to_dict` / :func:`from_dict`), which is
@@ -334,7 +335,9 @@ def realtime() -> Config:
     points a sample against 16,000 scan points, not ``cpu``'s 4,096 against 8,000): at 3,200 steps
     that was CD 6.39 -> 6.02, NML 1.52 -> 1.34 and leg holes 6.0 -> 2.4 % through the service, for
     ~1.3x the step time (docs/RESULTS.md; the default bundle was fine-tuned so).  What the preset
-    costs in accuracy is measured in docs/RESULTS.md; its speed in docs/PERFORMANCE.md.
+    costs in accuracy is measured in docs/RESULTS.md; its speed in docs/PERFORMANCE.md.  The default
+    bundle's generator was then distilled to patch decoders of 64/32/32 (``drape distill``; its
+    run's config records those widths, the preset keeps these).
     """
     cfg = cpu()
     cfg.preset = "realtime"
