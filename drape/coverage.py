@@ -42,6 +42,7 @@ service.  ``*_reference`` are brute-force twins for the tests.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass
 
@@ -54,20 +55,32 @@ except ImportError:  # pragma: no cover - pykdtree is in the project's dependenc
     _PyKDTree = None
 
 @functools.lru_cache(maxsize=1)
-def _pykdtree_openmp() -> tuple:
-    """pykdtree's OpenMP runtime (threadpoolctl's controllers), found once."""
+def _openmp_runtimes() -> tuple:
+    """Every OpenMP runtime loaded when pykdtree first runs (threadpoolctl's controllers), found
+    once.  Not only pykdtree's own libgomp: in a process that loaded another one first (torch's,
+    for ``drape eval`` and ``drape bench``), pykdtree's parallel regions run in that one, and a team
+    limited in pykdtree's own still started a worker thread."""
     from threadpoolctl import ThreadpoolController
 
-    libs = ThreadpoolController().select(user_api="openmp").lib_controllers
-    return tuple([c for c in libs if "pykdtree" in c.filepath] or libs)
+    return tuple(ThreadpoolController().select(user_api="openmp").lib_controllers)
 
 
-def _one_openmp_thread() -> None:
+@contextlib.contextmanager
+def _one_openmp_thread():
     """pykdtree's queries run as an OpenMP team over the query points.  In the service the other core
-    is decoding meanwhile, so a second thread would only contend (and spin after the query): the
-    team is limited to the calling thread.  ``omp_set_num_threads`` is per thread (~1 us a call)."""
-    for c in _pykdtree_openmp():
+    is decoding meanwhile, so a second thread would only contend (and spin after the query): for the
+    query, every OpenMP runtime's team is limited to the calling thread, and each runtime's setting is
+    put back after it (``omp_set_num_threads`` is per thread, ~1 us a call; a torch op run later on
+    the same thread keeps its threads)."""
+    libs = _openmp_runtimes()
+    before = [c.num_threads for c in libs]
+    for c in libs:
         c.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for c, n in zip(libs, before):
+            c.set_num_threads(n)
 
 
 def nearest_within(points: np.ndarray, queries: np.ndarray, bound: float,
@@ -88,9 +101,9 @@ def nearest_within(points: np.ndarray, queries: np.ndarray, bound: float,
     if len(points) == 0:
         return np.full(len(queries), np.inf), np.zeros(len(queries), np.int64)
     if _PyKDTree is not None and backend != "scipy":
-        _one_openmp_thread()
-        tree = _PyKDTree(np.ascontiguousarray(points, np.float32), leafsize=32)
-        d, i = tree.query(np.ascontiguousarray(queries, np.float32), k=1, distance_upper_bound=bound)
+        with _one_openmp_thread():
+            tree = _PyKDTree(np.ascontiguousarray(points, np.float32), leafsize=32)
+            d, i = tree.query(np.ascontiguousarray(queries, np.float32), k=1, distance_upper_bound=bound)
         return d, i.astype(np.int64)
     # the faster build (sliding midpoint, no shrinking), and leaves of 64 points: the default
     # bundle's floor dress (24,576 points, 2,048 candidates) 4.4 -> 3.8 ms build + query against

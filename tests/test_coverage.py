@@ -229,3 +229,39 @@ def test_nearest_within_backends_agree_with_brute_force():
     t.start()
     t.join()
     assert counts[1] == counts[0]
+
+
+def test_nearest_within_puts_every_openmp_runtime_back():
+    """The query holds every loaded OpenMP runtime to one thread (pykdtree's regions may run in a
+    runtime loaded before its own, torch's in ``drape eval``) and then restores each one's setting on
+    the calling thread, so a later torch op there keeps its threads; in a process that imported torch
+    first the query starts no worker either."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    from drape.coverage import _openmp_runtimes, nearest_within
+
+    rng = np.random.default_rng(4)
+    pts = rng.normal(0, 0.3, (3000, 3)).astype(np.float32)
+    nearest_within(pts, pts[:10], 0.05)  # finds the runtimes
+    before = [c.num_threads for c in _openmp_runtimes()]
+    nearest_within(pts, pts[:500], 0.05)
+    assert [c.num_threads for c in _openmp_runtimes()] == before
+    pytest.importorskip("torch")
+    if not Path("/proc/self/task").is_dir():
+        return
+    code = (
+        "import os, threading, numpy as np, torch\n"
+        "from drape.coverage import nearest_within\n"
+        "p = np.random.default_rng(0).normal(0, .3, (5000, 3)).astype(np.float32)\n"
+        "n = []\n"
+        "def q():\n"
+        "    n.append(len(os.listdir('/proc/self/task'))); nearest_within(p, p[:700], .05)\n"
+        "    n.append(len(os.listdir('/proc/self/task')))\n"
+        "t = threading.Thread(target=q); t.start(); t.join(); print(n[1] - n[0], torch.get_num_threads())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1], check=True).stdout.split()
+    assert out[0] == "0", out  # no OpenMP worker started by the query
