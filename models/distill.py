@@ -40,7 +40,7 @@ import torch
 
 from .config import to_dict
 from .data import FrameDataset, Garment, collate
-from .networks import Generator, PatchDecoder, _unit, adain, count_parameters, unit_grid
+from .networks import Generator, PatchDecoder, adain, count_parameters, unit_grid
 
 DISTILL_STATE = "distill_state.pt"
 POINT_SCALE = 1e4  # m^2 -> cm^2, the unit of the training CD
@@ -180,23 +180,11 @@ class Pair:
     def trainable(self) -> list[torch.nn.Parameter]:
         return list(self.student.adain_mlp.parameters()) + list(self.student.patches.parameters())
 
-    def _style(self, gen: Generator, posed, code):
-        style = gen.part_encoder(posed, None)
-        if gen.condition_on_garment:
-            style = torch.cat([style, code[:, None, :].expand(-1, style.shape[1], -1)], -1)
-        return style
-
-    def _points(self, gen: Generator, params, grid):
-        B = params.shape[0]
-        g = grid[None].expand(B, -1, -1)
-        out = torch.cat([p(g, params[:, i // gen.per_part]) for i, p in enumerate(gen.patches)], 1)
-        return out[..., :3], _unit(out[..., 3:])
-
     def run(self, posed: torch.Tensor, code: torch.Tensor, grid: torch.Tensor):
         with torch.no_grad():
-            style = self._style(self.teacher, posed, code)
-            t = self._points(self.teacher, self.teacher.adain_mlp(style), grid)
-        s = self._points(self.student, self.student.adain_mlp(style), grid)
+            style = self.teacher.style(posed, code)  # the student's too: one part encoder
+            t = self.teacher.grid_points(self.teacher.adain_mlp(style), grid)
+        s = self.student.grid_points(self.student.adain_mlp(style), grid)
         return s, t
 
 

@@ -542,19 +542,27 @@ class Generator(nn.Module):
         """The number of patches."""
         return len(self.patches)
 
-    def _params(self, posed_verts, code_global, velocity):
+    def style(self, posed_verts, code_global, velocity=None):
+        """(B, 4, D [+ Dg]) each leg part's style: the part encoder's, with the garment code when
+        ``condition_on_garment`` (what the AdaIN MLP reads)."""
         style = self.part_encoder(posed_verts, velocity)  # (B, 4, D)
         if self.condition_on_garment:
             style = torch.cat([style, code_global[:, None, :].expand(-1, NUM_LEG_PARTS, -1)], -1)
-        return self.adain_mlp(style)  # (B, 4, 2 * sum(widths))
+        return style
 
-    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
-        B = posed_verts.shape[0]
-        params = self._params(posed_verts, code_global, velocity)
+    def _params(self, posed_verts, code_global, velocity):
+        return self.adain_mlp(self.style(posed_verts, code_global, velocity))  # (B, 4, 2 * sum(widths))
+
+    def grid_points(self, params, grid):
+        """The patches on ``grid`` (M, 2) or (B, M, 2) from the AdaIN parameters ``params`` (B, 4,
+        2 * sum(widths)) -> points, unit normals (B, K*M, 3) (:meth:`forward` after its parameters)."""
         if grid.dim() == 2:
-            grid = grid[None].expand(B, -1, -1)
+            grid = grid[None].expand(params.shape[0], -1, -1)
         out = torch.cat([p(grid, params[:, i // self.per_part]) for i, p in enumerate(self.patches)], 1)
         return out[..., :3], _unit(out[..., 3:])
+
+    def forward(self, cano_verts, posed_verts, code_global, grid, velocity=None):
+        return self.grid_points(self._params(posed_verts, code_global, velocity), grid)
 
     def forward_plan(self, cano_verts, posed_verts, code_global, grid, query, query_patch, velocity=None):
         """The generator on a sampling plan, differentiable (``train.plan_sampling``): the training
