@@ -740,13 +740,10 @@ class Engine:
         which exist only after the test, still in the normalised frame), the others as
         :class:`drape.merge.Merged` in the normalised frame.  That takes the merge and most of the
         restore (~1 ms) off the end of the frame (docs/PERFORMANCE.md, round 17)."""
-        cg = np.stack([g.code_global for g in garments]).astype(np.float32)
-        cl = np.stack([g.code_local for g in garments]).astype(np.float32)
+        feeds = self._graph_feeds(posed, cano, garments, vel)
+        cg = feeds["code_global"]
         gen_timings: dict = {}
         pose_timings: dict = {}
-        feeds = {"cano_verts": cano, "posed_verts": posed, "code_global": cg, "code_local": cl}
-        if self.motion:
-            feeds["velocity"] = np.zeros_like(posed) if vel is None else np.ascontiguousarray(vel, np.float32)
         mode = self._coverage_mode(coverage)
         # the stable mode's test and its points' decoding beside the served points' decoding
         tail = served if mode == "stable" else None
@@ -837,6 +834,18 @@ class Engine:
         timings["merge"] = timings.get("merge", 0.0) + dt * 1e3
         self.observe("merge", dt)
         return res
+
+    def _graph_feeds(self, posed: np.ndarray, cano: np.ndarray, garments: list[Garment],
+                     vel: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The graphs' per-frame inputs but vtransf and the pose code: the normalised bodies (B, V, 3),
+        the garments' codes (B, Cg) / (B, V, Cl) float32, and for a motion bundle the velocity
+        (``vel``, None: zeros)."""
+        feeds = {"cano_verts": cano, "posed_verts": posed,
+                 "code_global": np.stack([g.code_global for g in garments]).astype(np.float32),
+                 "code_local": np.stack([g.code_local for g in garments]).astype(np.float32)}
+        if self.motion:
+            feeds["velocity"] = np.zeros_like(posed) if vel is None else np.ascontiguousarray(vel, np.float32)
+        return feeds
 
     def _world_blocks(self, body: list, gen_pts: list, gen_nml: list, served: list[ServedSet],
                       world: list) -> list[WorldBlock]:
@@ -1248,14 +1257,9 @@ class Engine:
         tens to hundreds of rows, whichever the pose brings (the posed examples bring some of them;
         a walk of the default bundle asked for 4 more), so a stream does not stop for a compile in
         its first frames.  The values do not matter: the rest body, identity frames."""
-        g = self.garment(0)
         posed = body_frame(self._canon_default, self.tpl, self.undo_yaw).to_local(self._canon_default)[None]
-        feeds = {"cano_verts": self._canon_default[None], "posed_verts": np.ascontiguousarray(posed, np.float32),
-                 "code_global": g.code_global[None].astype(np.float32),
-                 "code_local": g.code_local[None].astype(np.float32),
-                 "vtransf": np.ascontiguousarray(np.broadcast_to(np.eye(3, dtype=np.float32), (1, self.V, 3, 3)))}
-        if self.motion:
-            feeds["velocity"] = np.zeros_like(feeds["posed_verts"])
+        feeds = self._graph_feeds(np.ascontiguousarray(posed, np.float32), self._canon_default[None], [self.garment(0)])
+        feeds["vtransf"] = np.ascontiguousarray(np.broadcast_to(np.eye(3, dtype=np.float32), (1, self.V, 3, 3)))
         feeds["pose_code"] = self._encode(feeds)
         ids = np.flatnonzero(~self._fixed).astype(np.int64)
         for m in sorted({row_bucket(n, PER_FRAME_ROW_STEPS) for n in range(MIN_ROWS, min(upto, len(ids)) + 1)}):
