@@ -55,6 +55,9 @@ ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
 #: the bundle's decoder has the vertex rows; PyTorch gets the same rows as ``torch_vertex``
 VERTEX_PATHS = {f"{name}_vertex": kp for name, kp in ENGINE_PATHS.items() if kp[1] != "int8"}
 STAGES = ("pose_encoder", "shape_decoder", "generator")
+#: the engine's merge and selection stages (the concurrent stable engine merges while it restores,
+#: beside the coverage test: restore_overlap)
+MERGE_SELECT = ("merge", "select", "restore_overlap")
 
 
 def _clients(worker, conc: int, lat: list[float]) -> dict:
@@ -353,8 +356,7 @@ def time_engine(engine, frames: list, garment, repeats: int, warmup: bool = True
                 res.setdefault(k, []).append(val)
             res.setdefault("frame", []).append(wall)
             res.setdefault("model", []).append(sum(o.timings_ms.get(s, 0.0) for s in STAGES))
-            res.setdefault("merge_select", []).append(sum(o.timings_ms.get(s, 0.0) for s in ("merge", "select",
-                                                                                             "restore_overlap")))
+            res.setdefault("merge_select", []).append(sum(o.timings_ms.get(s, 0.0) for s in MERGE_SELECT))
     return res if raw else {k: _stats(v) for k, v in res.items()}
 
 
@@ -960,8 +962,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         out["tcp_compact_fps"] = out["tcp_compact"]["1"]["fps"]
         out["outside_model_share_tcp_compact"] = round(
             1 - model_of(out["tcp_compact_server_stages_ms"]) / out["tcp_compact"]["1"]["p50_ms"], 3)
-        # the concurrent stable engine merges while it restores, beside the coverage test (restore_overlap)
-        out["merge_select_ms"] = round(st.get("merge", 0.0) + st.get("select", 0.0) + st.get("restore_overlap", 0.0), 2)
+        out["merge_select_ms"] = round(sum(st.get(s, 0.0) for s in MERGE_SELECT), 2)
         # temporal coherence: the walk, in the body's own frame
         log(f"service {backend}/{precision}: temporal coherence")
         tpl_b = __import__("service.bundle", fromlist=["Bundle"]).Bundle.load(bundle_path)
