@@ -189,14 +189,13 @@ class Pair:
 
 
 def garment_grids(garments: list[dict], generated: dict[str, int], K: int) -> dict[int, torch.Tensor]:
-    """Garment index -> its served patch grid (M, 2): ``generated`` overrides a garment's count."""
-    out = {}
-    for i, g in enumerate(garments):
-        n = int(generated.get(g["name"], g["num_generated"]))
-        if n % K:
-            raise ValueError(f"{g['name']}: {n} generated points is not a multiple of the {K} patches")
-        out[i] = unit_grid(n // K)
-    return out
+    """Garment index -> its served patch grid (M, 2): ``generated`` overrides a garment's count, as
+    ``drape export --generated`` does (:func:`export.onnx_export.with_generated`, whose ValueError
+    names an unknown garment or a count that is not a positive multiple of the K patches)."""
+    from export.onnx_export import with_generated
+
+    served, _ = with_generated(garments, generated, K)
+    return {i: unit_grid(int(g["num_generated"]) // K) for i, g in enumerate(served)}
 
 
 def garment_batches(ds: FrameDataset, batch: int, rng: np.random.Generator):
@@ -290,13 +289,12 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     names = [g["name"] for g in ckpt["garments"]]
-    generated = parse_generated(args.generated)
-    unknown = sorted(set(generated) - set(names))
-    if unknown:
-        print(f"drape distill: --generated names {unknown}, the run's garments are {names}", file=sys.stderr)
-        return 2
     K = cfg.model.generator.num_patches
-    grids = garment_grids(ckpt["garments"], generated, K)
+    try:
+        grids = garment_grids(ckpt["garments"], parse_generated(args.generated), K)
+    except ValueError as e:
+        print(f"drape distill: {e}", file=sys.stderr)
+        return 2
     ds = FrameDataset(args.data, "train", tpl, names, variant=teacher.variant, flip_prob=cfg.train.flip_prob,
                       gt_points=1, body_points=1, seed=args.seed)
     test = FrameDataset(args.data, "test", tpl, names, variant=teacher.variant, gt_points=1, body_points=1)

@@ -88,6 +88,8 @@ def test_distill_run_learns_resumes_and_exports(tmp_path):
     bad = dict(common, widths=",".join(str(t + 1) for t in tw))
     assert distill.run(_args(steps=1, **bad)) == 2  # wider than the teacher: a message, not a traceback
     assert distill.run(_args(steps=1, **dict(common, widths="8,x"))) == 2
+    assert distill.run(_args(steps=1, generated="nosuch=64", **common)) == 2  # as drape export --generated
+    assert distill.run(_args(steps=1, generated="skirt=3", **common)) == 2  # not a multiple of the patches
     assert not out.exists()
     assert distill.run(_args(steps=20, **common)) == 0
     assert distill.run(_args(steps=20, **common)) == 2  # a run is there: --resume or another --out
