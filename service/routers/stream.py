@@ -174,23 +174,30 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
     await send_json(cfg.describe())
 
     async def worker():
+        msg = None  # the frame this worker runs next (taken from ``pending``)
         while True:
-            await wake.wait()
-            wake.clear()
-            msg, pending["msg"] = pending["msg"], None
             if msg is None:
-                if closed.is_set():
-                    return
-                continue
-            fid = fm.ws_frame_id(msg) or 0
+                await wake.wait()
+                wake.clear()
+                msg, pending["msg"] = pending["msg"], None
+                if msg is None:
+                    if closed.is_set():
+                        return
+                    continue
+            cur, msg = msg, None
+            fid = fm.ws_frame_id(cur) or 0
             snap = cfg.snapshot()
             try:
                 async with state.admit():
-                    out, last, body, _ = await state.run(infer_frame, state, fid, msg, snap)
+                    out, last, body, _ = await state.run(infer_frame, state, fid, cur, snap)
                 if snap["smoothing"] > 0 and cfg.version == snap["version"]:
                     cfg.prev = last
                 if cfg.version == snap["version"]:
                     cfg.last_body = body
+                # the waiting frame is taken before this answer goes out: one that arrives while the
+                # answer is being sent then waits beside it instead of replacing the one taken (a
+                # client one frame ahead, Stream.submit / receive, loses none)
+                msg, pending["msg"] = pending["msg"], None
                 await ws.send_bytes(out)
             except ApiError as e:
                 await send_json({"type": "error", "frame_id": fid, **e.body()})
@@ -220,6 +227,9 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
                                      "detail": "replaced by a newer frame"})
                 pending["msg"] = data
                 wake.set()
+                # let an idle worker take it now: a frame already buffered right behind it (a client
+                # one frame ahead) then waits beside it instead of replacing it before it ran
+                await asyncio.sleep(0)
             elif msg.get("text") is not None:
                 try:
                     obj = json.loads(msg["text"])
