@@ -9,6 +9,7 @@ turning the input moves or turns the output by exactly the same transform.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,6 +131,42 @@ def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True)
     Returns:
         the :class:`Frame` (world = R @ local + root).
     """
+    p = np.asarray(posed)
+    if not undo_yaw:
+        return Frame(p[template.root_vertices].mean(0, dtype=np.float64), np.eye(3))
+    # one gather of the three vertex sets, and 3-vector arithmetic in Python floats: numpy's per-call
+    # cost made this 0.17 ms a frame for ~20 additions (body_frame_reference: the same to 1e-12, tested)
+    nr, nl = len(template.root_vertices), len(template.left_hip_vertices)
+    rows = np.concatenate([template.root_vertices, template.left_hip_vertices, template.right_hip_vertices])
+    g = p[rows].astype(np.float64)
+    root = g[:nr].mean(0)
+    hx, hy, hz = (g[nr:nr + nl].mean(0) - g[nr + nl:].mean(0)).tolist()
+    ux, uy, uz = (float(c) for c in template.up)
+    fx, fy, fz = (float(c) for c in template.front)
+    lx, ly, lz = uy * fz - uz * fy, uz * fx - ux * fz, ux * fy - uy * fx  # left = up x front
+    d = hx * ux + hy * uy + hz * uz
+    hx, hy, hz = hx - ux * d, hy - uy * d, hz - uz * d  # the hip line in the ground plane
+    if math.sqrt(hx * hx + hy * hy + hz * hz) < 1e-6:  # degenerate (hips stacked vertically): keep the yaw
+        return Frame(root, np.eye(3))
+    cx, cy, cz = ly * hz - lz * hy, lz * hx - lx * hz, lx * hy - ly * hx  # left x hip
+    angle = math.atan2(cx * ux + cy * uy + cz * uz, lx * hx + ly * hy + lz * hz)
+    return Frame(root, _axis_rotation(ux, uy, uz, angle))
+
+
+def _axis_rotation(ux: float, uy: float, uz: float, angle: float) -> np.ndarray:
+    """(3, 3) float64 rotation by ``angle`` about the axis (ux, uy, uz) (normalised here): Rodrigues,
+    as :func:`axis_angle_matrix`, in Python floats."""
+    n = math.sqrt(ux * ux + uy * uy + uz * uz)
+    x, y, z = ux / n, uy / n, uz / n
+    s, c = math.sin(angle), math.cos(angle)
+    t = 1.0 - c
+    return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+                     [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+                     [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])
+
+
+def body_frame_reference(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True) -> Frame:
+    """:func:`body_frame` in numpy vector arithmetic, as it was written first (the tests' reference)."""
     p = np.asarray(posed)
     root = p[template.root_vertices].mean(0, dtype=np.float64)
     if not undo_yaw:

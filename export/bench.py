@@ -55,9 +55,9 @@ ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
 #: the bundle's decoder has the vertex rows; PyTorch gets the same rows as ``torch_vertex``
 VERTEX_PATHS = {f"{name}_vertex": kp for name, kp in ENGINE_PATHS.items() if kp[1] != "int8"}
 STAGES = ("pose_encoder", "shape_decoder", "generator")
-#: the engine's merge and selection stages (the concurrent stable engine merges while it restores,
-#: beside the coverage test: restore_overlap)
-MERGE_SELECT = ("merge", "select", "restore_overlap")
+#: the engine's merge and selection stages (the concurrent stable engine merges while it restores:
+#: beside the coverage test, restore_overlap, or at the end into the answer's buffer, restore_direct)
+MERGE_SELECT = ("merge", "select", "restore_overlap", "restore_direct")
 
 
 def _clients(worker, conc: int, lat: list[float]) -> dict:
@@ -933,9 +933,10 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
                 # the graphs overlap each other and the vtransf estimate: the model's wall time is the
                 # server's total less the stages that run alone (normalise, merge, select, restore)
                 # (restore_overlap, the restore the calling thread does beside the coverage test, counts
-                # as outside too: when that thread is the longer one it is on the frame's path)
+                # as outside too: when that thread is the longer one it is on the frame's path;
+                # restore_direct is the same restore at the end, written into the answer's buffer)
                 return st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore",
-                                                                           "restore_overlap"))
+                                                                           "restore_overlap", "restore_direct"))
             return sum(st.get(s, 0.0) for s in STAGES)
 
         model_ms = model_of(st)

@@ -41,9 +41,9 @@ import numpy as np
 
 from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
-from drape.merge import (LABEL_DEFORMED, SELECTIONS, ServedSet, StableSelector,
+from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, SELECTIONS, ServedSet, StableSelector,
                          merge_served, merged_count, select_fps, served_set)
-from drape.normalise import Frame, body_frame, body_velocity
+from drape.normalise import Frame, add_rows, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.vertex_decode import ArrayCache, VertexPlan, VertexRule, vertex_digest, vertex_faces
 from drape.bundle_format import GRAPH_NAMES, unit_grid
@@ -211,11 +211,16 @@ class WorldBlock:
     normals: np.ndarray
     labels: np.ndarray
     extra: tuple | None = None
+    #: the block is the whole answer, coverage points included, in :func:`service.formats.answer_block`'s
+    #: buffer (:meth:`Engine._world_answer`): ``run`` sends it as it is
+    complete: bool = False
 
     def __len__(self) -> int:
         return len(self.points) + (0 if self.extra is None else len(self.extra[0]))
 
 
+#: where a concurrent engine's stable-mode frame is restored to the world frame (Engine's ``restore_mode``)
+RESTORE_MODES = ("auto", "beside", "end")
 #: how the engine serves the never-clothed body points (Engine's ``fixed_points``)
 FIXED_POINTS = ("surface", "decoder")
 #: the per-frame coverage rule's modes (Engine's ``coverage``)
@@ -356,6 +361,7 @@ class Engine:
                         if self._vt_rows is not None and self.tpl.has_skinning else None)
         self.stable = StableSelector(stable_cache)
         self._canon_default = self.tpl.verts.astype(np.float32)
+        self._canon_default.setflags(write=False)  # every frame's graphs read it (a view, run)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
         self._lock = threading.Lock()
         self.names = data.garment_names
@@ -380,10 +386,19 @@ class Engine:
         self.vtransf_thread = "auto"
         self._lane_slack: float | None = None  # EWMA ms: calling thread's work - the generator thread's
         self._lane_vt: float | None = None  # EWMA ms: the vtransf estimate
+        self._lane_surf: float | None = None  # EWMA ms: the served set's fixed points (_surface_beside)
+        #: where the served set's fixed points are made: "auto" (_surface_beside), "caller" or "pool"
+        #: (the latter only where the estimate runs there too)
+        self.surface_thread = "auto"
         #: concurrent engines decode the body points in chunks shared with a pool thread (_decode_graph)
         self.split_decoder = True
         self.min_split = 1024
         self.decode_chunks = 4
+        #: where a concurrent stable-mode frame restores its answer to the world frame (RESTORE_MODES):
+        #: "beside" the coverage test (the served part, WorldBlock; the coverage points after), at the
+        #: "end" in one pass into the answer's buffer (_world_answer), or "auto": the end when the
+        #: generator's thread is already through once the calling thread gets there, else beside
+        self.restore_mode = "auto"
         self._served: dict = {}
         #: decode at the mesh vertices and blend where the faces are smooth (drape.vertex_decode): a
         #: bundle whose decoder has the vertex rows (export.rewrite, the manifest's vertex_points), in
@@ -683,14 +698,21 @@ class Engine:
                     extra[i] = (self._limit(posed[i], ids, dec["points"][0]), dec["normals"][0])
         return gen_pts, gen_nml, extra
 
-    def _vtransf_then_generate(self, vt, box: Future, *args) -> tuple[list, list, list]:
+    def _vtransf_then_generate(self, vt, box: Future, *args, surface: tuple | None = None) -> tuple[list, list, list]:
         """The generator's thread when the estimate runs there (:meth:`_vtransf_beside`): the vtransf
         estimate into ``box`` first (the calling thread waits for it after the pose encoder), then
-        :meth:`_generate` with ``args``."""
+        with ``surface`` = (future, posed, fixed split, timings) the served set's fixed points
+        (:meth:`_surface`, :meth:`_surface_beside`) into that future, then :meth:`_generate` with ``args``."""
+        boxes = [box] + ([] if surface is None else [surface[0]])
         try:
             box.set_result(vt())
+            if surface is not None:
+                fut, posed, sp, timings = surface
+                fut.set_result(self._surface(posed, sp.at, timings, sp.tables))
         except BaseException as e:
-            box.set_exception(e)
+            for b in boxes:
+                if not b.done():
+                    b.set_exception(e)
             if args[-1] is not None:  # the _Generated event: nobody waits on a generator that never ran
                 args[-1].set()
             raise
@@ -704,11 +726,24 @@ class Engine:
             return self.vtransf_thread == "pool"
         return self._lane_slack is not None and self._lane_slack > self._lane_vt
 
-    def _observe_lanes(self, caller_ms: float, pool_ms: float, vt_ms: float, alpha: float = 0.2) -> None:
-        """Fold one frame's work per thread (ms, without the estimate) into :meth:`_vtransf_beside`'s EWMAs."""
+    def _surface_beside(self) -> bool:
+        """Whether the served set's fixed points (the posed surface, :meth:`_surface`) run in the
+        generator's thread too, after the estimate there: while the measured slack exceeds what both
+        take (moving work of ``x`` ms to the shorter thread shortens the frame while the slack is
+        more than ``x``).  Only with the estimate there and ``surface_thread`` "auto"."""
+        if self.surface_thread != "auto" or not self._vtransf_beside():
+            return self.surface_thread == "pool" and self._vtransf_beside()
+        return self._lane_surf is not None and self._lane_slack > self._lane_vt + self._lane_surf
+
+    def _observe_lanes(self, caller_ms: float, pool_ms: float, vt_ms: float, surf_ms: float | None = None,
+                       alpha: float = 0.2) -> None:
+        """Fold one frame's work per thread (ms, without the estimate and the served set's surface) into
+        :meth:`_vtransf_beside`'s and :meth:`_surface_beside`'s EWMAs."""
         slack = caller_ms - pool_ms
         self._lane_slack = slack if self._lane_slack is None else (1 - alpha) * self._lane_slack + alpha * slack
         self._lane_vt = vt_ms if self._lane_vt is None else (1 - alpha) * self._lane_vt + alpha * vt_ms
+        if surf_ms is not None:
+            self._lane_surf = surf_ms if self._lane_surf is None else (1 - alpha) * self._lane_surf + alpha * surf_ms
 
     def _forward(self, posed: np.ndarray, cano: np.ndarray, vt, garments: list[Garment],
                  served: list[ServedSet], timings: dict, coverage: bool = True,
@@ -752,6 +787,11 @@ class Engine:
         generated = (_Generated() if world is not None and self._pool is not None and tail is not None and self.gathers
                      and self._generates else None)
         lanes = callable(vt) and self._pool is not None and self._generates  # two threads to balance
+        # the served set's fixed points (one set for the whole batch): where they are made
+        whole = self.gathers and self.fixed_points == "surface" and len({s.key for s in served}) == 1
+        sp = self._fixed_split(served[0].body_idx) if whole else None
+        surf = None  # (future, posed, split, timings) when the generator's thread makes them
+        surf_timings: dict = {}
         t_start = time.perf_counter()
         vt_wait = 0.0
         try:
@@ -759,7 +799,9 @@ class Engine:
                 args = (cano, posed, cg, garments, gen_timings, tail, feeds, ready, generated)
                 if lanes and self._vtransf_beside():  # the estimate ahead of the generator, in its thread
                     vt_box = Future()
-                    job = self._pool.submit(self._vtransf_then_generate, vt, vt_box, *args)
+                    if sp is not None and len(sp.at) and self._surface_beside():
+                        surf = (Future(), posed, sp, surf_timings)
+                    job = self._pool.submit(self._vtransf_then_generate, vt, vt_box, *args, surface=surf)
                 else:
                     job = self._pool.submit(self._generate, *args)
                 if not self._generates:  # a core to spare
@@ -785,7 +827,8 @@ class Engine:
                 groups.setdefault(s.key, []).append(i)
             for rows in groups.values():  # the whole batch in order: the feeds as they are (no copies)
                 sub = feeds if rows == list(range(len(served))) else {k: v[rows] for k, v in feeds.items()}
-                dec = self._decode(sub, served[rows[0]].body_idx, timings, after=job)
+                dec = self._decode(sub, served[rows[0]].body_idx, timings, after=job,
+                                   surface=None if surf is None else surf[0])
                 for j, i in enumerate(rows):
                     body[i] = (dec["points"][j], dec["normals"][j])
         else:  # a decoder of all P points (older bundles): keep the served rows
@@ -795,7 +838,11 @@ class Engine:
                 self._surface_rows(feeds["posed_verts"][i:i + 1], s.body_idx, body[i], timings)
         t_caller = time.perf_counter() - t_start - vt_wait  # the calling thread's work, the estimate's too if here
         blocks = None
-        if generated is not None:
+        # the generator's thread already through (the calling thread was the longer one): nothing to
+        # restore beside, so the answer is written once, into its buffer, at the end (_world_answer)
+        direct = generated is not None and job is not None and (
+            self.restore_mode == "end" or (self.restore_mode == "auto" and job.done()))
+        if generated is not None and not direct:
             generated.wait()  # the generator's points, while its thread runs the coverage test
             if generated.points is not None:
                 t0 = time.perf_counter()
@@ -807,15 +854,29 @@ class Engine:
             gen_pts, gen_nml, tail_extra = job.result()
         else:
             gen_pts, gen_nml, tail_extra = self._generate(cano, posed, cg, garments, gen_timings, tail, feeds)
+        # the served set's fixed points: made here (timings) or in the generator's thread (surf_timings)
+        surf_ms = (surf_timings if surf is not None else timings).get("surface") if sp is not None else None
+        for k, v in surf_timings.items():
+            timings[k] = timings.get(k, 0.0) + v
         if lanes:
             vt_ms = timings.get("vtransf", 0.0)
-            self._observe_lanes(t_caller * 1e3 - (0.0 if vt_box is not None else vt_ms), sum(gen_timings.values()), vt_ms)
+            self._observe_lanes(t_caller * 1e3 - (0.0 if vt_box is not None else vt_ms)
+                                - (0.0 if surf is not None or surf_ms is None else surf_ms),
+                                sum(gen_timings.values()), vt_ms, surf_ms)
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
         if blocks is not None:  # stable mode: the coverage points follow the block (merge_served, extra_last)
             for b, e in zip(blocks, tail_extra):
                 b.extra = e if e is not None and len(e[0]) else None
             return blocks
+        if direct:
+            t0 = time.perf_counter()
+            out = [self._world_answer(b, gen_pts[i], gen_nml[i], s, tail_extra[i], fr)
+                   for i, (b, s, fr) in enumerate(zip(body, served, world))]
+            dt = time.perf_counter() - t0
+            timings["restore_direct"] = dt * 1e3  # the answer's one restore (drape bench: outside the model)
+            self.observe("restore_direct", dt)
+            return out
         t0 = time.perf_counter()
         extra: list = [None] * len(garments)
         keep: list = [None] * len(garments)
@@ -857,6 +918,40 @@ class Engine:
             out.append(WorldBlock(fr.to_world(m.points), fr.dirs_to_world(m.normals), m.labels))
         return out
 
+    @staticmethod
+    def _world_answer(body: tuple, gen_pts, gen_nml, s: ServedSet, extra, fr: Frame) -> WorldBlock:
+        """A frame's whole answer restored to the world frame by ``fr``, written once into its
+        :func:`service.formats.answer_block` buffer: the served body points ``body`` (points, normals)
+        (Q, 3), the served generated rows of ``gen_pts`` / ``gen_nml`` (G, 3), then the coverage
+        points ``extra`` (E, 3) or None; the order and the arithmetic (one float32 rotation per row,
+        then the root) of ``merge_served(..., extra_last=True)`` followed by the restore, without the
+        merged copy in between (tested bit for bit)."""
+        bp, bn = body
+        Q = len(bp)
+        if not s.num_generated or gen_pts is None:
+            gp = gn = None
+        elif s.gen_rows is None:
+            gp, gn = gen_pts, gen_nml
+        else:
+            gp, gn = (np.take(a, s.gen_rows, axis=0) for a in (gen_pts, gen_nml))
+        G = 0 if gp is None else len(gp)
+        E = 0 if extra is None else len(extra[0])
+        pts, nml, lab = answer_block(Q + G + E)
+        rot = fr.rotation.T.astype(np.float32)
+        np.matmul(np.asarray(bp, np.float32), rot, out=pts[:Q])
+        np.matmul(np.asarray(bn, np.float32), rot, out=nml[:Q])
+        lab[:Q] = s.body_labels
+        if G:
+            np.matmul(np.asarray(gp, np.float32), rot, out=pts[Q:Q + G])
+            np.matmul(np.asarray(gn, np.float32), rot, out=nml[Q:Q + G])
+            lab[Q:Q + G] = LABEL_GENERATED
+        add_rows(pts[:Q + G], fr.root.astype(np.float32))
+        if E:  # restored on their own, as the coverage points after a block are
+            fr.to_world(extra[0], out=pts[Q + G:])
+            fr.dirs_to_world(extra[1], out=nml[Q + G:])
+            lab[Q + G:] = LABEL_DEFORMED
+        return WorldBlock(pts, nml, lab, complete=True)
+
     @property
     def _generates(self) -> bool:
         """Whether a frame runs the generator (a generator graph, a variant that uses it)."""
@@ -894,13 +989,15 @@ class Engine:
         return out
 
     def _decode(self, feeds: dict, idx: np.ndarray, timings: dict, after=None, split: bool = True,
-                per_frame: bool = False) -> dict:
+                per_frame: bool = False, surface: Future | None = None) -> dict:
         """The body points ``idx`` (Q,) -> {points, normals} (B, Q, 3): the shape decoder on the
         points it moves, the posed surface (points and face normals) on the fixed ones
         (``fixed_points="surface"``, the class docstring; timed as the ``surface`` stage).
         ``after``, ``split``: :meth:`_decode_graph`'s.  ``per_frame``: a point set that changes
         every frame (the coverage points): decoded per point, not split, its row count rounded to
-        the coarse :data:`PER_FRAME_ROW_STEPS` (fewer compiled shapes on OpenVINO)."""
+        the coarse :data:`PER_FRAME_ROW_STEPS` (fewer compiled shapes on OpenVINO).  ``surface``: a
+        future of the fixed points' (points, normals), made in the generator's thread
+        (:meth:`_surface_beside`), instead of making them here."""
         if per_frame:
             split = False
         steps = PER_FRAME_ROW_STEPS if per_frame else ROW_STEPS
@@ -916,9 +1013,10 @@ class Engine:
             return decode(idx)
         posed = feeds["posed_verts"]
         if not len(sp.moved):
-            return dict(zip(("points", "normals"), self._surface(posed, sp.at, timings, sp.tables)))
+            return dict(zip(("points", "normals"), surface.result() if surface is not None else
+                            self._surface(posed, sp.at, timings, sp.tables)))
         dec = decode(sp.moved)
-        surf = self._surface(posed, sp.at, timings, sp.tables)
+        surf = surface.result() if surface is not None else self._surface(posed, sp.at, timings, sp.tables)
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
         return {k: np.take(np.concatenate([dec[k], sv], axis=1), sp.order, axis=1)
@@ -1161,8 +1259,12 @@ class Engine:
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         fr = [body_frame(f.vertices, self.tpl, self.undo_yaw) for f in frames]
-        posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
-        cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
+        if len(frames) == 1:  # a view, not a stacked copy (the graphs only read their inputs)
+            posed = fr[0].to_local(frames[0].vertices)[None]
+            cano = (self._canon_default if frames[0].canonical is None else frames[0].canonical)[None]
+        else:
+            posed = np.stack([r.to_local(f.vertices) for r, f in zip(fr, frames)])
+            cano = np.stack([self._canon_default if f.canonical is None else f.canonical for f in frames])
         vel = None
         if self.motion:  # the body's vertex velocity (m/s, normalised frame); zeros for a still pose
             vel = np.stack([np.zeros_like(p) if f.previous is None else body_velocity(p, f.previous, r, f.dt)
@@ -1202,7 +1304,9 @@ class Engine:
                 m = m.take(select_fps(m.points, f.num_points))  # from every point, the coverage ones too
                 tail = 0
             t1 = time.perf_counter()
-            if isinstance(m, WorldBlock):  # restored already but for the coverage points
+            if isinstance(m, WorldBlock) and m.complete:  # the answer itself (_world_answer)
+                pts, nml, lab = m.points, m.normals, m.labels
+            elif isinstance(m, WorldBlock):  # restored already but for the coverage points
                 k = len(m.points)
                 pts, nml, lab = answer_block(len(m))
                 pts[:k], nml[:k], lab[:k] = m.points, m.normals, m.labels
@@ -1275,5 +1379,7 @@ class Engine:
                 "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion,
                 "vtransf_thread": (self.vtransf_thread if self.vtransf_thread != "auto" or not self.concurrent
                                    else f"auto: {'pool' if self._vtransf_beside() else 'caller'}"),
+                "surface_thread": (self.surface_thread if self.surface_thread != "auto" or not self.concurrent
+                                   else f"auto: {'pool' if self._surface_beside() else 'caller'}"),
                 "vertex_decode": None if self.vertex_rule is None else {"spread_m": self.vertex_rule.spread,
                                                                         "normal_cos": self.vertex_rule.normal_cos}}

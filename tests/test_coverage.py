@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from tests.service_fixtures import fake_bundle_dir  # noqa: F401
 
@@ -106,11 +107,14 @@ def test_stable_mode_keeps_the_selection_first_and_appends_the_uncovered_points(
             assert st.run([f], coverage=False)[0].coverage_points == 0
 
 
-def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch):
+@pytest.mark.parametrize("mode", ["beside", "end"])
+def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch, mode):
     """The concurrent engine in the stable mode restores the body and generated points to the world
-    frame while the generator's thread runs the coverage test (Engine._world_blocks; the frame's
-    timings carry restore_overlap): bit for bit the answers of merging, then restoring, alone and in
-    a batch of two garments (the default bundle: a decoder of the points asked for, as served)."""
+    frame while the generator's thread runs the coverage test ("beside": Engine._world_blocks; the
+    frame's timings carry restore_overlap), or once at the end into the answer's buffer ("end":
+    Engine._world_answer, restore_direct): either way bit for bit the answers of merging, then
+    restoring, alone and in a batch of two garments (the default bundle: a decoder of the points
+    asked for, as served)."""
     from pathlib import Path
 
     from service.backends import create_backend
@@ -119,6 +123,8 @@ def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch)
 
     b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
     eng = Engine(b, create_backend("cpu", 1), coverage="stable", concurrent=True)
+    eng.restore_mode = mode
+    stage = {"beside": "restore_overlap", "end": "restore_direct"}[mode]
     vs = [b.examples["vertices"][i].astype(np.float32) for i in range(2)]
 
     def frames():
@@ -126,11 +132,12 @@ def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch)
                 for i, (v, n) in enumerate(zip(vs, (None, 300)))]
     batch = eng.run(frames())
     alone = [eng.run([f])[0] for f in frames()]
-    assert all("restore_overlap" in o.timings_ms for o in batch + alone)
+    assert all(stage in o.timings_ms for o in batch + alone)
+    assert not any(s in o.timings_ms for o in batch + alone for s in ("restore_overlap", "restore_direct") if s != stage)
     plain = Engine._forward
     monkeypatch.setattr(Engine, "_forward", lambda self, *a, **kw: plain(self, *a, **{**kw, "world": None}))
     ref = [eng.run([f])[0] for f in frames()]
-    assert not any("restore_overlap" in o.timings_ms for o in ref)
+    assert not any(s in o.timings_ms for o in ref for s in ("restore_overlap", "restore_direct"))
     for x, y, z in zip(batch, alone, ref):
         assert x.coverage_points == y.coverage_points == z.coverage_points
         for a in ("points", "normals", "labels"):

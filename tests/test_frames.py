@@ -124,6 +124,26 @@ def test_normalisation_is_translation_and_yaw_invariant(anny_template):
     assert np.abs(rotation_angle_deg(fr0.rotation, np.eye(3))) < 1.0
 
 
+def test_body_frame_matches_its_reference(anny_template):
+    """body_frame's Python-float arithmetic against the numpy form it replaced: turned and moved bodies,
+    the yaw kept (undo_yaw False), and the degenerate case of hips stacked on the up axis."""
+    from drape.normalise import body_frame_reference
+
+    tpl = anny_template
+    rng = np.random.default_rng(5)
+    for yaw in (0.0, 0.4, -2.5, 3.1, np.pi):
+        body = tpl.verts + rng.normal(scale=0.01, size=tpl.verts.shape).astype(np.float32)
+        body = (body @ axis_angle_matrix(tpl.up, yaw).T + rng.normal(size=3) * 10).astype(np.float32)
+        for undo in (True, False):
+            fast, ref = body_frame(body, tpl, undo), body_frame_reference(body, tpl, undo)
+            np.testing.assert_allclose(fast.root, ref.root, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(fast.rotation, ref.rotation, rtol=0, atol=1e-12)
+    flat = tpl.verts.copy()
+    flat[tpl.left_hip_vertices] = flat[tpl.right_hip_vertices].mean(0) + tpl.up * 0.1
+    assert np.array_equal(body_frame(flat, tpl).rotation, np.eye(3))
+    assert np.array_equal(body_frame_reference(flat, tpl).rotation, np.eye(3))
+
+
 def test_cached_fit_weights_give_the_uncached_result(anny_template):
     """estimate_vtransf keeps its per-template weight matrix; the result equals a fresh build."""
     from drape.frames import FIT_POWER, blend_rotations

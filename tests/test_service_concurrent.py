@@ -186,3 +186,80 @@ def test_vtransf_estimate_moves_to_the_generator_thread_when_that_thread_is_shor
     assert where[-1] is True, where
     assert con.describe()["vtransf_thread"] == "auto: caller"
     con._pool.shutdown()
+
+
+def test_surface_moves_to_the_thread_with_room(monkeypatch):
+    """The served set's fixed points (the posed surface) run in the generator's thread, after the
+    vtransf estimate there, when pinned so (``surface_thread`` "pool") or, on "auto", while the
+    calling thread is measured longer by more than both take; the answers are bit for bit the same
+    wherever they run, and the restore at the end (``restore_mode`` "end") is the restore beside the
+    coverage test's ("beside")."""
+    import threading
+    import time
+    from pathlib import Path
+
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
+    con = Engine(b, create_backend("cpu", 1), concurrent=True, coverage="stable")
+    v = b.examples["vertices"][2].astype(np.float32)
+
+    def frame():
+        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(1)))]
+
+    con.run(frame())  # the stable subset first
+    where = []
+    real = con.tpl.surface_at
+
+    def traced(*a, **kw):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real(*a, **kw)
+
+    monkeypatch.setattr(con.tpl, "surface_at", traced)
+    out = {}
+    con.vtransf_thread = "pool"
+    for pin, restore in (("caller", "beside"), ("pool", "end"), ("pool", "beside")):
+        con.surface_thread, con.restore_mode = pin, restore
+        where.clear()
+        out[pin, restore] = con.run(frame())[0]
+        assert where == [pin == "caller"], (pin, where)
+        assert ("restore_direct" in out[pin, restore].timings_ms) == (restore == "end")
+    for k in ("points", "normals", "labels"):
+        for key in out:
+            np.testing.assert_array_equal(getattr(out[key], k), getattr(out["caller", "beside"], k))
+    con.surface_thread = "pool"
+    con.vtransf_thread = "caller"  # the surface goes along with the estimate only
+    where.clear()
+    con.run(frame())
+    assert where == [True]
+    assert con.describe()["surface_thread"] == "pool"
+
+    def slowed(name, seconds):
+        sess = con.sessions[name]
+        run = sess.run
+
+        def slow(feeds):
+            time.sleep(seconds)
+            return run(feeds)
+
+        monkeypatch.setattr(sess, "run", slow)
+        return lambda: monkeypatch.setattr(sess, "run", run)
+
+    con.vtransf_thread = con.surface_thread = con.restore_mode = "auto"
+    con._lane_slack = con._lane_vt = con._lane_surf = None  # nothing measured yet: the calling thread
+    restore = slowed("pose_encoder", 0.15)  # the calling thread is the longer one, by far
+    where.clear()
+    for _ in range(4):
+        con.run(frame())
+    assert where[0] is True and where[-1] is False, where  # measured first, then moved
+    assert con.describe()["surface_thread"] == "auto: pool"
+    restore()
+    slowed("generator", 0.15)  # now the generator's thread is the longer one
+    where.clear()
+    for _ in range(12):
+        con.run(frame())
+    assert where[-1] is True, where
+    assert con.describe()["surface_thread"] == "auto: caller"
+    con._pool.shutdown()
