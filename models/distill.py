@@ -17,7 +17,16 @@ by regression, point by point, on the training poses:
   counts), since the instance norms' statistics depend on it;
 - loss: ``1e4 * mean |p_s - p_t|^2 + w_normal * mean(1 - n_s . n_t)`` over every generated point.
 
-The pose encoder, the shape decoder and the garment codes are copied unchanged.  The output is a
+The pose encoder, the shape decoder and the garment codes are copied unchanged.
+
+``--pose-hidden F`` distils the pose encoder instead (the calling thread's longest stage once the
+generator was narrowed, docs/PERFORMANCE.md round 19): every hidden layer of its PointNet++ MLPs
+keeps ``F`` of its channels (the highest mean |activation| x outgoing-weight norm on training
+frames), the last layer of each MLP (the level's output, read by the next level and the feature
+propagation, and the pose code itself) keeps its width, and the student regresses the teacher's
+pose code at every vertex (``mean (c_s - c_t)^2 / var(c_t)``), its BatchNorms in training form
+(the fine-tune on the scans that follows trains them so too); the generator, the shape decoder and
+the codes are the teacher's.  The output is a
 run folder like ``drape train``'s (``checkpoint.pt``, ``weights.pt``, ``config.json`` with the
 student's widths, the teacher's ``log.jsonl``) that ``drape export`` reads, plus
 ``distill.json`` / ``distill_log.jsonl`` (the teacher, the widths, the error curve on held-out
@@ -40,7 +49,7 @@ import torch
 
 from .config import to_dict
 from .data import FrameDataset, Garment, collate
-from .networks import Generator, PatchDecoder, adain, count_parameters, unit_grid
+from .networks import Dense, Generator, PatchDecoder, PoseEncoder, adain, count_parameters, unit_grid
 
 DISTILL_STATE = "distill_state.pt"
 POINT_SCALE = 1e4  # m^2 -> cm^2, the unit of the training CD
@@ -149,6 +158,88 @@ def prune_generator(gen: Generator, widths: tuple[int, ...], params: torch.Tenso
     return student
 
 
+def pose_hidden_widths(pose_cfg, fraction: float):
+    """(sa_mlps, fp_mlps) of a pose encoder whose hidden layers keep ``fraction`` of the teacher's
+    channels (at least 8, at most all); each MLP's last width (the level's output) unchanged."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"the pose encoder's hidden fraction must be in (0, 1], got {fraction}")
+
+    def cut(mlp):
+        return tuple([max(8, min(w, int(round(w * fraction)))) for w in mlp[:-1]] + [mlp[-1]])
+    return tuple(cut(m) for m in pose_cfg.sa_mlps), tuple(cut(m) for m in pose_cfg.fp_mlps)
+
+
+def _mlps(enc: PoseEncoder) -> list:
+    return list(enc.sa) + list(enc.fp)
+
+
+@torch.no_grad()
+def pose_channel_scores(enc: PoseEncoder, cano: torch.Tensor, posed: torch.Tensor) -> list[list[torch.Tensor]]:
+    """Per MLP of ``enc`` (its SA levels, then its FP levels), per hidden layer (all but the last):
+    (C,) mean |activation| (after BatchNorm and ReLU, in eval form) times the norm of the next layer's
+    weights on that channel, on the bodies ``cano``, ``posed`` (B, V, 3)."""
+    acts: dict[int, torch.Tensor] = {}
+    hooks = []
+    for seq in _mlps(enc):
+        for layer in list(seq)[:-1]:
+            def hook(mod, _inp, out, key=id(layer)):
+                a = out.detach().abs().reshape(-1, out.shape[-1]).mean(0)
+                acts[key] = a if key not in acts else acts[key] + a
+            hooks.append(layer.register_forward_hook(hook))
+    was = enc.training
+    enc.eval()
+    try:
+        enc(cano, posed)
+    finally:
+        enc.train(was)
+        for h in hooks:
+            h.remove()
+    out = []
+    for seq in _mlps(enc):
+        layers = list(seq)
+        out.append([acts[id(a)] * b.linear.weight.norm(dim=0) for a, b in zip(layers[:-1], layers[1:])])
+    return out
+
+
+@torch.no_grad()
+def prune_pose_encoder(enc: PoseEncoder, student: PoseEncoder, cano: torch.Tensor, posed: torch.Tensor) -> PoseEncoder:
+    """Fill ``student`` (a pose encoder built with narrower hidden widths: each MLP's last width the
+    teacher's, every width at most the teacher's, the same grouping tables) from the teacher ``enc``:
+    its hidden layers the teacher's channels of the highest :func:`pose_channel_scores` on the bodies
+    ``cano``, ``posed`` (B, V, 3), every other weight copied; with the teacher's widths it is the
+    teacher.  Returns ``student``."""
+    teacher_mlps = [tuple(l.linear.out_features for l in seq) for seq in _mlps(enc)]
+    want = [tuple(l.linear.out_features for l in seq) for seq in _mlps(student)]
+    if len(want) != len(teacher_mlps) or any(
+            len(w) != len(t) or w[-1] != t[-1] or any(a > b for a, b in zip(w, t)) for w, t in zip(want, teacher_mlps)):
+        raise ValueError(f"the student's pose MLPs must keep the teacher's layers and last widths, each width at most "
+                         f"the teacher's {teacher_mlps}, got {want}")
+    student.load_state_dict({k: v for k, v in enc.state_dict().items() if not k.startswith(("sa.", "fp."))},
+                            strict=False)
+    scores = pose_channel_scores(enc, cano, posed)
+    for t_seq, s_seq, sc, w in zip(_mlps(enc), _mlps(student), scores, want):
+        prev = None  # the kept input channels (None: all of the level's inputs)
+        for j, (tl, sl) in enumerate(zip(t_seq, s_seq)):
+            keep = _top(sc[j], w[j]) if j < len(w) - 1 else None
+            wt = tl.linear.weight if keep is None else tl.linear.weight[keep]
+            sl.linear.weight.copy_(wt if prev is None else wt[:, prev])
+            if tl.linear.bias is not None:
+                sl.linear.bias.copy_(tl.linear.bias if keep is None else tl.linear.bias[keep])
+            for name in ("weight", "bias", "running_mean", "running_var"):
+                v = getattr(tl.bn, name)
+                getattr(sl.bn, name).copy_(v if keep is None else v[keep])
+            sl.bn.num_batches_tracked.copy_(tl.bn.num_batches_tracked)
+            prev = keep
+    return student
+
+
+def pose_distill_loss(cs: torch.Tensor, ct: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """The student's pose code ``cs`` against the teacher's ``ct``, both (B, V, C): mean squared error
+    over the teacher code's variance (1 = no better than its mean).  Returns (loss, logs: loss, rel_rms)."""
+    loss = ((cs - ct) ** 2).mean() / ct.var().clamp_min(1e-12)
+    return loss, {"loss": float(loss.detach()), "rel_rms": float(loss.detach().sqrt())}
+
+
 # ------------------------------------------------------------------------------------------ training
 
 
@@ -186,6 +277,40 @@ class Pair:
             t = self.teacher.grid_points(self.teacher.adain_mlp(style), grid)
         s = self.student.grid_points(self.student.adain_mlp(style), grid)
         return s, t
+
+
+class PosePair:
+    """Teacher and student pose encoders: ``run(cano, posed)`` -> (student code, teacher code) (B, V, C).
+    The teacher in eval form and frozen; the student trains in training form (BatchNorm on the batch),
+    as the whole model does in the fine-tune after."""
+
+    def __init__(self, teacher: PoseEncoder, student: PoseEncoder):
+        self.teacher = teacher.eval().requires_grad_(False)
+        self.student = student.train()
+
+    def trainable(self) -> list[torch.nn.Parameter]:
+        return list(self.student.parameters())
+
+    def run(self, cano: torch.Tensor, posed: torch.Tensor):
+        with torch.no_grad():
+            t = self.teacher(cano, posed)
+        return self.student(cano, posed), t
+
+
+@torch.no_grad()
+def pose_heldout_error(pair: PosePair, test: FrameDataset, idx: list[int]) -> dict[str, float]:
+    """The pose code's error on held-out frames, the student in eval form (as exported): rel_rms over
+    the teacher code's spread."""
+    pair.student.eval()
+    try:
+        losses = []
+        for i in idx:
+            s = collate([test[i]])
+            cs, ct = pair.run(s["cano_verts"], s["posed_verts"])
+            losses.append(pose_distill_loss(cs, ct)[1]["loss"])
+    finally:
+        pair.student.train()
+    return {"rel_rms": float(np.sqrt(np.mean(losses)))}
 
 
 def garment_grids(garments: list[dict], generated: dict[str, int], K: int) -> dict[int, torch.Tensor]:
@@ -237,7 +362,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--teacher", required=True, help="the trained run folder (drape train --out)")
     p.add_argument("--data", required=True, help="the dataset the teacher was trained on")
     p.add_argument("--out", required=True, help="the student's run folder")
-    p.add_argument("--widths", required=True, help="the student's patch-decoder widths, e.g. 64,32,32")
+    p.add_argument("--widths", default=None, help="the student's patch-decoder widths, e.g. 64,32,32")
+    p.add_argument("--pose-hidden", type=float, default=None, metavar="F",
+                   help="distil the pose encoder instead: its hidden layers keep this fraction of their channels")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=4, help="frames per step (one garment per step)")
     p.add_argument("--lr", type=float, default=1e-3)
@@ -259,8 +386,13 @@ def run(args: argparse.Namespace) -> int:
     from .train import WEIGHTS, build_model, load_run, save_checkpoint
 
     out, teacher_dir = Path(args.out), Path(args.teacher)
+    if (args.widths is None) == (args.pose_hidden is None):
+        print("drape distill: give one of --widths (the generator) and --pose-hidden (the pose encoder)",
+              file=sys.stderr)
+        return 2
+    pose = args.pose_hidden is not None
     try:
-        widths = parse_widths(args.widths)
+        widths = None if pose else parse_widths(args.widths)
     except ValueError as e:
         print(f"drape distill: --widths: {e}", file=sys.stderr)
         return 2
@@ -268,17 +400,26 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     teacher, ckpt = load_run(teacher_dir)
-    if teacher.generator is None:
+    if teacher.generator is None and not pose:
         print(f"drape distill: {teacher_dir} is a {teacher.variant} run: it has no generator", file=sys.stderr)
         return 2
     cfg, tpl = ckpt["cfg"], ckpt["template"]
     tw = tuple(cfg.model.generator.widths)
-    if len(widths) != len(tw) or any(w > t for w, t in zip(widths, tw)):
+    scfg = copy.deepcopy(cfg)
+    if pose:
+        try:
+            sa_mlps, fp_mlps = pose_hidden_widths(cfg.model.pose, args.pose_hidden)
+        except ValueError as e:
+            print(f"drape distill: --pose-hidden: {e}", file=sys.stderr)
+            return 2
+        scfg.model.pose = dataclasses.replace(cfg.model.pose, sa_mlps=sa_mlps, fp_mlps=fp_mlps)
+    elif len(widths) != len(tw) or any(w > t for w, t in zip(widths, tw)):
         print(f"drape distill: --widths must have {len(tw)} layers, each at most the teacher's {tw}, got {widths}",
               file=sys.stderr)
         return 2
-    scfg = copy.deepcopy(cfg)
-    scfg.model.generator = dataclasses.replace(cfg.model.generator, widths=widths)
+    else:
+        scfg.model.generator = dataclasses.replace(cfg.model.generator, widths=widths)
+    part = "pose_encoder." if pose else "generator."
     labels = ckpt["model"]["cut_labels"].numpy()
     garments = [Garment(g["name"], int(g["num_generated"]), labels[i], g.get("meta", {}))
                 for i, g in enumerate(ckpt["garments"])]
@@ -306,10 +447,10 @@ def run(args: argparse.Namespace) -> int:
 
     student_model = build_model(scfg, tpl, garments, teacher.variant, tables=None,
                                 cache=teacher_dir / "tables.npz")
-    sd = {k: v for k, v in teacher.state_dict().items() if not k.startswith("generator.")}
+    sd = {k: v for k, v in teacher.state_dict().items() if not k.startswith(part)}
     missing, _ = student_model.load_state_dict(sd, strict=False)
-    if any(not k.startswith("generator.") for k in missing):
-        raise RuntimeError(f"drape distill: the student lacks {[k for k in missing if not k.startswith('generator.')]}")
+    if any(not k.startswith(part) for k in missing):
+        raise RuntimeError(f"drape distill: the student lacks {[k for k in missing if not k.startswith(part)]}")
     rng = np.random.default_rng(args.seed)
     if resume:
         st = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -321,32 +462,56 @@ def run(args: argparse.Namespace) -> int:
         # prune on a few training frames of every garment, at the garment's served grid
         picks = np.linspace(0, len(ds) - 1, 16).round().astype(int)
         samples = collate([ds[int(i)] for i in picks])
-        params = teacher.generator._params(samples["posed_verts"], code_of(samples["garment"]), None)
-        student_model.generator = prune_generator(teacher.generator, widths, params, grids[0],
-                                                  cfg.model.generator.se_reduction)
+        if pose:
+            prune_pose_encoder(teacher.pose_encoder, student_model.pose_encoder, samples["cano_verts"],
+                               samples["posed_verts"])
+        else:
+            params = teacher.generator._params(samples["posed_verts"], code_of(samples["garment"]), None)
+            student_model.generator = prune_generator(teacher.generator, widths, params, grids[0],
+                                                      cfg.model.generator.se_reduction)
         step = 0
         out.mkdir(parents=True, exist_ok=True)
         for f in ("template.npz", "tables.npz", "log.jsonl", "training.png"):
             if (teacher_dir / f).exists():
                 shutil.copy2(teacher_dir / f, out / f)
-    pair = Pair(teacher.generator, student_model.generator)
+    if pose:
+        pair = PosePair(teacher.pose_encoder, student_model.pose_encoder)
+    else:
+        pair = Pair(teacher.generator, student_model.generator)
     opt = torch.optim.Adam(pair.trainable(), lr=args.lr)
     if resume:
         opt.load_state_dict(st["optimizer"])
     (out / "config.json").write_text(json.dumps(
         {"config": to_dict(scfg), "variant": teacher.variant, "garments": [g.to_json() for g in garments]}, indent=1))
-    info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]),
-            "teacher_widths": list(cfg.model.generator.widths), "widths": list(widths), "steps": args.steps,
-            "batch": args.batch, "lr": args.lr, "w_normal": args.w_normal,
-            "generated": {g["name"]: int(len(grids[i]) * K) for i, g in enumerate(ckpt["garments"])},
-            "teacher_generator_parameters": count_parameters(teacher.generator),
-            "student_generator_parameters": count_parameters(pair.student)}
+    if pose:
+        info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]), "part": "pose_encoder",
+                "pose_hidden": args.pose_hidden,
+                "teacher_pose": {"sa_mlps": [list(m) for m in cfg.model.pose.sa_mlps],
+                                 "fp_mlps": [list(m) for m in cfg.model.pose.fp_mlps]},
+                "pose": {"sa_mlps": [list(m) for m in sa_mlps], "fp_mlps": [list(m) for m in fp_mlps]},
+                "steps": args.steps, "batch": args.batch, "lr": args.lr,
+                "teacher_pose_parameters": count_parameters(teacher.pose_encoder),
+                "student_pose_parameters": count_parameters(pair.student)}
+    else:
+        info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]), "part": "generator",
+                "teacher_widths": list(cfg.model.generator.widths), "widths": list(widths), "steps": args.steps,
+                "batch": args.batch, "lr": args.lr, "w_normal": args.w_normal,
+                "generated": {g["name"]: int(len(grids[i]) * K) for i, g in enumerate(ckpt["garments"])},
+                "teacher_generator_parameters": count_parameters(teacher.generator),
+                "student_generator_parameters": count_parameters(pair.student)}
     log = open(out / "distill_log.jsonl", "a" if resume else "w")
+    def evaluate() -> dict:
+        return (pose_heldout_error(pair, test, test_idx) if pose else
+                heldout_error(pair, test, test_idx, code_of, grids))
+
     if not resume:
-        e = heldout_error(pair, test, test_idx, code_of, grids)
+        e = evaluate()
         log.write(json.dumps({"kind": "eval", "step": 0, **e}) + "\n")
         log.flush()
-        if not args.quiet:
+        if not args.quiet and pose:
+            print(f"drape distill: pose encoder pruned to {info['pose']}: held-out pose code "
+                  f"{e['rel_rms']:.3f} of its spread, rms", flush=True)
+        elif not args.quiet:
             print(f"drape distill: pruned {info['teacher_widths']} -> {list(widths)}: held-out "
                   f"{e['rms_mm']:.2f} mm rms, normals {e['normal_deg']:.2f} deg", flush=True)
     batches = garment_batches(ds, args.batch, rng)
@@ -375,8 +540,12 @@ def run(args: argparse.Namespace) -> int:
         gi = int(s["garment"][0])
         for g in opt.param_groups:
             g["lr"] = _lr(step, args.steps, args.lr)
-        (ps, ns), (pt, nt) = pair.run(s["posed_verts"], code_of(s["garment"]), grids[gi])
-        loss, logs = distill_loss(ps, ns, pt, nt, args.w_normal)
+        if pose:
+            cs, ct = pair.run(s["cano_verts"], s["posed_verts"])
+            loss, logs = pose_distill_loss(cs, ct)
+        else:
+            (ps, ns), (pt, nt) = pair.run(s["posed_verts"], code_of(s["garment"]), grids[gi])
+            loss, logs = distill_loss(ps, ns, pt, nt, args.w_normal)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -387,9 +556,10 @@ def run(args: argparse.Namespace) -> int:
         t_step = now
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(rms_mm=f"{logs['rms_mm']:.2f}", deg=f"{logs['normal_deg']:.1f}")
+            bar.set_postfix(rel_rms=f"{logs['rel_rms']:.3f}") if pose else \
+                bar.set_postfix(rms_mm=f"{logs['rms_mm']:.2f}", deg=f"{logs['normal_deg']:.1f}")
         if step % args.eval_every == 0 or step == args.steps:
-            e = heldout_error(pair, test, test_idx, code_of, grids)
+            e = evaluate()
             log.write(json.dumps({"kind": "eval", "step": step, **e}) + "\n")
             t_step = time.time()
         if step % args.checkpoint_every == 0 or step == args.steps:
@@ -399,6 +569,7 @@ def run(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     save()
-    print(f"drape distill: {step} steps -> {out} (generator {info['teacher_generator_parameters']} -> "
-          f"{info['student_generator_parameters']} parameters)", flush=True)
+    what = "pose" if pose else "generator"
+    print(f"drape distill: {step} steps -> {out} ({'pose encoder' if pose else 'generator'} "
+          f"{info[f'teacher_{what}_parameters']} -> {info[f'student_{what}_parameters']} parameters)", flush=True)
     return 0

@@ -123,3 +123,82 @@ def test_distill_run_learns_resumes_and_exports(tmp_path):
     man = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
     assert man["parity"]["passed"], man["parity"]
     assert bundle is not None
+
+
+def test_pose_hidden_widths_keep_each_level_output():
+    from models.config import realtime
+
+    sa, fp = distill.pose_hidden_widths(realtime().model.pose, 0.5)
+    assert sa == ((16, 16, 64), (32, 32, 128), (64, 64, 128), (64, 64, 256))
+    assert fp == ((64, 128), (64, 128), (64, 64), (32, 32))
+    with pytest.raises(ValueError, match=r"in \(0, 1\]"):
+        distill.pose_hidden_widths(realtime().model.pose, 0.0)
+
+
+def test_pose_distill_prunes_learns_and_exports(tmp_path):
+    """--pose-hidden: pruned to the teacher's own widths the pose encoder is the teacher's; on a real
+    (smoke) run the student's pose code moves towards the teacher's, everything but the pose encoder
+    stays the teacher's, and the run resumes, trains on the scans and exports with parity."""
+    import dataclasses
+
+    from export.onnx_export import export_bundle
+    from models.data import Garment
+    from models.train import build_model, load_run
+
+    data, run = make_smoke_run(tmp_path, train_steps=2)
+    teacher, ck = load_run(run)
+    labels = ck["model"]["cut_labels"].numpy()
+    garments = [Garment(g["name"], int(g["num_generated"]), labels[i], g.get("meta", {}))
+                for i, g in enumerate(ck["garments"])]
+    same = build_model(ck["cfg"], ck["template"], garments, teacher.variant, tables=None, cache=run / "tables.npz")
+    g = torch.Generator().manual_seed(0)
+    cano = torch.from_numpy(np.asarray(ck["template"].verts, np.float32))[None].repeat(2, 1, 1)
+    posed = cano + 0.02 * torch.randn(cano.shape, generator=g)
+    distill.prune_pose_encoder(teacher.pose_encoder, same.pose_encoder, cano, posed)
+    with torch.no_grad():
+        torch.testing.assert_close(same.pose_encoder.eval()(cano, posed), teacher.pose_encoder.eval()(cano, posed),
+                                   rtol=0, atol=1e-6)
+    wider = dataclasses.replace(ck["cfg"].model.pose, sa_mlps=tuple((m[0] + 1,) + tuple(m[1:])
+                                                                    for m in ck["cfg"].model.pose.sa_mlps))
+    cfg2 = __import__("copy").deepcopy(ck["cfg"])
+    cfg2.model.pose = wider
+    bad = build_model(cfg2, ck["template"], garments, teacher.variant, tables=None, cache=run / "tables.npz")
+    with pytest.raises(ValueError, match="at most"):
+        distill.prune_pose_encoder(teacher.pose_encoder, bad.pose_encoder, cano, posed)
+
+    out = tmp_path / "pose_student"
+    common = dict(teacher=run, data=data, out=out, batch=2, lr=3e-3, threads=1, eval_every=20, eval_frames=2,
+                  checkpoint_every=10, quiet=True)
+    assert distill.run(_args(steps=1, **common)) == 2  # neither --widths nor --pose-hidden
+    assert distill.run(_args(steps=1, widths="8,8", pose_hidden=0.5, **common)) == 2  # both
+    assert distill.run(_args(steps=1, pose_hidden=1.5, **common)) == 2
+    assert not out.exists()
+    assert distill.run(_args(steps=20, pose_hidden=0.5, **common)) == 0
+    assert distill.run(_args(steps=30, pose_hidden=0.5, resume=True, **common)) == 0
+    rows = [json.loads(line) for line in (out / "distill_log.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert [r["step"] for r in evals] == [0, 20, 30] and all(np.isfinite(r["rel_rms"]) for r in evals)
+    # the student trains in training form (BatchNorm on the batch); the 2-step teacher's running
+    # statistics are still near their start, so its eval form is no target to score here
+    train = [r["rel_rms"] for r in rows if r["kind"] == "train"]
+    assert np.mean(train[-5:]) < 0.8 * np.mean(train[:5])
+    info = json.loads((out / "distill.json").read_text())
+    assert info["part"] == "pose_encoder" and info["done_steps"] == 30
+    student, ckpt = load_run(out)
+    assert [list(m) for m in ckpt["cfg"].model.pose.sa_mlps] == info["pose"]["sa_mlps"]
+    assert student.pose_encoder.code_dim == teacher.pose_encoder.code_dim
+    ts, ss = teacher.state_dict(), student.state_dict()
+    for k, v in ts.items():
+        if not k.startswith("pose_encoder."):
+            torch.testing.assert_close(ss[k], v, rtol=0, atol=0)
+    from models import train as train_mod
+
+    p = argparse.ArgumentParser()
+    train_mod.add_arguments(p)
+    assert train_mod.run(p.parse_args(["--data", str(data), "--out", str(out), "--resume", "--quiet",
+                                       "--threads", "1", "--steps", str(ckpt["step"] + 1)])) == 0
+    export_bundle(out, tmp_path / "bundle", data=data, int8=False, name="pose_student", frames=1, examples=1,
+                  exporter="torchscript", threads=1, timing_runs=1, log=lambda msg: None)
+    man = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
+    assert man["parity"]["passed"], man["parity"]
+    assert man["training"]["model"]["pose"]["sa_mlps"] == info["pose"]["sa_mlps"]
