@@ -3,10 +3,12 @@ bundles in alternating processes (docs/PERFORMANCE.md, round 18):
 
     for i in 1 2 3 4; do for b in OLD NEW; do .venv/bin/python scripts/engine_ab.py $b; done; done
 
-    python scripts/engine_ab.py BUNDLE [--vtransf-thread auto|caller|pool] [--frames 60] [--warm 10]
+    python scripts/engine_ab.py BUNDLE [--vtransf-thread auto|caller|pool] [--surface-thread auto|caller|pool]
+        [--restore-mode auto|beside|end] [--frames 60] [--warm 10]
 
 One JSON line: the frame's median / first quartile / minimum (ms) over a walk of the bundle's rig
-on its first garment, the median of each stage, and where the vtransf estimate ended.  The settings
+on its first garment, the median of each stage, and where the vtransf estimate and the served set's
+posed surface ended (docs/PERFORMANCE.md, rounds 18 and 19).  The settings
 come from the environment like the service's (``DRAPE_*``).
 """
 
@@ -27,6 +29,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("bundle")
     p.add_argument("--vtransf-thread", default="auto", choices=("auto", "caller", "pool"))
+    p.add_argument("--surface-thread", default="auto", choices=("auto", "caller", "pool"))
+    p.add_argument("--restore-mode", default="auto", choices=("auto", "beside", "end"))
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--warm", type=int, default=10, help="frames run before the ones timed")
     a = p.parse_args(argv)
@@ -45,7 +49,7 @@ def main(argv=None) -> int:
     e = Engine(b, be, be.precision, max_generated=s.max_generated, stable_cache=s.stable_cache, coverage=s.coverage,
                concurrent=s.concurrent_graphs, fixed_points=s.fixed_points, kept_reach=s.coverage_reach,
                vertex_decode=s.vertex_rule)
-    e.vtransf_thread = a.vtransf_thread
+    e.vtransf_thread, e.surface_thread, e.restore_mode = a.vtransf_thread, a.surface_thread, a.restore_mode
     e.warm_up()
     walk = walk_frames(b, 30)
     times, stages = [], {}
@@ -59,6 +63,7 @@ def main(argv=None) -> int:
                 stages.setdefault(k, []).append(x)
     t = np.array(times)
     print(json.dumps({"bundle": a.bundle, "backend": be.describe()["name"], "vtransf_thread": e.describe()["vtransf_thread"],
+                      "surface_thread": e.describe()["surface_thread"], "restore_mode": a.restore_mode,
                       "frames": len(t), "median_ms": round(float(np.median(t)), 2),
                       "q1_ms": round(float(np.percentile(t, 25)), 2), "min_ms": round(float(t.min()), 2),
                       "stages_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()}}))

@@ -788,7 +788,8 @@ class Engine:
                      and self._generates else None)
         lanes = callable(vt) and self._pool is not None and self._generates  # two threads to balance
         # the served set's fixed points (one set for the whole batch): where they are made
-        whole = self.gathers and self.fixed_points == "surface" and len({s.key for s in served}) == 1
+        whole = self.gathers and self.fixed_points == "surface" and (
+            len(served) == 1 or len({s.key for s in served}) == 1)
         sp = self._fixed_split(served[0].body_idx) if whole else None
         surf = None  # (future, posed, split, timings) when the generator's thread makes them
         surf_timings: dict = {}

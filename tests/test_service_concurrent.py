@@ -263,3 +263,25 @@ def test_surface_moves_to_the_thread_with_room(monkeypatch):
     assert where[-1] is True, where
     assert con.describe()["surface_thread"] == "auto: caller"
     con._pool.shutdown()
+
+
+@pytest.mark.parametrize("placement", [["--surface-thread", "pool", "--vtransf-thread", "pool", "--restore-mode", "end"],
+                                       ["--surface-thread", "caller", "--restore-mode", "beside"]])
+def test_engine_ab_script_reports_the_frame_and_where_its_work_ran(placement):
+    """scripts/engine_ab.py (the A/B of docs/PERFORMANCE.md) on the default bundle: one JSON line with
+    the frame's timings and the placements asked for."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "scripts" / "engine_ab.py"), str(root / "models" / "bundles" / "default"),
+                          "--frames", "3", "--warm", "1", *placement], capture_output=True, text=True, timeout=300,
+                         env={**__import__("os").environ, "DRAPE_BACKEND": "cpu"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["frames"] == 3 and r["median_ms"] > 0 and r["stages_ms"]["pose_encoder"] > 0
+    assert r["surface_thread"] == placement[1] and r["restore_mode"] == placement[-1]
+    assert ("restore_direct" in r["stages_ms"]) == (placement[-1] == "end")
+    assert r["vtransf_thread"] in (("pool",) if "--vtransf-thread" in placement else ("auto: pool", "auto: caller"))
