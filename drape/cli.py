@@ -17,7 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "cutmap": ("models.cutmap", "compute clothing-cut maps of a dataset from its scans"),
     "resynth-import": ("models.resynth", "write real ReSynth data (FreeCloth layout) as a drape dataset"),
     "train": ("models.train", "train the hybrid model"),
-    "distill": ("models.distill", "teach a narrower generator the outputs of a trained one"),
+    "distill": ("models.distill", "teach a narrower generator or pose encoder the outputs of a trained one"),
     "eval": ("models.evaluate", "evaluate a trained run on test frames"),
     "info": ("models.info", "print a preset's parameter count and FLOPs per frame"),
     "export": ("export.onnx_export", "export a trained run to an ONNX model bundle"),

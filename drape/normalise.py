@@ -135,7 +135,8 @@ def body_frame(posed: np.ndarray, template: BodyTemplate, undo_yaw: bool = True)
     if not undo_yaw:
         return Frame(p[template.root_vertices].mean(0, dtype=np.float64), np.eye(3))
     # one gather of the three vertex sets, and 3-vector arithmetic in Python floats: numpy's per-call
-    # cost made this 0.17 ms a frame for ~20 additions (body_frame_reference: the same to 1e-12, tested)
+    # cost made this 0.17-0.31 ms a frame for ~20 additions, 0.07 ms so (body_frame_reference: the
+    # same to 1e-12, tested)
     nr, nl = len(template.root_vertices), len(template.left_hip_vertices)
     rows = np.concatenate([template.root_vertices, template.left_hip_vertices, template.right_hip_vertices])
     g = p[rows].astype(np.float64)

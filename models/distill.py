@@ -1,4 +1,4 @@
-"""A narrower generator taught by a trained one: ``drape distill``.
+"""A narrower generator (or pose encoder) taught by a trained one: ``drape distill``.
 
 The served frame's longer thread is the generator's (docs/PERFORMANCE.md): its patch decoders
 (2 -> widths -> 6 per point, 8 patches) are most of its multiply-adds.  Training a narrower model
