@@ -56,8 +56,17 @@ ENGINE_PATHS = {"ort_fp32": ("cpu", "fp32"), "ort_int8": ("cpu", "int8"),
 VERTEX_PATHS = {f"{name}_vertex": kp for name, kp in ENGINE_PATHS.items() if kp[1] != "int8"}
 STAGES = ("pose_encoder", "shape_decoder", "generator")
 #: the engine's merge and selection stages (the concurrent stable engine merges while it restores:
-#: beside the coverage test, restore_overlap, or at the end into the answer's buffer, restore_direct)
-MERGE_SELECT = ("merge", "select", "restore_overlap", "restore_direct")
+#: beside the coverage test, restore_overlap, or at the end into the answer's buffer, restore_direct;
+#: a frame has one or the other, so both are read as their per-frame sum, restore_answer)
+MERGE_SELECT = ("merge", "select", "restore_answer")
+RESTORE_STAGES = ("restore_overlap", "restore_direct")
+
+
+def with_restore_answer(stages: dict) -> dict:
+    """One frame's stage timings {stage: ms} with ``restore_answer``, the restore of its answer
+    wherever the engine placed it (the sum of :data:`RESTORE_STAGES`, 0 when it has neither): the
+    median of each placement over the frames that had it would count the restore twice."""
+    return {**stages, "restore_answer": sum(stages.get(k, 0.0) for k in RESTORE_STAGES)}
 
 
 def _clients(worker, conc: int, lat: list[float]) -> dict:
@@ -352,7 +361,7 @@ def time_engine(engine, frames: list, garment, repeats: int, warmup: bool = True
         o = engine.run([f])[0]
         wall = (time.perf_counter() - t0) * 1e3
         if r:
-            for k, val in o.timings_ms.items():
+            for k, val in with_restore_answer(o.timings_ms).items():
                 res.setdefault(k, []).append(val)
             res.setdefault("frame", []).append(wall)
             res.setdefault("model", []).append(sum(o.timings_ms.get(s, 0.0) for s in STAGES))
@@ -806,7 +815,7 @@ def interleaved_c1(transports: dict, frames: int, blocks: int = C1_BLOCKS) -> tu
                 for _ in range(per):
                     ms, stages = one()
                     lat[name].append(ms)
-                    for k, x in stages.items():
+                    for k, x in (with_restore_answer(stages) if stages else {}).items():
                         st[name].setdefault(k, []).append(x)
                 wall[name] += time.perf_counter() - t0
     finally:
@@ -856,7 +865,7 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
         server_stage: dict[str, list] = {}
 
         def stages(headers):
-            for name, ms in parse_server_timing(headers.get("server-timing")).items():
+            for name, ms in with_restore_answer(parse_server_timing(headers.get("server-timing"))).items():
                 server_stage.setdefault(name, []).append(ms)
 
         def js(c):
@@ -932,11 +941,11 @@ def service_level(bundle_path: str, backend: str, precision: str, threads: int, 
             if out.get("concurrent"):
                 # the graphs overlap each other and the vtransf estimate: the model's wall time is the
                 # server's total less the stages that run alone (normalise, merge, select, restore)
-                # (restore_overlap, the restore the calling thread does beside the coverage test, counts
-                # as outside too: when that thread is the longer one it is on the frame's path;
-                # restore_direct is the same restore at the end, written into the answer's buffer)
+                # (restore_answer, the restore of the answer: beside the coverage test, restore_overlap,
+                # counts as outside too, since when the calling thread is the longer one it is on the
+                # frame's path; or at the end into the answer's buffer, restore_direct)
                 return st.get("total", 0.0) - sum(st.get(s, 0.0) for s in ("normalise", "merge", "select", "restore",
-                                                                           "restore_overlap", "restore_direct"))
+                                                                           "restore_answer"))
             return sum(st.get(s, 0.0) for s in STAGES)
 
         model_ms = model_of(st)

@@ -63,3 +63,20 @@ def test_the_pytorch_model_is_the_bundles_architecture(tmp_path):
     del narrow["training"]["model"]  # a bundle exported before the record: its preset's model
     m, _ = torch_model("smoke", b)
     assert tuple(m.generator.patches[0].widths) == PRESETS["smoke"]().model.generator.widths
+
+
+def test_the_answers_restore_counts_once_wherever_the_engine_placed_it():
+    """A concurrent engine's frame restores its answer beside the coverage test (restore_overlap) or
+    at the end (restore_direct), one or the other: the bench reads their per-frame sum, so medians
+    over a mix of frames count it once, in merge + selection and outside the model."""
+    from statistics import median
+
+    from export.bench import MERGE_SELECT, with_restore_answer
+
+    frames = [{"total": 30.0, "restore_overlap": 1.2}, {"total": 29.0, "restore_direct": 0.7},
+              {"total": 31.0, "restore_direct": 0.8}, {"total": 28.0}]
+    rows = [with_restore_answer(f) for f in frames]
+    assert [r["restore_answer"] for r in rows] == [1.2, 0.7, 0.8, 0.0]
+    assert median(r["restore_answer"] for r in rows) == 0.75
+    assert "restore_answer" in MERGE_SELECT and not {"restore_overlap", "restore_direct"} & set(MERGE_SELECT)
+    assert frames[0] == {"total": 30.0, "restore_overlap": 1.2}  # the frame's own timings are left as they are
