@@ -774,7 +774,10 @@ class Engine:
         world frame meanwhile: those frames come back as :class:`WorldBlock` (the coverage points,
         which exist only after the test, still in the normalised frame), the others as
         :class:`drape.merge.Merged` in the normalised frame.  That takes the merge and most of the
-        restore (~1 ms) off the end of the frame (docs/PERFORMANCE.md, round 17)."""
+        restore (~1 ms) off the end of the frame (docs/PERFORMANCE.md, round 17).  When the generator's
+        thread is through before the calling thread gets there, nothing runs beside that restore, so
+        (``restore_mode`` "auto") the whole answer is written once at the end instead
+        (:meth:`_world_answer`, complete :class:`WorldBlock` s; round 19)."""
         feeds = self._graph_feeds(posed, cano, garments, vel)
         cg = feeds["code_global"]
         gen_timings: dict = {}

@@ -120,28 +120,70 @@ def test_drape_concurrent_setting(fake_bundle_dir, threads, setting, on, per_gra
     assert (s.concurrent_graphs, s.graph_threads) == (on, per_graph)
 
 
-def test_vtransf_estimate_moves_to_the_generator_thread_when_that_thread_is_shorter(monkeypatch):
-    """The estimate runs where the frame's two threads balance: pinned to either thread the answers
-    are bit-identical; on "auto" it goes to the generator's thread only while that thread's measured
-    work (here: a slow pose encoder on the calling thread) leaves room for it, and comes back when
-    the generator is the longer path (here: a slow generator)."""
-    import threading
-    import time
+def _concurrent_default_engine(example: int, garment: int):
+    """A concurrent stable-mode engine on the default bundle (ONNX Runtime, one thread a graph) and a
+    zero-argument maker of one frame of its ``example`` body in its ``garment``, its stable subset
+    chosen already."""
     from pathlib import Path
 
-    import service.inference as inf
     from service.backends import create_backend
     from service.bundle import Bundle
     from service.inference import Engine, PreparedFrame
 
     b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
     con = Engine(b, create_backend("cpu", 1), concurrent=True, coverage="stable")
-    v = b.examples["vertices"][1].astype(np.float32)
+    v = b.examples["vertices"][example].astype(np.float32)
 
     def frame():
-        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))]
+        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(garment)))]
 
     con.run(frame())  # the stable subset first
+    return con, frame
+
+
+def _follows_the_longer_thread(monkeypatch, con, frame, where: list, key: str) -> None:
+    """On "auto", work traced into ``where`` (True: the calling thread) moves to the generator's thread
+    while the calling thread is measured the longer one (a pose encoder slowed by 0.15 s), and comes
+    back once the generator is the longer path (a slowed generator); ``describe()[key]`` says so."""
+    import time
+
+    def slowed(name, seconds):
+        sess = con.sessions[name]
+        run = sess.run
+
+        def slow(feeds):
+            time.sleep(seconds)
+            return run(feeds)
+
+        monkeypatch.setattr(sess, "run", slow)
+        return lambda: monkeypatch.setattr(sess, "run", run)
+
+    con._lane_slack = con._lane_vt = con._lane_surf = None  # nothing measured yet: the calling thread
+    restore = slowed("pose_encoder", 0.15)  # the calling thread is the longer one, by far
+    where.clear()
+    for _ in range(4):
+        con.run(frame())
+    assert where[0] is True and where[-1] is False, where  # measured first, then moved
+    assert con.describe()[key] == "auto: pool"
+    restore()
+    slowed("generator", 0.15)  # now the generator's thread is the longer one
+    where.clear()
+    for _ in range(12):
+        con.run(frame())
+    assert where[-1] is True, where
+    assert con.describe()[key] == "auto: caller"
+
+
+def test_vtransf_estimate_moves_to_the_generator_thread_when_that_thread_is_shorter(monkeypatch):
+    """The estimate runs where the frame's two threads balance: pinned to either thread the answers
+    are bit-identical; on "auto" it goes to the generator's thread only while that thread's measured
+    work (here: a slow pose encoder on the calling thread) leaves room for it, and comes back when
+    the generator is the longer path (here: a slow generator)."""
+    import threading
+
+    import service.inference as inf
+
+    con, frame = _concurrent_default_engine(example=1, garment=0)
     where = []
     real = inf.estimate_vtransf
 
@@ -159,32 +201,8 @@ def test_vtransf_estimate_moves_to_the_generator_thread_when_that_thread_is_shor
     for k in ("points", "normals", "labels"):
         np.testing.assert_array_equal(getattr(out["pool"], k), getattr(out["caller"], k))
 
-    def slowed(name, seconds):
-        sess = con.sessions[name]
-        run = sess.run
-
-        def slow(feeds):
-            time.sleep(seconds)
-            return run(feeds)
-
-        monkeypatch.setattr(sess, "run", slow)
-        return lambda: monkeypatch.setattr(sess, "run", run)
-
     con.vtransf_thread = "auto"
-    con._lane_slack = con._lane_vt = None  # nothing measured yet: the calling thread
-    restore = slowed("pose_encoder", 0.15)  # the calling thread is the longer one
-    where.clear()
-    for _ in range(4):
-        con.run(frame())
-    assert where[0] is True and where[-1] is False, where  # measured first, then moved
-    assert con.describe()["vtransf_thread"] == "auto: pool"
-    restore()
-    slowed("generator", 0.15)  # now the generator's thread is the longer one
-    where.clear()
-    for _ in range(12):
-        con.run(frame())
-    assert where[-1] is True, where
-    assert con.describe()["vtransf_thread"] == "auto: caller"
+    _follows_the_longer_thread(monkeypatch, con, frame, where, "vtransf_thread")
     con._pool.shutdown()
 
 
@@ -195,21 +213,8 @@ def test_surface_moves_to_the_thread_with_room(monkeypatch):
     wherever they run, and the restore at the end (``restore_mode`` "end") is the restore beside the
     coverage test's ("beside")."""
     import threading
-    import time
-    from pathlib import Path
 
-    from service.backends import create_backend
-    from service.bundle import Bundle
-    from service.inference import Engine, PreparedFrame
-
-    b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
-    con = Engine(b, create_backend("cpu", 1), concurrent=True, coverage="stable")
-    v = b.examples["vertices"][2].astype(np.float32)
-
-    def frame():
-        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(1)))]
-
-    con.run(frame())  # the stable subset first
+    con, frame = _concurrent_default_engine(example=2, garment=1)
     where = []
     real = con.tpl.surface_at
 
@@ -236,32 +241,8 @@ def test_surface_moves_to_the_thread_with_room(monkeypatch):
     assert where == [True]
     assert con.describe()["surface_thread"] == "pool"
 
-    def slowed(name, seconds):
-        sess = con.sessions[name]
-        run = sess.run
-
-        def slow(feeds):
-            time.sleep(seconds)
-            return run(feeds)
-
-        monkeypatch.setattr(sess, "run", slow)
-        return lambda: monkeypatch.setattr(sess, "run", run)
-
     con.vtransf_thread = con.surface_thread = con.restore_mode = "auto"
-    con._lane_slack = con._lane_vt = con._lane_surf = None  # nothing measured yet: the calling thread
-    restore = slowed("pose_encoder", 0.15)  # the calling thread is the longer one, by far
-    where.clear()
-    for _ in range(4):
-        con.run(frame())
-    assert where[0] is True and where[-1] is False, where  # measured first, then moved
-    assert con.describe()["surface_thread"] == "auto: pool"
-    restore()
-    slowed("generator", 0.15)  # now the generator's thread is the longer one
-    where.clear()
-    for _ in range(12):
-        con.run(frame())
-    assert where[-1] is True, where
-    assert con.describe()["surface_thread"] == "auto: caller"
+    _follows_the_longer_thread(monkeypatch, con, frame, where, "surface_thread")
     con._pool.shutdown()
 
 
