@@ -43,7 +43,7 @@ from drape.frames import estimate_vtransf, vtransf_rows
 from drape.coverage import DEFAULT_RULE, inside_body, limit_reach, uncovered
 from drape.merge import (LABEL_DEFORMED, LABEL_GENERATED, SELECTIONS, ServedSet, StableSelector,
                          merge_served, merged_count, select_fps, served_set)
-from drape.normalise import Frame, add_rows, body_frame, body_velocity
+from drape.normalise import Frame, body_frame, body_velocity
 from drape.template import UNCLOTHED_PARTS, vertex_normals
 from drape.vertex_decode import ArrayCache, VertexPlan, VertexRule, vertex_digest, vertex_faces
 from drape.bundle_format import GRAPH_NAMES, unit_grid
@@ -219,8 +219,6 @@ class WorldBlock:
         return len(self.points) + (0 if self.extra is None else len(self.extra[0]))
 
 
-#: where a concurrent engine's stable-mode frame is restored to the world frame (Engine's ``restore_mode``)
-RESTORE_MODES = ("auto", "beside", "end")
 #: how the engine serves the never-clothed body points (Engine's ``fixed_points``)
 FIXED_POINTS = ("surface", "decoder")
 #: the per-frame coverage rule's modes (Engine's ``coverage``)
@@ -394,7 +392,7 @@ class Engine:
         self.split_decoder = True
         self.min_split = 1024
         self.decode_chunks = 4
-        #: where a concurrent stable-mode frame restores its answer to the world frame (RESTORE_MODES):
+        #: where a concurrent stable-mode frame restores its answer to the world frame:
         #: "beside" the coverage test (the served part, WorldBlock; the coverage points after), at the
         #: "end" in one pass into the answer's buffer (_world_answer), or "auto": the end when the
         #: generator's thread is already through once the calling thread gets there, else beside
@@ -731,8 +729,10 @@ class Engine:
         generator's thread too, after the estimate there: while the measured slack exceeds what both
         take (moving work of ``x`` ms to the shorter thread shortens the frame while the slack is
         more than ``x``).  Only with the estimate there and ``surface_thread`` "auto"."""
-        if self.surface_thread != "auto" or not self._vtransf_beside():
-            return self.surface_thread == "pool" and self._vtransf_beside()
+        if not self._vtransf_beside():
+            return False
+        if self.surface_thread != "auto":
+            return self.surface_thread == "pool"
         return self._lane_surf is not None and self._lane_slack > self._lane_vt + self._lane_surf
 
     def _observe_lanes(self, caller_ms: float, pool_ms: float, vt_ms: float, surf_ms: float | None = None,
@@ -941,19 +941,15 @@ class Engine:
         G = 0 if gp is None else len(gp)
         E = 0 if extra is None else len(extra[0])
         pts, nml, lab = answer_block(Q + G + E)
-        rot = fr.rotation.T.astype(np.float32)
-        np.matmul(np.asarray(bp, np.float32), rot, out=pts[:Q])
-        np.matmul(np.asarray(bn, np.float32), rot, out=nml[:Q])
-        lab[:Q] = s.body_labels
+        parts = [(bp, bn, s.body_labels, 0, Q)]
         if G:
-            np.matmul(np.asarray(gp, np.float32), rot, out=pts[Q:Q + G])
-            np.matmul(np.asarray(gn, np.float32), rot, out=nml[Q:Q + G])
-            lab[Q:Q + G] = LABEL_GENERATED
-        add_rows(pts[:Q + G], fr.root.astype(np.float32))
-        if E:  # restored on their own, as the coverage points after a block are
-            fr.to_world(extra[0], out=pts[Q + G:])
-            fr.dirs_to_world(extra[1], out=nml[Q + G:])
-            lab[Q + G:] = LABEL_DEFORMED
+            parts.append((gp, gn, LABEL_GENERATED, Q, Q + G))
+        if E:
+            parts.append((extra[0], extra[1], LABEL_DEFORMED, Q + G, Q + G + E))
+        for p, n, label, a, z in parts:  # Frame.to_world per row: each slice is the merged rows' arithmetic
+            fr.to_world(p, out=pts[a:z])
+            fr.dirs_to_world(n, out=nml[a:z])
+            lab[a:z] = label
         return WorldBlock(pts, nml, lab, complete=True)
 
     @property
@@ -1016,11 +1012,13 @@ class Engine:
         if sp is None:
             return decode(idx)
         posed = feeds["posed_verts"]
+
+        def fixed():  # made in the generator's thread when a future is given
+            return surface.result() if surface is not None else self._surface(posed, sp.at, timings, sp.tables)
         if not len(sp.moved):
-            return dict(zip(("points", "normals"), surface.result() if surface is not None else
-                            self._surface(posed, sp.at, timings, sp.tables)))
+            return dict(zip(("points", "normals"), fixed()))
         dec = decode(sp.moved)
-        surf = surface.result() if surface is not None else self._surface(posed, sp.at, timings, sp.tables)
+        surf = fixed()
         # the rows back in idx's order by one gather (np.take) of [decoded; surface]: a scatter of
         # (Q, 3) rows into an (B, Q, 3) array costs numpy ~5x as much
         return {k: np.take(np.concatenate([dec[k], sv], axis=1), sp.order, axis=1)
