@@ -265,19 +265,24 @@ class VertexPlan:
         the same blend of the posed corners, so blending the decoded points blends the offsets).
         Normals: the blend, corrected for the rest-face normals (the class docstring); ``cano``
         (B, V, 3) the rest vertices and ``vtransf`` (B, V, 3, 3) the rotations the decoder read.
-        One sparse (Q, Qv) product per sample; :meth:`interpolate_reference` is the plain form."""
+        One sparse (Q, Qv) product per sample; the normals' arithmetic then runs on one contiguous
+        (Q,) row per channel (the same element-wise operations in the same order as on (Q, 3)
+        columns, so the same bits, at a sixth of the time); :meth:`interpolate_reference` is the
+        plain form."""
         W = self._blend_matrix()
         out_p = np.empty((len(points), len(self.idx), 3), np.float32)
         out_n = np.empty_like(out_p)
         for b in range(len(points)):
-            d = self.rest_delta(cano[b])
+            d = self._rest_delta_channels(cano[b])  # (3, Q)
             vt = vtransf[b][self.verts].reshape(-1, 9)
             y = W @ np.concatenate([points[b], normals[b], vt], axis=1)  # (Q, 15)
             out_p[b] = y[:, :3]
-            T = y[:, 6:]
-            n = y[:, 3:6] + np.stack([T[:, 3 * i] * d[:, 0] + T[:, 3 * i + 1] * d[:, 1] + T[:, 3 * i + 2] * d[:, 2]
-                                      for i in range(3)], axis=1)
-            out_n[b] = _unit_rows(n)
+            c = np.ascontiguousarray(y[:, 3:].T)  # (12, Q): the blended normal, then the blended vtransf
+            n = c[:3]
+            for i in range(3):  # + vtransf @ d, row i: T_i0 d_0 + T_i1 d_1 + T_i2 d_2
+                n[i] += c[3 + 3 * i] * d[0] + c[4 + 3 * i] * d[1] + c[5 + 3 * i] * d[2]
+            n /= np.sqrt(np.maximum(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], np.float32(1e-24)))
+            out_n[b] = n.T
         return out_p, out_n
 
     def rest_delta(self, cano: np.ndarray) -> np.ndarray:
@@ -285,14 +290,23 @@ class VertexPlan:
         decoding-face normals, on the rest body ``cano`` (V, 3); the last few bodies are cached
         (found by a sample of the body's values, confirmed by comparing all of them: ~0.03 ms where
         hashing the body took 0.42)."""
+        return self._rest_deltas(cano)[0]
+
+    def _rest_delta_channels(self, cano: np.ndarray) -> np.ndarray:
+        """:meth:`rest_delta` as (3, Q) contiguous rows, one per channel (cached with it)."""
+        return self._rest_deltas(cano)[1]
+
+    def _rest_deltas(self, cano: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cano = np.asarray(cano, np.float32)
 
         def make():
             own = face_normals(cano, self.faces)[self.face_of]
             dec = face_normals(cano, self.vert_faces)
             d = (own - self._blend_matrix() @ dec).astype(np.float32)
-            d.setflags(write=False)
-            return d
+            dc = np.ascontiguousarray(d.T)
+            for a in (d, dc):
+                a.setflags(write=False)
+            return d, dc
         return self._deltas.get(cano, make)
 
     def interpolate_reference(self, points: np.ndarray, normals: np.ndarray, cano: np.ndarray,
