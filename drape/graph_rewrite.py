@@ -17,6 +17,9 @@ rewrite is the graph it starts from (``tests/test_rewrite.py`` runs both):
   fuses into the preceding MatMul (one pass instead of five over a (Q, 128) tensor).  ONNX
   Runtime's CPU Softplus kernel is slower than the five-op chain (docs/PERFORMANCE.md), so only the
   OpenVINO backend applies it, at load time.  Max difference: about 1e-7 per value.
+* :func:`tanh_by_exp` -- ``Tanh(x)`` as ``1 - 2 / (Exp(2x) + 1)``, which OpenVINO's CPU plugin runs
+  about five times faster than its Tanh (the generator's output activation); ONNX Runtime's Tanh is
+  the faster there, so only the OpenVINO backend applies it, at load time.  About 2e-7 per value.
 * :func:`split_corner_sums` -- the decoder's barycentric interpolations and the pose encoder's
   3-nearest-neighbour feature propagations (gather the 3Q corners, reshape, multiply, ReduceSum over
   the middle axis) as three gathers and a weighted sum; same values up to the order of the sum.
@@ -360,6 +363,41 @@ def fuse_softplus(model) -> tuple[object, int]:
     drop_unused_initializers(model)
     onnx.checker.check_model(model)
     return model, fused
+
+
+def tanh_by_exp(model) -> tuple[object, int]:
+    """Replace every ``Tanh(x)`` by ``1 - 2 / (Exp(2 x) + 1)`` (in place).
+
+    Returns (model, number of replaced nodes).  OpenVINO's CPU Tanh costs ~5.6 ns a value on this
+    AVX2 machine, its Exp chain ~1 ns: the generator's output activation over (8, 3072, 6) values
+    0.82 -> 0.17 ms on one thread (docs/PERFORMANCE.md, round 20).  ONNX Runtime's Tanh is faster
+    than the chain, so only the OpenVINO backend applies it, at load time.  Exact at the ends
+    (``Exp`` overflows to inf: 1; underflows to 0: -1); about 2e-7 off ``tanh`` near 0.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    nodes, k = [], 0
+    for n in g.node:
+        if n.op_type != "Tanh":
+            nodes.append(n)
+            continue
+        p = f"tanh_exp{k}"
+        x, y = n.input[0], n.output[0]
+        nodes += [helper.make_node("Mul", [x, "tanh_exp_two"], [f"{p}_2x"], name=f"{p}_mul"),
+                  helper.make_node("Exp", [f"{p}_2x"], [f"{p}_e"], name=f"{p}_exp"),
+                  helper.make_node("Add", [f"{p}_e", "tanh_exp_one"], [f"{p}_e1"], name=f"{p}_add"),
+                  helper.make_node("Div", ["tanh_exp_two", f"{p}_e1"], [f"{p}_q"], name=f"{p}_div"),
+                  helper.make_node("Sub", ["tanh_exp_one", f"{p}_q"], [y], name=f"{p}_sub")]
+        k += 1
+    if k:
+        del g.node[:]
+        g.node.extend(nodes)
+        g.initializer.extend([numpy_helper.from_array(np.array(2.0, np.float32), "tanh_exp_two"),
+                              numpy_helper.from_array(np.array(1.0, np.float32), "tanh_exp_one")])
+        onnx.checker.check_model(model)
+    return model, k
 
 
 # ------------------------------------------------------------------------------------ generator

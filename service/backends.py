@@ -220,7 +220,9 @@ class OpenVinoBackend(Backend):
       graph set is ONNX Runtime's contrib ops and is not used here).
     * the softplus chains of the exported decoder are fused into ``Softplus`` nodes before
       compiling (:func:`drape.graph_rewrite.fuse_softplus`, when ``onnx`` is installed: the
-      ``openvino`` extra brings it), which OpenVINO fuses into the MatMuls;
+      ``openvino`` extra brings it), which OpenVINO fuses into the MatMuls, and every ``Tanh`` (the
+      generator's output) becomes ``1 - 2 / (exp(2x) + 1)`` (:func:`drape.graph_rewrite.tanh_by_exp`),
+      which OpenVINO runs ~5x faster than its own Tanh (about 2e-7 per value);
     * compiled per set of static input shapes and cached: OpenVINO's CPU plugin cannot compile the
       generator with a dynamic batch ("Can't create dummy inputs if argument shapes ranks are not
       equal"), and static shapes compile to faster kernels; a stream reuses one shape, so only the
@@ -257,29 +259,31 @@ class OpenVinoBackend(Backend):
         self.bf16_mlp = bool(bf16_mlp)
         self.hints: dict[str, str] = {}
         self.fused: dict[str, int] = {}
+        self.tanh: dict[str, int] = {}  # Tanh nodes run as the Exp chain, per graph
 
     def _read(self, model, bf16_mlp: bool = False):
         data = bytes(model) if isinstance(model, (bytes, bytearray, memoryview)) else Path(model).read_bytes()
-        fused = cast = 0
+        fused = cast = tanh = 0
         if self.fuse or bf16_mlp:
             try:
                 import onnx
 
-                from drape.graph_rewrite import bf16_matmuls, fuse_softplus
+                from drape.graph_rewrite import bf16_matmuls, fuse_softplus, tanh_by_exp
             except ImportError:
                 onnx = None
             if onnx is not None:
                 proto = onnx.load_from_string(data)
                 if self.fuse:
                     proto, fused = fuse_softplus(proto)
+                    proto, tanh = tanh_by_exp(proto)
                 if bf16_mlp:
                     proto, cast = bf16_matmuls(proto)
-                if fused or cast:
+                if fused or cast or tanh:
                     data = proto.SerializeToString()
         with tempfile.TemporaryDirectory(prefix="drape-ov-") as d:  # the ONNX frontend reads files
             p = Path(d) / "graph.onnx"
             p.write_bytes(data)
-            return self.core.read_model(str(p)), fused, cast
+            return self.core.read_model(str(p)), (fused, tanh), cast
 
     def load(self, model: bytes | Path, name: str | None = None) -> Session:
         import threading
@@ -288,8 +292,9 @@ class OpenVinoBackend(Backend):
         src = model
         sname = _session_name(src, name)
         keep_f32 = sname in self.f32_graphs
-        model, fused, cast = self._read(src, bf16_mlp=keep_f32 and self.hint == "bf16" and self.bf16_mlp)
+        model, (fused, tanh), cast = self._read(src, bf16_mlp=keep_f32 and self.hint == "bf16" and self.bf16_mlp)
         self.fused[sname] = fused
+        self.tanh[sname] = tanh
         ins = [i.get_any_name() for i in model.inputs]
         outs = [o.get_any_name() for o in model.outputs]
         hint = "f32" if keep_f32 else self.hint
@@ -330,7 +335,7 @@ class OpenVinoBackend(Backend):
         return {"name": self.name, "runtime": f"openvino {self._ov.__version__}", "providers": [f"openvino:{self.device}"],
                 "precision": self.precision, "inference_precision": self.hint,
                 "graph_inference_precision": dict(self.hints), "intra_op_threads": self.threads,
-                "cpu_pinning": self.pin, "softplus_fused": dict(self.fused)}
+                "cpu_pinning": self.pin, "softplus_fused": dict(self.fused), "tanh_by_exp": dict(self.tanh)}
 
 
 def resolve_precision(precision: str, kind: str) -> str:

@@ -480,3 +480,47 @@ def test_matmul_before_gather_equals_the_generator(smoke):
     for x, y in zip(a.run(None, feeds), b.run(None, feeds)):
         np.testing.assert_allclose(y, x, atol=1e-5 * max(1.0, np.abs(x).max()))
     assert matmul_before_gather(new)[1] == 0
+
+
+def test_tanh_by_exp_equals_tanh_at_every_scale():
+    """tanh_by_exp on a one-node graph: the Exp chain against numpy's tanh, from 0 to where Exp
+    overflows (inf -> 1) and underflows (0 -> -1); nothing left to replace the second time."""
+    from onnx import TensorProto, helper
+
+    from drape.graph_rewrite import tanh_by_exp
+
+    g = helper.make_graph([helper.make_node("Tanh", ["x"], ["y"])], "t",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None])])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    new, n = tanh_by_exp(onnx.load_from_string(m.SerializeToString()))
+    assert n == 1 and "Tanh" not in [x.op_type for x in new.graph.node]
+    x = np.concatenate([np.linspace(-12, 12, 20001), [0.0, 1e-8, -1e-8, 44.0, -44.0, 89.0, -89.0, 1e30, -1e30]]
+                       ).astype(np.float32)
+    y = _session(new).run(None, {"x": x})[0]
+    np.testing.assert_allclose(y, np.tanh(x.astype(np.float64)), atol=3e-7, rtol=0)
+    assert np.all(np.abs(y) <= 1.0)
+    assert tanh_by_exp(new)[1] == 0
+
+
+def test_openvino_runs_the_generator_with_tanh_by_exp():
+    """The OpenVINO backend loads the default generator with its output Tanh as the Exp chain (and
+    says so in describe()); its points and normals match ONNX Runtime on the graph as shipped."""
+    pytest.importorskip("openvino")
+    from drape.bundle_format import unit_grid
+    from drape.graph_rewrite import tanh_by_exp
+    from service.backends import create_backend
+
+    src = onnx.load(str(DEFAULT / "generator.onnx"))
+    assert tanh_by_exp(onnx.load(str(DEFAULT / "generator.onnx")))[1] == 1
+    ex = np.load(DEFAULT / "examples.npz")
+    cg = np.load(DEFAULT / "garments.npz")["code_global"]
+    feeds = {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
+             "code_global": cg[:1].astype(np.float32), "grid": unit_grid(3072)}
+    ref = _session(src).run(None, feeds)
+    be = create_backend("openvino", 1, "fp32")
+    s = be.load(DEFAULT / "generator.onnx", "generator")
+    assert be.describe()["tanh_by_exp"] == {"generator": 1}
+    out = s.run(feeds)
+    np.testing.assert_allclose(out["points"], ref[0], atol=2e-5)
+    np.testing.assert_allclose(out["normals"], ref[1], atol=2e-4)
