@@ -1151,7 +1151,11 @@ def matmul_before_gather(model):
     rounding.  Only inputs that a single MatMul with constant weights reads are changed, and only
     when at least one was gathered from a table with fewer rows and is no narrower than the layer
     (a table multiplied first is gathered at the layer's width).  OpenVINO, one thread, interleaved:
-    the default pose encoder 9.18 -> 7.81 ms (7 layers), the generator 17.52 -> 17.19 (3).
+    the default pose encoder 9.18 -> 7.81 ms (7 layers), the generator 17.52 -> 17.19 (3).  A
+    ``MatMul(Concat(..))`` of gathered rows none of which qualifies (the first grouping: relative
+    positions and the 6 input channels) is still split into one product per input, on the gathered rows, so
+    the Concat is not written: the half-width pose encoder 4.89 -> 4.64 ms (docs/PERFORMANCE.md,
+    round 20).
     """
     from onnx import helper, numpy_helper
 
@@ -1182,9 +1186,12 @@ def matmul_before_gather(model):
             continue
         # a table multiplied first is gathered at the layer's width: only where that is no wider than
         # its own (the 6 input channels of a first grouping would be gathered as 32: slower)
-        parts = [part if part is not None and W.shape[1] <= w else None
-                 for part, w in zip((_gathered_part(x, prod, consts, shapes) for x in inputs), widths)]
-        if not any(parts):
+        gathered = [_gathered_part(x, prod, consts, shapes) for x in inputs]
+        parts = [part if part is not None and W.shape[1] <= w else None for part, w in zip(gathered, widths)]
+        # with no table multiplied first (the first grouping: its 6 channels would be gathered as 32) a
+        # Concat of gathered rows still becomes one product per input, on the gathered rows: the Concat,
+        # a reference kernel on OpenVINO (~0.5 ms for the first grouping's 16,384 x 9 rows), is not written
+        if not any(parts) and not (cat.op_type == "Concat" and any(gathered)):
             continue
         p = f"{mm.name}_mbg"
         nodes, terms, row = [], [], 0
