@@ -394,8 +394,9 @@ def tanh_by_exp(model) -> tuple[object, int]:
     if k:
         del g.node[:]
         g.node.extend(nodes)
-        g.initializer.extend([numpy_helper.from_array(np.array(2.0, np.float32), "tanh_exp_two"),
-                              numpy_helper.from_array(np.array(1.0, np.float32), "tanh_exp_one")])
+        have = {i.name for i in g.initializer}
+        g.initializer.extend([numpy_helper.from_array(np.array(v, np.float32), name)
+                              for name, v in (("tanh_exp_two", 2.0), ("tanh_exp_one", 1.0)) if name not in have])
         onnx.checker.check_model(model)
     return model, k
 
@@ -1153,9 +1154,9 @@ def matmul_before_gather(model):
     (a table multiplied first is gathered at the layer's width).  OpenVINO, one thread, interleaved:
     the default pose encoder 9.18 -> 7.81 ms (7 layers), the generator 17.52 -> 17.19 (3).  A
     ``MatMul(Concat(..))`` of gathered rows none of which qualifies (the first grouping: relative
-    positions and the 6 input channels) is still split into one product per input, on the gathered rows, so
-    the Concat is not written: the half-width pose encoder 4.89 -> 4.64 ms (docs/PERFORMANCE.md,
-    round 20).
+    positions and the 6 input channels) is still split into one product per input, on the gathered
+    rows, so the Concat is not written: the half-width pose encoder 4.89 -> 4.64 ms
+    (docs/PERFORMANCE.md, round 20).
     """
     from onnx import helper, numpy_helper
 
