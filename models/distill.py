@@ -483,22 +483,22 @@ def run(args: argparse.Namespace) -> int:
         opt.load_state_dict(st["optimizer"])
     (out / "config.json").write_text(json.dumps(
         {"config": to_dict(scfg), "variant": teacher.variant, "garments": [g.to_json() for g in garments]}, indent=1))
+    info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]),
+            "part": "pose_encoder" if pose else "generator"}
     if pose:
-        info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]), "part": "pose_encoder",
-                "pose_hidden": args.pose_hidden,
-                "teacher_pose": {"sa_mlps": [list(m) for m in cfg.model.pose.sa_mlps],
-                                 "fp_mlps": [list(m) for m in cfg.model.pose.fp_mlps]},
-                "pose": {"sa_mlps": [list(m) for m in sa_mlps], "fp_mlps": [list(m) for m in fp_mlps]},
-                "steps": args.steps, "batch": args.batch, "lr": args.lr,
-                "teacher_pose_parameters": count_parameters(teacher.pose_encoder),
-                "student_pose_parameters": count_parameters(pair.student)}
+        info.update({"pose_hidden": args.pose_hidden,
+                     "teacher_pose": {"sa_mlps": [list(m) for m in cfg.model.pose.sa_mlps],
+                                      "fp_mlps": [list(m) for m in cfg.model.pose.fp_mlps]},
+                     "pose": {"sa_mlps": [list(m) for m in sa_mlps], "fp_mlps": [list(m) for m in fp_mlps]},
+                     "steps": args.steps, "batch": args.batch, "lr": args.lr,
+                     "teacher_pose_parameters": count_parameters(teacher.pose_encoder),
+                     "student_pose_parameters": count_parameters(pair.student)})
     else:
-        info = {"teacher": str(teacher_dir), "teacher_step": int(ckpt["step"]), "part": "generator",
-                "teacher_widths": list(cfg.model.generator.widths), "widths": list(widths), "steps": args.steps,
-                "batch": args.batch, "lr": args.lr, "w_normal": args.w_normal,
-                "generated": {g["name"]: int(len(grids[i]) * K) for i, g in enumerate(ckpt["garments"])},
-                "teacher_generator_parameters": count_parameters(teacher.generator),
-                "student_generator_parameters": count_parameters(pair.student)}
+        info.update({"teacher_widths": list(cfg.model.generator.widths), "widths": list(widths), "steps": args.steps,
+                     "batch": args.batch, "lr": args.lr, "w_normal": args.w_normal,
+                     "generated": {g["name"]: int(len(grids[i]) * K) for i, g in enumerate(ckpt["garments"])},
+                     "teacher_generator_parameters": count_parameters(teacher.generator),
+                     "student_generator_parameters": count_parameters(pair.student)})
     log = open(out / "distill_log.jsonl", "a" if resume else "w")
     def evaluate() -> dict:
         return (pose_heldout_error(pair, test, test_idx) if pose else
@@ -556,8 +556,8 @@ def run(args: argparse.Namespace) -> int:
         t_step = now
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(rel_rms=f"{logs['rel_rms']:.3f}") if pose else \
-                bar.set_postfix(rms_mm=f"{logs['rms_mm']:.2f}", deg=f"{logs['normal_deg']:.1f}")
+            bar.set_postfix({"rel_rms": f"{logs['rel_rms']:.3f}"} if pose else
+                            {"rms_mm": f"{logs['rms_mm']:.2f}", "deg": f"{logs['normal_deg']:.1f}"})
         if step % args.eval_every == 0 or step == args.steps:
             e = evaluate()
             log.write(json.dumps({"kind": "eval", "step": step, **e}) + "\n")
@@ -569,7 +569,7 @@ def run(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     save()
-    what = "pose" if pose else "generator"
-    print(f"drape distill: {step} steps -> {out} ({'pose encoder' if pose else 'generator'} "
+    what = "pose" if pose else "generator"  # the parameter counts' keys in info
+    print(f"drape distill: {step} steps -> {out} ({info['part'].replace('_', ' ')} "
           f"{info[f'teacher_{what}_parameters']} -> {info[f'student_{what}_parameters']} parameters)", flush=True)
     return 0

@@ -283,7 +283,7 @@ class OpenVinoBackend(Backend):
         with tempfile.TemporaryDirectory(prefix="drape-ov-") as d:  # the ONNX frontend reads files
             p = Path(d) / "graph.onnx"
             p.write_bytes(data)
-            return self.core.read_model(str(p)), (fused, tanh), cast
+            return self.core.read_model(str(p)), fused, tanh, cast
 
     def load(self, model: bytes | Path, name: str | None = None) -> Session:
         import threading
@@ -292,7 +292,7 @@ class OpenVinoBackend(Backend):
         src = model
         sname = _session_name(src, name)
         keep_f32 = sname in self.f32_graphs
-        model, (fused, tanh), cast = self._read(src, bf16_mlp=keep_f32 and self.hint == "bf16" and self.bf16_mlp)
+        model, fused, tanh, cast = self._read(src, bf16_mlp=keep_f32 and self.hint == "bf16" and self.bf16_mlp)
         self.fused[sname] = fused
         self.tanh[sname] = tanh
         ins = [i.get_any_name() for i in model.inputs]

@@ -392,6 +392,17 @@ def test_io_binding_path_equals_plain_run():
         np.testing.assert_array_equal(plain.run(feeds)["pose_code"], bound.run(feeds)["pose_code"])
 
 
+def _default_generator_feeds(M: int) -> dict:
+    """The default generator's inputs on the bundle's first example body and first garment, an
+    (M, 2) patch grid."""
+    from drape.bundle_format import unit_grid
+
+    ex = np.load(DEFAULT / "examples.npz")
+    cg = np.load(DEFAULT / "garments.npz")["code_global"]
+    return {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
+            "code_global": cg[:1].astype(np.float32), "grid": unit_grid(M)}
+
+
 def test_bf16_matmuls_cast_only_the_per_patch_mlp():
     """bf16_matmuls on the default generator: the two wide per-patch MLP MatMuls (128 -> 64, 64 -> 32)
     and nothing else run bfloat16; OpenVINO (f32 hint) gives points within a few mm of ONNX Runtime's
@@ -399,7 +410,6 @@ def test_bf16_matmuls_cast_only_the_per_patch_mlp():
     ov = pytest.importorskip("openvino")
     import tempfile
 
-    from drape.bundle_format import unit_grid
     from drape.graph_rewrite import bf16_matmuls
 
     src = onnx.load(str(DEFAULT / "generator.onnx"))
@@ -411,10 +421,7 @@ def test_bf16_matmuls_cast_only_the_per_patch_mlp():
 
     if not cpu_has_bf16():  # the backend applies it only where the CPU has bf16 (AMX / AVX512-BF16)
         pytest.skip("no bf16 on this CPU: the rewrite's structure is checked, its numbers are not")
-    ex = np.load(DEFAULT / "examples.npz")
-    cg = np.load(DEFAULT / "garments.npz")["code_global"]
-    feeds = {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
-             "code_global": cg[:1].astype(np.float32), "grid": unit_grid(1024)}
+    feeds = _default_generator_feeds(1024)
     ref = _session(src).run(None, feeds)[0]
     core = ov.Core()
     with tempfile.TemporaryDirectory() as d:
@@ -507,16 +514,12 @@ def test_openvino_runs_the_generator_with_tanh_by_exp():
     """The OpenVINO backend loads the default generator with its output Tanh as the Exp chain (and
     says so in describe()); its points and normals match ONNX Runtime on the graph as shipped."""
     pytest.importorskip("openvino")
-    from drape.bundle_format import unit_grid
     from drape.graph_rewrite import tanh_by_exp
     from service.backends import create_backend
 
     src = onnx.load(str(DEFAULT / "generator.onnx"))
     assert tanh_by_exp(onnx.load(str(DEFAULT / "generator.onnx")))[1] == 1
-    ex = np.load(DEFAULT / "examples.npz")
-    cg = np.load(DEFAULT / "garments.npz")["code_global"]
-    feeds = {"cano_verts": ex["rest_verts"][:1].astype(np.float32), "posed_verts": ex["vertices"][:1].astype(np.float32),
-             "code_global": cg[:1].astype(np.float32), "grid": unit_grid(3072)}
+    feeds = _default_generator_feeds(3072)
     ref = _session(src).run(None, feeds)
     be = create_backend("openvino", 1, "fp32")
     s = be.load(DEFAULT / "generator.onnx", "generator")
