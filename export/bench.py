@@ -194,36 +194,62 @@ def gemm_peak(threads: int, m: int = 20000, k: int = 128, n: int = 128, repeats:
 
 
 # ------------------------------------------------------------------------------------ FLOPs
+def counted_flops(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int,
+                  plan=None, stages: tuple[str, ...] = STAGES) -> dict[str, float]:
+    """FLOPs of each of ``stages`` as PyTorch runs it in :func:`time_torch` (the same calls on the
+    same rows), counted by ``torch.utils.flop_counter.FlopCounterMode``: every matrix product
+    (Linear layers, batched products), 2 per multiply-add, elementwise work not counted.  The
+    generator's part encoder (a PointNet++ over the leg parts) is counted with its patch decoders:
+    on the default bundle it is most of the generator (0.29 of 0.45 GFLOPs)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    fns = _torch_stage_fns(model, frame, rows, vertices, m_grid, plan)
+    out = {}
+    with torch.inference_mode():
+        for s in STAGES:  # in order: the decoder reads the encoder's code
+            counter = FlopCounterMode(display=False)
+            with counter:
+                fns[s]()
+            if s in stages:
+                out[s] = float(counter.get_total_flops())
+    return out
+
+
+def linear_flops_reference(model, fn) -> float:
+    """2 x rows x in x out of every ``nn.Linear`` that ``fn()`` calls in ``model`` (forward hooks):
+    the reference :func:`counted_flops` is tested against (the models' matrix products are their
+    Linear layers, give or take a 3 x 3 rotation per point)."""
+    import torch
+    from torch import nn
+
+    total = [0.0]
+
+    def hook(m, args, _out):
+        total[0] += 2.0 * args[0].numel() * m.out_features  # rows x in = the input's values
+
+    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Linear)]
+    try:
+        with torch.inference_mode():
+            fn()
+    finally:
+        for h in hs:
+            h.remove()
+    return total[0]
+
+
 def decoder_flops(model, q: int) -> float:
-    """Multiply-adds x 2 of the shape decoder's Linear layers on q points."""
+    """Multiply-adds x 2 of the shape decoder's Linear layers on q points (the closed form of
+    :func:`counted_flops`' decoder stage)."""
     from torch import nn
 
     return 2.0 * q * sum(m.in_features * m.out_features for m in model.decoder.modules() if isinstance(m, nn.Linear))
 
 
-def generator_flops(model, km: int) -> float:
-    """The K patch decoders on km points (the per-point Linear layers; the part encoder is small)."""
-    gen = model.generator
-    if gen is None:
-        return 0.0
-    p = gen.patches[0]
-    per_point = sum(l.in_features * l.out_features for l in p.linears) + p.out.in_features * p.out.out_features
-    return 2.0 * km * per_point
-
-
-def _generator_rows(bundle, engine, g) -> int:
-    """Points the generator graph decodes for ``g``: num_generated on a regular grid; on a sampling
-    plan its rows (padding included) plus the statistics grid's K*S (drape.sampling)."""
-    if not getattr(bundle, "generator_plan", False):
-        return int(g.num_generated)
-    pin, _ = engine.generator_inputs(g)
-    q = pin["query"]
-    return int(q.shape[0] * q.shape[1] + engine.K * len(pin["grid"]))
-
-
 def encoder_flops(model, last_rows: int | None = None) -> float:
     """The pose encoder's shared MLPs on their grouped points (rows of each SA / FP level; the last
-    propagation on ``last_rows`` vertices when given)."""
+    propagation on ``last_rows`` vertices when given): the closed form of :func:`counted_flops`'
+    encoder stage."""
     from torch import nn
 
     enc = model.pose_encoder
@@ -272,46 +298,70 @@ def torch_model(preset: str, bundle, seed: int = 0, motion: bool | None = None):
     return model, cfg
 
 
-def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int, repeats: int,
-               bf16: bool, threads: int, warmup: bool = True, raw: bool = False, plan=None) -> dict:
-    """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast), doing the
-    engine's work: the decoder on the body points ``rows`` it decodes, the pose encoder's last
-    stage at ``vertices`` (None: all; Engine.decoder_rows / encoder_rows), the generator on the
-    regular grid of ``m_grid`` points per patch or, for a bundle on a sampling plan, ``plan``
-    ((FusedGenerator, {grid, query, query_patch}): the plan rows the engine decodes, in eager
-    PyTorch).  ``warmup``: one untimed run first; ``raw``: the samples ({stage: [ms]}) instead of
-    their statistics."""
+def _torch_stage_fns(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int,
+                     plan=None) -> dict:
+    """The engine's work as three PyTorch calls, {stage: fn()}, run in :data:`STAGES` order (the
+    decoder reads the code the encoder's call left): the decoder on the body points ``rows`` it
+    decodes, the pose encoder's last stage at ``vertices`` (None: all; Engine.decoder_rows /
+    encoder_rows), the generator on the regular grid of ``m_grid`` points per patch or, for a bundle
+    on a sampling plan, ``plan`` ((FusedGenerator, {grid, query, query_patch}): the plan rows the
+    engine decodes).  The caller holds ``torch.inference_mode`` (and autocast) around them."""
     import torch
 
     from models.networks import unit_grid
 
-    torch.set_num_threads(threads)
     x = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in frame.items()}
     idx = torch.from_numpy(np.array(rows, np.int64))[None]
     vidx = None if vertices is None else torch.from_numpy(np.asarray(vertices, np.int64))
     vel = x.get("velocity") if model.cfg.motion else None
     grid = unit_grid(m_grid)
+    code = {}
+
+    def encode():
+        if vidx is None:
+            code["pc"] = model.pose_encoder(x["cano_verts"], x["posed_verts"], velocity=vel)
+        else:  # the engine's scatter of the coded rows
+            c = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx, velocity=vel)
+            pc = c.new_zeros(c.shape[0], x["cano_verts"].shape[1], c.shape[2])
+            pc[:, vidx] = c
+            code["pc"] = pc
+
+    def decode():
+        model.decoder.decode(code["pc"], x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
+                             x["code_local"], idx)
+
+    def generate():
+        if plan is not None:
+            fg, pi = plan
+            fg.forward_plan(x["cano_verts"], x["posed_verts"], x["code_global"], pi["grid"], pi["query"],
+                            pi["query_patch"], vel)
+        elif model.generator is not None:
+            model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid, vel)
+
+    return {"pose_encoder": encode, "shape_decoder": decode, "generator": generate}
+
+
+def time_torch(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | None, m_grid: int, repeats: int,
+               bf16: bool, threads: int, warmup: bool = True, raw: bool = False, plan=None) -> dict:
+    """Per-graph and whole-model milliseconds of PyTorch eager (fp32, or bf16 autocast), doing the
+    engine's work (:func:`_torch_stage_fns`: ``rows``, ``vertices``, ``m_grid``, ``plan``).
+    ``warmup``: one untimed run first; ``raw``: the samples ({stage: [ms]}) instead of their
+    statistics."""
+    import torch
+
+    torch.set_num_threads(threads)
+    fns = _torch_stage_fns(model, frame, rows, vertices, m_grid, plan)
+    enc, dec, gen = (fns[s] for s in STAGES)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     res = {s: [] for s in (*STAGES, "model")}
     for r in range(0 if warmup else 1, repeats + 1):
         with torch.inference_mode(), ctx():
             t0 = time.perf_counter()
-            if vidx is None:
-                pc = model.pose_encoder(x["cano_verts"], x["posed_verts"], velocity=vel)
-            else:  # the engine's scatter of the coded rows
-                code = model.pose_encoder(x["cano_verts"], x["posed_verts"], vidx, velocity=vel)
-                pc = code.new_zeros(code.shape[0], x["cano_verts"].shape[1], code.shape[2])
-                pc[:, vidx] = code
+            enc()
             t1 = time.perf_counter()
-            model.decoder.decode(pc, x["cano_verts"], x["posed_verts"], x["vtransf"], x["code_global"],
-                                 x["code_local"], idx)
+            dec()
             t2 = time.perf_counter()
-            if plan is not None:
-                fg, pi = plan
-                fg.forward_plan(x["cano_verts"], x["posed_verts"], x["code_global"], pi["grid"], pi["query"],
-                                pi["query_patch"], vel)
-            elif model.generator is not None:
-                model.generator(x["cano_verts"], x["posed_verts"], x["code_global"], grid, vel)
+            gen()
             t3 = time.perf_counter()
         if r:  # the first run warms up
             for s, dt in zip((*STAGES, "model"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
@@ -473,10 +523,6 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     rows, vrows = engines["ort_fp32"].decoder_rows(served), engines["ort_fp32"].encoder_rows
     out["decoded_points"] = int(len(rows))
     out["encoded_vertices"] = int(bundle.template.num_verts if vrows is None else len(vrows))
-    fl = {"pose_encoder": encoder_flops(tm, out["encoded_vertices"]), "shape_decoder": decoder_flops(tm, len(rows)),
-          "generator": generator_flops(tm, _generator_rows(bundle, engines["ort_fp32"], g))}
-    fl["model"] = sum(fl.values())
-    out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
     m_grid = g.num_generated // max(1, engines["ort_fp32"].K)
     plan = None
     if getattr(bundle, "generator_plan", False) and tm.generator is not None:
@@ -486,6 +532,11 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
 
         pin, _keep = engines["ort_fp32"].generator_inputs(g)
         plan = (FusedGenerator(tm.generator).eval(), {k: torch.from_numpy(np.array(v)) for k, v in pin.items()})
+    # the roofline's FLOPs: what PyTorch's calls below multiply (the generator's part encoder too)
+    fl = counted_flops(tm, x, rows, vrows, m_grid, plan)
+    fl["model"] = sum(fl.values())
+    fl_v = fl
+    out["gflops"] = {k: round(v / 1e9, 3) for k, v in fl.items()}
     for name, e in engines.items():
         log(f"{label}: {name}: compiling")
         clouds(e, frames[:1], g)  # compile / warm every shape first
@@ -506,7 +557,7 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
         out["vertex_decode"] = {"rule": {"spread_m": e.vertex_rule.spread, "normal_cos": e.vertex_rule.normal_cos},
                                 "decoded_vertices": int(n_verts), "exact_points": int(n_exact),
                                 "points": int(len(rows)), "decoder_rows": int(n_verts + n_exact)}
-        fl_v = dict(fl, shape_decoder=decoder_flops(tm, len(vrows_torch)))
+        fl_v = dict(fl, **counted_flops(tm, x, vrows_torch, vrows, m_grid, plan, stages=("shape_decoder",)))
         fl_v["model"] = sum(v for k, v in fl_v.items() if k != "model")
         out["gflops_vertex"] = {k: round(v / 1e9, 3) for k, v in fl_v.items()}
     # the paths take turns, one timed frame each per round (the order rotating from round to round):
@@ -567,7 +618,9 @@ def model_level(bundle, label: str, threads: int, repeats: int, frames: list, ac
     out["per_graph_ms"] = {name: {s: r[s]["median"] for s in (*STAGES, "model") if s in r} for name, r in per.items()}
     out["spread_ms"] = {name: {s: r[s]["iqr"] for s in (*STAGES, "model") if s in r} for name, r in per.items()}
     out["frame_stages_ms"] = {name: {k: v["median"] for k, v in r.items()} for name, r in per.items() if "frame" in r}
-    out["achieved_gflops"] = {name: {s: round(fl[s] / (r[s]["median"] / 1e3) / 1e9, 1) for s in (*STAGES, "model")
+    # each path against its own work: the vertex paths decode the vertex rows (fl_v), not every point
+    out["achieved_gflops"] = {name: {s: round((fl_v if name.endswith("_vertex") else fl)[s]
+                                              / (r[s]["median"] / 1e3) / 1e9, 1) for s in (*STAGES, "model")
                                      if s in r and r[s]["median"] > 0} for name, r in per.items()}
     # the same work on both sides: every served point decoded, or (vertex) the vertex path's rows
     exact = [n for n in per if not n.startswith("torch") and not n.endswith("_vertex")]

@@ -66,7 +66,8 @@ def main(argv=None) -> int:
                       "surface_thread": e.describe()["surface_thread"], "restore_mode": a.restore_mode,
                       "frames": len(t), "median_ms": round(float(np.median(t)), 2),
                       "q1_ms": round(float(np.percentile(t, 25)), 2), "min_ms": round(float(t.min()), 2),
-                      "stages_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()}}))
+                      "stages_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
+                      "frames_with": {k: len(v) for k, v in stages.items() if len(v) < len(t)}}))
     return 0
 
 

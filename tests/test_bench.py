@@ -80,3 +80,44 @@ def test_the_answers_restore_counts_once_wherever_the_engine_placed_it():
     assert median(r["restore_answer"] for r in rows) == 0.75
     assert "restore_answer" in MERGE_SELECT and not {"restore_overlap", "restore_direct"} & set(MERGE_SELECT)
     assert frames[0] == {"total": 30.0, "restore_overlap": 1.2}  # the frame's own timings are left as they are
+
+
+def test_the_roofline_counts_every_product_pytorch_runs(tmp_path):
+    """``counted_flops`` (PyTorch's FlopCounterMode over the bench's own calls) against two references:
+    forward hooks on every Linear layer, and the closed forms of the encoder and decoder.  The
+    generator's count includes its part encoder, which the patch decoders' closed form left out."""
+    import numpy as np
+    from torch import nn
+
+    from export.bench import (STAGES, _torch_stage_fns, counted_flops, decoder_flops, encoder_flops,
+                              engine_frame_inputs, linear_flops_reference, make_engine, torch_model, walk_frames)
+    from export.rewrite import rewrite_bundle
+    from service.bundle import Bundle
+    from service.inference import PreparedFrame
+
+    path = make_smoke_bundle(tmp_path / "b", exporter="dynamo")
+    rewrite_bundle(path, log=lambda m: None)
+    b = Bundle.load(path)
+    e = make_engine(b, "cpu", "fp32", 1)
+    g = e.garment(0)
+    frame = walk_frames(b, 4)[0].astype(np.float32)
+    served = e.served(e.validate_frame(PreparedFrame(frame.copy(), g, num_points=-1)))
+    tm, _ = torch_model("smoke", b)
+    x = engine_frame_inputs(e, frame, g)
+    rows, vrows = e.decoder_rows(served), e.encoder_rows
+    m_grid = g.num_generated // e.K
+    fl = counted_flops(tm, x, rows, vrows, m_grid)
+    fns = _torch_stage_fns(tm, x, rows, vrows, m_grid)
+    for s in STAGES:
+        assert fl[s] == pytest.approx(linear_flops_reference(tm, fns[s]), rel=1e-3), s
+    n_enc = len(vrows) if vrows is not None else b.template.num_verts
+    assert fl["pose_encoder"] == pytest.approx(encoder_flops(tm, n_enc), rel=1e-6)
+    assert fl["shape_decoder"] == pytest.approx(decoder_flops(tm, len(rows)), rel=1e-6)
+    gen = tm.generator
+    patches = 2.0 * g.num_generated * sum(l.in_features * l.out_features for l in gen.patches[0].modules()
+                                          if isinstance(l, nn.Linear))
+    assert fl["generator"] > patches  # the part encoder is counted too
+    # fewer rows, fewer decoder FLOPs, the rest unchanged
+    half = counted_flops(tm, x, rows[: len(rows) // 2], vrows, m_grid, stages=("shape_decoder",))
+    assert set(half) == {"shape_decoder"}
+    assert half["shape_decoder"] == pytest.approx(decoder_flops(tm, len(rows) // 2), rel=1e-6)
