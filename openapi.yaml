@@ -299,6 +299,12 @@ paths:
                   tensorrt: false
                 ready: true
                 warmup_s: 2.1
+                concurrency:
+                  setting: auto
+                  lane_balance: 0.93
+                  balanced_at: 0.7
+                  concurrent_ms: 18.4
+                  chosen: concurrent
                 settings:
                   max_in_flight: 4
                 service_version: 1.0.0
@@ -2119,6 +2125,13 @@ components:
           - type: number
           - type: 'null'
           title: Warmup S
+        concurrency:
+          additionalProperties: true
+          type: object
+          title: Concurrency
+          description: 'how one inference runs its graphs: DRAPE_CONCURRENT''s setting, and with auto what was chosen
+            (concurrent or sequential) from the measured balance of the two threads (lane_balance) and, below balanced_at,
+            both modes timed (concurrent_ms, sequential_ms)'
         settings:
           additionalProperties: true
           type: object
@@ -2144,6 +2157,7 @@ components:
       - backends_available
       - ready
       - warmup_s
+      - concurrency
       - settings
       - service_version
       title: ModelInfo
@@ -2161,6 +2175,12 @@ components:
           openvino: false
           tensorrt: false
         bundle: models/bundles/default
+        concurrency:
+          balanced_at: 0.7
+          chosen: concurrent
+          concurrent_ms: 18.4
+          lane_balance: 0.93
+          setting: auto
         engine:
           concurrent: true
           coverage: stable

@@ -385,6 +385,7 @@ class Engine:
         self._lane_slack: float | None = None  # EWMA ms: calling thread's work - the generator thread's
         self._lane_vt: float | None = None  # EWMA ms: the vtransf estimate
         self._lane_surf: float | None = None  # EWMA ms: the served set's fixed points (_surface_beside)
+        self._lane_work: tuple[float, float] | None = None  # EWMA ms: each thread's whole work (lane_balance)
         #: where the served set's fixed points are made: "auto" (_surface_beside), "caller" or "pool"
         #: (the latter only where the estimate runs there too)
         self.surface_thread = "auto"
@@ -724,6 +725,30 @@ class Engine:
             return self.vtransf_thread == "pool"
         return self._lane_slack is not None and self._lane_slack > self._lane_vt
 
+    def lane_balance(self) -> float | None:
+        """A concurrent engine's measured balance: the shorter thread's work over the longer one's
+        (EWMAs over the frames run so far; 1: both threads busy the whole frame, near 0: one thread
+        does nearly everything), or None before a frame has measured it.  Side by side, a frame takes
+        about the longer thread's work; one after the other on both threads, the sum over the
+        threads' speed-up ``s``: side by side pays while ``s < 1 + balance`` (service.state.choose_concurrency)."""
+        if self._lane_work is None:
+            return None
+        a, b = self._lane_work
+        return min(a, b) / max(a, b, 1e-9)
+
+    def time_frames(self, frames: int = 8) -> float:
+        """Median wall ms of ``frames`` frames through :meth:`run` (each posed example body of the
+        bundle in turn, else the default body; the first garment, the default selection)."""
+        bodies = [np.asarray(v, np.float32) for v in examples_of(self.data).values()] or [self._canon_default]
+        g = self.garment(0)
+        ts = []
+        for i in range(max(1, int(frames))):
+            f = self.validate_frame(PreparedFrame(bodies[i % len(bodies)].copy(), g))
+            t0 = time.perf_counter()
+            self.run([f])
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return float(np.median(ts))
+
     def _surface_beside(self) -> bool:
         """Whether the served set's fixed points (the posed surface, :meth:`_surface`) run in the
         generator's thread too, after the estimate there: while the measured slack exceeds what both
@@ -736,9 +761,13 @@ class Engine:
         return self._lane_surf is not None and self._lane_slack > self._lane_vt + self._lane_surf
 
     def _observe_lanes(self, caller_ms: float, pool_ms: float, vt_ms: float, surf_ms: float | None = None,
-                       alpha: float = 0.2) -> None:
+                       alpha: float = 0.2, work: tuple[float, float] | None = None) -> None:
         """Fold one frame's work per thread (ms, without the estimate and the served set's surface) into
-        :meth:`_vtransf_beside`'s and :meth:`_surface_beside`'s EWMAs."""
+        :meth:`_vtransf_beside`'s and :meth:`_surface_beside`'s EWMAs; ``work``: (calling thread, pool
+        thread) ms with the estimate and the surface wherever they ran, for :meth:`lane_balance`."""
+        if work is not None:
+            w = self._lane_work
+            self._lane_work = work if w is None else tuple((1 - alpha) * a + alpha * b for a, b in zip(w, work))
         slack = caller_ms - pool_ms
         self._lane_slack = slack if self._lane_slack is None else (1 - alpha) * self._lane_slack + alpha * slack
         self._lane_vt = vt_ms if self._lane_vt is None else (1 - alpha) * self._lane_vt + alpha * vt_ms
@@ -864,9 +893,12 @@ class Engine:
             timings[k] = timings.get(k, 0.0) + v
         if lanes:
             vt_ms = timings.get("vtransf", 0.0)
+            pool_ms = sum(gen_timings.values())
             self._observe_lanes(t_caller * 1e3 - (0.0 if vt_box is not None else vt_ms)
                                 - (0.0 if surf is not None or surf_ms is None else surf_ms),
-                                sum(gen_timings.values()), vt_ms, surf_ms)
+                                pool_ms, vt_ms, surf_ms,
+                                work=(t_caller * 1e3, pool_ms + (vt_ms if vt_box is not None else 0.0)
+                                      + (surf_ms if surf is not None and surf_ms is not None else 0.0)))
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
         if blocks is not None:  # stable mode: the coverage points follow the block (merge_served, extra_last)

@@ -200,6 +200,10 @@ class ModelInfo(BaseModel):
     backends_available: dict[str, bool]
     ready: bool
     warmup_s: float | None
+    concurrency: dict[str, Any] = Field(description=(
+        "how one inference runs its graphs: DRAPE_CONCURRENT's setting, and with auto what was chosen "
+        "(concurrent or sequential) from the measured balance of the two threads (lane_balance) and, "
+        "below balanced_at, both modes timed (concurrent_ms, sequential_ms)"))
     settings: dict[str, Any]
     service_version: str
     model_config = ConfigDict(json_schema_extra={"example": {
@@ -212,7 +216,10 @@ class ModelInfo(BaseModel):
                     "precision": "fp32", "intra_op_threads": 2},
         "engine": {"variant": "hybrid", "precision": "fp32", "graph_set": "fp32", "concurrent": True, "coverage": "stable", "patches": 8},
         "backends_available": {"cpu": True, "openvino": False, "cuda": False, "tensorrt": False},
-        "ready": True, "warmup_s": 2.1, "settings": {"max_in_flight": 4}, "service_version": "1.0.0"}})
+        "ready": True, "warmup_s": 2.1,
+        "concurrency": {"setting": "auto", "lane_balance": 0.93, "balanced_at": 0.7, "concurrent_ms": 18.4,
+                        "chosen": "concurrent"},
+        "settings": {"max_in_flight": 4}, "service_version": "1.0.0"}})
 
 
 class Examples(BaseModel):

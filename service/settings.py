@@ -24,7 +24,10 @@ DRAPE_CONCURRENT            auto                     auto | on | off: within one
                                                      generator beside the vtransf estimate, the pose
                                                      encoder and the shape decoder (whose chunks it
                                                      joins when done), each graph on half the lane's
-                                                     threads; auto: on with 2+ threads
+                                                     threads; auto: on with 2+ threads, then after the
+                                                     warm-up off where its two threads are unbalanced
+                                                     and one graph after the other on all the threads
+                                                     is timed faster (/v1/model: concurrency)
 DRAPE_MAX_IN_FLIGHT         4                        requests admitted at once per process (running +
                                                      waiting for a lane); more get 503 + Retry-After
 DRAPE_RETRY_AFTER_S         1                        the Retry-After value of those 503s (seconds)
@@ -221,8 +224,13 @@ class Settings(BaseSettings):
     @property
     def graph_threads(self) -> int:
         """Threads each graph runs on: the lane's, halved when the graphs run side by side."""
+        return self.threads_per_graph(self.concurrent_graphs)
+
+    def threads_per_graph(self, concurrent: bool) -> int:
+        """Threads each graph runs on with its graphs side by side (``concurrent``: half the lane's)
+        or one after the other (all of them)."""
         t = self.intra_op_threads
-        return max(1, t // 2) if self.concurrent_graphs else t
+        return max(1, t // 2) if concurrent else t
 
     def check(self) -> "Settings":
         """Refuse settings that cannot work; returns self.  Raises :class:`SettingsError`."""

@@ -51,6 +51,8 @@ class ServiceState:
         self.draining = False
         self.warmup_s: float | None = None
         self.warmup_error: str | None = None
+        #: how the graphs of one inference run and why (choose_concurrency; DRAPE_CONCURRENT on / off: the setting)
+        self.concurrency: dict = {"setting": settings.concurrent}
         self.started = time.time()
         self._stable_seen = 0
 
@@ -121,24 +123,14 @@ def load(state: ServiceState) -> None:
     """Bundle -> backend -> engine (blocking; the lifespan calls it)."""
     from threadpoolctl import threadpool_limits
 
-    from .backends import create_backend
     from .posing import PoseError, Rig
 
     s = state.settings
     t0 = time.perf_counter()
     threadpool_limits(s.numpy_threads, user_api="blas")  # process-wide from here on
     bundle = Bundle.load(s.bundle)
-    backend = create_backend(s.backend, s.graph_threads, s.precision)
-    m = state.metrics
-
-    def observe(stage, sec):
-        m.observe_stage(stage, sec)
-
-    engine = Engine(bundle, backend, backend.precision, observe=observe, max_generated=s.max_generated,
-                    stable_cache=s.stable_cache, coverage=s.coverage, concurrent=s.concurrent_graphs,
-                    fixed_points=s.fixed_points, kept_reach=s.coverage_reach, vertex_decode=s.vertex_rule)
-    for name, sess in engine.sessions.items():
-        m.session_load.labels(name).set(sess.load_seconds)
+    engine = build_engine(state, bundle, s.concurrent_graphs)
+    backend = engine.backend
     try:
         state.rig, state.rig_error = Rig(bundle.template), ""
     except PoseError as e:
@@ -147,6 +139,68 @@ def load(state: ServiceState) -> None:
     state.bundle, state.engine = bundle, engine
     log.info("bundle loaded", extra={"fields": {"bundle": str(s.bundle), "name": bundle.name,
                                                 "backend": backend.describe(), "seconds": round(time.perf_counter() - t0, 3)}})
+
+
+def build_engine(state: ServiceState, bundle, concurrent: bool) -> Engine:
+    """The engine of ``state``'s settings on ``bundle``: its graphs side by side (``concurrent``, each
+    on half the lane's threads) or one after the other (each on all of them)."""
+    from .backends import create_backend
+
+    s = state.settings
+    backend = create_backend(s.backend, s.threads_per_graph(concurrent), s.precision)
+    m = state.metrics
+
+    def observe(stage, sec):
+        m.observe_stage(stage, sec)
+
+    engine = Engine(bundle, backend, backend.precision, observe=observe, max_generated=s.max_generated,
+                    stable_cache=s.stable_cache, coverage=s.coverage, concurrent=concurrent,
+                    fixed_points=s.fixed_points, kept_reach=s.coverage_reach, vertex_decode=s.vertex_rule)
+    for name, sess in engine.sessions.items():
+        m.session_load.labels(name).set(sess.load_seconds)
+    return engine
+
+
+#: DRAPE_CONCURRENT=auto keeps the graphs side by side without a trial while the measured balance of
+#: the two threads (Engine.lane_balance) is at least this: side by side pays while the graphs'
+#: speed-up on two threads stays under 1 + balance, and it is 1.3-1.7 here per graph (docs/PERFORMANCE.md)
+BALANCED_LANES = 0.7
+#: ... below it, one after the other is timed too, and kept only when faster by this share (noise)
+SEQUENTIAL_MARGIN = 0.05
+#: frames timed per mode for the choice
+CHOICE_FRAMES = 8
+
+
+def choose_concurrency(state: ServiceState, frames: int = CHOICE_FRAMES) -> dict:
+    """DRAPE_CONCURRENT=auto, after the side-by-side engine's warm-up: keep it while its two threads
+    are balanced (:data:`BALANCED_LANES`); otherwise (one graph does most of the work: the paper
+    preset's generator, 0.79x side by side in drape bench) time ``frames`` frames of an engine running
+    its graphs one after the other on all the threads, warmed up like the first, and serve with it
+    when it is faster by :data:`SEQUENTIAL_MARGIN`.  Both give the same answers (tests/
+    test_service_concurrent.py), so a request served meanwhile by the first is the same.  Returns the
+    record ``/v1/info`` shows (``concurrency``), also kept on ``state.concurrency``."""
+    e = state.engine
+    conc_ms = e.time_frames(frames)
+    bal = e.lane_balance()
+    rec = {"setting": "auto", "lane_balance": None if bal is None else round(bal, 3),
+           "balanced_at": BALANCED_LANES, "concurrent_ms": round(conc_ms, 2)}
+    if bal is None or bal >= BALANCED_LANES:
+        rec["chosen"] = "concurrent"
+    else:
+        seq = build_engine(state, state.bundle, concurrent=False)
+        seq.warm_up()
+        seq_ms = seq.time_frames(frames)
+        rec["sequential_ms"] = round(seq_ms, 2)
+        if seq_ms < conc_ms * (1 - SEQUENTIAL_MARGIN):
+            rec["chosen"] = "sequential"
+            # a request running on the first engine keeps it (its pool threads go with it)
+            state._stable_seen = seq.stable.computed
+            state.engine = seq
+        else:
+            rec["chosen"] = "concurrent"
+    state.concurrency = rec
+    log.info("concurrency chosen", extra={"fields": rec})
+    return rec
 
 
 def load_adapter_set(s: Settings, bundle) -> AdapterSet:
@@ -164,7 +218,12 @@ def load_adapter_set(s: Settings, bundle) -> AdapterSet:
 def warm_up(state: ServiceState) -> None:
     """The warm-up inference; failures are kept for /readyz, not raised."""
     try:
-        state.warmup_s = state.engine.warm_up()
+        t0 = time.perf_counter()
+        state.engine.warm_up()
+        s = state.settings
+        if s.concurrent == "auto" and state.engine.concurrent:
+            choose_concurrency(state)
+        state.warmup_s = time.perf_counter() - t0
         state.metrics.ready.set(1)
         log.info("warm-up done", extra={"fields": {"seconds": round(state.warmup_s, 3)}})
     except Exception as e:  # noqa: BLE001 - reported by /readyz

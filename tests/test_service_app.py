@@ -74,6 +74,13 @@ def test_probes_and_info(client, bundle):
     else:
         assert m["backend"]["name"] == "onnxruntime-cpu" and m["backend"]["providers"] == ["CPUExecutionProvider"]
     assert m["name"] == bundle.name and m["ready"] is True and "api_key" not in m["settings"]
+    # DRAPE_CONCURRENT's setting, and with auto on 2+ threads what the warm-up chose (service.state)
+    assert m["concurrency"]["setting"] == m["settings"]["concurrent"]
+    if "chosen" in m["concurrency"]:
+        assert m["concurrency"]["chosen"] == ("concurrent" if m["engine"]["concurrent"] else "sequential")
+    else:  # chosen after every warm-up of auto on 2+ threads
+        assert not (m["settings"]["concurrent"] == "auto" and m["settings"]["intra_op_threads"] >= 2
+                    and m["warmup_s"] is not None), m["concurrency"]
     assert set(m["engine"]["graphs"]) == set(bundle.graphs)
     from threadpoolctl import threadpool_info
 

@@ -266,3 +266,78 @@ def test_engine_ab_script_reports_the_frame_and_where_its_work_ran(placement):
     assert r["surface_thread"] == placement[1] and r["restore_mode"] == placement[-1]
     assert ("restore_direct" in r["stages_ms"]) == (placement[-1] == "end")
     assert r["vtransf_thread"] in (("pool",) if "--vtransf-thread" in placement else ("auto: pool", "auto: caller"))
+
+
+def test_lane_balance_is_measured_by_the_concurrent_frames(fake_bundle_dir):  # noqa: F811
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine
+
+    b = Bundle.load(fake_bundle_dir)
+    con = Engine(b, create_backend("cpu", 1), concurrent=True)
+    assert con.lane_balance() is None  # nothing measured yet
+    assert con.time_frames(3) > 0
+    bal = con.lane_balance()
+    assert bal is not None and 0 < bal <= 1
+    con._pool.shutdown()
+
+
+def _auto_state(bundle, monkeypatch, balance: float, ms: dict):
+    """A ServiceState on 2 threads, DRAPE_CONCURRENT=auto, loaded; its engines' measured balance and
+    frame times as given (ms: {True: side by side, False: one after the other})."""
+    from service import state as S
+    from service.inference import Engine
+    from service.settings import Settings
+
+    st = S.ServiceState(Settings(bundle=bundle, threads=2, backend="cpu", precision="fp32", concurrent="auto"))
+    S.load(st)
+    monkeypatch.setattr(Engine, "lane_balance", lambda self: balance)
+    monkeypatch.setattr(Engine, "time_frames", lambda self, frames=8: ms[self.concurrent])
+    return S, st
+
+
+def test_auto_keeps_balanced_graphs_side_by_side_without_a_trial(fake_bundle_dir, monkeypatch):  # noqa: F811
+    S, st = _auto_state(fake_bundle_dir, monkeypatch, 0.9, {True: 30.0, False: 10.0})
+    built = []
+    monkeypatch.setattr(S, "build_engine", lambda *a, **k: built.append(a))
+    first = st.engine
+    S.warm_up(st)
+    assert st.warmup_error is None and st.ready
+    assert st.engine is first and first.concurrent and not built  # no second engine was made
+    assert st.concurrency == {"setting": "auto", "lane_balance": 0.9, "balanced_at": S.BALANCED_LANES,
+                              "concurrent_ms": 30.0, "chosen": "concurrent"}
+
+
+@pytest.mark.parametrize("seq_ms,chosen", [(10.0, "sequential"), (29.0, "concurrent")])
+def test_auto_times_unbalanced_graphs_both_ways_and_keeps_the_faster(fake_bundle_dir, monkeypatch, seq_ms,  # noqa: F811
+                                                                     chosen):
+    from service.inference import PreparedFrame
+
+    S, st = _auto_state(fake_bundle_dir, monkeypatch, 0.3, {True: 30.0, False: seq_ms})
+    first = st.engine
+    S.warm_up(st)
+    assert st.warmup_error is None and st.ready and st.engine.ready.is_set()
+    rec = st.concurrency
+    assert (rec["chosen"], rec["lane_balance"], rec["concurrent_ms"], rec["sequential_ms"]) == (chosen, 0.3, 30.0, seq_ms)
+    e = st.engine
+    if chosen == "sequential":  # within the margin (29 against 30) the first engine stays
+        assert e is not first and not e.concurrent and e.backend.threads == 2 and first.backend.threads == 1
+        v = st.bundle.examples["vertices"][0].astype(np.float32)
+        a = first.run([first.validate_frame(PreparedFrame(v.copy(), first.garment(0)))])[0]
+        b = e.run([e.validate_frame(PreparedFrame(v.copy(), e.garment(0)))])[0]
+        np.testing.assert_allclose(b.points, a.points, atol=1e-6)
+        np.testing.assert_array_equal(b.labels, a.labels)
+    else:
+        assert e is first and e.concurrent
+
+
+@pytest.mark.parametrize("setting", ["on", "off"])
+def test_a_pinned_concurrency_setting_is_not_second_guessed(fake_bundle_dir, monkeypatch, setting):  # noqa: F811
+    from service import state as S
+    from service.settings import Settings
+
+    st = S.ServiceState(Settings(bundle=fake_bundle_dir, threads=2, backend="cpu", precision="fp32", concurrent=setting))
+    S.load(st)
+    monkeypatch.setattr(S, "choose_concurrency", lambda *a: pytest.fail("a pinned setting is not timed"))
+    S.warm_up(st)
+    assert st.engine.concurrent == (setting == "on") and st.concurrency == {"setting": setting}

@@ -62,7 +62,8 @@ async def model(state: ServiceState = Depends(get_state)):
             "opset": b.opset, "onnxruntime_version_exported": m.get("onnxruntime_version"),
             "training": b.training, "parity": b.parity, "variants": b.variant_info,
             "backend": eng.backend.describe(), "engine": eng.describe(), "backends_available": available(),
-            "ready": state.ready, "warmup_s": state.warmup_s, "settings": settings.public(),
+            "ready": state.ready, "warmup_s": state.warmup_s, "concurrency": state.concurrency,
+            "settings": settings.public(),
             "service_version": API_VERSION}
 
 
