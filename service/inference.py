@@ -358,6 +358,7 @@ class Engine:
         self._vt_fit = (vtransf_rows(self.tpl, self._vt_rows)
                         if self._vt_rows is not None and self.tpl.has_skinning else None)
         self.stable = StableSelector(stable_cache)
+        self._merged_counts: dict = {}  # (garment key, num_generated) -> merged points (merged_count)
         self._canon_default = self.tpl.verts.astype(np.float32)
         self._canon_default.setflags(write=False)  # every frame's graphs read it (a view, run)
         self._eye = np.broadcast_to(np.eye(3, dtype=np.float32), (self.V, 3, 3))
@@ -530,7 +531,15 @@ class Engine:
 
     # -------------------------------------------------------------- counts
     def merged_count(self, g: Garment) -> int:
-        return merged_count(g.cut_map, g.num_generated, self.variant)
+        """The points a frame of ``g`` merges (:func:`drape.merge.merged_count`, a sum over the cut
+        map: ~45 us, on every request's validation), kept per garment (at most 256 kept)."""
+        key = (g.key, int(g.num_generated))
+        n = self._merged_counts.get(key)
+        if n is None:
+            n = merged_count(g.cut_map, g.num_generated, self.variant)
+            if len(self._merged_counts) < 256:
+                self._merged_counts[key] = n
+        return n
 
     def check_num_points(self, n, g: Garment) -> int | None:
         """Validate a request's num_points (-1: default) -> int | None.  ApiError if out of range."""

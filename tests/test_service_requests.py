@@ -121,3 +121,24 @@ def test_transports_agree_on_defaults(fake_bundle_dir):  # noqa: F811
             assert r.json()["parameters"]["num_points"] == rest["num_points"] == rest["merged_points"]
         r = c.post("/v1/clothe?num_points=all", content=v.tobytes(), headers={"content-type": fm.OCTET})
         assert r.headers["x-drape-points"] == str(rest["merged_points"])
+
+
+def test_the_merged_count_is_kept_per_garment_and_bounded(fake_bundle_dir):  # noqa: F811
+    """Every request's validation asks for its garment's merged count (num_points' range): kept per
+    garment, the same as counting the cut map, and at most 256 kept (code garments are unbounded)."""
+    import dataclasses
+
+    from drape.merge import merged_count
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine
+
+    e = Engine(Bundle.load(fake_bundle_dir), create_backend("cpu", 1))
+    for i in range(len(e.names)):
+        g = e.garment(i)
+        want = merged_count(g.cut_map, g.num_generated, e.variant)
+        assert e.merged_count(g) == want == e.merged_count(g)
+    g = e.garment(0)
+    for i in range(300):
+        assert e.merged_count(dataclasses.replace(g, key=("test", i))) == e.merged_count(g)
+    assert len(e._merged_counts) == 256
