@@ -194,9 +194,31 @@ class _FixedSplit:
 
 
 class _Generated(threading.Event):
-    """Set by the generator's thread once its points exist: ``points`` = (points, normals) per frame."""
+    """Set by the generator's thread once its points exist: ``points`` = (points, normals) per frame.
+
+    With ``world`` (the frames' :class:`drape.normalise.Frame` s, restore mode "auto"), the answer's
+    restore is shared (:meth:`Engine._restore_generated`): whichever thread gets there first
+    :meth:`claim` s it.  The generator's thread, through first, allocates each frame's answer buffer,
+    publishes it (``blocks``: (points, normals, labels, Q) per frame, then ``blocks_ready``) and
+    writes its own rows (generated, then coverage points) while the calling thread writes the body's
+    first Q rows; the calling thread, through first, restores beside the coverage test as before."""
 
     points: tuple | None = None
+    world: list | None = None
+    blocks: list | None = None
+
+    def __init__(self):
+        super().__init__()
+        self.blocks_ready = threading.Event()
+        self._owner: str | None = None
+        self._lock = threading.Lock()
+
+    def claim(self, who: str) -> bool:
+        """Take the answer's restore for ``who`` ("pool" or "caller"): True for the first to ask."""
+        with self._lock:
+            if self._owner is None:
+                self._owner = who
+            return self._owner == who
 
 
 @dataclass
@@ -396,8 +418,10 @@ class Engine:
         self.decode_chunks = 4
         #: where a concurrent stable-mode frame restores its answer to the world frame:
         #: "beside" the coverage test (the served part, WorldBlock; the coverage points after), at the
-        #: "end" in one pass into the answer's buffer (_world_answer), or "auto": the end when the
-        #: generator's thread is already through once the calling thread gets there, else beside
+        #: "end" in one pass into the answer's buffer (_world_answer), or "auto": whichever thread is
+        #: through first takes it (_Generated.claim): the generator's thread makes the answer's buffer
+        #: and writes its rows while the calling thread writes the body's (_restore_generated), or the
+        #: calling thread restores beside the coverage test
         self.restore_mode = "auto"
         self._served: dict = {}
         #: decode at the mesh vertices and blend where the faces are smooth (drape.vertex_decode): a
@@ -658,10 +682,43 @@ class Engine:
         generator's points are in its ``points``, before the coverage test, or when the call failed
         (``points`` None)."""
         try:
-            return self._generate_points(cano, posed, cg, garments, timings, served, feeds, ready, generated)
+            out = self._generate_points(cano, posed, cg, garments, timings, served, feeds, ready, generated)
+            if generated is not None and generated.world is not None and generated.points is not None \
+                    and generated.claim("pool"):
+                self._restore_generated(generated, out, served, timings)
+            return out
         finally:
             if generated is not None:
                 generated.set()
+                generated.blocks_ready.set()  # nobody waits for buffers that were never made
+
+    def _restore_generated(self, generated: _Generated, out: tuple, served: list, timings: dict) -> None:
+        """The generator's thread, through before the calling thread: each frame's answer buffer
+        (:func:`service.formats.answer_block`, Q body + G generated + E coverage rows), published
+        for the calling thread's body rows, then its own rows restored into it, as
+        :meth:`_world_answer` writes them (the same arithmetic per row)."""
+        t0 = time.perf_counter()
+        gen_pts, gen_nml, extra = out
+        blocks, parts = [], []
+        for i, (s, fr) in enumerate(zip(served, generated.world)):
+            gp, gn = self._served_generated(s, gen_pts[i], gen_nml[i])
+            Q, G = len(s.body_idx), 0 if gp is None else len(gp)
+            E = 0 if extra[i] is None else len(extra[i][0])
+            pts, nml, lab = answer_block(Q + G + E)
+            blocks.append((pts, nml, lab, Q))
+            parts.append((fr, pts, nml, lab, [(gp, gn, LABEL_GENERATED, Q, Q + G)] if G else []))
+            if E:
+                parts[-1][4].append((extra[i][0], extra[i][1], LABEL_DEFORMED, Q + G, Q + G + E))
+        generated.blocks = blocks
+        generated.blocks_ready.set()
+        for fr, pts, nml, lab, rows in parts:
+            for p, n, label, a, z in rows:
+                fr.to_world(p, out=pts[a:z])
+                fr.dirs_to_world(n, out=nml[a:z])
+                lab[a:z] = label
+        dt = time.perf_counter() - t0
+        timings["restore_generated"] = dt * 1e3  # beside the calling thread's work
+        self.observe("restore_generated", dt)
 
     def _generate_points(self, cano, posed, cg, garments, timings, served, feeds, ready,
                          generated: threading.Event | None) -> tuple[list, list, list]:
@@ -813,9 +870,11 @@ class Engine:
         which exist only after the test, still in the normalised frame), the others as
         :class:`drape.merge.Merged` in the normalised frame.  That takes the merge and most of the
         restore (~1 ms) off the end of the frame (docs/PERFORMANCE.md, round 17).  When the generator's
-        thread is through before the calling thread gets there, nothing runs beside that restore, so
-        (``restore_mode`` "auto") the whole answer is written once at the end instead
-        (:meth:`_world_answer`, complete :class:`WorldBlock` s; round 19)."""
+        thread is through first (``restore_mode`` "auto"), it makes each frame's answer buffer and
+        writes its generated and coverage rows there while the calling thread is still decoding, so
+        the calling thread writes only the body's rows at the end (:meth:`_restore_generated`,
+        complete :class:`WorldBlock` s; round 21: 0.64 -> 0.27 ms on the frame's path); "end" writes
+        the whole answer once at the end (:meth:`_world_answer`, round 19)."""
         feeds = self._graph_feeds(posed, cano, garments, vel)
         cg = feeds["code_global"]
         gen_timings: dict = {}
@@ -827,6 +886,8 @@ class Engine:
         job = pose_job = vt_box = None
         generated = (_Generated() if world is not None and self._pool is not None and tail is not None and self.gathers
                      and self._generates else None)
+        if generated is not None and self.restore_mode == "auto":
+            generated.world = world  # the restore goes to whichever thread is through first
         lanes = callable(vt) and self._pool is not None and self._generates  # two threads to balance
         # the served set's fixed points (one set for the whole batch): where they are made
         whole = self.gathers and self.fixed_points == "surface" and (
@@ -884,7 +945,23 @@ class Engine:
         # restore beside, so the answer is written once, into its buffer, at the end (_world_answer)
         direct = generated is not None and job is not None and (
             self.restore_mode == "end" or (self.restore_mode == "auto" and job.done()))
-        if generated is not None and not direct:
+        shared = None  # the answer buffers the generator's thread made and is filling (_restore_generated)
+        if generated is not None and generated.world is not None and job is not None \
+                and not generated.claim("caller"):
+            t0 = time.perf_counter()
+            generated.blocks_ready.wait()
+            if generated.blocks is not None:
+                shared = [self._world_body(b, s, blk, fr)
+                          for b, s, blk, fr in zip(body, served, generated.blocks, world)]
+            job.result()  # its rows are written (or its error raised here)
+            if shared is not None:
+                dt = time.perf_counter() - t0
+                timings["restore_direct"] = dt * 1e3  # the answer's restore on the frame's path
+                self.observe("restore_direct", dt)
+            direct = shared is None and direct
+        elif generated is not None and generated.world is not None:
+            direct = False  # claimed here before the generator's thread was through: beside the coverage test
+        if generated is not None and not direct and shared is None:
             generated.wait()  # the generator's points, while its thread runs the coverage test
             if generated.points is not None:
                 t0 = time.perf_counter()
@@ -910,6 +987,8 @@ class Engine:
                                       + (surf_ms if surf is not None and surf_ms is not None else 0.0)))
         for k, v in gen_timings.items():
             timings[k] = timings.get(k, 0.0) + v
+        if shared is not None:  # the whole answer, written by both threads
+            return shared
         if blocks is not None:  # stable mode: the coverage points follow the block (merge_served, extra_last)
             for b, e in zip(blocks, tail_extra):
                 b.extra = e if e is not None and len(e[0]) else None
@@ -964,6 +1043,28 @@ class Engine:
         return out
 
     @staticmethod
+    def _served_generated(s: ServedSet, gen_pts, gen_nml) -> tuple:
+        """The served rows of one frame's generated points and normals (G, 3), or (None, None)."""
+        if not s.num_generated or gen_pts is None:
+            return None, None
+        if s.gen_rows is None:
+            return gen_pts, gen_nml
+        return tuple(np.take(a, s.gen_rows, axis=0) for a in (gen_pts, gen_nml))
+
+    @staticmethod
+    def _world_body(body: tuple, s: ServedSet, block: tuple, fr: Frame) -> WorldBlock:
+        """The calling thread's part of a restore the generator's thread shares
+        (:meth:`_restore_generated`): the served body points ``body`` (Q, 3) into the first Q rows
+        of ``block`` (points, normals, labels, Q), the rest of which that thread writes."""
+        (bp, bn), (pts, nml, lab, Q) = body, block
+        if len(bp) != Q:
+            raise RuntimeError(f"the shared answer buffer has {Q} body rows, the frame {len(bp)}")
+        fr.to_world(bp, out=pts[:Q])
+        fr.dirs_to_world(bn, out=nml[:Q])
+        lab[:Q] = s.body_labels
+        return WorldBlock(pts, nml, lab, complete=True)
+
+    @staticmethod
     def _world_answer(body: tuple, gen_pts, gen_nml, s: ServedSet, extra, fr: Frame) -> WorldBlock:
         """A frame's whole answer restored to the world frame by ``fr``, written once into its
         :func:`service.formats.answer_block` buffer: the served body points ``body`` (points, normals)
@@ -973,12 +1074,7 @@ class Engine:
         merged copy in between (tested bit for bit)."""
         bp, bn = body
         Q = len(bp)
-        if not s.num_generated or gen_pts is None:
-            gp = gn = None
-        elif s.gen_rows is None:
-            gp, gn = gen_pts, gen_nml
-        else:
-            gp, gn = (np.take(a, s.gen_rows, axis=0) for a in (gen_pts, gen_nml))
+        gp, gn = Engine._served_generated(s, gen_pts, gen_nml)
         G = 0 if gp is None else len(gp)
         E = 0 if extra is None else len(extra[0])
         pts, nml, lab = answer_block(Q + G + E)

@@ -107,14 +107,19 @@ def test_stable_mode_keeps_the_selection_first_and_appends_the_uncovered_points(
             assert st.run([f], coverage=False)[0].coverage_points == 0
 
 
-@pytest.mark.parametrize("mode", ["beside", "end"])
+@pytest.mark.parametrize("mode", ["beside", "end", "auto: pool first", "auto: caller first"])
 def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch, mode):
     """The concurrent engine in the stable mode restores the body and generated points to the world
     frame while the generator's thread runs the coverage test ("beside": Engine._world_blocks; the
     frame's timings carry restore_overlap), or once at the end into the answer's buffer ("end":
-    Engine._world_answer, restore_direct): either way bit for bit the answers of merging, then
-    restoring, alone and in a batch of two garments (the default bundle: a decoder of the points
-    asked for, as served)."""
+    Engine._world_answer, restore_direct), or ("auto") the generator's thread, through first, writes
+    its rows into the answer's buffer while the calling thread writes the body's
+    (Engine._restore_generated: restore_generated and restore_direct), the calling thread, through
+    first, restores beside: every way bit for bit the answers of merging, then restoring, alone and
+    in a batch of two garments (the default bundle: a decoder of the points asked for, as served)."""
+    import threading
+    import time
+
     from pathlib import Path
 
     from service.backends import create_backend
@@ -123,8 +128,19 @@ def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch,
 
     b = Bundle.load(Path(__file__).resolve().parents[1] / "models" / "bundles" / "default")
     eng = Engine(b, create_backend("cpu", 1), coverage="stable", concurrent=True)
-    eng.restore_mode = mode
-    stage = {"beside": "restore_overlap", "end": "restore_direct"}[mode]
+    eng.restore_mode = mode.split(":")[0]
+    stage = {"beside": "restore_overlap", "end": "restore_direct", "auto: pool first": "restore_direct",
+             "auto: caller first": "restore_overlap"}[mode]
+    if mode.startswith("auto"):  # a slow graph on one side decides which thread is through first
+        slow = "shape_decoder" if mode == "auto: pool first" else "generator"
+        sess = eng.sessions[slow]
+        run = sess.run
+
+        def slowed(feeds, _run=run):
+            if slow == "generator" or threading.current_thread() is threading.main_thread():
+                time.sleep(0.3)
+            return _run(feeds)
+        sess.run = slowed
     vs = [b.examples["vertices"][i].astype(np.float32) for i in range(2)]
 
     def frames():
@@ -134,6 +150,7 @@ def test_concurrent_stable_engine_restores_beside_the_coverage_test(monkeypatch,
     alone = [eng.run([f])[0] for f in frames()]
     assert all(stage in o.timings_ms for o in batch + alone)
     assert not any(s in o.timings_ms for o in batch + alone for s in ("restore_overlap", "restore_direct") if s != stage)
+    assert all(("restore_generated" in o.timings_ms) == (mode == "auto: pool first") for o in batch + alone)
     plain = Engine._forward
     monkeypatch.setattr(Engine, "_forward", lambda self, *a, **kw: plain(self, *a, **{**kw, "world": None}))
     ref = [eng.run([f])[0] for f in frames()]
