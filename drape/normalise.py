@@ -55,42 +55,6 @@ def add_rows(x: np.ndarray, v: np.ndarray) -> np.ndarray:
     return x
 
 
-#: rows :func:`rotate_rows` turns in one block-diagonal product
-ROTATE_BLOCK = 4
-
-
-def rotate_rows(x: np.ndarray, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``x @ m`` for (N, 3) float32 rows and a (3, 3) matrix, into ``out`` (float32, x's shape) or a
-    new array.
-
-    A product of inner size 3 is a poor shape for the BLAS (OpenBLAS here: 0.27-0.30 ms for the
-    answer's 47,911 points).  Taken :data:`ROTATE_BLOCK` rows at a time, the same rows are an
-    (N/4, 12) @ (12, 12) product with ``m`` four times on the diagonal: 0.15 ms.  The other nine
-    products of each output are exact zeros, so each value is the same three products summed, to
-    the rounding of the BLAS's order (:func:`rotate_rows_reference`).  The last N mod 4 rows, and
-    anything not C-contiguous (N, 3), go the plain way."""
-    x = np.asarray(x, np.float32)
-    m = np.asarray(m, np.float32)
-    if out is None:
-        out = np.empty(x.shape, np.float32)
-    k = ROTATE_BLOCK
-    n = len(x) - len(x) % k if x.ndim == 2 and x.shape[1] == 3 else 0
-    if n < 16 * k or not (x.flags.c_contiguous and out.flags.c_contiguous):
-        return np.matmul(x, m, out=out)
-    block = np.zeros((3 * k, 3 * k), np.float32)
-    for i in range(k):
-        block[3 * i:3 * i + 3, 3 * i:3 * i + 3] = m
-    np.matmul(x[:n].reshape(-1, 3 * k), block, out=out[:n].reshape(-1, 3 * k))
-    if n < len(x):
-        np.matmul(x[n:], m, out=out[n:])
-    return out
-
-
-def rotate_rows_reference(x: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """:func:`rotate_rows` as one float64 product (the tests' reference)."""
-    return (np.asarray(x, np.float64) @ np.asarray(m, np.float64)).astype(np.float32)
-
-
 @dataclass(frozen=True)
 class Frame:
     """A rigid normalising transform: world = rotation @ local + root.
@@ -111,7 +75,7 @@ class Frame:
         hi = self.root.astype(np.float32)
         lo = (self.root - hi).astype(np.float32)  # the root's float64 remainder: exact far away too
         y = add_rows(add_rows(np.array(x, np.float32), -hi), -lo)
-        return rotate_rows(y, self.rotation)
+        return np.matmul(y, self.rotation.astype(np.float32))
 
     def to_local_reference(self, x: np.ndarray) -> np.ndarray:
         """:meth:`to_local` in float64, as training normalised before (the tests' reference)."""
@@ -126,7 +90,7 @@ class Frame:
         """(..., 3) normalised points -> (..., 3) float32 world points (float32 arithmetic: the answer's
         ~48k points are float32 anyway; ~1e-7 relative, a quarter of the float64 version's time).
         ``out``: a float32 array of ``x``'s shape to write them into (the service's answer buffer)."""
-        x = rotate_rows(x, self.rotation.T, out=out)
+        x = np.matmul(np.asarray(x, np.float32), self.rotation.T.astype(np.float32), out=out)
         add_rows(x, self.root.astype(np.float32))
         return x
 
@@ -136,7 +100,7 @@ class Frame:
 
     def dirs_to_world(self, n: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(..., 3) normalised directions -> world (float32, as :meth:`to_world`; ``out`` as there)."""
-        return rotate_rows(n, self.rotation.T, out=out)
+        return np.matmul(np.asarray(n, np.float32), self.rotation.T.astype(np.float32), out=out)
 
     def frames_to_local(self, vtransf: np.ndarray) -> np.ndarray:
         """(V, 3, 3) world local->global rotations -> rotations in the normalised frame."""

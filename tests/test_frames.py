@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 
 from drape.frames import (bone_rotations, bone_rotations_reference, estimate_vtransf, kabsch, one_ring_vtransf,
                           polar_rotation, polar_rotation_newton, polar_rotation_newton_reference, rotation_angle_deg,
@@ -236,26 +235,3 @@ def test_float32_normalisation_matches_its_float64_twin(anny_template):
     strided[...] = x
     np.testing.assert_allclose(add_rows(strided, v), want, atol=1e-6)
     assert add_rows(np.zeros((0, 3), np.float32), v).shape == (0, 3)
-
-
-@pytest.mark.parametrize("n", [0, 5, 63, 64, 65, 47911])
-def test_rotate_rows_matches_its_float64_twin(n):
-    """drape.normalise.rotate_rows (four rows a block-diagonal product, the rest plain) against one
-    float64 product: every length around the block edges, into a given buffer, a slice of a larger
-    one, and non-contiguous rows (the plain way)."""
-    from drape.normalise import rotate_rows, rotate_rows_reference
-
-    rng = np.random.default_rng(n)
-    m = axis_angle_matrix(np.array([0.2, -0.5, 0.84]) / np.linalg.norm([0.2, -0.5, 0.84]), 0.9).astype(np.float32)
-    x = rng.normal(size=(n, 3)).astype(np.float32)
-    want = rotate_rows_reference(x, m)
-    np.testing.assert_allclose(rotate_rows(x, m), want, atol=2e-6)
-    big = np.full((n + 10, 3), 7.0, np.float32)
-    assert rotate_rows(x, m, out=big[3:3 + n]).base is not None
-    np.testing.assert_allclose(big[3:3 + n], want, atol=2e-6)
-    assert (big[:3] == 7).all() and (big[3 + n:] == 7).all()  # nothing written outside the slice
-    strided = np.zeros((n, 6), np.float32)[:, ::2]
-    strided[...] = x
-    np.testing.assert_allclose(rotate_rows(strided, m), want, atol=2e-6)
-    # each value is the same three products: the plain matmul to float32 rounding
-    np.testing.assert_allclose(rotate_rows(x, m), x @ m, rtol=1e-6, atol=1e-6)
