@@ -174,30 +174,32 @@ CHOICE_FRAMES = 8
 def choose_concurrency(state: ServiceState, frames: int = CHOICE_FRAMES) -> dict:
     """DRAPE_CONCURRENT=auto, after the side-by-side engine's warm-up: keep it while its two threads
     are balanced (:data:`BALANCED_LANES`); otherwise (one graph does most of the work: the paper
-    preset's generator, 0.79x side by side in drape bench) time ``frames`` frames of an engine running
+    preset's generator, 0.78-0.88x side by side in drape bench) time ``frames`` frames of an engine running
     its graphs one after the other on all the threads, warmed up like the first, and serve with it
     when it is faster by :data:`SEQUENTIAL_MARGIN`.  Both give the same answers (tests/
-    test_service_concurrent.py), so a request served meanwhile by the first is the same.  Returns the
-    record ``/v1/info`` shows (``concurrency``), also kept on ``state.concurrency``."""
+    test_service_concurrent.py), so a request served meanwhile by the first is the same.  A trial that
+    fails leaves the first engine serving and says why (``trial_error``).  Returns the record
+    ``/v1/model`` shows (``concurrency``), also kept on ``state.concurrency``."""
     e = state.engine
     conc_ms = e.time_frames(frames)
     bal = e.lane_balance()
     rec = {"setting": "auto", "lane_balance": None if bal is None else round(bal, 3),
-           "balanced_at": BALANCED_LANES, "concurrent_ms": round(conc_ms, 2)}
-    if bal is None or bal >= BALANCED_LANES:
-        rec["chosen"] = "concurrent"
-    else:
-        seq = build_engine(state, state.bundle, concurrent=False)
-        seq.warm_up()
-        seq_ms = seq.time_frames(frames)
-        rec["sequential_ms"] = round(seq_ms, 2)
-        if seq_ms < conc_ms * (1 - SEQUENTIAL_MARGIN):
-            rec["chosen"] = "sequential"
-            # a request running on the first engine keeps it (its pool threads go with it)
-            state._stable_seen = seq.stable.computed
-            state.engine = seq
+           "balanced_at": BALANCED_LANES, "concurrent_ms": round(conc_ms, 2), "chosen": "concurrent"}
+    if bal is not None and bal < BALANCED_LANES:
+        try:
+            seq = build_engine(state, state.bundle, concurrent=False)
+            seq.warm_up()
+            seq_ms = seq.time_frames(frames)
+        except Exception as err:  # noqa: BLE001 - the engine that warmed up serves on
+            rec["trial_error"] = f"{type(err).__name__}: {err}"
+            log.exception("concurrency trial failed; the graphs stay side by side")
         else:
-            rec["chosen"] = "concurrent"
+            rec["sequential_ms"] = round(seq_ms, 2)
+            if seq_ms < conc_ms * (1 - SEQUENTIAL_MARGIN):
+                rec["chosen"] = "sequential"
+                # a request running on the first engine keeps it (its pool threads go with it)
+                state._stable_seen = seq.stable.computed
+                state.engine = seq
     state.concurrency = rec
     log.info("concurrency chosen", extra={"fields": rec})
     return rec

@@ -341,3 +341,16 @@ def test_a_pinned_concurrency_setting_is_not_second_guessed(fake_bundle_dir, mon
     monkeypatch.setattr(S, "choose_concurrency", lambda *a: pytest.fail("a pinned setting is not timed"))
     S.warm_up(st)
     assert st.engine.concurrent == (setting == "on") and st.concurrency == {"setting": setting}
+
+
+def test_a_failed_concurrency_trial_leaves_the_first_engine_serving(fake_bundle_dir, monkeypatch):  # noqa: F811
+    S, st = _auto_state(fake_bundle_dir, monkeypatch, 0.3, {True: 30.0, False: 10.0})
+    first = st.engine
+
+    def broken(*a, **k):
+        raise RuntimeError("no memory for a second engine")
+
+    monkeypatch.setattr(S, "build_engine", broken)
+    S.warm_up(st)
+    assert st.warmup_error is None and st.ready and st.engine is first
+    assert st.concurrency["chosen"] == "concurrent" and "no memory" in st.concurrency["trial_error"]
