@@ -221,11 +221,14 @@ def test_area_weights_equal_their_loop_twin_and_weight_the_stretched_cells():
 
 def test_bench_model_level_times_the_plan_rows_in_pytorch_too(even_bundle):
     """drape bench's model level on a plan bundle: PyTorch eager decodes the same plan rows as the
-    graphs (FusedGenerator.forward_plan), and the generator's FLOPs count those rows and the
-    statistics grid's."""
-    from export.bench import _generator_rows, model_level
+    graphs (FusedGenerator.forward_plan), and the generator's FLOPs are counted on that call (its
+    padded rows and the statistics grid's), more than a regular grid of as many points."""
+    import torch
+
+    from export.bench import counted_flops, engine_frame_inputs, model_level, torch_model
+    from export.graphs import FusedGenerator
     from service.bundle import Bundle
-    from service.inference import examples_of
+    from service.inference import PreparedFrame, examples_of
 
     b = Bundle.load(even_bundle)
     ex = list(examples_of(b).values())
@@ -237,7 +240,16 @@ def test_bench_model_level_times_the_plan_rows_in_pytorch_too(even_bundle):
     eng = Engine(b, create_backend("cpu", 1))
     g = eng.garment(eng._index[r["garment"]])
     plan = b.plans[g.key[1]]
-    assert _generator_rows(b, eng, g) == plan.query.shape[0] * plan.query.shape[1] + eng.K * len(b.stats_grid)
+    assert plan.query.shape[0] * plan.query.shape[1] + eng.K * len(b.stats_grid) > g.num_generated
+    tm, _ = torch_model("smoke", b)
+    served = eng.served(eng.validate_frame(PreparedFrame(ex[0].copy(), g, num_points=-1)))
+    x = engine_frame_inputs(eng, ex[0], g)
+    rows, vrows, m_grid = eng.decoder_rows(served), eng.encoder_rows, g.num_generated // eng.K
+    pin, _ = eng.generator_inputs(g)
+    fused = (FusedGenerator(tm.generator).eval(), {k: torch.from_numpy(np.array(v)) for k, v in pin.items()})
+    on_plan = counted_flops(tm, x, rows, vrows, m_grid, fused, stages=("generator",))["generator"]
+    on_grid = counted_flops(tm, x, rows, vrows, m_grid, None, stages=("generator",))["generator"]
+    assert r["gflops"]["generator"] == round(on_plan / 1e9, 3) and on_plan > on_grid
 
 
 def test_a_plan_with_a_grid_share_keeps_the_grid_points_and_fills_the_gaps():
