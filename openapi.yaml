@@ -2131,7 +2131,8 @@ components:
           title: Concurrency
           description: 'how one inference runs its graphs: DRAPE_CONCURRENT''s setting, and with auto what was chosen
             (concurrent or sequential) from the measured balance of the two threads (lane_balance) and, below balanced_at,
-            both modes timed (concurrent_ms, sequential_ms)'
+            both modes timed (concurrent_ms, sequential_ms; trial_error where the trial failed and the first engine
+            serves on)'
         settings:
           additionalProperties: true
           type: object

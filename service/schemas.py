@@ -203,7 +203,8 @@ class ModelInfo(BaseModel):
     concurrency: dict[str, Any] = Field(description=(
         "how one inference runs its graphs: DRAPE_CONCURRENT's setting, and with auto what was chosen "
         "(concurrent or sequential) from the measured balance of the two threads (lane_balance) and, "
-        "below balanced_at, both modes timed (concurrent_ms, sequential_ms)"))
+        "below balanced_at, both modes timed (concurrent_ms, sequential_ms; trial_error where the trial "
+        "failed and the first engine serves on)"))
     settings: dict[str, Any]
     service_version: str
     model_config = ConfigDict(json_schema_extra={"example": {
