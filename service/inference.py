@@ -699,23 +699,17 @@ class Engine:
         :meth:`_world_answer` writes them (the same arithmetic per row)."""
         t0 = time.perf_counter()
         gen_pts, gen_nml, extra = out
-        blocks, parts = [], []
+        blocks, todo = [], []
         for i, (s, fr) in enumerate(zip(served, generated.world)):
-            gp, gn = self._served_generated(s, gen_pts[i], gen_nml[i])
-            Q, G = len(s.body_idx), 0 if gp is None else len(gp)
-            E = 0 if extra[i] is None else len(extra[i][0])
-            pts, nml, lab = answer_block(Q + G + E)
-            blocks.append((pts, nml, lab, Q))
-            parts.append((fr, pts, nml, lab, [(gp, gn, LABEL_GENERATED, Q, Q + G)] if G else []))
-            if E:
-                parts[-1][4].append((extra[i][0], extra[i][1], LABEL_DEFORMED, Q + G, Q + G + E))
+            Q = len(s.body_idx)
+            rows, n = self._answer_tail(s, gen_pts[i], gen_nml[i], extra[i], Q)
+            block = answer_block(n)
+            blocks.append((*block, Q))
+            todo.append((fr, block, rows))
         generated.blocks = blocks
         generated.blocks_ready.set()
-        for fr, pts, nml, lab, rows in parts:
-            for p, n, label, a, z in rows:
-                fr.to_world(p, out=pts[a:z])
-                fr.dirs_to_world(n, out=nml[a:z])
-                lab[a:z] = label
+        for fr, block, rows in todo:
+            self._write_world(fr, block, rows)
         dt = time.perf_counter() - t0
         timings["restore_generated"] = dt * 1e3  # beside the calling thread's work
         self.observe("restore_generated", dt)
@@ -1043,26 +1037,46 @@ class Engine:
         return out
 
     @staticmethod
-    def _served_generated(s: ServedSet, gen_pts, gen_nml) -> tuple:
-        """The served rows of one frame's generated points and normals (G, 3), or (None, None)."""
+    def _answer_tail(s: ServedSet, gen_pts, gen_nml, extra, Q: int) -> tuple[list, int]:
+        """What follows a frame's Q served body rows in its answer: [(points, normals, label, first
+        row, end row)] for the served generated rows of ``gen_pts`` / ``gen_nml`` (G, 3), then the
+        coverage points ``extra`` (E, 3) or None; and the answer's row count Q + G + E."""
         if not s.num_generated or gen_pts is None:
-            return None, None
-        if s.gen_rows is None:
-            return gen_pts, gen_nml
-        return tuple(np.take(a, s.gen_rows, axis=0) for a in (gen_pts, gen_nml))
+            gp = gn = None
+        elif s.gen_rows is None:
+            gp, gn = gen_pts, gen_nml
+        else:
+            gp, gn = (np.take(a, s.gen_rows, axis=0) for a in (gen_pts, gen_nml))
+        G = 0 if gp is None else len(gp)
+        E = 0 if extra is None else len(extra[0])
+        rows = []
+        if G:
+            rows.append((gp, gn, LABEL_GENERATED, Q, Q + G))
+        if E:
+            rows.append((extra[0], extra[1], LABEL_DEFORMED, Q + G, Q + G + E))
+        return rows, Q + G + E
+
+    @staticmethod
+    def _write_world(fr: Frame, block: tuple, rows: list) -> None:
+        """``rows`` [(points, normals, label, first row, end row)] restored to the world frame by
+        ``fr`` into an answer buffer ``block`` (points, normals, labels): one float32 rotation per
+        row, then the root (Frame.to_world), each slice the merged rows' arithmetic."""
+        pts, nml, lab = block[:3]
+        for p, n, label, a, z in rows:
+            fr.to_world(p, out=pts[a:z])
+            fr.dirs_to_world(n, out=nml[a:z])
+            lab[a:z] = label
 
     @staticmethod
     def _world_body(body: tuple, s: ServedSet, block: tuple, fr: Frame) -> WorldBlock:
         """The calling thread's part of a restore the generator's thread shares
         (:meth:`_restore_generated`): the served body points ``body`` (Q, 3) into the first Q rows
         of ``block`` (points, normals, labels, Q), the rest of which that thread writes."""
-        (bp, bn), (pts, nml, lab, Q) = body, block
+        (bp, bn), Q = body, block[3]
         if len(bp) != Q:
             raise RuntimeError(f"the shared answer buffer has {Q} body rows, the frame {len(bp)}")
-        fr.to_world(bp, out=pts[:Q])
-        fr.dirs_to_world(bn, out=nml[:Q])
-        lab[:Q] = s.body_labels
-        return WorldBlock(pts, nml, lab, complete=True)
+        Engine._write_world(fr, block, [(bp, bn, s.body_labels, 0, Q)])
+        return WorldBlock(*block[:3], complete=True)
 
     @staticmethod
     def _world_answer(body: tuple, gen_pts, gen_nml, s: ServedSet, extra, fr: Frame) -> WorldBlock:
@@ -1074,20 +1088,10 @@ class Engine:
         merged copy in between (tested bit for bit)."""
         bp, bn = body
         Q = len(bp)
-        gp, gn = Engine._served_generated(s, gen_pts, gen_nml)
-        G = 0 if gp is None else len(gp)
-        E = 0 if extra is None else len(extra[0])
-        pts, nml, lab = answer_block(Q + G + E)
-        parts = [(bp, bn, s.body_labels, 0, Q)]
-        if G:
-            parts.append((gp, gn, LABEL_GENERATED, Q, Q + G))
-        if E:
-            parts.append((extra[0], extra[1], LABEL_DEFORMED, Q + G, Q + G + E))
-        for p, n, label, a, z in parts:  # Frame.to_world per row: each slice is the merged rows' arithmetic
-            fr.to_world(p, out=pts[a:z])
-            fr.dirs_to_world(n, out=nml[a:z])
-            lab[a:z] = label
-        return WorldBlock(pts, nml, lab, complete=True)
+        rows, n = Engine._answer_tail(s, gen_pts, gen_nml, extra, Q)
+        block = answer_block(n)
+        Engine._write_world(fr, block, [(bp, bn, s.body_labels, 0, Q)] + rows)
+        return WorldBlock(*block, complete=True)
 
     @property
     def _generates(self) -> bool:
