@@ -324,10 +324,6 @@ class VertexPlan:
         return p.astype(np.float32), n.astype(np.float32)
 
 
-def _unit_rows(a: np.ndarray) -> np.ndarray:
-    return a / np.sqrt(np.maximum(_sq(a), 1e-24))[:, None]
-
-
 def _sq(a: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N,) squared norms (three element-wise products: faster than a reduction over 3)."""
     return a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]

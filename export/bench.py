@@ -205,9 +205,10 @@ def counted_flops(model, frame: dict, rows: np.ndarray, vertices: np.ndarray | N
     from torch.utils.flop_counter import FlopCounterMode
 
     fns = _torch_stage_fns(model, frame, rows, vertices, m_grid, plan)
+    run = set(stages) | ({"pose_encoder"} if "shape_decoder" in stages else set())  # the decoder reads the code
     out = {}
     with torch.inference_mode():
-        for s in STAGES:  # in order: the decoder reads the encoder's code
+        for s in (s for s in STAGES if s in run):  # in order
             counter = FlopCounterMode(display=False)
             with counter:
                 fns[s]()
