@@ -35,7 +35,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
                     every: int = 1, max_frames: int = 0, backend: str = "cpu", threads: int = 0,
                     progress: bool = True, render_dir: str | Path | None = None,
                     fixed_points: str = "surface", patches: bool = False, kept_reach: float | None = None,
-                    vertex_decode: str | None = None) -> dict:
+                    vertex_decode: str | None = None, still: bool = False) -> dict:
     """Results dict of a bundle on a dataset split (see the module docstring).
 
     ``num_points``: -1 the service's default count, None all merged points, else that many.
@@ -46,6 +46,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     ``patches``: also the generator's patches (``patches`` in the results, :func:`patch_report`).
     ``vertex_decode``: ``"SPREAD,COS"``, ``"off"`` or None (the service's default,
     :data:`drape.vertex_decode.DEFAULT_RULE`; :func:`drape.vertex_decode.parse_rule`).
+    ``still``: a motion bundle scored without the previous frames (zero velocity, what a client that
+    sends one pose a frame receives); a pose-only bundle is the same either way.
     """
     from service.backends import create_backend
     from service.bundle import Bundle
@@ -68,7 +70,7 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     legs = leg_vertex_mask(tpl.vert_parts)
     jobs = list(_frames(data, split, wanted, every, max_frames))
     previous: dict = {}
-    if engine.motion:  # a motion bundle gets each frame's previous frame, as a stream would send it
+    if engine.motion and not still:  # a motion bundle gets each frame's previous frame, as a stream would send it
         from models.data import previous_frames
         from models.motion import FPS
 
@@ -132,7 +134,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
         "num_points": num_points, "coverage": coverage, "coverage_reach": engine.kept_reach, "backend": backend,
-        "fixed_points": fixed_points,
+        "fixed_points": fixed_points, "motion": "still" if engine.motion and still else (
+            "previous frame" if engine.motion else None),
         "vertex_decode": None if engine.vertex_rule is None else {"spread": engine.vertex_rule.spread,
                                                                   "normal_cos": engine.vertex_rule.normal_cos},
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",

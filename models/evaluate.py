@@ -130,6 +130,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--bundle: decode at the mesh vertices and blend the smooth faces (drape.vertex_decode; "
                         "a face is decoded exactly when a corner's offset is SPREAD metres from the corners' mean "
                         "or a corner normal's cosine to their mean is below COS); default: the service's")
+    p.add_argument("--still", action="store_true",
+                   help="--bundle: a motion bundle without the previous frames (zero velocity: what a client "
+                        "sending one pose a frame receives); by default it gets each frame's previous frame")
     p.add_argument("--patches", action="store_true",
                    help="--bundle: also each generator patch's area, spacing, error and share of the scan")
     p.add_argument("--data", required=True, help="dataset folder")
@@ -158,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
                               max_frames=args.max_frames,
                               fixed_points=args.fixed_points, threads=args.threads or 0, progress=not args.quiet,
                               render_dir=args.render, patches=args.patches, kept_reach=args.coverage_reach,
-                              vertex_decode=args.vertex_decode)
+                              vertex_decode=args.vertex_decode, still=args.still)
         print_table(res)
         if args.json:
             write_json(res, args.json)
