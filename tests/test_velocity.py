@@ -246,23 +246,10 @@ def test_eval_bundle_gives_a_motion_bundle_the_previous_frame_unless_still(motio
     a stream sends it), so the second of two consecutive frames is scored moving; ``--still`` scores
     every frame as a still pose.  The first frame has no predecessor: the same either way."""
     from export.evaluate_bundle import evaluate_bundle
-    from service.backends import create_backend
-    from service.bundle import Bundle
-    from service.inference import Engine, PreparedFrame
+    from tests.test_eval_bundle import _dataset
 
-    b = Bundle.load(motion_bundle)
-    e = Engine(b, create_backend("cpu", 1), coverage=True)  # as drape eval scores by default
-    g = e.names[-1]
-    d = tmp_path / "data" / g / "test"
-    d.mkdir(parents=True)
-    v0 = b.examples["vertices"][0].astype(np.float32)
-    for k, v in ((10, v0), (12, v0 + np.float32([0.03, 0.0, 0.0]))):  # 3 cm in 2/60 s: 0.9 m/s
-        out = e.run([e.validate_frame(PreparedFrame(v.copy(), e.garment(e._index[g]), num_points=-1))])[0]
-        name = f"{g}.100.{k:05d}"
-        np.savez(d / f"{name}.npz", scan_pc=out.points, scan_n=out.normals, body_verts=v,
-                 cano_verts=b.template.verts.astype(np.float32), scan_name=np.array(name),
-                 floor_z=np.float32(v[:, 2].min() - 0.5), seat=np.zeros(7, np.float32),
-                 seat_active=np.bool_(False), motion=np.array("walk"))
+    # frames 00000 and 00001 of one sequence, two example bodies, each scan the still answer
+    g = _dataset(tmp_path / "data", motion_bundle, served_as_scan=True)
     moving = evaluate_bundle(motion_bundle, tmp_path / "data", progress=False)
     still = evaluate_bundle(motion_bundle, tmp_path / "data", progress=False, still=True)
     assert moving["motion"] == "previous frame" and still["motion"] == "still"
