@@ -401,6 +401,10 @@ class Engine:
         self.gathers = "point_idx" in self.sessions["shape_decoder"].input_names
         self.concurrent = bool(concurrent)
         self._pool = ThreadPoolExecutor(2, thread_name_prefix="drape-graph") if self.concurrent else None
+        # frames running in :meth:`run`, and whether another engine serves now (:meth:`retire`)
+        self._runs_lock = threading.Lock()
+        self._running = 0
+        self._retired = False
         #: where a concurrent engine runs the vtransf estimate: "auto" moves it to the generator's
         #: thread, ahead of the generator, while that thread's work is measured shorter than the
         #: calling thread's by more than the estimate takes (a narrow generator); "caller" / "pool" pin it
@@ -1398,6 +1402,36 @@ class Engine:
         whose outputs must be one rectangular tensor)."""
         if not frames:
             return []
+        with self._runs_lock:
+            self._running += 1
+        try:
+            return self._run(frames, coverage)
+        finally:
+            with self._runs_lock:  # the last frame through a retired engine ends its pool's threads
+                self._running -= 1
+                pool = self._take_pool() if self._retired and not self._running else None
+            if pool is not None:
+                pool.shutdown(wait=False)
+
+    def retire(self) -> None:
+        """Another engine serves from now on (``DRAPE_CONCURRENT=auto`` chose one, service.state):
+        this one's pool threads end once the frames running on it are through.  A frame that still
+        comes (a request that took this engine before the swap) runs its graphs one after the other
+        on its own thread, with the same answers (tests/test_service_concurrent.py)."""
+        with self._runs_lock:
+            self._retired = True
+            pool = self._take_pool() if not self._running else None
+        if pool is not None:
+            pool.shutdown(wait=False)
+
+    def _take_pool(self) -> ThreadPoolExecutor | None:
+        """Detach the pool (under ``_runs_lock``, with no frame running: a frame reads ``_pool``
+        throughout, so it sees the pool or None, never one that was shut down under it)."""
+        pool, self._pool = self._pool, None
+        return pool
+
+    def _run(self, frames: list[PreparedFrame], coverage: bool) -> list[FrameOutput]:
+        """:meth:`run`, counted in ``_running``."""
         t_all = time.perf_counter()
         timings: dict[str, float] = {}
         t0 = time.perf_counter()

@@ -197,9 +197,10 @@ def choose_concurrency(state: ServiceState, frames: int = CHOICE_FRAMES) -> dict
             rec["sequential_ms"] = round(seq_ms, 2)
             if seq_ms < conc_ms * (1 - SEQUENTIAL_MARGIN):
                 rec["chosen"] = "sequential"
-                # a request running on the first engine keeps it (its pool threads go with it)
-                state._stable_seen = seq.stable.computed
+                # a request running on the first engine finishes there; then its pool threads end
+                first, state._stable_seen = e, seq.stable.computed
                 state.engine = seq
+                first.retire()
     state.concurrency = rec
     log.info("concurrency chosen", extra={"fields": rec})
     return rec

@@ -322,6 +322,7 @@ def test_auto_times_unbalanced_graphs_both_ways_and_keeps_the_faster(fake_bundle
     e = st.engine
     if chosen == "sequential":  # within the margin (29 against 30) the first engine stays
         assert e is not first and not e.concurrent and e.backend.threads == 2 and first.backend.threads == 1
+        assert first._pool is None  # retired: its pool threads ended
         v = st.bundle.examples["vertices"][0].astype(np.float32)
         a = first.run([first.validate_frame(PreparedFrame(v.copy(), first.garment(0)))])[0]
         b = e.run([e.validate_frame(PreparedFrame(v.copy(), e.garment(0)))])[0]
@@ -354,3 +355,54 @@ def test_a_failed_concurrency_trial_leaves_the_first_engine_serving(fake_bundle_
     S.warm_up(st)
     assert st.warmup_error is None and st.ready and st.engine is first
     assert st.concurrency["chosen"] == "concurrent" and "no memory" in st.concurrency["trial_error"]
+
+
+def test_a_retired_engine_ends_its_pool_threads_once_its_running_frame_is_through(fake_bundle_dir):  # noqa: F811
+    """``Engine.retire`` (DRAPE_CONCURRENT=auto swapped in another engine): with a frame running, the
+    pool stays until that frame is through, then its threads end; a frame that comes later runs on
+    its own thread with the same answer."""
+    import threading
+
+    from service.backends import create_backend
+    from service.bundle import Bundle
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(fake_bundle_dir)
+    con = Engine(b, create_backend("cpu", 1), concurrent=True)
+    v = b.examples["vertices"][0].astype(np.float32)
+
+    def frame():
+        return [con.validate_frame(PreparedFrame(v.copy(), con.garment(0)))]
+
+    before = con.run(frame())[0]
+    pool = con._pool
+    threads = list(pool._threads)
+    assert threads and all(t.is_alive() for t in threads)
+    entered, go, out = threading.Event(), threading.Event(), {}
+    inner = con._run
+
+    def held(*a):  # a frame that is running when the engine is retired
+        entered.set()
+        go.wait(30)
+        return inner(*a)
+
+    con._run = held
+    t = threading.Thread(target=lambda: out.setdefault("a", con.run(frame())))
+    t.start()
+    assert entered.wait(30)
+    con.retire()
+    assert con._pool is pool and not pool._shutdown  # the running frame still has it
+    go.set()
+    t.join(60)
+    assert con._pool is None and pool._shutdown
+    for th in threads:
+        th.join(10)
+        assert not th.is_alive()
+    con._run = inner
+    after = con.run(frame())[0]  # no pool: one graph after the other, the same answer
+    for o in (out["a"][0], after):
+        np.testing.assert_allclose(o.points, before.points, atol=1e-6)
+        np.testing.assert_array_equal(o.labels, before.labels)
+    idle = Engine(b, create_backend("cpu", 1), concurrent=True)
+    idle.retire()  # nothing running: at once
+    assert idle._pool is None
