@@ -21,11 +21,13 @@ info:
 
     (`GET /v1/model`: `engine.motion`) also reads how the body moves: send `previous_vertices` (the
 
-    body a frame before) and `dt` (seconds, default 1/30), or over the WebSocket nothing at all (the
+    body a frame before, or `engine.motion_lag_s` before where the bundle has that lag) and `dt`
 
-    stream keeps the last answered frame; `fps` says what the frame ids count); without them a frame is
+    (seconds, default that lag, else 1/30), or over the WebSocket and TCP streams nothing at all (the
 
-    a still pose.
+    stream keeps the last answered frames; `fps` says what the frame ids count); without them a frame
+
+    is a still pose.
 
 
     **Bodies.** `application/json`; `application/octet-stream` = raw little-endian float32 V x 3
@@ -689,7 +691,8 @@ paths:
         required: false
         schema:
           type: number
-        description: 'with previous=true: seconds between the two bodies (default 1/30)'
+        description: 'with previous=true: seconds between the two bodies (default: the bundle''s engine.motion_lag_s,
+          else 1/30)'
         example: 0.0333
       requestBody:
         required: true
@@ -943,7 +946,8 @@ paths:
         required: false
         schema:
           type: number
-        description: 'with previous=true: seconds between the two bodies (default 1/30)'
+        description: 'with previous=true: seconds between the two bodies (default: the bundle''s engine.motion_lag_s,
+          else 1/30)'
         example: 0.0333
       requestBody:
         required: true
@@ -1915,14 +1919,16 @@ components:
           - type: 'null'
           default: null
           description: '(V, 3) the same body''s vertices in the frame before (same template), so that a motion bundle
-            (GET /v1/model: engine.motion) sees how the body moves; absent: a still pose. Other bundles ignore it'
+            (GET /v1/model: engine.motion) sees how the body moves; a bundle with engine.motion_lag_s reads the
+            body that many seconds before. Absent: a still pose. Other bundles ignore it'
           title: Previous Vertices
         dt:
           anyOf:
           - type: number
           - type: 'null'
           default: null
-          description: seconds from previous_vertices to this frame (default 1/30)
+          description: 'seconds from previous_vertices to this frame (default: the bundle''s engine.motion_lag_s,
+            else 1/30)'
           title: Dt
       title: FrameInput
       type: object

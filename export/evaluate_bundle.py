@@ -70,11 +70,13 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     legs = leg_vertex_mask(tpl.vert_parts)
     jobs = list(_frames(data, split, wanted, every, max_frames))
     previous: dict = {}
-    if engine.motion and not still:  # a motion bundle gets each frame's previous frame, as a stream would send it
+    if engine.motion and not still:  # a motion bundle gets each frame's previous body (the frame before, or
+        # model.motion_lag seconds back), as a stream would pick it
         from models.data import previous_frames
         from models.motion import FPS
 
-        previous = previous_frames([f for g in wanted for f in sorted((data / g / split).glob("*.npz"))], FPS)
+        previous = previous_frames([f for g in wanted for f in sorted((data / g / split).glob("*.npz"))], FPS,
+                                   engine.motion_lag)
     if not jobs:
         raise SystemExit(f"drape eval --bundle: no {split} frames of {wanted} under {data}")
     picks = render_picks(jobs) if render_dir is not None else {}
@@ -135,7 +137,8 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
         "num_points": num_points, "coverage": coverage, "coverage_reach": engine.kept_reach, "backend": backend,
         "fixed_points": fixed_points, "motion": "still" if engine.motion and still else (
-            "previous frame" if engine.motion else None),
+            "previous frame" if engine.motion and not engine.motion_lag else (
+                f"{engine.motion_lag:.3f} s back" if engine.motion else None)),
         "vertex_decode": None if engine.vertex_rule is None else {"spread": engine.vertex_rule.spread,
                                                                   "normal_cos": engine.vertex_rule.normal_cos},
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",

@@ -123,6 +123,11 @@ class ModelConfig:
     checkpoint resumed into a motion model starts with zero velocity weights, and Adam moves a weight
     by about the learning rate a step whatever its input's size, so a larger scale lets the velocity
     matter sooner (the pilot at 1.0 left those weights ~40x smaller than the others')"""
+    motion_lag: float = 0.0
+    """seconds back to the body the velocity is taken from: 0 = the previous frame; e.g. 1/3 = the
+    average velocity over the last third of a second (the skirt carries its swing that long: the swing
+    check in docs/RESULTS.md).  A bundle records it; the service's streams keep that much history and
+    a client sends the body that long before as ``previous_vertices`` with its ``dt``"""
 
 
 @dataclass

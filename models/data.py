@@ -20,7 +20,8 @@ mirror the cut map through the nearest mirrored body point.
 Motion (``motion=True``, the model's ``model.motion``): each item also carries ``velocity`` (V, 3),
 the body's vertex velocity in m/s, ``(posed_t - posed_prev) / dt`` with both frames in frame t's
 normalised frame, from the previous kept frame of the same sequence (files
-``<garment>.<seq>.<frame>.npz``, frame numbers at :data:`models.motion.FPS`); zero where there is
+``<garment>.<seq>.<frame>.npz``, frame numbers at :data:`models.motion.FPS`), or with ``motion_lag``
+from the frame that many seconds back (the average velocity over that time); zero where there is
 none (a sequence's first kept frame, or a gap left by a rejected frame) and, with probability
 ``zero_velocity_prob``, zero anyway so that the model also serves a single pose without its past.
 """
@@ -121,11 +122,18 @@ def normalise(raw: dict, tpl: BodyTemplate) -> tuple[dict[str, np.ndarray], Fram
     return out, fr
 
 
-def previous_frames(files: list[Path], fps: float) -> dict[Path, tuple[Path, float]]:
+def previous_frames(files: list[Path], fps: float, lag: float = 0.0) -> dict[Path, tuple[Path, float]]:
     """For each frame file, the kept frame before it in its sequence and the seconds between them.
 
-    Files are ``<garment>.<seq>.<frame>.npz``; a frame has a predecessor when the sequence's previous
-    file is one stride back (the sequence's smallest frame gap), else none (not in the dict)."""
+    Files are ``<garment>.<seq>.<frame>.npz``.  ``lag`` 0: a frame has a predecessor when the
+    sequence's previous file is one stride back (the sequence's smallest frame gap).  ``lag`` > 0
+    (``model.motion_lag``, seconds): the kept frame ``round(lag * fps)`` frames back, where there
+    is one.  Frames without a predecessor are not in the dict."""
+    if lag < 0:
+        raise ValueError(f"previous_frames: lag must be >= 0 seconds, got {lag}")
+    back = int(round(lag * fps))
+    if lag > 0 and back < 1:
+        raise ValueError(f"previous_frames: lag {lag} s is under one frame at {fps} frames a second")
     seqs: dict[str, list[tuple[int, Path]]] = {}
     for f in files:
         head, _, num = f.stem.rpartition(".")
@@ -134,6 +142,12 @@ def previous_frames(files: list[Path], fps: float) -> dict[Path, tuple[Path, flo
     out: dict[Path, tuple[Path, float]] = {}
     for frames in seqs.values():
         frames.sort()
+        if back:
+            by_num = dict(frames)
+            for n, f in frames:
+                if n - back in by_num:
+                    out[f] = (by_num[n - back], back / fps)
+            continue
         gaps = [b[0] - a[0] for a, b in zip(frames, frames[1:])]
         if not gaps:
             continue
@@ -199,12 +213,14 @@ class FrameDataset(torch.utils.data.Dataset):
         seed: items are a deterministic function of (seed, epoch, index).
         motion: also ``velocity`` (V, 3) float32 m/s (module docstring).
         zero_velocity_prob: with motion, the probability that an item's velocity is zeroed.
+        motion_lag: with motion, seconds back to the frame the velocity is taken from (0: the
+            previous kept frame; ``model.motion_lag``, :func:`previous_frames`).
     """
 
     def __init__(self, root: str | Path, split: str, tpl: BodyTemplate | None = None,
                  garments: list[str] | None = None, variant: str = "hybrid", flip_prob: float = 0.0,
                  gt_points: int = 0, body_points: int = 0, seed: int = 0, coverage_points: int = 0,
-                 motion: bool = False, zero_velocity_prob: float = 0.0):
+                 motion: bool = False, zero_velocity_prob: float = 0.0, motion_lag: float = 0.0):
         self.root = Path(root)
         self.tpl = tpl if tpl is not None else load_template(root)
         self.garment_names = list(garments) if garments else list_garments(root)
@@ -228,7 +244,7 @@ class FrameDataset(torch.utils.data.Dataset):
         if motion:
             from .motion import FPS
 
-            self._previous = previous_frames([f for _, f in self.items], FPS)
+            self._previous = previous_frames([f for _, f in self.items], FPS, motion_lag)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch

@@ -62,7 +62,7 @@ def evaluate(run: str | Path, data: str | Path, split: str = "test", garments: l
 
     if template_digest(load_template(data)) != ckpt["template_digest"]:
         raise SystemExit(f"drape eval: {data}/template.npz is not the template the run was trained on")
-    ds = FrameDataset(data, split, tpl, wanted, motion=model.cfg.motion)
+    ds = FrameDataset(data, split, tpl, wanted, motion=model.cfg.motion, motion_lag=model.cfg.motion_lag)
     per_garment: dict[str, list[dict]] = {g: [] for g in wanted}
     seen: dict[str, int] = {g: 0 for g in wanted}
     order: dict[str, int] = {}

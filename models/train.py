@@ -415,12 +415,12 @@ def _dist() -> tuple[int, int, int]:
 
 
 def heldout_frames(data: str | Path, tpl: BodyTemplate, garment_names: list[str], n: int,
-                   motion: bool = False) -> tuple:
+                   motion: bool = False, motion_lag: float = 0.0) -> tuple:
     """(test dataset, ``n`` item indices evenly spaced over it), or (None, []) without a test split."""
     if n <= 0:
         return None, []
     try:
-        ds = FrameDataset(data, "test", tpl, garment_names, motion=motion)
+        ds = FrameDataset(data, "test", tpl, garment_names, motion=motion, motion_lag=motion_lag)
     except FileNotFoundError:
         return None, []
     return ds, sorted({int(i) for i in np.linspace(0, len(ds) - 1, min(n, len(ds)))})
@@ -541,7 +541,7 @@ def train(args: argparse.Namespace) -> int:
     ds = FrameDataset(args.data, "train", tpl, garment_names, variant=variant, flip_prob=t.flip_prob,
                       gt_points=t.gt_points or 40000, body_points=t.body_points, seed=t.seed,
                       coverage_points=t.coverage_points, motion=cfg.model.motion,
-                      zero_velocity_prob=t.zero_velocity_prob)
+                      zero_velocity_prob=t.zero_velocity_prob, motion_lag=cfg.model.motion_lag)
     per_proc = max(1, t.batch_size // world)
     if per_proc < 2 and variant != "deform-only":
         # the part encoder's global feature is BatchNorm'ed over the batch (reference layout)
@@ -575,7 +575,7 @@ def train(args: argparse.Namespace) -> int:
     if t.plan_sampling and model.generator is not None:
         lattice = None  # the lattice terms (expansion, balance, area weights) need the regular grid
     test_ds, test_idx = heldout_frames(args.data, tpl, garment_names, t.eval_frames,
-                                      cfg.model.motion) if t.eval_every and rank == 0 \
+                                      cfg.model.motion, cfg.model.motion_lag) if t.eval_every and rank == 0 \
         else (None, [])
 
     net = model

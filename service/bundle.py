@@ -377,6 +377,11 @@ class Bundle:
         coded = any(t.name == "vertex_idx" for t in graphs["pose_encoder"].inputs)
         # a model.motion bundle's pose encoder (and generator) take the body's vertex velocity
         self.motion = any(t.name == "velocity" for t in graphs["pose_encoder"].inputs)
+        # how far back the velocity is read (the model's motion_lag, seconds; 0: the frame before)
+        lag = ((self.training or {}).get("model") or {}).get("motion_lag", 0.0) if self.motion else 0.0
+        if isinstance(lag, bool) or not isinstance(lag, (int, float)) or not 0.0 <= lag <= 1.0:
+            raise BundleError(MANIFEST, f"training.model.motion_lag must be seconds in [0, 1], got {lag!r}")
+        self.motion_lag = float(lag)
         # a generator that decodes sampling-plan rows (drape.sampling) takes query and query_patch
         self.generator_plan = self.has_generator and any(t.name == "query" for t in graphs["generator"].inputs)
         expected = expected_graph_specs(V, P, self.pose_dim, self.global_dim, self.local_dim, gathered, coded,

@@ -278,8 +278,9 @@ class DrapeClient:
                vtransf: np.ndarray | None = None, pose: dict | None = None,
                previous_vertices: np.ndarray | None = None, dt: float | None = None) -> PointCloud:
         """Clothe one body.  ``num_points``: an int, None (all merged points) or "default".
-        ``previous_vertices``: the body a frame before (``dt`` seconds, default 1/30), for a motion
-        bundle's velocity."""
+        ``previous_vertices``: the body a frame before (``dt`` seconds; default the bundle's
+        ``engine.motion_lag_s``, else 1/30), for a motion bundle's velocity; a bundle with a motion
+        lag wants the body that long before (:meth:`model`)."""
         if binary and canonical_vertices is None and vtransf is None and pose is None:
             params = {"garment": _garment_param(garment), "selection": selection,
                       "num_points": None if num_points == "default" else ("all" if num_points is None else num_points)}

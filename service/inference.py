@@ -164,7 +164,9 @@ class PreparedFrame:
     #: (V, 3) float32 the body's vertices in the frame before, world (a motion bundle's velocity,
     #: :func:`drape.normalise.body_velocity`); None: a still pose (zero velocity)
     previous: np.ndarray | None = None
-    dt: float = DEFAULT_DT  # seconds from ``previous`` to this frame
+    #: seconds from ``previous`` to this frame; None: the bundle's (``Engine.default_dt``: its
+    #: ``model.motion_lag``, else 1/30)
+    dt: float | None = None
 
 
 @dataclass
@@ -363,6 +365,11 @@ class Engine:
         #: the graphs take the body's vertex velocity (a ``model.motion`` bundle): frames may carry
         #: their previous frame (PreparedFrame.previous)
         self.motion = bool(getattr(data, "motion", False))
+        #: seconds back to the body the velocity is read from (``model.motion_lag``; 0: the frame
+        #: before): a client sends the body that long before, a stream keeps that much history
+        self.motion_lag = float(getattr(data, "motion_lag", 0.0)) if self.motion else 0.0
+        #: a frame's ``dt`` when its client sends ``previous_vertices`` without one
+        self.default_dt = self.motion_lag or DEFAULT_DT
         self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)
         # normalise exactly as the model was trained (the manifest records it; default: undo the yaw)
         self.undo_yaw = bool((data.manifest.get("normalisation") or {}).get("undo_yaw", True))
@@ -596,6 +603,8 @@ class Engine:
             raise bad(f"selection must be one of {', '.join(SELECTIONS)}, got {f.selection!r}")
         if f.previous is not None:
             f.previous = as_array(f.previous, (V, 3), "previous_vertices")
+        if f.dt is None:
+            f.dt = self.default_dt
         if isinstance(f.dt, bool) or not isinstance(f.dt, (int, float)) or not math.isfinite(f.dt) \
                 or not 1e-4 <= f.dt <= 1.0:
             raise bad(f"dt must be the seconds since the previous frame, in [0.0001, 1], got {f.dt!r}")
@@ -1554,6 +1563,7 @@ class Engine:
                 "variant": self.variant, "precision": self.precision, "graph_set": self.graph_set,
                 "undo_yaw": self.undo_yaw, "concurrent": self.concurrent, "coverage": self.coverage,
                 "fixed_points": self.fixed_points, "patches": self.K, "motion": self.motion,
+                "motion_lag_s": round(self.motion_lag, 6) if self.motion else None,
                 "vtransf_thread": (self.vtransf_thread if self.vtransf_thread != "auto" or not self.concurrent
                                    else f"auto: {'pool' if self._vtransf_beside() else 'caller'}"),
                 "surface_thread": (self.surface_thread if self.surface_thread != "auto" or not self.concurrent

@@ -248,9 +248,11 @@ class FrameInput(FrameOptions):
                           "them); absent: the template whose vertex count matches")
     previous_vertices: as_sent(list[Vec3] | None) = Field(
         None, description="(V, 3) the same body's vertices in the frame before (same template), so that a "
-                          "motion bundle (GET /v1/model: engine.motion) sees how the body moves; absent: a "
-                          "still pose. Other bundles ignore it")
-    dt: as_sent(float | None) = Field(None, description="seconds from previous_vertices to this frame (default 1/30)")
+                          "motion bundle (GET /v1/model: engine.motion) sees how the body moves; a bundle with "
+                          "engine.motion_lag_s reads the body that many seconds before. Absent: a still pose. "
+                          "Other bundles ignore it")
+    dt: as_sent(float | None) = Field(None, description="seconds from previous_vertices to this frame (default: the "
+                                                        "bundle's engine.motion_lag_s, else 1/30)")
 
     @field_validator("template", mode="before")
     @classmethod
@@ -380,7 +382,9 @@ class StreamConfig(FrameOptions):
     smoothing: as_sent(float) = Field(0.0, description="[0, 1): weight of the previous frame's generated points")
     fps: as_sent(float) = Field(30.0, description="frames a second the frame ids count: a motion bundle's velocity "
                                                   "comes from the last answered frame, (id difference) / fps "
-                                                  "seconds before (at most 1 s); 0: every frame a still pose")
+                                                  "seconds before (at most 1 s), or with engine.motion_lag_s from "
+                                                  "the kept frame nearest that long before (half to twice it); "
+                                                  "0: every frame a still pose")
     canonical_vertices: as_sent(list[Vec3] | None) = None
     template: as_sent(str | None) = None
     layout: as_sent(Literal["float32", "compact"]) = Field(

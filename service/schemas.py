@@ -28,9 +28,10 @@ translation and yaw exactly. Optional: `canonical_vertices` (the same body in it
 `vtransf` (per-vertex local-to-world rotations, else estimated), or `pose` instead of vertices
 (Anny rig rotations + root translation, for bundles on the Anny template). A motion bundle
 (`GET /v1/model`: `engine.motion`) also reads how the body moves: send `previous_vertices` (the
-body a frame before) and `dt` (seconds, default 1/30), or over the WebSocket nothing at all (the
-stream keeps the last answered frame; `fps` says what the frame ids count); without them a frame is
-a still pose.
+body a frame before, or `engine.motion_lag_s` before where the bundle has that lag) and `dt`
+(seconds, default that lag, else 1/30), or over the WebSocket and TCP streams nothing at all (the
+stream keeps the last answered frames; `fps` says what the frame ids count); without them a frame
+is a still pose.
 
 **Bodies.** `application/json`; `application/octet-stream` = raw little-endian float32 V x 3
 (B x V x 3 for a batch) with the options as query parameters; `application/x-npy` = one `.npy`
@@ -417,7 +418,8 @@ QUERY_PARAMS = [
      "description": "binary bodies to /v1/clothe only: the body holds 2 bodies, this frame's vertices then the "
                     "frame before's (a motion bundle's velocity)"},
     {"name": "dt", "in": "query", "required": False, "schema": {"type": "number"},
-     "description": "with previous=true: seconds between the two bodies (default 1/30)", "example": 0.0333},
+     "description": "with previous=true: seconds between the two bodies (default: the bundle's "
+                    "engine.motion_lag_s, else 1/30)", "example": 0.0333},
 ]
 
 

@@ -315,7 +315,7 @@ class TcpStreamServer:
         if cfg.version == snap["version"]:
             if snap["smoothing"] > 0:
                 cfg.prev = last
-            cfg.last_body = body
+            cfg.remember(body)
         _send(conn, fm.TCP_BINARY, out, self.state.settings.tcp_read_s)
         if timings:
             self._json(conn, {"type": "timings", "frame_id": fid, "ms": ms})

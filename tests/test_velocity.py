@@ -298,3 +298,137 @@ def test_motion_only_trains_the_velocity_columns_alone(seq_data, tmp_path):
         cfg = preset("smoke")
         cfg.train.motion_only = True
         train_mod.make_optimizer(before, cfg)
+
+
+# ------------------------------------------------------------------ model.motion_lag: the body that long before
+
+
+def test_previous_frames_with_a_lag_take_the_frame_that_many_seconds_back(tmp_path):
+    names = ["g.000.00010", "g.000.00012", "g.000.00014", "g.000.00016", "g.000.00020", "g.001.00002", "g.001.00006"]
+    got = previous_frames([tmp_path / f"{n}.npz" for n in names], fps=60, lag=4 / 60)
+    assert {k.stem: (v[0].stem, v[1]) for k, v in got.items()} == {
+        "g.000.00014": ("g.000.00010", 4 / 60), "g.000.00016": ("g.000.00012", 4 / 60),
+        "g.000.00020": ("g.000.00016", 4 / 60), "g.001.00006": ("g.001.00002", 4 / 60)}
+    with pytest.raises(ValueError, match="under one frame"):
+        previous_frames([], fps=60, lag=0.001)
+    with pytest.raises(ValueError, match="lag must be >= 0"):
+        previous_frames([], fps=60, lag=-1)
+
+
+def test_the_dataset_takes_the_velocity_over_the_lag(seq_data):
+    ds = FrameDataset(seq_data, "train", motion=True, motion_lag=4 / FPS)
+    by_name = {ds.items[i][1].stem: i for i in range(len(ds))}
+    assert not ds[by_name["dress.007.00012"]]["velocity"].any()  # frame 8 is not there
+    s = ds[by_name["dress.007.00014"]]
+    raw_t, raw_p = (read_frame(ds.items[by_name[n]][1]) for n in ("dress.007.00014", "dress.007.00010"))
+    local, fr = normalise(raw_t, ds.tpl)
+    want = (local["posed_verts"].astype(np.float64) - fr.to_local(raw_p["body_verts"])) * (FPS / 4)
+    np.testing.assert_allclose(s["velocity"], want, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def lag_bundle(motion_bundle, tmp_path_factory):
+    """The motion bundle as if trained with ``model.motion_lag`` = 0.1 s (3 frames at 30 a second)."""
+    import json
+    import shutil
+
+    b = tmp_path_factory.mktemp("lag") / "lag"
+    shutil.copytree(motion_bundle, b)
+    m = json.loads((b / "manifest.json").read_text())
+    m["training"]["model"]["motion_lag"] = 0.1
+    (b / "manifest.json").write_text(json.dumps(m))
+    return b
+
+
+def test_a_lag_bundle_takes_its_lag_as_the_default_dt_and_rejects_a_bad_one(lag_bundle, tmp_path):
+    import json
+    import shutil
+
+    from service.backends import create_backend
+    from service.bundle import Bundle, BundleError
+    from service.inference import Engine, PreparedFrame
+
+    b = Bundle.load(lag_bundle)
+    assert b.motion and b.motion_lag == 0.1
+    eng = Engine(b, create_backend("cpu", 1))
+    assert eng.motion_lag == 0.1 and eng.default_dt == 0.1 and eng.describe()["motion_lag_s"] == 0.1
+    v = b.examples["vertices"][0].astype(np.float32)
+    prev = v - np.float32([0.03, 0.0, 0.0])
+    g = eng.garment(0)
+    f = eng.validate_frame(PreparedFrame(v, g, num_points=None, previous=prev))
+    assert f.dt == 0.1
+    a = eng.run([f])[0]
+    same = eng.run([eng.validate_frame(PreparedFrame(v, g, num_points=None, previous=prev, dt=0.1))])[0]
+    other = eng.run([eng.validate_frame(PreparedFrame(v, g, num_points=None, previous=prev, dt=1 / 30))])[0]
+    np.testing.assert_array_equal(a.points, same.points)
+    assert np.abs(other.points - a.points).max() > 0
+    bad = tmp_path / "bad"
+    shutil.copytree(lag_bundle, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["training"]["model"]["motion_lag"] = 1.5
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=r"motion_lag must be seconds in \[0, 1\], got 1.5"):
+        Bundle.load(bad)
+
+
+def test_previous_body_picks_the_kept_body_nearest_the_lag():
+    from service.routers.stream import MAX_HISTORY, history_length, previous_body
+
+    v = np.zeros((4, 3), np.float32)
+    bodies = tuple((i, v + i) for i in range(11))  # frames 0 .. 10 at 30 a second
+    snap = {"bodies": bodies, "fps": 30.0}
+    prev, dt = previous_body(snap, 11, v, lag=0.1)  # 3 frames back
+    assert prev[0, 0] == 8 and dt == pytest.approx(0.1)
+    prev, dt = previous_body(snap, 11, v)  # the frame before
+    assert prev[0, 0] == 10 and dt == pytest.approx(1 / 30)
+    prev, dt = previous_body({"bodies": bodies[-1:], "fps": 30.0}, 11, v, lag=0.2)  # 1/30 s: under half the lag
+    assert prev is None and dt == 0.0
+    prev, dt = previous_body({"bodies": bodies[:2], "fps": 30.0}, 5, v, lag=0.2)  # frames 0, 1: 5/30 and 4/30 back
+    assert prev[0, 0] == 0 and dt == pytest.approx(5 / 30)
+    assert previous_body({"bodies": bodies, "fps": 0.0}, 11, v, lag=0.1) == (None, 0.0)
+    assert previous_body(snap, 11, np.zeros((5, 3), np.float32), lag=0.1) == (None, 0.0)  # another body
+    assert history_length(0.0, 30) == 1 and history_length(0.1, 30) == 7 and history_length(0.1, 0) == 1
+    assert history_length(1.0, 120) == MAX_HISTORY
+
+
+def test_a_stream_on_a_lag_bundle_sends_the_body_that_long_before(lag_bundle):
+    """A real uvicorn on loopback, the WebSocket and the TCP stream: frame 6's previous body is frame 3
+    (0.1 s back at 30 frames a second), as ``clothe(previous_vertices=frame 3, dt=0.1)``; a client that
+    counts its frames again starts a new history."""
+    from service.client import DrapeClient
+    from tests.live import LiveServer, free_port
+
+    port = free_port()
+    with LiveServer(lag_bundle, timeout=90, warmup="blocking", precision="fp32", tcp_port=port) as srv, \
+            DrapeClient(srv.url) as c:
+        srv.tcp_port = port
+        assert c.model()["engine"]["motion_lag_s"] == 0.1
+        v = c.example(c.examples()[0])
+        bodies = [v + np.float32([0.01 * i, 0.0, 0.0]) for i in range(7)]
+        want = c.clothe(bodies[6], num_points=200, previous_vertices=bodies[3], dt=0.1)
+        wrong = c.clothe(bodies[6], num_points=200, previous_vertices=bodies[5], dt=1 / 30)
+        still = c.clothe(bodies[6], num_points=200)
+        assert np.abs(want.points - wrong.points).max() > 0
+        for stream in (c.stream(num_points=200, fps=30), c.tcp_stream(srv.tcp_port, num_points=200, fps=30)):
+            with stream as s:
+                for i in range(6):
+                    s.send(bodies[i], frame_id=i)
+                np.testing.assert_allclose(s.send(bodies[6], frame_id=6).points, want.points, atol=1e-6)
+                # counted again from 0: the kept frames 0 .. 6 are dropped, frame 0 is a still pose
+                np.testing.assert_allclose(s.send(bodies[6], frame_id=0).points, still.points, atol=1e-6)
+
+
+def test_eval_bundle_gives_a_lag_bundle_the_frame_that_long_before(lag_bundle, tmp_path):
+    """Frames 00000 and 00001 are 1/60 s apart: under a 0.1 s lag neither has its body that long
+    before, so both are scored still; renumbered 6 frames apart (0.1 s), the second is scored moving."""
+    from export.evaluate_bundle import evaluate_bundle
+    from tests.test_eval_bundle import _dataset
+
+    g = _dataset(tmp_path / "data", lag_bundle, served_as_scan=True)
+    r = evaluate_bundle(lag_bundle, tmp_path / "data", progress=False)
+    assert r["motion"] == "0.100 s back"
+    assert all(f["cd"] < 1e-9 for f in r["frames"][g])
+    second = sorted((tmp_path / "data" / g / "test").glob("*.npz"))[1]
+    second.rename(second.with_name(second.name.replace("00001", "00006")))
+    r = evaluate_bundle(lag_bundle, tmp_path / "data", progress=False)
+    assert r["frames"][g][0]["cd"] < 1e-9 and r["frames"][g][1]["cd"] > 1e-9

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 
 import numpy as np
 from fastapi import APIRouter, Depends, WebSocket
@@ -43,7 +44,9 @@ class StreamSettings:
         self.smoothing = start.smoothing if "smoothing" in start.model_fields_set else 0.0
         self.fps = start.fps
         self.layout = start.layout
-        self.last_body = None  # (frame id, vertices in the bundle's template) of the last answered frame
+        #: (frame id, vertices in the bundle's template) of the last answered frames, oldest first: a
+        #: motion bundle's previous body (the last one, or the one ``model.motion_lag`` back)
+        self.bodies: tuple = ()
         self.canonical = None
         self.template, self.adapter = start.template, None
         self.version = 0
@@ -78,8 +81,16 @@ class StreamSettings:
         self.fps = float(fps)
         self.layout = layout
         self.prev = None
-        self.last_body = None
+        self.bodies = ()
         self.version += 1
+
+    def remember(self, body: tuple) -> None:
+        """Keep an answered frame's (frame id, vertices) for the frames after it: as many as
+        :func:`previous_body` can still pick (two lags back at the connection's fps; just the last
+        one for a bundle that reads the frame before).  A frame id at or below a kept one (the client
+        counting again) drops those."""
+        keep = history_length(self.state.engine.motion_lag, self.fps)
+        self.bodies = tuple(b for b in self.bodies if b[0] < body[0])[-(keep - 1):] + (body,) if keep > 1 else (body,)
 
     def describe(self) -> dict:
         return {"type": "config", "ok": True, "garment": self.garment.label, "num_points": self.num_points,
@@ -91,18 +102,44 @@ class StreamSettings:
     def snapshot(self) -> dict:
         return {"garment": self.garment, "canonical": self.canonical, "num_points": self.num_points,
                 "selection": self.selection, "smoothing": self.smoothing, "prev": self.prev, "version": self.version,
-                "adapter": self.adapter, "template": self.template, "fps": self.fps, "last_body": self.last_body,
+                "adapter": self.adapter, "template": self.template, "fps": self.fps, "bodies": self.bodies,
                 "layout": self.layout}
 
 
-def previous_body(snap: dict, fid: int, verts: np.ndarray) -> tuple[np.ndarray | None, float]:
-    """The stream's previous frame for a motion bundle: the last answered frame's vertices and the
-    seconds since it, ``(fid - its id) / fps`` when that is in (0, 1] s; else (None, 0): a still pose."""
-    last, fps = snap.get("last_body"), snap.get("fps", 0.0)
-    if last is None or not fps or last[1].shape != verts.shape:
+#: the most bodies a stream keeps for a motion bundle's previous frame
+MAX_HISTORY = 64
+
+
+def history_length(lag: float, fps: float) -> int:
+    """Bodies a stream keeps: 1 for a bundle that reads the frame before (``lag`` 0), else enough
+    for two lags at ``fps`` (at most :data:`MAX_HISTORY`)."""
+    if lag <= 0 or not fps:
+        return 1
+    return int(min(MAX_HISTORY, math.ceil(2 * lag * fps) + 1))
+
+
+def previous_body(snap: dict, fid: int, verts: np.ndarray, lag: float = 0.0) -> tuple[np.ndarray | None, float]:
+    """The stream's previous body for a motion bundle and the seconds since it (frame ids at
+    ``snap["fps"]``), from the connection's kept bodies (:meth:`StreamSettings.remember`).
+
+    ``lag`` 0 (the bundle reads the frame before): the last answered frame, when it is (0, 1] s
+    back.  ``lag`` > 0 (``model.motion_lag`` seconds): the kept body nearest to ``lag`` back, when
+    it is between half and twice that (and at most 1 s).  Else (None, 0): a still pose, as the
+    model was trained at the start of a sequence."""
+    bodies, fps = snap.get("bodies") or (), snap.get("fps", 0.0)
+    if not fps:
         return None, 0.0
-    dt = (fid - last[0]) / fps
-    return (last[1], dt) if 0 < dt <= 1.0 else (None, 0.0)
+    if lag <= 0:
+        lo, hi = 0.0, 1.0
+        bodies = bodies[-1:]
+    else:
+        lo, hi = 0.5 * lag, min(2.0 * lag, 1.0)
+    best = None
+    for bid, body in bodies:
+        dt = (fid - bid) / fps
+        if lo < dt <= hi and body.shape == verts.shape and (best is None or abs(dt - lag) < abs(best[1] - lag)):
+            best = (body, dt)
+    return best if best is not None else (None, 0.0)
 
 
 def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict, join: bool = True):
@@ -125,7 +162,7 @@ def infer_frame(state: ServiceState, fid: int, msg: bytes, snap: dict, join: boo
     # the options were validated when the config arrived; only the body is new
     f = PreparedFrame(verts, snap["garment"], cano, None, snap["num_points"], snap["selection"])
     if eng.motion:
-        prev, dt = previous_body(snap, fid, np.asarray(verts))
+        prev, dt = previous_body(snap, fid, np.asarray(verts), eng.motion_lag)
         if prev is not None:
             f.previous, f.dt = prev, dt
     o = eng.run([eng.validate_frame(f)])[0]
@@ -193,7 +230,7 @@ async def stream(ws: WebSocket, state: ServiceState = Depends(ws_state)) -> None
                 if snap["smoothing"] > 0 and cfg.version == snap["version"]:
                     cfg.prev = last
                 if cfg.version == snap["version"]:
-                    cfg.last_body = body
+                    cfg.remember(body)
                 # the waiting frame is taken before this answer goes out: one that arrives while the
                 # answer is being sent then waits beside it instead of replacing the one taken (a
                 # client one frame ahead, Stream.submit / receive, loses none)
