@@ -96,6 +96,11 @@ def score_pair(fa: Path, fb: Path, tpl, cut: np.ndarray) -> dict:
         return frame_metrics(pred, za["scan_pc"], za["scan_n"], tpl.points_on(va), cut)
 
 
+#: pair kinds: what must match besides the legs now (the velocity: the previous frame's, the history:
+#: the legs ``--past`` frames before)
+KINDS = ("pose", "pose+velocity", "pose+velocity+history", "pose+history")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="data/synth")
@@ -108,6 +113,9 @@ def main() -> int:
     p.add_argument("--past", type=int, default=10, help="frames back of the history pairs' second pose match")
     p.add_argument("--past-mm", type=float, default=20.0, help="mean leg-vertex distance of a history pair then, at most")
     p.add_argument("--pairs", type=int, default=60, help="pairs scored per garment and kind (evenly spaced)")
+    p.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS),
+                   help="pair kinds scored (pose+history: the legs now and --past frames before, what a "
+                        "model.motion_lag model reads, without the velocity)")
     p.add_argument("--json", default=None)
     a = p.parse_args()
     tpl = Bundle.load(a.bundle).template
@@ -121,7 +129,7 @@ def main() -> int:
         seqs: dict[str, list[Path]] = defaultdict(list)
         for f in files:
             seqs[f.stem.rpartition(".")[0]].append(f)
-        kinds = {"pose": (None, 0), "pose+velocity": (a.vel, 0), "pose+velocity+history": (a.vel, a.past)}
+        kinds = {k: (a.vel if "velocity" in k else None, a.past if "history" in k else 0) for k in a.kinds}
         found: dict[str, list] = {k: [] for k in kinds}
         for s, fs in tqdm(sorted(seqs.items()), desc=f"{g}: pairs", dynamic_ncols=True):
             feats = sequence_features(fs, tpl, legs, prev)
@@ -135,7 +143,7 @@ def main() -> int:
             lcd = np.array([r["loose_cd"] for r in rows]) * 1e4
             res[kind] = {"pairs_found": len(pairs), "scored": len(rows),
                          "pose_mm": round(float(np.mean([x[2] for x in pick]) * 1e3), 2) if pick else None,
-                         "velocity_ms": round(float(np.nanmean([x[3] for x in pick])), 3) if pick and kind != "pose" else None,
+                         "velocity_ms": round(float(np.nanmean([x[3] for x in pick])), 3) if pick and "velocity" in kind else None,
                          "loose_cd_mean": round(float(lcd.mean()), 2) if len(rows) else None,
                          "loose_cd_median": round(float(np.median(lcd)), 2) if len(rows) else None,
                          "floor_estimate": round(float(lcd.mean() / 2), 2) if len(rows) else None}

@@ -48,6 +48,11 @@ def test_pose_pairs_keep_the_gap_and_velocity_pairs_the_phase(swing):
     hist = swing.best_partners(feats, gap=5, pose_m=1e-3, vel_ms=1e-3, past=3, past_m=1e-3)
     assert {i for i, *_ in hist} == set(range(3, len(feats)))
     assert all((i - j) % 20 == 0 for i, j, _, _ in hist)
+    # history without the velocity (what a model.motion_lag model reads): the legs 3 frames back tell
+    # the phase as well
+    lag = swing.best_partners(feats, gap=5, pose_m=1e-3, vel_ms=None, past=3, past_m=1e-3)
+    assert {i for i, *_ in lag} == set(range(3, len(feats))) and all((i - j) % 20 == 0 for i, j, _, _ in lag)
+    assert swing.KINDS[-1] == "pose+history"
     # nothing within the gap: a frame never pairs with its neighbours
     assert not swing.best_partners(feats[:9], gap=10, pose_m=1.0, vel_ms=None)
 
