@@ -129,8 +129,8 @@ def previous_frames(files: list[Path], fps: float, lag: float = 0.0) -> dict[Pat
     sequence's previous file is one stride back (the sequence's smallest frame gap).  ``lag`` > 0
     (``model.motion_lag``, seconds): the kept frame ``round(lag * fps)`` frames back, where there
     is one.  Frames without a predecessor are not in the dict."""
-    if lag < 0:
-        raise ValueError(f"previous_frames: lag must be >= 0 seconds, got {lag}")
+    if not 0 <= lag <= 1:  # what a bundle may record (service.bundle)
+        raise ValueError(f"previous_frames: lag (model.motion_lag) must be seconds in [0, 1], got {lag}")
     back = int(round(lag * fps))
     if lag > 0 and back < 1:
         raise ValueError(f"previous_frames: lag {lag} s is under one frame at {fps} frames a second")

@@ -311,8 +311,9 @@ def test_previous_frames_with_a_lag_take_the_frame_that_many_seconds_back(tmp_pa
         "g.000.00020": ("g.000.00016", 4 / 60), "g.001.00006": ("g.001.00002", 4 / 60)}
     with pytest.raises(ValueError, match="under one frame"):
         previous_frames([], fps=60, lag=0.001)
-    with pytest.raises(ValueError, match="lag must be >= 0"):
-        previous_frames([], fps=60, lag=-1)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match=r"must be seconds in \[0, 1\]"):
+            previous_frames([], fps=60, lag=bad)
 
 
 def test_the_dataset_takes_the_velocity_over_the_lag(seq_data):
