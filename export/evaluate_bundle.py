@@ -136,9 +136,9 @@ def evaluate_bundle(bundle: str | Path, data: str | Path, split: str = "test", g
     return {
         "bundle": str(bundle), "data": str(data), "split": split, "selection": selection,
         "num_points": num_points, "coverage": coverage, "coverage_reach": engine.kept_reach, "backend": backend,
-        "fixed_points": fixed_points, "motion": "still" if engine.motion and still else (
-            "previous frame" if engine.motion and not engine.motion_lag else (
-                f"{engine.motion_lag:.3f} s back" if engine.motion else None)),
+        "fixed_points": fixed_points,
+        "motion": None if not engine.motion else "still" if still else (
+            f"{engine.motion_lag:.3f} s back" if engine.motion_lag else "previous frame"),
         "vertex_decode": None if engine.vertex_rule is None else {"spread": engine.vertex_rule.spread,
                                                                   "normal_cos": engine.vertex_rule.normal_cos},
         "units": {"cd": "1e-4 m^2", "loose_cd": "1e-4 m^2", "nml": "1e-1", "loose_nml": "1e-1",

@@ -367,7 +367,7 @@ class Engine:
         self.motion = bool(getattr(data, "motion", False))
         #: seconds back to the body the velocity is read from (``model.motion_lag``; 0: the frame
         #: before): a client sends the body that long before, a stream keeps that much history
-        self.motion_lag = float(getattr(data, "motion_lag", 0.0)) if self.motion else 0.0
+        self.motion_lag = float(getattr(data, "motion_lag", 0.0))  # 0.0 without motion (Bundle.motion_lag)
         #: a frame's ``dt`` when its client sends ``previous_vertices`` without one
         self.default_dt = self.motion_lag or DEFAULT_DT
         self.num_generated = np.array([g.num_generated for g in data.garments], np.int64)

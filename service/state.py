@@ -198,9 +198,9 @@ def choose_concurrency(state: ServiceState, frames: int = CHOICE_FRAMES) -> dict
             if seq_ms < conc_ms * (1 - SEQUENTIAL_MARGIN):
                 rec["chosen"] = "sequential"
                 # a request running on the first engine finishes there; then its pool threads end
-                first, state._stable_seen = e, seq.stable.computed
+                state._stable_seen = seq.stable.computed
                 state.engine = seq
-                first.retire()
+                e.retire()
     state.concurrency = rec
     log.info("concurrency chosen", extra={"fields": rec})
     return rec

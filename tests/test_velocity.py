@@ -327,24 +327,25 @@ def test_the_dataset_takes_the_velocity_over_the_lag(seq_data):
     np.testing.assert_allclose(s["velocity"], want, atol=1e-4)
 
 
+def _with_lag(src: Path, dst: Path, lag) -> Path:
+    """A copy of bundle ``src`` at ``dst`` whose manifest records ``model.motion_lag`` = ``lag``."""
+    import json
+    import shutil
+
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["training"]["model"]["motion_lag"] = lag
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
 @pytest.fixture(scope="module")
 def lag_bundle(motion_bundle, tmp_path_factory):
     """The motion bundle as if trained with ``model.motion_lag`` = 0.1 s (3 frames at 30 a second)."""
-    import json
-    import shutil
-
-    b = tmp_path_factory.mktemp("lag") / "lag"
-    shutil.copytree(motion_bundle, b)
-    m = json.loads((b / "manifest.json").read_text())
-    m["training"]["model"]["motion_lag"] = 0.1
-    (b / "manifest.json").write_text(json.dumps(m))
-    return b
+    return _with_lag(motion_bundle, tmp_path_factory.mktemp("lag") / "lag", 0.1)
 
 
 def test_a_lag_bundle_takes_its_lag_as_the_default_dt_and_rejects_a_bad_one(lag_bundle, tmp_path):
-    import json
-    import shutil
-
     from service.backends import create_backend
     from service.bundle import Bundle, BundleError
     from service.inference import Engine, PreparedFrame
@@ -363,11 +364,7 @@ def test_a_lag_bundle_takes_its_lag_as_the_default_dt_and_rejects_a_bad_one(lag_
     other = eng.run([eng.validate_frame(PreparedFrame(v, g, num_points=None, previous=prev, dt=1 / 30))])[0]
     np.testing.assert_array_equal(a.points, same.points)
     assert np.abs(other.points - a.points).max() > 0
-    bad = tmp_path / "bad"
-    shutil.copytree(lag_bundle, bad)
-    m = json.loads((bad / "manifest.json").read_text())
-    m["training"]["model"]["motion_lag"] = 1.5
-    (bad / "manifest.json").write_text(json.dumps(m))
+    bad = _with_lag(lag_bundle, tmp_path / "bad", 1.5)
     with pytest.raises(BundleError, match=r"motion_lag must be seconds in \[0, 1\], got 1.5"):
         Bundle.load(bad)
 
